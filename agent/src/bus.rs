@@ -1,0 +1,210 @@
+//! The agent's Zenoh adapter: its perception, every V2V key, control and liveliness
+//! feed one inbox; beacon, command and readiness publishers.
+
+use convoy_node::{bus, BusConfig, BusError, Inbox, Malformed};
+use convoy_proto::{
+    decode, encode, keys, Command, Control, Fleet, Perception, Ready, RunId, V2v, VehicleId,
+};
+use std::time::{Duration, Instant};
+use zenoh::{pubsub::Publisher, sample::SampleKind, Session, Wait};
+
+/// What reaches the agent's loop.
+#[derive(Debug)]
+pub enum Event {
+    Perception(Box<Perception>),
+    V2v(V2v),
+    Control(Control),
+    /// Another agent's liveliness token went away.
+    PeerGone(VehicleId),
+    /// The bridge's token appeared (`true`) or went away.
+    Bridge(bool),
+    CoordinatorGone,
+}
+
+/// The open bus of one agent.
+#[derive(Debug)]
+pub struct AgentBus {
+    session: Session,
+    run: RunId,
+    beacon: Publisher<'static>,
+    command: Publisher<'static>,
+    ready: Publisher<'static>,
+    pub inbox: Inbox<Event>,
+    pub malformed: Malformed,
+    token: Option<zenoh::liveliness::LivelinessToken>,
+    id: VehicleId,
+    _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
+}
+
+fn zerr(e: impl std::fmt::Display) -> BusError {
+    BusError::Zenoh(e.to_string())
+}
+
+impl AgentBus {
+    pub fn open(config: &BusConfig, run: &RunId, id: &VehicleId) -> Result<Self, BusError> {
+        let session = config.open()?;
+        let inbox = Inbox::new();
+        let malformed = Malformed::default();
+        let mut subs = Vec::new();
+
+        let (tx, bad) = (inbox.sender(), malformed.clone());
+        subs.push(
+            session
+                .declare_subscriber(keys::perception(run, id))
+                .callback(
+                    move |s| match decode::<Perception>(&s.payload().to_bytes()) {
+                        Ok(p) => {
+                            let _ = tx.send(Event::Perception(Box::new(p)));
+                        }
+                        Err(e) => bad.count(s.key_expr().as_str(), &e),
+                    },
+                )
+                .wait()
+                .map_err(zerr)?,
+        );
+        let (tx, bad, me) = (inbox.sender(), malformed.clone(), id.clone());
+        subs.push(
+            session
+                .declare_subscriber(keys::beacons(run))
+                .callback(move |s| {
+                    let key = s.key_expr().as_str();
+                    let Some(sender) = keys::vehicle_of(key) else {
+                        bad.count(key, &"not a vehicle's key");
+                        return;
+                    };
+                    if sender == me {
+                        return;
+                    }
+                    match decode::<V2v>(&s.payload().to_bytes()) {
+                        Ok(v) => {
+                            let from = match &v {
+                                V2v::Hello(id) => id,
+                                V2v::Beacon(b) => &b.id,
+                            };
+                            if *from == sender {
+                                let _ = tx.send(Event::V2v(v));
+                            } else {
+                                bad.count(key, &format!("{from} speaking on {sender}'s key"));
+                            }
+                        }
+                        Err(e) => bad.count(key, &e),
+                    }
+                })
+                .wait()
+                .map_err(zerr)?,
+        );
+        let (tx, bad) = (inbox.sender(), malformed.clone());
+        subs.push(
+            session
+                .declare_subscriber(keys::control(run))
+                .callback(move |s| match decode::<Control>(&s.payload().to_bytes()) {
+                    Ok(c) => {
+                        let _ = tx.send(Event::Control(c));
+                    }
+                    Err(e) => bad.count(s.key_expr().as_str(), &e),
+                })
+                .wait()
+                .map_err(zerr)?,
+        );
+        let tx = inbox.sender();
+        subs.push(
+            session
+                .liveliness()
+                .declare_subscriber(keys::agents_alive(run))
+                .callback(move |s| {
+                    if s.kind() == SampleKind::Delete {
+                        if let Some(id) = keys::vehicle_of(s.key_expr().as_str()) {
+                            let _ = tx.send(Event::PeerGone(id));
+                        }
+                    }
+                })
+                .wait()
+                .map_err(zerr)?,
+        );
+        let tx = inbox.sender();
+        subs.push(
+            session
+                .liveliness()
+                .declare_subscriber(keys::bridge_alive(run))
+                .history(true)
+                .callback(move |s| {
+                    let _ = tx.send(Event::Bridge(s.kind() == SampleKind::Put));
+                })
+                .wait()
+                .map_err(zerr)?,
+        );
+        let tx = inbox.sender();
+        subs.push(
+            session
+                .liveliness()
+                .declare_subscriber(keys::coordinator_alive(run))
+                .callback(move |s| {
+                    if s.kind() == SampleKind::Delete {
+                        let _ = tx.send(Event::CoordinatorGone);
+                    }
+                })
+                .wait()
+                .map_err(zerr)?,
+        );
+        Ok(Self {
+            beacon: bus::step_publisher(&session, keys::beacon(run, id))?,
+            command: bus::step_publisher(&session, keys::command(run, id))?,
+            ready: bus::step_publisher(&session, keys::ready(run, id))?,
+            session,
+            run: run.clone(),
+            inbox,
+            malformed,
+            token: None,
+            id: id.clone(),
+            _subscribers: subs,
+        })
+    }
+
+    /// Asks the bridge for the fleet until it answers or `timeout` passes.
+    pub fn fleet(&self, timeout: Duration) -> Result<Option<Fleet>, BusError> {
+        let deadline = Instant::now() + timeout;
+        while Instant::now() < deadline {
+            let replies = self
+                .session
+                .get(keys::fleet(&self.run))
+                .timeout(Duration::from_millis(500))
+                .wait()
+                .map_err(zerr)?;
+            while let Ok(reply) = replies.recv() {
+                match reply.result() {
+                    Ok(sample) => match decode::<Fleet>(&sample.payload().to_bytes()) {
+                        Ok(f) => return Ok(Some(f)),
+                        Err(e) => self.malformed.count(sample.key_expr().as_str(), &e),
+                    },
+                    Err(e) => tracing::debug!(?e, "fleet query error reply"),
+                }
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        Ok(None)
+    }
+
+    /// Declares this agent's liveliness token: from now on the bridge waits for it.
+    pub fn declare_alive(&mut self) -> Result<(), BusError> {
+        let token = self
+            .session
+            .liveliness()
+            .declare_token(keys::agent_alive(&self.run, &self.id))
+            .wait()
+            .map_err(zerr)?;
+        self.token = Some(token);
+        Ok(())
+    }
+
+    pub fn send_v2v(&self, v: &V2v) -> Result<(), BusError> {
+        bus::put(&self.beacon, encode(v))
+    }
+
+    pub fn send_command(&self, c: &Command) -> Result<(), BusError> {
+        bus::put(&self.command, encode(c))
+    }
+
+    pub fn send_ready(&self, r: &Ready) -> Result<(), BusError> {
+        bus::put(&self.ready, encode(r))
+    }
+}

@@ -1,0 +1,28 @@
+//! One connected autonomous vehicle of the convoy, as its own process: it hears its
+//! neighbours' beacons over Zenoh, finds its six neighbours, decides on decision steps
+//! with its own backend, plans with the distributed graph control law every step, and
+//! publishes its motion command to the bridge.
+//!
+//! # Layout
+//!
+//! - [`params`]: every tunable, with the paper's values as the default.
+//! - [`peers`]: the latest beacon of every other CAV; dead reckoning between beacons.
+//! - [`neighbours`]: the six-slot neighbour finder (the locally dynamic graph).
+//! - [`planner`]: the graph control law, speed coordination and lateral rules.
+//! - [`decoder`]: actions into target lane and target speed.
+//! - [`policy`]: the decision-backend seam and the `rules` backend.
+//! - [`brain`]: the pure per-step core tying the above together.
+//! - [`bus`]: the agent's Zenoh adapter (the only I/O).
+//! - [`node`]: the step loop gluing bus and brain.
+
+pub mod brain;
+pub mod bus;
+pub mod decoder;
+pub mod neighbours;
+pub mod node;
+pub mod params;
+pub mod peers;
+pub mod planner;
+pub mod policy;
+
+pub use node::{run, AgentConfig, AgentError, Exit};

@@ -1,0 +1,376 @@
+//! The locally dynamic distributed graph: each step, the six nearest convoy neighbours of
+//! the ego (REFERENCE, Neighbours).
+
+use crate::params::Params;
+use crate::peers::Peer;
+use convoy_proto::{Lane, NeighbourIds, TaskKind, VehicleId, VehicleState};
+
+/// What the neighbour search needs to know of the ego.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EgoView {
+    pub id: VehicleId,
+    /// Front bumper, m along the road, as SUMO reports it.
+    pub x: f64,
+    /// Lane SUMO reports.
+    pub lane: Lane,
+    /// The planner's target lane.
+    pub target_lane: Lane,
+    pub task: TaskKind,
+}
+
+/// One of the six neighbour slots, in the reference's order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Slot {
+    FrontRight,
+    BackRight,
+    Front,
+    Back,
+    FrontLeft,
+    BackLeft,
+}
+
+impl Slot {
+    /// The reference's order: `[front-right, back-right, front, back, front-left, back-left]`.
+    pub const ALL: [Slot; 6] = [
+        Slot::FrontRight,
+        Slot::BackRight,
+        Slot::Front,
+        Slot::Back,
+        Slot::FrontLeft,
+        Slot::BackLeft,
+    ];
+
+    /// The slot of `row` (−1 right, 0 same lane, +1 left) and direction.
+    fn of(row: i16, ahead: bool) -> Slot {
+        match (row, ahead) {
+            (r, true) if r < 0 => Slot::FrontRight,
+            (r, false) if r < 0 => Slot::BackRight,
+            (0, true) => Slot::Front,
+            (0, false) => Slot::Back,
+            (_, true) => Slot::FrontLeft,
+            (_, false) => Slot::BackLeft,
+        }
+    }
+
+    pub fn is_front(self) -> bool {
+        matches!(self, Slot::FrontRight | Slot::Front | Slot::FrontLeft)
+    }
+
+    pub fn same_lane(self) -> bool {
+        matches!(self, Slot::Front | Slot::Back)
+    }
+}
+
+/// The six slots; an empty slot is `None`.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Neighbours {
+    pub front_right: Option<Peer>,
+    pub back_right: Option<Peer>,
+    pub front: Option<Peer>,
+    pub back: Option<Peer>,
+    pub front_left: Option<Peer>,
+    pub back_left: Option<Peer>,
+}
+
+impl Neighbours {
+    /// Fills the six slots from `peers` (the other CAVs heard this step) and `env` (the
+    /// perceived environment vehicles), by the reference's rules:
+    ///
+    /// - a candidate is another CAV that has not left, whose target lane is within one
+    ///   lane of the ego's target lane, within `comm_range` of the ego along the road;
+    /// - a settled candidate's row (right / same / left) is its target lane relative to
+    ///   the ego's target lane; a candidate changing lanes is same-lane when its target
+    ///   lane or lane is the ego's target lane, and skipped otherwise;
+    /// - front = nearest with Δx ≥ 0, back = nearest with Δx < 0, unless an environment
+    ///   vehicle in the ego's lane or target lane is closer in that direction;
+    /// - a same-lane front nearer than an adjacent-lane front clears the latter (likewise
+    ///   behind).
+    pub fn find(ego: &EgoView, peers: &[Peer], env: &[VehicleState], p: &Params) -> Self {
+        let blocks = |v: &&VehicleState| v.lane == ego.lane || v.lane == ego.target_lane;
+        let env_dx = env.iter().filter(blocks).map(|v| v.x - ego.x);
+        let env_ahead = env_dx
+            .clone()
+            .filter(|d| *d >= 0.0)
+            .fold(f64::INFINITY, f64::min);
+        let env_behind = env_dx
+            .filter(|d| *d < 0.0)
+            .map(f64::abs)
+            .fold(f64::INFINITY, f64::min);
+
+        let mut nb = Neighbours::default();
+        for peer in peers {
+            if peer.id == ego.id || peer.task == TaskKind::Left {
+                continue;
+            }
+            let diff = i16::from(peer.target_lane) - i16::from(ego.target_lane);
+            if diff.abs() > 1 {
+                continue;
+            }
+            let row = if !peer.changing_lanes() {
+                diff
+            } else if peer.target_lane == ego.target_lane || peer.lane == ego.target_lane {
+                0
+            } else {
+                continue;
+            };
+            let dx = peer.x - ego.x;
+            let ahead = dx >= 0.0;
+            let dist = dx.abs();
+            let env_limit = if ahead { env_ahead } else { env_behind };
+            if !(dist <= p.comm_range) || env_limit < dist {
+                continue;
+            }
+            let slot = nb.slot_mut(Slot::of(row, ahead));
+            let nearer = match slot {
+                None => true,
+                Some(old) => {
+                    let old_dist = (old.x - ego.x).abs();
+                    dist < old_dist || (dist == old_dist && peer.id < old.id)
+                }
+            };
+            if nearer {
+                *slot = Some(peer.clone());
+            }
+        }
+        nb.clear_farther_adjacent(ego.x);
+        nb
+    }
+
+    fn clear_farther_adjacent(&mut self, ego_x: f64) {
+        let dist = |p: &Option<Peer>| p.as_ref().map(|p| (p.x - ego_x).abs());
+        if let Some(front) = dist(&self.front) {
+            for adj in [&mut self.front_right, &mut self.front_left] {
+                if dist(adj).is_some_and(|d| front < d) {
+                    *adj = None;
+                }
+            }
+        }
+        if let Some(back) = dist(&self.back) {
+            for adj in [&mut self.back_right, &mut self.back_left] {
+                if dist(adj).is_some_and(|d| back < d) {
+                    *adj = None;
+                }
+            }
+        }
+    }
+
+    pub fn get(&self, slot: Slot) -> Option<&Peer> {
+        match slot {
+            Slot::FrontRight => self.front_right.as_ref(),
+            Slot::BackRight => self.back_right.as_ref(),
+            Slot::Front => self.front.as_ref(),
+            Slot::Back => self.back.as_ref(),
+            Slot::FrontLeft => self.front_left.as_ref(),
+            Slot::BackLeft => self.back_left.as_ref(),
+        }
+    }
+
+    fn slot_mut(&mut self, slot: Slot) -> &mut Option<Peer> {
+        match slot {
+            Slot::FrontRight => &mut self.front_right,
+            Slot::BackRight => &mut self.back_right,
+            Slot::Front => &mut self.front,
+            Slot::Back => &mut self.back,
+            Slot::FrontLeft => &mut self.front_left,
+            Slot::BackLeft => &mut self.back_left,
+        }
+    }
+
+    /// The filled slots, in the reference's order.
+    pub fn iter(&self) -> impl Iterator<Item = (Slot, &Peer)> + '_ {
+        Slot::ALL
+            .into_iter()
+            .filter_map(|s| self.get(s).map(|p| (s, p)))
+    }
+
+    pub fn ids(&self) -> NeighbourIds {
+        let id = |s| self.get(s).map(|p| p.id.clone());
+        NeighbourIds {
+            front_right: id(Slot::FrontRight),
+            back_right: id(Slot::BackRight),
+            front: id(Slot::Front),
+            back: id(Slot::Back),
+            front_left: id(Slot::FrontLeft),
+            back_left: id(Slot::BackLeft),
+        }
+    }
+
+    /// SPEC §4's position error: Σ over filled slots of | |x_n − x_ego| − d_desired |, with
+    /// d_desired = `d_safe` for the same-lane slots and `d_safe / 2` for the others.
+    pub fn position_error(&self, ego_x: f64, d_safe: f64) -> f64 {
+        self.iter()
+            .map(|(slot, n)| {
+                let desired = if slot.same_lane() {
+                    d_safe
+                } else {
+                    d_safe / 2.0
+                };
+                ((n.x - ego_x).abs() - desired).abs()
+            })
+            .sum()
+    }
+
+    /// Whether the ego has a same-lane front or back neighbour.
+    pub fn linked(&self) -> bool {
+        self.front.is_some() || self.back.is_some()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.iter().next().is_none()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::peers::fixtures::{peer, vehicle};
+
+    fn ego(x: f64, lane: Lane, target_lane: Lane) -> EgoView {
+        EgoView {
+            id: VehicleId::cav(5),
+            x,
+            lane,
+            target_lane,
+            task: TaskKind::Avoid,
+        }
+    }
+
+    fn find(ego: &EgoView, peers: &[Peer], env: &[VehicleState]) -> Neighbours {
+        Neighbours::find(ego, peers, env, &Params::default())
+    }
+
+    fn id(p: &Option<Peer>) -> Option<&str> {
+        p.as_ref().map(|p| p.id.as_str())
+    }
+
+    #[test]
+    fn fills_the_interlaced_formation() {
+        // veh5 at 70 in lane 1; lane 1: veh3 60, veh7 80; lane 0: veh4 65, veh6 75.
+        let peers = [
+            peer(3, 60.0, 1),
+            peer(4, 65.0, 0),
+            peer(6, 75.0, 0),
+            peer(7, 80.0, 1),
+        ];
+        let nb = find(&ego(70.0, 1, 1), &peers, &[]);
+        assert_eq!(id(&nb.front), Some("veh7"));
+        assert_eq!(id(&nb.back), Some("veh3"));
+        assert_eq!(id(&nb.front_right), Some("veh6"));
+        assert_eq!(id(&nb.back_right), Some("veh4"));
+        assert_eq!((id(&nb.front_left), id(&nb.back_left)), (None, None));
+        assert!(nb.linked());
+        let ids = nb.ids();
+        assert_eq!(ids.front.map(|i| i.to_string()).as_deref(), Some("veh7"));
+    }
+
+    #[test]
+    fn an_environment_vehicle_in_between_breaks_the_link() {
+        let peers = [peer(7, 80.0, 1), peer(3, 60.0, 1)];
+        let env = [vehicle("env1", 75.0, 1, 20.0)];
+        let nb = find(&ego(70.0, 1, 1), &peers, &env);
+        assert!(nb.front.is_none(), "veh7 is behind env1");
+        assert_eq!(id(&nb.back), Some("veh3"));
+        // An environment vehicle in a lane that is neither the ego's nor its target lane
+        // does not break anything.
+        let env = [vehicle("env1", 75.0, 2, 20.0)];
+        assert_eq!(
+            id(&find(&ego(70.0, 1, 1), &peers, &env).front),
+            Some("veh7")
+        );
+        // One in the ego's target lane does.
+        let env = [vehicle("env1", 65.0, 2, 20.0)];
+        assert!(find(&ego(70.0, 1, 2), &[peer(3, 60.0, 2)], &env)
+            .back
+            .is_none());
+    }
+
+    #[test]
+    fn a_nearer_same_lane_front_clears_the_adjacent_front() {
+        let peers = [
+            peer(7, 78.0, 1),
+            peer(6, 85.0, 0),
+            peer(3, 64.0, 1),
+            peer(4, 60.0, 0),
+        ];
+        let nb = find(&ego(70.0, 1, 1), &peers, &[]);
+        assert_eq!(id(&nb.front), Some("veh7"));
+        assert!(
+            nb.front_right.is_none(),
+            "veh6 (15 m) is farther than veh7 (8 m)"
+        );
+        assert!(
+            nb.back_right.is_none(),
+            "veh4 (10 m) is farther than veh3 (6 m)"
+        );
+        // A nearer adjacent front stays.
+        let nb = find(&ego(70.0, 1, 1), &[peer(7, 80.0, 1), peer(6, 75.0, 0)], &[]);
+        assert_eq!(id(&nb.front_right), Some("veh6"));
+    }
+
+    #[test]
+    fn changing_lanes_candidates_are_same_lane_only_by_the_rule() {
+        let mut moving_in = peer(7, 80.0, 0); // lane 0 → 1, the ego's target lane
+        moving_in.target_lane = 1;
+        let mut moving_out = peer(3, 60.0, 1); // lane 1 → 0: its lane is the ego's target
+        moving_out.target_lane = 0;
+        let nb = find(
+            &ego(70.0, 1, 1),
+            &[moving_in.clone(), moving_out.clone()],
+            &[],
+        );
+        assert_eq!(id(&nb.front), Some("veh7"));
+        assert_eq!(id(&nb.back), Some("veh3"));
+        assert!(nb.front_right.is_none() && nb.back_right.is_none());
+        // Ego in lane 0: a CAV moving 2 → 1 targets a lane one off, but neither its lane
+        // nor its target lane is lane 0, so it is skipped; settled in lane 1 it would be
+        // a left neighbour.
+        let mut passing = peer(6, 75.0, 2);
+        passing.target_lane = 1;
+        assert!(find(&ego(70.0, 0, 0), &[passing], &[]).is_empty());
+        let nb = find(&ego(70.0, 0, 0), &[peer(6, 75.0, 1)], &[]);
+        assert_eq!(id(&nb.front_left), Some("veh6"));
+        // And the ego's own target lane counts, not its lane: ego 1 → 2 sees moving_in
+        // (target 1, one right) as changing and not in lane 2: skipped.
+        assert!(find(&ego(70.0, 1, 2), &[moving_in], &[]).is_empty());
+    }
+
+    #[test]
+    fn a_left_cav_is_nobodys_neighbour() {
+        let mut gone = peer(7, 80.0, 1);
+        gone.task = TaskKind::Left;
+        assert!(find(&ego(70.0, 1, 1), &[gone], &[]).is_empty());
+    }
+
+    #[test]
+    fn comm_range_bounds_the_search() {
+        let peers = [peer(7, 130.0, 1), peer(3, 9.0, 1), peer(6, 131.0, 0)];
+        let nb = find(&ego(70.0, 1, 1), &peers, &[]);
+        assert_eq!(id(&nb.front), Some("veh7"), "exactly 60 m is in range");
+        assert!(nb.back.is_none(), "61 m behind is out of range");
+        assert!(nb.front_right.is_none());
+    }
+
+    #[test]
+    fn target_lanes_two_apart_are_not_neighbours() {
+        assert!(find(&ego(70.0, 2, 2), &[peer(7, 80.0, 0)], &[]).is_empty());
+        let nb = find(&ego(70.0, 2, 2), &[peer(7, 80.0, 1)], &[]);
+        assert_eq!(id(&nb.front_right), Some("veh7"));
+    }
+
+    #[test]
+    fn position_error_sums_over_filled_slots() {
+        // front +12 (same lane: |12 − 10| = 2), back −9 (1), front-right +4 (|4 − 5| = 1),
+        // back-left −8 (3); the same-lane ones are farther, so nothing is cleared.
+        let peers = [
+            peer(7, 82.0, 1),
+            peer(3, 61.0, 1),
+            peer(6, 74.0, 0),
+            peer(9, 62.0, 2),
+        ];
+        let nb = find(&ego(70.0, 1, 1), &peers, &[]);
+        assert_eq!(nb.iter().count(), 4);
+        let e = nb.position_error(70.0, 10.0);
+        assert!((e - 7.0).abs() < 1e-12, "{e}");
+        assert_eq!(Neighbours::default().position_error(70.0, 10.0), 0.0);
+    }
+}

@@ -1,0 +1,329 @@
+//! The agent's step loop: the glue between the bus and the pure [`Brain`]. Per step
+//! (SPEC section 3): take perception(k), publish beacon(k) on beacon steps, wait for the
+//! roster's beacons (bounded), let the brain find neighbours, decide and plan, publish
+//! command(k).
+
+use crate::brain::Brain;
+use crate::bus::{AgentBus, Event};
+use crate::params::Params;
+use crate::peers::PeerTable;
+use crate::policy::{Backend, Decision, Scene};
+use convoy_node::{BusConfig, BusError, Shutdown};
+use convoy_proto::{
+    AgentHealth, Beacon, Command, Control, DecisionRecord, Perception, Ready, RunId, V2v, VehicleId,
+};
+use std::collections::BTreeSet;
+use std::time::{Duration, Instant};
+use tracing::{info, warn};
+
+/// Everything one agent needs.
+#[derive(Debug, Clone)]
+pub struct AgentConfig {
+    pub id: VehicleId,
+    pub run: RunId,
+    pub bus: BusConfig,
+    /// Beacon period in steps; `None` takes the bridge's.
+    pub beacon_every: Option<u32>,
+    /// Longest wait for the roster's beacons in a step.
+    pub beacon_timeout: Duration,
+    /// Longest wait for the bridge to answer the fleet query at start.
+    pub fleet_timeout: Duration,
+    /// Every CAV decides on decision steps, not only lane leaders.
+    pub all_decide: bool,
+    pub params: Params,
+}
+
+/// Why an agent stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum AgentError {
+    #[error(transparent)]
+    Bus(#[from] BusError),
+    #[error("unknown vehicle id {id}: this run's CAVs are {fleet}")]
+    UnknownVehicle { id: VehicleId, fleet: String },
+    #[error("no bridge answered for run {run} within {waited:?}")]
+    NoBridge { run: RunId, waited: Duration },
+    #[error("the bridge went away")]
+    BridgeGone,
+    #[error("--beacon-every {ours} but the bridge runs with {bridge}")]
+    BeaconMismatch { ours: u32, bridge: u32 },
+}
+
+/// Measures the wall time a backend takes; the only clock in the decision path.
+struct Timed<'a> {
+    inner: &'a mut dyn Backend,
+    elapsed: Duration,
+}
+
+impl Backend for Timed<'_> {
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+    fn decide(&mut self, scene: &Scene) -> Decision {
+        let start = Instant::now();
+        let d = self.inner.decide(scene);
+        self.elapsed += start.elapsed();
+        d
+    }
+}
+
+/// How the loop ended without error.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Exit {
+    Shutdown,
+    CoordinatorGone,
+}
+
+/// Runs one agent until shutdown.
+pub fn run(
+    cfg: AgentConfig,
+    backend: &mut dyn Backend,
+    shutdown: Shutdown,
+) -> Result<Exit, AgentError> {
+    let mut bus = AgentBus::open(&cfg.bus, &cfg.run, &cfg.id)?;
+    let fleet = bus
+        .fleet(cfg.fleet_timeout)?
+        .ok_or_else(|| AgentError::NoBridge {
+            run: cfg.run.clone(),
+            waited: cfg.fleet_timeout,
+        })?;
+    if !fleet.cavs.contains(&cfg.id) {
+        let names: Vec<String> = fleet.cavs.iter().map(ToString::to_string).collect();
+        return Err(AgentError::UnknownVehicle {
+            id: cfg.id.clone(),
+            fleet: names.join(", "),
+        });
+    }
+    bus.declare_alive()?;
+    info!(vehicle = %cfg.id, backend = backend.name(), "agent up");
+    let mut agent = Agent {
+        brain: Brain::new(cfg.id.clone(), cfg.params.clone()),
+        peers: PeerTable::new(),
+        last_roster: Vec::new(),
+        episode: None,
+        health: AgentHealth::default(),
+        cfg,
+        bus,
+    };
+    let Some(first) = agent.warm_up(&shutdown)? else {
+        return Ok(Exit::Shutdown);
+    };
+    agent.main_loop(first, backend, &shutdown)
+}
+
+struct Agent {
+    cfg: AgentConfig,
+    bus: AgentBus,
+    brain: Brain,
+    peers: PeerTable,
+    /// The roster of the last beacon step (dead reckoning between beacon steps).
+    last_roster: Vec<VehicleId>,
+    episode: Option<u32>,
+    health: AgentHealth,
+}
+
+enum Flow {
+    Continue,
+    Stop(Exit),
+}
+
+impl Agent {
+    /// Until the first perception: says hello on V2V and tells the bridge whom it hears.
+    fn warm_up(&mut self, shutdown: &Shutdown) -> Result<Option<Box<Perception>>, AgentError> {
+        let mut heard: BTreeSet<VehicleId> = BTreeSet::new();
+        let mut next_hello = Instant::now();
+        loop {
+            if shutdown.is_triggered() {
+                return Ok(None);
+            }
+            if Instant::now() >= next_hello {
+                self.bus.send_v2v(&V2v::Hello(self.cfg.id.clone()))?;
+                self.bus.send_ready(&Ready {
+                    id: self.cfg.id.clone(),
+                    heard: heard.iter().cloned().collect(),
+                })?;
+                next_hello = Instant::now() + Duration::from_millis(100);
+            }
+            match self.bus.inbox.recv_deadline(next_hello) {
+                Some(Event::Perception(p)) => return Ok(Some(p)),
+                Some(Event::V2v(V2v::Hello(from))) => {
+                    if heard.insert(from) {
+                        next_hello = Instant::now();
+                    }
+                }
+                Some(Event::V2v(V2v::Beacon(b))) => {
+                    self.peers.on_beacon(&b);
+                }
+                Some(other) => {
+                    if let Flow::Stop(_) = self.on_other(other)? {
+                        return Ok(None);
+                    }
+                }
+                None => {}
+            }
+        }
+    }
+
+    /// Events other than perception and V2V.
+    fn on_other(&mut self, event: Event) -> Result<Flow, AgentError> {
+        match event {
+            Event::Control(Control::Shutdown) => Ok(Flow::Stop(Exit::Shutdown)),
+            Event::CoordinatorGone => Ok(Flow::Stop(Exit::CoordinatorGone)),
+            Event::Bridge(false) => Err(AgentError::BridgeGone),
+            Event::PeerGone(id) => {
+                self.peers.forget(&id);
+                Ok(Flow::Continue)
+            }
+            Event::Bridge(true) | Event::Perception(_) | Event::V2v(_) => Ok(Flow::Continue),
+        }
+    }
+
+    fn main_loop(
+        &mut self,
+        first: Box<Perception>,
+        backend: &mut dyn Backend,
+        shutdown: &Shutdown,
+    ) -> Result<Exit, AgentError> {
+        let mut next = Some(first);
+        loop {
+            let perception = match next.take() {
+                Some(p) => p,
+                None => loop {
+                    if shutdown.is_triggered() {
+                        return Ok(Exit::Shutdown);
+                    }
+                    let tick = Instant::now() + Duration::from_millis(200);
+                    match self.bus.inbox.recv_deadline(tick) {
+                        Some(Event::Perception(p)) => break p,
+                        Some(Event::V2v(V2v::Beacon(b))) => {
+                            self.peers.on_beacon(&b);
+                        }
+                        Some(Event::V2v(V2v::Hello(_))) | None => {}
+                        Some(other) => {
+                            if let Flow::Stop(exit) = self.on_other(other)? {
+                                return Ok(exit);
+                            }
+                        }
+                    }
+                },
+            };
+            match self.step(&perception, backend, &mut next)? {
+                Flow::Continue => {}
+                Flow::Stop(exit) => return Ok(exit),
+            }
+        }
+    }
+
+    /// One step; a perception that arrives early (the bridge gave up on us) is kept in
+    /// `next`.
+    fn step(
+        &mut self,
+        p: &Perception,
+        backend: &mut dyn Backend,
+        next: &mut Option<Box<Perception>>,
+    ) -> Result<Flow, AgentError> {
+        if let Some(ours) = self.cfg.beacon_every {
+            if ours != p.timing.beacon_every {
+                return Err(AgentError::BeaconMismatch {
+                    ours,
+                    bridge: p.timing.beacon_every,
+                });
+            }
+        }
+        if self.episode != Some(p.episode) {
+            self.episode = Some(p.episode);
+            self.brain.reset(&p.ego);
+            // The table starts afresh by itself on the first beacon of a new episode;
+            // beacons of this episode may already be in it (they can overtake our
+            // perception), so it is not cleared here.
+            self.last_roster.clear();
+        }
+        let beacon_step = p.step % u64::from(p.timing.beacon_every.max(1)) == 0;
+        if beacon_step {
+            let state = self.brain.beacon_state();
+            self.bus.send_v2v(&V2v::Beacon(Beacon {
+                episode: p.episode,
+                step: p.step,
+                id: self.cfg.id.clone(),
+                x: p.ego.x,
+                y: p.ego.y,
+                speed: p.ego.speed,
+                lane: p.ego.lane,
+                target_lane: state.target_lane,
+                target_speed: state.target_speed,
+                task: state.task,
+                linked: state.linked,
+            }))?;
+            self.last_roster = p.roster.clone();
+            // Wait for the roster's beacons of this step.
+            let deadline = Instant::now() + self.cfg.beacon_timeout;
+            loop {
+                let missing: Vec<&VehicleId> = self
+                    .last_roster
+                    .iter()
+                    .filter(|id| {
+                        self.peers
+                            .beacon(id)
+                            .is_none_or(|b| b.episode != p.episode || b.step != p.step)
+                    })
+                    .collect();
+                if missing.is_empty() {
+                    break;
+                }
+                let Some(event) = self.bus.inbox.recv_deadline(deadline) else {
+                    self.health.beacons_missed += missing.len() as u64;
+                    warn!(vehicle = %self.cfg.id, step = p.step, missing = missing.len(), "beacons missed");
+                    break;
+                };
+                match event {
+                    Event::V2v(V2v::Beacon(b)) => {
+                        self.peers.on_beacon(&b);
+                    }
+                    Event::V2v(V2v::Hello(_)) => {}
+                    Event::Perception(later) => *next = Some(later),
+                    Event::PeerGone(id) => {
+                        self.peers.forget(&id);
+                        self.last_roster.retain(|r| *r != id);
+                    }
+                    other => {
+                        if let Flow::Stop(exit) = self.on_other(other)? {
+                            return Ok(Flow::Stop(exit));
+                        }
+                    }
+                }
+            }
+        }
+        let peers = self.peers.peers_at(p.step, p.timing.dt, &self.last_roster);
+        let mut timed = Timed {
+            inner: backend,
+            elapsed: Duration::ZERO,
+        };
+        let out = self.brain.step(p, &peers, &mut timed, self.cfg.all_decide);
+        let backend_name = timed.name().to_owned();
+        let decision = out.decision.map(|(d, applied)| DecisionRecord {
+            step: p.step,
+            vehicle: self.cfg.id.clone(),
+            backend: backend_name,
+            action: applied,
+            reasoning: d.reasoning,
+            latency_ms: timed.elapsed.as_secs_f64() * 1000.0,
+        });
+        self.health.malformed_dropped = self.bus.malformed.get();
+        self.bus.send_command(&Command {
+            episode: p.episode,
+            step: p.step,
+            id: self.cfg.id.clone(),
+            x: out.plan.x,
+            y: out.plan.y,
+            heading: out.plan.heading,
+            lane: out.plan.lane,
+            planned_speed: out.plan.planned_speed,
+            target_lane: out.target_lane,
+            target_speed: out.target_speed,
+            neighbours: out.neighbours,
+            position_error: out.position_error,
+            decision,
+            health: self.health,
+        })?;
+        Ok(Flow::Continue)
+    }
+}

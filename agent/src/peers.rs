@@ -1,0 +1,244 @@
+//! What this CAV knows of the other CAVs: the latest beacon of each, and the peer list of
+//! a step (exact on beacon steps, dead-reckoned in between: SPEC §3, step 3).
+
+use convoy_proto::{Beacon, Lane, TaskKind, VehicleId};
+use std::collections::BTreeMap;
+
+/// Another CAV as this CAV sees it at a step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Peer {
+    pub id: VehicleId,
+    /// Front bumper, m along the road (dead-reckoned between beacon steps).
+    pub x: f64,
+    /// Lateral position, m.
+    pub y: f64,
+    /// Speed SUMO reported for it, m/s.
+    pub speed: f64,
+    pub lane: Lane,
+    pub target_lane: Lane,
+    pub target_speed: f64,
+    pub task: TaskKind,
+    /// It has a same-lane front or back neighbour.
+    pub linked: bool,
+}
+
+impl Peer {
+    /// The peer as its beacon describes it, `ahead_s` seconds later (x moved by speed).
+    pub fn from_beacon(b: &Beacon, ahead_s: f64) -> Self {
+        Self {
+            id: b.id.clone(),
+            x: b.x + b.speed * ahead_s,
+            y: b.y,
+            speed: b.speed,
+            lane: b.lane,
+            target_lane: b.target_lane,
+            target_speed: b.target_speed,
+            task: b.task,
+            linked: b.linked,
+        }
+    }
+
+    /// Whether it is changing lanes (its target lane is not its lane).
+    pub fn changing_lanes(&self) -> bool {
+        self.target_lane != self.lane
+    }
+}
+
+/// The latest beacon of every other CAV, for one episode.
+#[derive(Debug, Clone, Default)]
+pub struct PeerTable {
+    latest: BTreeMap<VehicleId, Beacon>,
+    /// The episode the stored beacons belong to.
+    episode: Option<u32>,
+}
+
+impl PeerTable {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Keeps `b` if it is the newest heard from its sender. A beacon of a later episode
+    /// than the stored ones starts the table afresh; one of an earlier episode, or older
+    /// than the stored one, is ignored. Returns whether it was kept.
+    pub fn on_beacon(&mut self, b: &Beacon) -> bool {
+        match self.episode {
+            Some(e) if b.episode < e => return false,
+            Some(e) if b.episode > e => self.latest.clear(),
+            _ => {}
+        }
+        self.episode = Some(b.episode);
+        if let Some(old) = self.latest.get(&b.id) {
+            if old.step > b.step {
+                return false;
+            }
+        }
+        self.latest.insert(b.id.clone(), b.clone());
+        true
+    }
+
+    /// Drops a CAV whose liveliness token is gone.
+    pub fn forget(&mut self, id: &VehicleId) {
+        self.latest.remove(id);
+    }
+
+    /// Forgets everything (a new episode).
+    pub fn reset(&mut self) {
+        self.latest.clear();
+        self.episode = None;
+    }
+
+    /// The latest stored beacon of `id`.
+    pub fn beacon(&self, id: &VehicleId) -> Option<&Beacon> {
+        self.latest.get(id)
+    }
+
+    /// The peers at `step`, sorted by id.
+    ///
+    /// `roster` is the roster of the last beacon step (this step's on a beacon step). Of
+    /// its members, those whose stored beacon comes from the newest beacon step among them
+    /// (at most `step`) are returned: on a beacon step exactly this step's beacons (a
+    /// missed one is absent, not replaced by an older one); between beacon steps each
+    /// dead-reckoned by `x += speed · (step − beacon.step) · dt`.
+    pub fn peers_at(&self, step: u64, dt: f64, roster: &[VehicleId]) -> Vec<Peer> {
+        let heard: Vec<&Beacon> = roster
+            .iter()
+            .filter_map(|id| self.latest.get(id))
+            .filter(|b| b.step <= step)
+            .collect();
+        let Some(last) = heard.iter().map(|b| b.step).max() else {
+            return Vec::new();
+        };
+        let mut peers: Vec<Peer> = heard
+            .into_iter()
+            .filter(|b| b.step == last)
+            .map(|b| Peer::from_beacon(b, (step - b.step) as f64 * dt))
+            .collect();
+        peers.sort_by(|a, b| a.id.cmp(&b.id));
+        peers.dedup_by(|a, b| a.id == b.id);
+        peers
+    }
+}
+
+/// Hand-made situations shared by the unit tests of every module.
+#[cfg(test)]
+pub(crate) mod fixtures {
+    use super::*;
+    use convoy_proto::{RoadInfo, VehicleState};
+
+    /// Three 3.6 m lanes, lane 0's centre at y = 1.8.
+    pub(crate) fn road() -> RoadInfo {
+        RoadInfo {
+            lanes: 3,
+            lane_width: 3.6,
+            lane0_y: 1.8,
+            length: 1000.0,
+            speed_limit: 35.0,
+        }
+    }
+
+    pub(crate) fn y_of(lane: Lane) -> f64 {
+        road().lane_center(lane)
+    }
+
+    /// A vehicle centred in `lane`, driving straight.
+    pub(crate) fn vehicle(id: &str, x: f64, lane: Lane, speed: f64) -> VehicleState {
+        VehicleState {
+            id: id.parse().unwrap(),
+            x,
+            y: y_of(lane),
+            speed,
+            accel: 0.0,
+            lane,
+            heading: 0.0,
+            length: 4.0,
+            width: 1.8,
+        }
+    }
+
+    /// A settled, linked CAV `veh{n}` doing the avoid task at 25 m/s.
+    pub(crate) fn peer(n: u32, x: f64, lane: Lane) -> Peer {
+        Peer {
+            id: VehicleId::cav(n),
+            x,
+            y: y_of(lane),
+            speed: 25.0,
+            lane,
+            target_lane: lane,
+            target_speed: 25.0,
+            task: TaskKind::Avoid,
+            linked: true,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn beacon(n: u32, step: u64, x: f64, lane: Lane) -> Beacon {
+        Beacon {
+            episode: 0,
+            step,
+            id: VehicleId::cav(n),
+            x,
+            y: fixtures::y_of(lane),
+            speed: 20.0,
+            lane,
+            target_lane: lane,
+            target_speed: 25.0,
+            task: TaskKind::Avoid,
+            linked: true,
+        }
+    }
+
+    fn ids(ns: &[u32]) -> Vec<VehicleId> {
+        ns.iter().map(|&n| VehicleId::cav(n)).collect()
+    }
+
+    #[test]
+    fn beacon_step_gives_exactly_this_steps_beacons_sorted() {
+        let mut t = PeerTable::new();
+        t.on_beacon(&beacon(10, 4, 100.0, 1));
+        t.on_beacon(&beacon(2, 4, 50.0, 0));
+        t.on_beacon(&beacon(3, 0, 70.0, 0)); // missed at step 4: stale
+        t.on_beacon(&beacon(5, 4, 60.0, 0)); // not on the roster
+        let peers = t.peers_at(4, 0.025, &ids(&[10, 3, 2]));
+        let got: Vec<(&str, f64)> = peers.iter().map(|p| (p.id.as_str(), p.x)).collect();
+        assert_eq!(got, [("veh2", 50.0), ("veh10", 100.0)]);
+    }
+
+    #[test]
+    fn dead_reckons_between_beacon_steps() {
+        let mut t = PeerTable::new();
+        t.on_beacon(&beacon(2, 4, 50.0, 0));
+        let peers = t.peers_at(7, 0.025, &ids(&[2]));
+        // 20 m/s × 3 steps × 0.025 s = 1.5 m.
+        assert!((peers[0].x - 51.5).abs() < 1e-12);
+        assert_eq!(peers[0].lane, 0);
+    }
+
+    #[test]
+    fn keeps_the_newest_and_forgets() {
+        let mut t = PeerTable::new();
+        assert!(t.on_beacon(&beacon(2, 8, 58.0, 0)));
+        assert!(!t.on_beacon(&beacon(2, 4, 50.0, 0)));
+        assert_eq!(t.peers_at(8, 0.025, &ids(&[2]))[0].x, 58.0);
+        t.forget(&VehicleId::cav(2));
+        assert!(t.peers_at(8, 0.025, &ids(&[2])).is_empty());
+    }
+
+    #[test]
+    fn a_new_episode_starts_afresh() {
+        let mut t = PeerTable::new();
+        t.on_beacon(&beacon(2, 400, 58.0, 0));
+        let mut b = beacon(3, 0, 10.0, 0);
+        b.episode = 1;
+        assert!(t.on_beacon(&b));
+        assert!(t.beacon(&VehicleId::cav(2)).is_none());
+        let mut late = beacon(2, 404, 60.0, 0);
+        late.episode = 0;
+        assert!(!t.on_beacon(&late));
+        t.reset();
+        assert!(t.peers_at(0, 0.025, &ids(&[3])).is_empty());
+    }
+}

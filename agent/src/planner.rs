@@ -1,0 +1,423 @@
+//! The per-step trajectory planner: the graph term G over the six neighbours, speed
+//! coordination, and the keep-lane / lane-change lateral rules (REFERENCE, Planner).
+
+use crate::neighbours::{Neighbours, Slot};
+use crate::params::{bound, Params};
+use crate::peers::Peer;
+use convoy_proto::{Lane, RoadInfo, TaskKind, VehicleState};
+
+/// Where the CAV goes this step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Plan {
+    /// New front-bumper position, m.
+    pub x: f64,
+    pub y: f64,
+    /// Radians, 0 = +x, counter-clockwise positive.
+    pub heading: f64,
+    /// The longitudinal speed driven this step, m/s: target speed + G.
+    pub planned_speed: f64,
+    /// The planner's lane (for `moveToXY`).
+    pub lane: Lane,
+}
+
+/// One CAV's planner state, carried from step to step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Planner {
+    /// The graph term, m/s.
+    g: f64,
+    /// Last step's lateral speed, m/s, + = left.
+    lateral: f64,
+    /// Last step's longitudinal speed, m/s.
+    speed: f64,
+    lane: Lane,
+    target_lane: Lane,
+    target_speed: f64,
+    task: TaskKind,
+}
+
+impl Planner {
+    /// A planner for a CAV where SUMO reports it: its lane as target lane, the desired
+    /// speed as target speed, G = 0, no lateral motion.
+    pub fn new(ego: &VehicleState, p: &Params) -> Self {
+        Self {
+            g: 0.0,
+            lateral: 0.0,
+            speed: ego.speed,
+            lane: ego.lane,
+            target_lane: ego.lane,
+            target_speed: p.desired_speed,
+            task: TaskKind::Avoid,
+        }
+    }
+
+    /// New targets, as the decoder left them.
+    pub fn set_targets(&mut self, target_lane: Lane, target_speed: f64) {
+        self.target_lane = target_lane;
+        self.target_speed = target_speed;
+    }
+
+    /// The task decides whether speed coordination runs (avoid and escort).
+    pub fn set_task(&mut self, task: TaskKind) {
+        self.task = task;
+    }
+
+    pub fn g(&self) -> f64 {
+        self.g
+    }
+    pub fn lateral_speed(&self) -> f64 {
+        self.lateral
+    }
+    /// Last step's planned longitudinal speed (SUMO's initial speed before any step).
+    pub fn speed(&self) -> f64 {
+        self.speed
+    }
+    pub fn lane(&self) -> Lane {
+        self.lane
+    }
+    pub fn target_lane(&self) -> Lane {
+        self.target_lane
+    }
+    pub fn target_speed(&self) -> f64 {
+        self.target_speed
+    }
+    pub fn task(&self) -> TaskKind {
+        self.task
+    }
+    /// Whether a lane change is under way (target lane ≠ the planner's lane).
+    pub fn changing_lanes(&self) -> bool {
+        self.target_lane != self.lane
+    }
+
+    /// Takes the target lane as the lane once SUMO reports the ego in it (idempotent;
+    /// [`Planner::step`] does it first too).
+    pub fn sync_lane(&mut self, ego: &VehicleState) {
+        if ego.lane == self.target_lane {
+            self.lane = self.target_lane;
+        }
+    }
+
+    /// One step from `ego` as SUMO reports it.
+    pub fn step(
+        &mut self,
+        ego: &VehicleState,
+        road: &RoadInfo,
+        nb: &Neighbours,
+        env: &[VehicleState],
+        peers: &[Peer],
+        p: &Params,
+    ) -> Plan {
+        self.sync_lane(ego);
+        if matches!(self.task, TaskKind::Avoid | TaskKind::Escort) {
+            if let Some(front) = &nb.front {
+                let blended = self.target_speed + p.w_v * (front.target_speed - self.target_speed);
+                self.target_speed = bound(blended, p.min_speed, p.max_speed);
+            }
+        }
+        let raw = graph_term(ego.x, nb, p);
+        let limited = bound(raw, self.g - p.g_fall * p.dt, self.g + p.g_rise * p.dt);
+        self.g = bound(limited, p.g_min(), p.g_max);
+
+        let long = finite_or(self.target_speed + self.g, 0.0).max(0.0);
+        let lat = finite_or(self.lateral_speed_for(ego, road, env, peers, p), 0.0);
+        self.speed = long;
+        self.lateral = lat;
+        Plan {
+            x: ego.x + p.dt * long,
+            y: ego.y + p.dt * lat,
+            heading: lat.atan2(long),
+            planned_speed: long,
+            lane: self.lane,
+        }
+    }
+
+    fn lateral_speed_for(
+        &self,
+        ego: &VehicleState,
+        road: &RoadInfo,
+        env: &[VehicleState],
+        peers: &[Peer],
+        p: &Params,
+    ) -> f64 {
+        let dir: i16 = match self.target_lane.cmp(&self.lane) {
+            std::cmp::Ordering::Greater => 1,
+            std::cmp::Ordering::Less => -1,
+            std::cmp::Ordering::Equal => 0,
+        };
+        let next = i16::from(self.lane) + dir;
+        let next = Lane::try_from(next).unwrap_or(self.lane);
+        if dir == 0 || next_lane_occupied(ego, next, env, peers, p.hold_window) {
+            return self.keep_lane(ego.y, road, p);
+        }
+        let half = road.lane_width / 2.0;
+        let line = (road.lane_center(self.lane) + road.lane_center(next)) / 2.0;
+        let d_line = (ego.y - line).abs().min(half);
+        let toward = p.w_y * (p.lane_change_reach - d_line);
+        let dir = f64::from(dir);
+        dir * toward.max(dir * self.lateral)
+    }
+
+    /// 1.8 · (1.8 − d) towards the centre of the planner's lane, d the distance to the
+    /// nearer lane line: on a 3.6 m lane that is w_y times the offset from the centre
+    /// (used outside the lane band too). At the exact centre the last lateral speed is
+    /// kept, as in the reference.
+    fn keep_lane(&self, y: f64, road: &RoadInfo, p: &Params) -> f64 {
+        let offset = road.lane_center(self.lane) - y;
+        if offset == 0.0 {
+            self.lateral
+        } else {
+            p.w_y * offset
+        }
+    }
+}
+
+/// Whether a vehicle other than `ego` is in `lane` within ± `window` m along the road.
+pub fn next_lane_occupied(
+    ego: &VehicleState,
+    lane: Lane,
+    env: &[VehicleState],
+    peers: &[Peer],
+    window: f64,
+) -> bool {
+    let near = |x: f64| (x - ego.x).abs() <= window;
+    env.iter()
+        .any(|v| v.id != ego.id && v.lane == lane && near(v.x))
+        || peers
+            .iter()
+            .any(|v| v.id != ego.id && v.lane == lane && near(v.x))
+}
+
+/// G before rate limiting: the mean over the used slots of front w_f·(Δx − D), back
+/// w_b·(Δx + D), adjacent fronts w·(Δx − D/2), adjacent backs w·(Δx + D/2), Δx = x_n −
+/// x_ego. Joining or leaving neighbours that are not linked are skipped. 0 with none.
+pub fn graph_term(ego_x: f64, nb: &Neighbours, p: &Params) -> f64 {
+    let d = p.d_safe;
+    let (sum, used) = nb
+        .iter()
+        .filter(|(_, n)| n.linked || !matches!(n.task, TaskKind::Join | TaskKind::Leave))
+        .map(|(slot, n)| {
+            let dx = n.x - ego_x;
+            match slot {
+                Slot::Front => p.w_f * (dx - d),
+                Slot::Back => p.w_b * (dx + d),
+                Slot::FrontLeft => p.w_fl * (dx - d / 2.0),
+                Slot::FrontRight => p.w_fr * (dx - d / 2.0),
+                Slot::BackLeft => p.w_bl * (dx + d / 2.0),
+                Slot::BackRight => p.w_br * (dx + d / 2.0),
+            }
+        })
+        .fold((0.0, 0u32), |(s, n), e| (s + e, n + 1));
+    if used == 0 {
+        0.0
+    } else {
+        finite_or(sum / f64::from(used), 0.0)
+    }
+}
+
+fn finite_or(x: f64, fallback: f64) -> f64 {
+    if x.is_finite() {
+        x
+    } else {
+        fallback
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::peers::fixtures::{peer, road, vehicle, y_of};
+
+    fn setup(lane: Lane) -> (VehicleState, Planner, Params) {
+        let ego = vehicle("veh5", 100.0, lane, 25.0);
+        let p = Params::default();
+        let planner = Planner::new(&ego, &p);
+        (ego, planner, p)
+    }
+
+    fn close(a: f64, b: f64) -> bool {
+        (a - b).abs() < 1e-9
+    }
+
+    #[test]
+    fn graph_term_is_the_mean_of_the_slot_errors() {
+        let p = Params::default();
+        let nb = Neighbours {
+            front: Some(peer(7, 112.0, 1)),       // 2 · (12 − 10) = 4
+            back: Some(peer(3, 91.0, 1)),         // 1 · (−9 + 10) = 1
+            front_right: Some(peer(6, 103.0, 0)), // 1 · (3 − 5) = −2
+            back_left: Some(peer(9, 90.0, 2)),    // 0.1 · (−10 + 5) = −0.5
+            ..Neighbours::default()
+        };
+        assert!(close(graph_term(100.0, &nb, &p), 2.5 / 4.0));
+        assert_eq!(graph_term(100.0, &Neighbours::default(), &p), 0.0);
+        // A joining neighbour without a same-lane link is skipped.
+        let mut joiner = peer(9, 90.0, 2);
+        joiner.task = TaskKind::Join;
+        joiner.linked = false;
+        let nb = Neighbours {
+            back_left: Some(joiner),
+            ..nb
+        };
+        assert!(close(graph_term(100.0, &nb, &p), 3.0 / 3.0));
+    }
+
+    #[test]
+    fn g_is_rate_limited_and_bounded() {
+        let (ego, mut pl, p) = setup(1);
+        let far_ahead = Neighbours {
+            front: Some(peer(7, 160.0, 1)),
+            ..Neighbours::default()
+        };
+        let plan = pl.step(&ego, &road(), &far_ahead, &[], &[], &p);
+        assert!(close(pl.g(), 2.0 * 0.025), "rises by 2·dt");
+        assert!(close(plan.planned_speed, 25.0 + 0.05));
+        for _ in 0..1000 {
+            pl.step(&ego, &road(), &far_ahead, &[], &[], &p);
+        }
+        assert!(close(pl.g(), 5.0), "capped at 5");
+        let far_behind = Neighbours {
+            back: Some(peer(3, 41.0, 1)),
+            ..Neighbours::default()
+        };
+        pl.step(&ego, &road(), &far_behind, &[], &[], &p);
+        assert!(close(pl.g(), 5.0 - 4.0 * 0.025), "falls by 4·dt");
+        for _ in 0..2000 {
+            pl.step(&ego, &road(), &far_behind, &[], &[], &p);
+        }
+        assert!(close(pl.g(), -25.0), "floored at −desired speed");
+    }
+
+    #[test]
+    fn speed_coordination_blends_half_each_step() {
+        let (ego, mut pl, p) = setup(1);
+        pl.set_targets(1, 20.0);
+        let mut front = peer(7, 110.0, 1); // at D: no G
+        front.target_speed = 24.0;
+        let nb = Neighbours {
+            front: Some(front),
+            ..Neighbours::default()
+        };
+        pl.step(&ego, &road(), &nb, &[], &[], &p);
+        assert!(close(pl.target_speed(), 22.0));
+        pl.step(&ego, &road(), &nb, &[], &[], &p);
+        assert!(close(pl.target_speed(), 23.0));
+        // Not for the join task.
+        pl.set_task(TaskKind::Join);
+        pl.step(&ego, &road(), &nb, &[], &[], &p);
+        assert!(close(pl.target_speed(), 23.0));
+    }
+
+    #[test]
+    fn keep_lane_steers_toward_the_centre_and_rests_there() {
+        let (mut ego, mut pl, p) = setup(1);
+        let plan = pl.step(&ego, &road(), &Neighbours::default(), &[], &[], &p);
+        assert_eq!((plan.y, plan.heading), (ego.y, 0.0));
+        assert!(close(plan.x, 100.0 + 25.0 * 0.025));
+        ego.y = y_of(1) + 0.5; // left of centre: d = 1.3, speed 1.8 · 0.5 to the right
+        let plan = pl.step(&ego, &road(), &Neighbours::default(), &[], &[], &p);
+        assert!(close(pl.lateral_speed(), -0.9));
+        assert!(close(plan.y, ego.y - 0.9 * 0.025));
+        assert!(close(plan.heading, (-0.9f64).atan2(25.0)));
+        ego.y = y_of(1) - 0.2;
+        pl.step(&ego, &road(), &Neighbours::default(), &[], &[], &p);
+        assert!(close(pl.lateral_speed(), 0.36));
+    }
+
+    /// Runs a left lane change from lane 1's centre, moving the ego as planned and
+    /// letting "SUMO" report the lane the front bumper is in.
+    fn run_lane_change(env: &[VehicleState], steps: usize) -> (Planner, Vec<f64>, VehicleState) {
+        let (mut ego, mut pl, p) = setup(1);
+        pl.set_targets(2, 25.0);
+        let mut lats = Vec::new();
+        for _ in 0..steps {
+            let plan = pl.step(&ego, &road(), &Neighbours::default(), env, &[], &p);
+            lats.push(pl.lateral_speed());
+            ego.x = plan.x;
+            ego.y = plan.y;
+            ego.lane = road().lane_at(ego.y);
+        }
+        (pl, lats, ego)
+    }
+
+    #[test]
+    fn a_lane_change_speeds_up_monotonically_and_switches_lane() {
+        let (pl, lats, ego) = run_lane_change(&[], 400);
+        assert!(close(lats[0], 1.8 * (2.0 - 1.8)), "starts at 0.36 m/s");
+        let switched = (0..lats.len())
+            .find(|&i| lats[i] < lats[i.saturating_sub(1)])
+            .expect("the keep-lane rule takes over once in lane 2");
+        assert!(lats[..switched].windows(2).all(|w| w[1] >= w[0]));
+        assert!(
+            lats[switched - 1] >= 1.8 * 2.0 - 0.1,
+            "≈ 3.6 m/s at the line"
+        );
+        assert_eq!((pl.lane(), pl.target_lane()), (2, 2));
+        assert!(
+            (ego.y - y_of(2)).abs() < 0.01,
+            "centred in lane 2: {}",
+            ego.y
+        );
+    }
+
+    #[test]
+    fn a_lane_change_is_held_by_a_vehicle_within_5_m_in_the_next_lane() {
+        // Same speed, 4 m behind in lane 2: held for good.
+        let env = [vehicle("env1", 100.0 - 4.0, 2, 25.0)];
+        let mut moving = env.clone();
+        let (mut ego, mut pl, p) = setup(1);
+        pl.set_targets(2, 25.0);
+        for _ in 0..100 {
+            let plan = pl.step(&ego, &road(), &Neighbours::default(), &moving, &[], &p);
+            ego.x = plan.x;
+            ego.y = plan.y;
+            moving[0].x += 25.0 * 0.025;
+        }
+        assert_eq!(pl.lateral_speed(), 0.0);
+        assert!(close(ego.y, y_of(1)));
+        // 6 m behind: it proceeds.
+        let env = [vehicle("env1", 100.0 - 6.0, 2, 0.0)];
+        let (pl, _, _) = run_lane_change(&env, 2);
+        assert!(pl.lateral_speed() > 0.0);
+        // A CAV counts as well.
+        let (ego, mut pl, p) = setup(1);
+        pl.set_targets(2, 25.0);
+        pl.step(
+            &ego,
+            &road(),
+            &Neighbours::default(),
+            &[],
+            &[peer(7, 103.0, 2)],
+            &p,
+        );
+        assert_eq!(pl.lateral_speed(), 0.0);
+    }
+
+    #[test]
+    fn a_held_lane_change_is_pulled_back_to_the_lane_centre() {
+        let (mut ego, mut pl, p) = setup(1);
+        pl.set_targets(2, 25.0);
+        ego.y = y_of(1) + 1.0;
+        pl.step(
+            &ego,
+            &road(),
+            &Neighbours::default(),
+            &[vehicle("e", 102.0, 2, 25.0)],
+            &[],
+            &p,
+        );
+        assert!(close(pl.lateral_speed(), -1.8));
+    }
+
+    #[test]
+    fn stays_finite_on_degenerate_input() {
+        let (ego, mut pl, p) = setup(1);
+        let nb = Neighbours {
+            front: Some(peer(7, f64::NAN, 1)),
+            ..Neighbours::default()
+        };
+        let plan = pl.step(&ego, &road(), &nb, &[], &[], &p);
+        assert!([plan.x, plan.y, plan.heading, plan.planned_speed]
+            .iter()
+            .all(|v| v.is_finite()));
+        assert_eq!(pl.g(), 0.0);
+    }
+}

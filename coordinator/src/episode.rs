@@ -1,0 +1,273 @@
+//! `convoy run`: one episode over a local fleet of processes. The coordinator listens on
+//! a loopback Zenoh endpoint, starts the bridge and one agent per CAV connected to it,
+//! shows a live progress line, records every step report, and ends with a verdict
+//! whatever happens to its children.
+
+use crate::fleet::{self, Fleet};
+use crate::results::{Recorder, RunMeta, Summary};
+use anyhow::{Context, Result};
+use convoy_node::{bus, BusConfig, Inbox, Malformed, Shutdown};
+use convoy_proto::{decode, encode, keys, Control, RunId, StepReport, Verdict};
+use convoy_sumo_bridge::{locate::SumoBinaries, scenario::Scenario, traci};
+use std::io::{IsTerminal, Write};
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+use zenoh::Wait;
+
+/// The options of one episode.
+#[derive(Debug, Clone)]
+pub struct EpisodeOptions {
+    pub scenario: Scenario,
+    pub task: String,
+    pub backend: String,
+    pub out: PathBuf,
+    pub run_id: RunId,
+    pub step_deadline: f64,
+    pub decision_deadline: f64,
+    pub ready_timeout: f64,
+    pub all_decide: bool,
+    pub sumo: Option<PathBuf>,
+    /// Show the live progress line.
+    pub progress: bool,
+}
+
+/// What an episode produced.
+#[derive(Debug, Clone)]
+pub struct EpisodeOutcome {
+    pub summary: Summary,
+    pub verdict: Verdict,
+    pub dir: PathBuf,
+}
+
+/// Runs one episode to its verdict.
+pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<EpisodeOutcome> {
+    let started = Instant::now();
+    let sumo = SumoBinaries::locate(opts.sumo.as_deref())?;
+    let sc = &opts.scenario;
+    std::fs::create_dir_all(&opts.out)
+        .with_context(|| format!("cannot create the results folder {}", opts.out.display()))?;
+    let scenario_path = opts.out.join("scenario.toml");
+    std::fs::write(&scenario_path, sc.to_toml())
+        .with_context(|| format!("cannot write {}", scenario_path.display()))?;
+    let mut recorder = Recorder::create(&opts.out)?;
+
+    // The bus: we listen, everyone connects to us.
+    let port = traci::free_port().context("no free port for Zenoh")?;
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let session = BusConfig {
+        listen: vec![endpoint.clone()],
+        ..BusConfig::default()
+    }
+    .open()?;
+    let run = &opts.run_id;
+    let _token = session
+        .liveliness()
+        .declare_token(keys::coordinator_alive(run))
+        .wait()
+        .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+    let inbox: Inbox<StepReport> = Inbox::new();
+    let malformed = Malformed::default();
+    let (tx, bad) = (inbox.sender(), malformed.clone());
+    let _reports = session
+        .declare_subscriber(keys::report(run))
+        .callback(
+            move |s| match decode::<StepReport>(&s.payload().to_bytes()) {
+                Ok(r) => {
+                    let _ = tx.send(r);
+                }
+                Err(e) => bad.count(s.key_expr().as_str(), &e),
+            },
+        )
+        .wait()
+        .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+    let control = bus::step_publisher(&session, keys::control(run))?;
+    // Where to attach tools (or a hand-started agent) to this run's bus.
+    let bus_path = opts.out.join("bus.json");
+    std::fs::write(
+        &bus_path,
+        serde_json::json!({ "run": run.as_str(), "endpoint": endpoint }).to_string() + "\n",
+    )
+    .with_context(|| format!("cannot write {}", bus_path.display()))?;
+
+    // The fleet.
+    let bins = fleet::bin_dir()?;
+    let logs = opts.out.join("logs");
+    let mut fleet = Fleet::default();
+    let common = vec![
+        "--run".to_owned(),
+        run.to_string(),
+        "--connect".to_owned(),
+        endpoint.clone(),
+    ];
+    let mut bridge_args = common.clone();
+    bridge_args.extend([
+        "--scenario".to_owned(),
+        scenario_path.display().to_string(),
+        "--work-dir".to_owned(),
+        opts.out.join("sumo").display().to_string(),
+        "--sumo".to_owned(),
+        sumo.sumo.display().to_string(),
+        "--step-deadline".to_owned(),
+        opts.step_deadline.to_string(),
+        "--decision-deadline".to_owned(),
+        opts.decision_deadline.to_string(),
+        "--ready-timeout".to_owned(),
+        opts.ready_timeout.to_string(),
+    ]);
+    fleet.spawn("bridge", &bins.join("convoy-bridge"), &bridge_args, &logs)?;
+    for id in sc.convoy.ids() {
+        let mut args = common.clone();
+        args.extend([
+            "--id".to_owned(),
+            id.to_string(),
+            "--llm".to_owned(),
+            opts.backend.clone(),
+            "--beacon-every".to_owned(),
+            sc.run.beacon_every.to_string(),
+            "--fleet-timeout".to_owned(),
+            opts.ready_timeout.to_string(),
+        ]);
+        if opts.all_decide {
+            args.push("--all-decide".to_owned());
+        }
+        fleet.spawn(id.as_str(), &bins.join("convoy-agent"), &args, &logs)?;
+    }
+
+    // Reports until the verdict.
+    let mut progress = Progress::new(opts.progress);
+    let mut failures: Vec<String> = Vec::new();
+    let mut first_report: Option<Instant> = None;
+    let mut last_report = Instant::now();
+    let verdict = loop {
+        if shutdown.is_triggered() {
+            break Verdict::Aborted {
+                reason: "interrupted".to_owned(),
+            };
+        }
+        let mut ended = None;
+        let tick = Instant::now() + Duration::from_millis(100);
+        while let Some(report) = inbox.recv_deadline(tick) {
+            first_report.get_or_insert_with(Instant::now);
+            last_report = Instant::now();
+            recorder.record(&report)?;
+            progress.update(&report, recorder.mean_speed());
+            if let Some(v) = report.verdict {
+                ended = Some(v);
+                break;
+            }
+        }
+        if let Some(v) = ended {
+            break v;
+        }
+        let mut bridge_died = None;
+        for (name, status, last) in fleet.reap() {
+            let line = format!("{name} exited ({status}): {last}");
+            progress.message(&format!("warning: {line}"));
+            if name == "bridge" {
+                bridge_died = Some(line.clone());
+            }
+            failures.push(line);
+        }
+        if let Some(line) = bridge_died {
+            // Reports already sent may still be in flight: take them first.
+            while let Some(report) =
+                inbox.recv_deadline(Instant::now() + Duration::from_millis(200))
+            {
+                recorder.record(&report)?;
+                if let Some(v) = report.verdict {
+                    ended = Some(v);
+                    break;
+                }
+            }
+            break ended.unwrap_or(Verdict::Aborted {
+                reason: format!("the bridge died: {line}"),
+            });
+        }
+    };
+    progress.finish();
+    let loop_time = first_report.map_or(0.0, |t| (last_report - t).as_secs_f64());
+    let _ = bus::put(&control, encode(&Control::Shutdown));
+    fleet.stop(Duration::from_secs(5));
+    for (name, status, last) in fleet.reap() {
+        if !status.success() {
+            failures.push(format!("{name} exited ({status}): {last}"));
+        }
+    }
+    let meta = RunMeta {
+        task: opts.task.clone(),
+        seed: sc.run.seed,
+        env_vehicles: sc.traffic.env_vehicles,
+        cavs: sc.convoy.cavs,
+        backend: opts.backend.clone(),
+        beacon_every: sc.run.beacon_every,
+    };
+    let mut summary = recorder.finish(
+        &meta,
+        &verdict,
+        sc.run.dt,
+        started.elapsed().as_secs_f64(),
+        loop_time,
+        failures,
+    )?;
+    summary.malformed_messages += malformed.get();
+    let _ = session.close().wait();
+    Ok(EpisodeOutcome {
+        summary,
+        verdict,
+        dir: opts.out.clone(),
+    })
+}
+
+/// The live progress line on standard error.
+struct Progress {
+    enabled: bool,
+    tty: bool,
+    last: Instant,
+    started: Instant,
+}
+
+impl Progress {
+    fn new(enabled: bool) -> Self {
+        Self {
+            enabled,
+            tty: std::io::stderr().is_terminal(),
+            last: Instant::now() - Duration::from_secs(10),
+            started: Instant::now(),
+        }
+    }
+
+    fn update(&mut self, r: &StepReport, mean_speed: f64) {
+        let every = if self.tty { 200 } else { 5000 };
+        if !self.enabled || self.last.elapsed() < Duration::from_millis(every) {
+            return;
+        }
+        self.last = Instant::now();
+        let lead = r.rows.iter().map(|row| row.x).fold(f64::NAN, f64::max);
+        let rate = (r.step + 1) as f64 / self.started.elapsed().as_secs_f64().max(1e-9);
+        let line = format!(
+            "step {:>6}  t {:>6.2} s  lead x {:>6.1} m  mean speed {:>5.2} m/s  {:>6.0} steps/s",
+            r.step, r.time_s, lead, mean_speed, rate
+        );
+        let mut err = std::io::stderr();
+        if self.tty {
+            let _ = write!(err, "\r\x1b[2K{line}");
+        } else {
+            let _ = writeln!(err, "{line}");
+        }
+        let _ = err.flush();
+    }
+
+    fn message(&mut self, text: &str) {
+        let mut err = std::io::stderr();
+        if self.tty && self.enabled {
+            let _ = write!(err, "\r\x1b[2K");
+        }
+        let _ = writeln!(err, "{text}");
+    }
+
+    fn finish(&mut self) {
+        if self.tty && self.enabled {
+            let _ = writeln!(std::io::stderr());
+        }
+    }
+}

@@ -1,0 +1,31 @@
+//! The `convoy` command: loads a scenario, launches the local fleet (the bridge and one
+//! agent process per CAV) on a loopback Zenoh bus, runs episodes, records every step
+//! and decision, and writes the results; also the benchmarks.
+//!
+//! # Layout
+//!
+//! - [`episode`]: one episode over a fleet of processes, to its verdict.
+//! - [`fleet`]: child processes, their logs, their orderly shutdown.
+//! - [`results`]: `steps.csv`, `decisions.jsonl`, `summary.json`.
+//! - [`bench`]: `convoy bench loop`.
+
+pub mod bench;
+pub mod episode;
+pub mod fleet;
+pub mod results;
+
+use convoy_proto::RunId;
+
+/// A fresh run id: unique per process and call, valid in key expressions.
+pub fn new_run_id() -> RunId {
+    use std::sync::atomic::{AtomicU32, Ordering};
+    static COUNTER: AtomicU32 = AtomicU32::new(0);
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.subsec_nanos())
+        .unwrap_or(0);
+    let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+    format!("r{}x{nanos:x}x{n}", std::process::id())
+        .parse()
+        .unwrap_or_else(|_| RunId::default_run())
+}

@@ -1,0 +1,217 @@
+//! `convoy`: run convoy episodes and benchmarks.
+
+use anyhow::{Context, Result};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use convoy_coordinator::{bench, episode, new_run_id};
+use convoy_node::Shutdown;
+use convoy_proto::Verdict;
+use convoy_sumo_bridge::scenario::Scenario;
+use std::path::PathBuf;
+
+/// Dynamic multi-lane convoy control with language models, over SUMO and Zenoh.
+#[derive(Debug, Parser)]
+#[command(name = "convoy", version)]
+struct Cli {
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Debug, Subcommand)]
+enum Cmd {
+    /// Run one episode and write its results.
+    Run(RunArgs),
+    /// Benchmarks.
+    Bench {
+        #[command(subcommand)]
+        which: BenchCmd,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum BenchCmd {
+    /// Closed-loop throughput against bare SUMO.
+    Loop {
+        /// Print the figures as JSON.
+        #[arg(long)]
+        json: bool,
+        /// Where the benchmark's runs go (default: a temporary folder).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// The `sumo` binary (default: $SUMO_HOME/bin/sumo).
+        #[arg(long, env = "CONVOY_SUMO")]
+        sumo: Option<PathBuf>,
+    },
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum Task {
+    /// Avoid obstacles among environment vehicles.
+    Avoid,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum Llm {
+    /// The driving intentions applied as rules.
+    Rules,
+}
+
+#[derive(Debug, Args)]
+struct RunArgs {
+    /// Scenario file (TOML); flags below override it.
+    #[arg(long)]
+    scenario: Option<PathBuf>,
+    #[arg(long, value_enum, default_value = "avoid")]
+    task: Task,
+    /// Number of environment vehicles.
+    #[arg(long)]
+    env_vehicles: Option<u32>,
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Decision backend.
+    #[arg(long, value_enum, default_value = "rules")]
+    llm: Llm,
+    /// Results folder (default: results/<task>-s<seed>-<time>).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Beacons every N steps (1: every step, the paper's perfect knowledge; 4: 10 Hz).
+    #[arg(long)]
+    beacon_every: Option<u32>,
+    /// Every CAV decides on decision steps, not only lane leaders.
+    #[arg(long)]
+    all_decide: bool,
+    /// Deadline for commands on ordinary steps, seconds.
+    #[arg(long, default_value_t = 2.0)]
+    step_deadline: f64,
+    /// Deadline for commands on decision steps, seconds.
+    #[arg(long, default_value_t = 120.0)]
+    decision_deadline: f64,
+    /// How long to wait for the fleet to come up, seconds.
+    #[arg(long, default_value_t = 60.0)]
+    ready_timeout: f64,
+    /// Step limit of the episode.
+    #[arg(long)]
+    max_steps: Option<u64>,
+    /// The `sumo` binary (default: $SUMO_HOME/bin/sumo).
+    #[arg(long, env = "CONVOY_SUMO")]
+    sumo: Option<PathBuf>,
+    /// No progress line.
+    #[arg(long, short)]
+    quiet: bool,
+}
+
+fn main() -> std::process::ExitCode {
+    convoy_node::telemetry::init("convoy");
+    match real_main() {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("convoy: error: {e:#}");
+            std::process::ExitCode::from(2)
+        }
+    }
+}
+
+fn real_main() -> Result<std::process::ExitCode> {
+    let cli = Cli::parse();
+    let shutdown = Shutdown::on_signals().context("cannot install signal handlers")?;
+    match cli.command {
+        Cmd::Run(args) => run(args, &shutdown),
+        Cmd::Bench {
+            which: BenchCmd::Loop { json, out, sumo },
+        } => {
+            let out = match out {
+                Some(o) => o,
+                None => std::env::temp_dir().join(format!("convoy-bench-{}", std::process::id())),
+            };
+            let figures = bench::loop_bench(&out, sumo, &shutdown)?;
+            if json {
+                println!("{}", serde_json::to_string(&figures)?);
+            } else {
+                println!("{}", serde_json::to_string_pretty(&figures)?);
+            }
+            Ok(std::process::ExitCode::SUCCESS)
+        }
+    }
+}
+
+fn run(args: RunArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
+    let mut sc = match &args.scenario {
+        Some(path) => Scenario::from_file(path)?,
+        None => Scenario::default(),
+    };
+    if let Some(n) = args.env_vehicles {
+        sc.traffic.env_vehicles = n;
+    }
+    if let Some(s) = args.seed {
+        sc.run.seed = s;
+    }
+    if let Some(b) = args.beacon_every {
+        sc.run.beacon_every = b;
+    }
+    if let Some(m) = args.max_steps {
+        sc.run.max_steps = m;
+    }
+    sc.validate()?;
+    let task = match args.task {
+        Task::Avoid => "avoid",
+    };
+    let backend = match args.llm {
+        Llm::Rules => "rules",
+    };
+    let out = args.out.unwrap_or_else(|| {
+        let secs = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_secs())
+            .unwrap_or(0);
+        PathBuf::from("results").join(format!("{task}-s{}-{secs}", sc.run.seed))
+    });
+    let opts = episode::EpisodeOptions {
+        scenario: sc,
+        task: task.to_owned(),
+        backend: backend.to_owned(),
+        out,
+        run_id: new_run_id(),
+        step_deadline: args.step_deadline,
+        decision_deadline: args.decision_deadline,
+        ready_timeout: args.ready_timeout,
+        all_decide: args.all_decide,
+        sumo: args.sumo,
+        progress: !args.quiet,
+    };
+    let outcome = episode::run_episode(&opts, shutdown)?;
+    let s = &outcome.summary;
+    let verdict = match &outcome.verdict {
+        Verdict::Success => "success".to_owned(),
+        Verdict::Collision { step, vehicles } => format!(
+            "collision at step {step}: {}",
+            vehicles
+                .iter()
+                .map(|v| v.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+        Verdict::Timeout { reason } => format!("timeout: {reason}"),
+        Verdict::Aborted { reason } => format!("aborted: {reason}"),
+    };
+    println!(
+        "verdict: {verdict}{}",
+        if s.degraded { " (degraded)" } else { "" }
+    );
+    println!(
+        "steps {}  sim {:.2} s  wall {:.2} s  mean convoy speed {:.2} m/s  mean position error {:.3} m",
+        s.steps, s.sim_time_s, s.wall_time_s, s.mean_speed_mps, s.mean_position_error_m
+    );
+    if s.missed_commands > 0 {
+        let by: Vec<String> = s
+            .missed_commands_by_vehicle
+            .iter()
+            .map(|(v, n)| format!("{v} {n}"))
+            .collect();
+        println!("missed commands: {} ({})", s.missed_commands, by.join(", "));
+    }
+    println!("results: {}", outcome.dir.display());
+    // A collision or a timeout is a result, not a failure of the program.
+    Ok(match outcome.verdict {
+        Verdict::Aborted { .. } => std::process::ExitCode::from(2),
+        _ => std::process::ExitCode::SUCCESS,
+    })
+}

@@ -1,0 +1,256 @@
+//! The results folder of a run: `steps.csv` and `decisions.jsonl` written as the
+//! reports arrive (so a crash loses nothing already seen), `summary.json` at the end.
+
+use anyhow::{Context, Result};
+use convoy_proto::{StepReport, Verdict};
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+/// The header of `steps.csv`.
+pub const STEPS_HEADER: &str =
+    "step,vehicle,x,y,lane,speed,planned_speed,target_lane,target_speed,position_error";
+
+/// A collision as `summary.json` gives it.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct CollisionSummary {
+    pub step: u64,
+    pub vehicles: Vec<String>,
+}
+
+/// `summary.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct Summary {
+    pub task: String,
+    pub seed: u64,
+    pub env_vehicles: u32,
+    pub cavs: u32,
+    pub backend: String,
+    pub beacon_every: u32,
+    pub success: bool,
+    /// `success`, `collision`, `timeout` or `aborted`.
+    pub verdict: String,
+    pub verdict_detail: Option<String>,
+    pub collision: Option<CollisionSummary>,
+    pub degraded: bool,
+    pub steps: u64,
+    pub sim_time_s: f64,
+    pub wall_time_s: f64,
+    pub mean_speed_mps: f64,
+    pub mean_position_error_m: f64,
+    pub decisions: u64,
+    pub missed_commands: u64,
+    pub missed_commands_by_vehicle: BTreeMap<String, u64>,
+    pub malformed_messages: u64,
+    pub beacons_missed: u64,
+    pub steps_per_s: f64,
+    pub child_failures: Vec<String>,
+}
+
+/// What the run is, for the summary.
+#[derive(Debug, Clone)]
+pub struct RunMeta {
+    pub task: String,
+    pub seed: u64,
+    pub env_vehicles: u32,
+    pub cavs: u32,
+    pub backend: String,
+    pub beacon_every: u32,
+}
+
+/// Writes a run's files as its reports arrive.
+#[derive(Debug)]
+pub struct Recorder {
+    dir: PathBuf,
+    steps: BufWriter<File>,
+    decisions: BufWriter<File>,
+    rows: u64,
+    speed_sum: f64,
+    error_sum: f64,
+    steps_seen: u64,
+    last_time_s: f64,
+    decision_count: u64,
+    missed: BTreeMap<String, u64>,
+    malformed: u64,
+    beacons_missed: u64,
+}
+
+fn create(path: &Path) -> Result<BufWriter<File>> {
+    Ok(BufWriter::new(File::create(path).with_context(|| {
+        format!("cannot create {}", path.display())
+    })?))
+}
+
+impl Recorder {
+    pub fn create(dir: &Path) -> Result<Self> {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        let mut steps = create(&dir.join("steps.csv"))?;
+        writeln!(steps, "{STEPS_HEADER}")?;
+        Ok(Self {
+            dir: dir.to_owned(),
+            steps,
+            decisions: create(&dir.join("decisions.jsonl"))?,
+            rows: 0,
+            speed_sum: 0.0,
+            error_sum: 0.0,
+            steps_seen: 0,
+            last_time_s: 0.0,
+            decision_count: 0,
+            missed: BTreeMap::new(),
+            malformed: 0,
+            beacons_missed: 0,
+        })
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    pub fn steps_seen(&self) -> u64 {
+        self.steps_seen
+    }
+
+    /// The mean convoy speed so far.
+    pub fn mean_speed(&self) -> f64 {
+        if self.rows == 0 {
+            0.0
+        } else {
+            self.speed_sum / self.rows as f64
+        }
+    }
+
+    /// Appends one step report.
+    pub fn record(&mut self, r: &StepReport) -> Result<()> {
+        self.malformed = self.malformed.max(r.malformed_dropped);
+        self.beacons_missed = self.beacons_missed.max(r.beacons_missed);
+        if r.rows.is_empty() {
+            return Ok(());
+        }
+        self.steps_seen += 1;
+        self.last_time_s = r.time_s + 0.0;
+        for row in &r.rows {
+            writeln!(
+                self.steps,
+                "{},{},{:.4},{:.4},{},{:.4},{:.4},{},{:.4},{:.4}",
+                r.step,
+                row.vehicle,
+                row.x,
+                row.y,
+                row.lane,
+                row.speed,
+                row.planned_speed,
+                row.target_lane,
+                row.target_speed,
+                row.position_error
+            )?;
+            self.rows += 1;
+            self.speed_sum += row.speed;
+            self.error_sum += row.position_error;
+            if row.missed {
+                *self.missed.entry(row.vehicle.to_string()).or_default() += 1;
+            }
+        }
+        for d in &r.decisions {
+            let line = serde_json::json!({
+                "step": d.step,
+                "vehicle": d.vehicle.as_str(),
+                "backend": d.backend,
+                "action": d.action.id(),
+                "action_name": d.action.name(),
+                "reasoning": d.reasoning,
+                "latency_ms": (d.latency_ms * 1000.0).round() / 1000.0,
+            });
+            writeln!(self.decisions, "{line}")?;
+            self.decision_count += 1;
+        }
+        Ok(())
+    }
+
+    /// Flushes the files and writes `summary.json`.
+    pub fn finish(
+        mut self,
+        meta: &RunMeta,
+        verdict: &Verdict,
+        dt: f64,
+        wall_time_s: f64,
+        loop_time_s: f64,
+        child_failures: Vec<String>,
+    ) -> Result<Summary> {
+        self.steps.flush().context("cannot write steps.csv")?;
+        self.decisions
+            .flush()
+            .context("cannot write decisions.jsonl")?;
+        let (name, detail, collision) = match verdict {
+            Verdict::Success => ("success", None, None),
+            Verdict::Collision { step, vehicles } => (
+                "collision",
+                Some(format!(
+                    "step {step}: {}",
+                    vehicles
+                        .iter()
+                        .map(|v| v.as_str())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                )),
+                Some(CollisionSummary {
+                    step: *step,
+                    vehicles: vehicles.iter().map(ToString::to_string).collect(),
+                }),
+            ),
+            Verdict::Timeout { reason } => ("timeout", Some(reason.clone()), None),
+            Verdict::Aborted { reason } => ("aborted", Some(reason.clone()), None),
+        };
+        let missed: u64 = self.missed.values().sum();
+        let summary = Summary {
+            task: meta.task.clone(),
+            seed: meta.seed,
+            env_vehicles: meta.env_vehicles,
+            cavs: meta.cavs,
+            backend: meta.backend.clone(),
+            beacon_every: meta.beacon_every,
+            success: matches!(verdict, Verdict::Success),
+            verdict: name.to_owned(),
+            verdict_detail: detail,
+            collision,
+            degraded: missed > 0 || self.beacons_missed > 0,
+            steps: self.steps_seen,
+            sim_time_s: round(self.steps_seen as f64 * dt, 3),
+            wall_time_s: round(wall_time_s, 3),
+            mean_speed_mps: round(self.mean_speed(), 4),
+            mean_position_error_m: round(
+                if self.rows == 0 {
+                    0.0
+                } else {
+                    self.error_sum / self.rows as f64
+                },
+                4,
+            ),
+            decisions: self.decision_count,
+            missed_commands: missed,
+            missed_commands_by_vehicle: self.missed,
+            malformed_messages: self.malformed,
+            beacons_missed: self.beacons_missed,
+            steps_per_s: round(
+                if loop_time_s > 0.0 {
+                    self.steps_seen as f64 / loop_time_s
+                } else {
+                    0.0
+                },
+                1,
+            ),
+            child_failures,
+        };
+        let path = self.dir.join("summary.json");
+        let text = serde_json::to_string_pretty(&summary)?;
+        std::fs::write(&path, text + "\n")
+            .with_context(|| format!("cannot write {}", path.display()))?;
+        Ok(summary)
+    }
+}
+
+fn round(x: f64, decimals: i32) -> f64 {
+    let f = 10f64.powi(decimals);
+    (x * f).round() / f
+}

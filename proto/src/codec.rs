@@ -1,0 +1,93 @@
+//! The one `encode` / `decode` pair of the protocol.
+
+use serde::{de::DeserializeOwned, Deserialize, Serialize};
+
+/// Version of the wire protocol; travels in every [`Frame`].
+pub const PROTOCOL_VERSION: u16 = 1;
+
+/// Envelope of every message on the wire: the protocol version, then the body.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Frame<T> {
+    pub version: u16,
+    pub body: T,
+}
+
+/// Why a payload was refused.
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+pub enum DecodeError {
+    #[error("malformed payload ({len} bytes): {reason}")]
+    Malformed { len: usize, reason: String },
+    #[error("protocol version {found}, this build speaks {PROTOCOL_VERSION}")]
+    Version { found: u16 },
+    #[error("{extra} trailing bytes after a complete message")]
+    Trailing { extra: usize },
+}
+
+/// Encodes `body` in a [`Frame`] of the current protocol version.
+pub fn encode<T: Serialize>(body: &T) -> Vec<u8> {
+    #[derive(Serialize)]
+    struct FrameRef<'a, T> {
+        version: u16,
+        body: &'a T,
+    }
+    // Serialising our own plain data types into a Vec cannot fail: postcard only errors
+    // on unsupported serde features (maps with non-fixed keys are fine too).
+    postcard::to_stdvec(&FrameRef {
+        version: PROTOCOL_VERSION,
+        body,
+    })
+    .unwrap_or_default()
+}
+
+/// Decodes a payload written by [`encode`]; refuses other versions and trailing bytes.
+pub fn decode<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, DecodeError> {
+    let malformed = |e: postcard::Error| DecodeError::Malformed {
+        len: bytes.len(),
+        reason: e.to_string(),
+    };
+    let (version, rest): (u16, &[u8]) = postcard::take_from_bytes(bytes).map_err(malformed)?;
+    if version != PROTOCOL_VERSION {
+        return Err(DecodeError::Version { found: version });
+    }
+    let (body, rest): (T, &[u8]) = postcard::take_from_bytes(rest).map_err(malformed)?;
+    if !rest.is_empty() {
+        return Err(DecodeError::Trailing { extra: rest.len() });
+    }
+    Ok(body)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::msg::Control;
+
+    #[test]
+    fn round_trip_and_golden_bytes() {
+        let bytes = encode(&Control::Shutdown);
+        // version 1 as a varint, then variant index 0.
+        assert_eq!(bytes, vec![0x01, 0x00]);
+        assert_eq!(decode::<Control>(&bytes), Ok(Control::Shutdown));
+    }
+
+    #[test]
+    fn refuses_trailing_bytes_other_versions_and_garbage() {
+        let mut bytes = encode(&Control::Shutdown);
+        bytes.push(7);
+        assert_eq!(
+            decode::<Control>(&bytes),
+            Err(DecodeError::Trailing { extra: 1 })
+        );
+        assert_eq!(
+            decode::<Control>(&[0x02, 0x00]),
+            Err(DecodeError::Version { found: 2 })
+        );
+        assert!(matches!(
+            decode::<Control>(&[0x01, 0x55]),
+            Err(DecodeError::Malformed { .. })
+        ));
+        assert!(matches!(
+            decode::<Control>(&[]),
+            Err(DecodeError::Malformed { .. })
+        ));
+    }
+}

@@ -1,0 +1,282 @@
+//! The messages of the step protocol (SPEC section 3), in the order they flow.
+
+use crate::ids::VehicleId;
+use serde::{Deserialize, Serialize};
+
+/// Index of a lane on the road; 0 is the rightmost lane.
+pub type Lane = u8;
+
+/// A vehicle as SUMO reports it at the start of a step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct VehicleState {
+    pub id: VehicleId,
+    /// Front bumper, metres along the road.
+    pub x: f64,
+    /// Lateral position of the front bumper, metres (lane 0 is the lowest y).
+    pub y: f64,
+    /// Speed SUMO reports, m/s.
+    pub speed: f64,
+    /// Acceleration SUMO reports, m/s².
+    pub accel: f64,
+    /// Lane index SUMO reports.
+    pub lane: Lane,
+    /// Heading in radians, 0 = along the road (+x), counter-clockwise positive.
+    pub heading: f64,
+    pub length: f64,
+    pub width: f64,
+}
+
+/// The road facts an agent needs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RoadInfo {
+    pub lanes: u8,
+    pub lane_width: f64,
+    /// y of the centre line of lane 0; lane i is at `lane0_y + i * lane_width`.
+    pub lane0_y: f64,
+    pub length: f64,
+    pub speed_limit: f64,
+}
+
+impl RoadInfo {
+    /// y of the centre line of `lane`.
+    pub fn lane_center(&self, lane: Lane) -> f64 {
+        self.lane0_y + f64::from(lane) * self.lane_width
+    }
+
+    /// The lane whose band contains `y`, clamped to the road.
+    pub fn lane_at(&self, y: f64) -> Lane {
+        let i = ((y - self.lane0_y) / self.lane_width).round();
+        i.clamp(0.0, f64::from(self.lanes.saturating_sub(1))) as Lane
+    }
+}
+
+/// What a vehicle is doing for the convoy. `Left` is a vehicle that has left: nobody's
+/// neighbour any more.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+pub enum TaskKind {
+    #[default]
+    Avoid,
+    Join,
+    Leave,
+    Left,
+    Escort,
+}
+
+impl TaskKind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            TaskKind::Avoid => "avoid",
+            TaskKind::Join => "join",
+            TaskKind::Leave => "leave",
+            TaskKind::Left => "left",
+            TaskKind::Escort => "escort",
+        }
+    }
+}
+
+/// Per-episode parameters every agent must share with the bridge.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StepTiming {
+    /// SUMO step length, seconds.
+    pub dt: f64,
+    /// A decision every this many steps.
+    pub decision_every: u32,
+    /// Beacons on steps where `step % beacon_every == 0`.
+    pub beacon_every: u32,
+}
+
+/// bridge → agent, once per step: the SUMO state at the start of step `step` as this CAV
+/// perceives it, and the roster of beacons it will receive this step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Perception {
+    pub episode: u32,
+    pub step: u64,
+    pub time_s: f64,
+    pub timing: StepTiming,
+    pub road: RoadInfo,
+    pub ego: VehicleState,
+    /// Environment vehicles within perception range, nearest first, at most 10.
+    pub env: Vec<VehicleState>,
+    /// The CAVs whose beacon(step) this CAV will receive (empty on non-beacon steps).
+    pub roster: Vec<VehicleId>,
+}
+
+/// agent → agents (V2V), on beacon steps.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Beacon {
+    pub episode: u32,
+    pub step: u64,
+    pub id: VehicleId,
+    pub x: f64,
+    pub y: f64,
+    pub speed: f64,
+    pub lane: Lane,
+    pub target_lane: Lane,
+    pub target_speed: f64,
+    pub task: TaskKind,
+    /// Whether this vehicle has a same-lane front or back neighbour (the planner skips
+    /// joining or leaving neighbours that have none).
+    pub linked: bool,
+}
+
+/// The five high-level actions, with the ids the prompts use.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Action {
+    Left = 0,
+    Idle = 1,
+    Right = 2,
+    Accelerate = 3,
+    Decelerate = 4,
+}
+
+impl Action {
+    pub const ALL: [Action; 5] = [
+        Action::Left,
+        Action::Idle,
+        Action::Right,
+        Action::Accelerate,
+        Action::Decelerate,
+    ];
+
+    pub fn id(self) -> u8 {
+        self as u8
+    }
+
+    pub fn from_id(id: u8) -> Option<Action> {
+        Self::ALL.get(usize::from(id)).copied()
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Action::Left => "Turn-left",
+            Action::Idle => "IDLE",
+            Action::Right => "Turn-right",
+            Action::Accelerate => "Acceleration",
+            Action::Decelerate => "Deceleration",
+        }
+    }
+}
+
+/// One decision of one CAV.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DecisionRecord {
+    pub step: u64,
+    pub vehicle: VehicleId,
+    pub backend: String,
+    /// The action applied (after decoding impossible actions to IDLE).
+    pub action: Action,
+    pub reasoning: String,
+    pub latency_ms: f64,
+}
+
+/// The six neighbour slots, in the reference's order.
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct NeighbourIds {
+    pub front_right: Option<VehicleId>,
+    pub back_right: Option<VehicleId>,
+    pub front: Option<VehicleId>,
+    pub back: Option<VehicleId>,
+    pub front_left: Option<VehicleId>,
+    pub back_left: Option<VehicleId>,
+}
+
+/// agent → bridge, once per step: where the CAV goes next.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Command {
+    pub episode: u32,
+    pub step: u64,
+    pub id: VehicleId,
+    pub x: f64,
+    pub y: f64,
+    pub heading: f64,
+    pub lane: Lane,
+    pub planned_speed: f64,
+    pub target_lane: Lane,
+    pub target_speed: f64,
+    pub neighbours: NeighbourIds,
+    pub position_error: f64,
+    pub decision: Option<DecisionRecord>,
+    pub health: AgentHealth,
+}
+
+/// Cumulative counters an agent reports with every command.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct AgentHealth {
+    /// Payloads this agent dropped because they did not decode.
+    pub malformed_dropped: u64,
+    /// Beacons on a roster that did not arrive before the agent's wait ran out.
+    pub beacons_missed: u64,
+}
+
+/// One CAV's row of a step, for the results.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StepRow {
+    pub vehicle: VehicleId,
+    pub x: f64,
+    pub y: f64,
+    pub lane: Lane,
+    pub speed: f64,
+    pub planned_speed: f64,
+    pub target_lane: Lane,
+    pub target_speed: f64,
+    pub position_error: f64,
+    /// The command missed its deadline; the bridge moved the vehicle along its lane.
+    pub missed: bool,
+}
+
+/// How a run ended.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Verdict {
+    /// The task's criterion held (avoid: the leading CAV reached the goal).
+    Success,
+    /// Bounding boxes overlapped after applying `step`'s commands.
+    Collision { step: u64, vehicles: Vec<VehicleId> },
+    /// The step limit passed, or the road ended before the criterion held.
+    Timeout { reason: String },
+    /// The bridge could not go on (SUMO died, no CAV alive, ...).
+    Aborted { reason: String },
+}
+
+/// bridge → coordinator, once per step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StepReport {
+    pub episode: u32,
+    pub step: u64,
+    pub time_s: f64,
+    pub rows: Vec<StepRow>,
+    pub decisions: Vec<DecisionRecord>,
+    /// Cumulative counters of the bridge and every agent.
+    pub malformed_dropped: u64,
+    pub beacons_missed: u64,
+    /// Set on the last report of an episode.
+    pub verdict: Option<Verdict>,
+}
+
+/// coordinator → every process.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Control {
+    /// Finish what you are doing and exit.
+    Shutdown,
+}
+
+/// What travels on a CAV's V2V key.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum V2v {
+    /// Sent before the first step until the run starts, so that every agent can tell
+    /// the bridge whom it hears (the mesh is complete when everyone hears everyone).
+    Hello(VehicleId),
+    Beacon(Beacon),
+}
+
+/// agent → bridge before the first step: this agent is subscribed and hears these CAVs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Ready {
+    pub id: VehicleId,
+    pub heard: Vec<VehicleId>,
+}
+
+/// The bridge's answer to a fleet query: the CAVs of this run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Fleet {
+    pub cavs: Vec<VehicleId>,
+}

@@ -1,0 +1,28 @@
+//! The SUMO bridge: owns the real SUMO, speaks TraCI with our own client, plays the
+//! radio channel, and runs the lockstep step protocol of SPEC section 3 as the one
+//! referee.
+//!
+//! # Layout
+//!
+//! - [`traci`]: our TraCI client: codec, typed values, the client, starting SUMO.
+//! - [`scenario`]: scenario files (TOML) and the SUMO network, routes and config
+//!   generated from them.
+//! - [`locate`]: finding SUMO's binaries.
+//! - [`world`]: the vehicles SUMO reports, and what each CAV perceives.
+//! - [`channel`]: the radio channel: which V2V links exist at a step.
+//! - [`referee`]: the box collision test.
+//! - [`bus`]: the bridge's Zenoh adapter.
+//! - [`lockstep`]: the step loop.
+//! - [`rng`]: a small seeded generator.
+
+pub mod bus;
+pub mod channel;
+pub mod locate;
+pub mod lockstep;
+pub mod referee;
+pub mod rng;
+pub mod scenario;
+pub mod traci;
+pub mod world;
+
+pub use lockstep::{run, BridgeConfig, BridgeError};

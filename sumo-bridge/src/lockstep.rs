@@ -1,0 +1,560 @@
+//! The lockstep loop (SPEC section 3): per step, publish every CAV's perception, wait
+//! for the commands, apply them with `moveToXY`, step SUMO, judge the step, report.
+//! The bridge is the one referee. Nothing here reads the wall clock except to guard
+//! liveness with deadlines; a run where no deadline expired is bit-identical whatever
+//! the machine load.
+
+use crate::bus::{BridgeBus, Event};
+use crate::channel::RadioChannel;
+use crate::locate::SumoBinaries;
+use crate::referee;
+use crate::scenario::Scenario;
+use crate::traci::{self, constants, Client, MoveToXY, SumoProcess};
+use crate::world::{World, VEHICLE_VARS};
+use convoy_node::{BusConfig, BusError, Shutdown};
+use convoy_proto::{
+    AgentHealth, Command, Control, Perception, Ready, RunId, StepReport, StepRow, VehicleId,
+    VehicleState, Verdict,
+};
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+use tracing::{info, warn};
+
+/// Everything the bridge needs to run.
+#[derive(Debug, Clone)]
+pub struct BridgeConfig {
+    pub run: RunId,
+    pub bus: BusConfig,
+    pub scenario: Scenario,
+    /// One episode per seed, in order; SUMO is reset with `load` between them.
+    pub seeds: Vec<u64>,
+    /// Where the SUMO files and SUMO's own log go.
+    pub work_dir: PathBuf,
+    pub sumo: SumoBinaries,
+    /// Deadline for every CAV's command on ordinary steps.
+    pub step_deadline: Duration,
+    /// Deadline on decision steps (slow models).
+    pub decision_deadline: Duration,
+    /// How long to wait for every agent to be ready before the first step.
+    pub ready_timeout: Duration,
+    /// Wait for a coordinator to subscribe to the reports, and exit when it is gone.
+    pub expect_coordinator: bool,
+}
+
+/// Why the bridge stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum BridgeError {
+    #[error(transparent)]
+    Scenario(#[from] crate::scenario::ScenarioError),
+    #[error("SUMO: {0}")]
+    Traci(#[from] traci::TraciError),
+    #[error(transparent)]
+    Bus(#[from] BusError),
+    #[error("agents not ready after {waited:?}: {missing}")]
+    NotReady { waited: Duration, missing: String },
+    #[error("{0}")]
+    Sumo(String),
+    #[error("interrupted")]
+    Interrupted,
+}
+
+/// What the bridge keeps per CAV between steps.
+#[derive(Debug, Clone, Default)]
+struct CavMemory {
+    /// The last command received from its agent.
+    last: Option<Command>,
+    missed: u64,
+    health: AgentHealth,
+}
+
+/// The running bridge.
+pub struct Bridge {
+    cfg: BridgeConfig,
+    bus: BridgeBus,
+    shutdown: Shutdown,
+    live: BTreeSet<VehicleId>,
+    ready: BTreeMap<VehicleId, Ready>,
+}
+
+impl std::fmt::Debug for Bridge {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Bridge")
+            .field("run", &self.cfg.run)
+            .finish()
+    }
+}
+
+/// Runs every episode of `cfg`; returns the verdicts.
+pub fn run(cfg: BridgeConfig, shutdown: Shutdown) -> Result<Vec<Verdict>, BridgeError> {
+    let cavs = cfg.scenario.convoy.ids();
+    let bus = BridgeBus::open(&cfg.bus, &cfg.run, &cavs)?;
+    let mut bridge = Bridge {
+        cfg,
+        bus,
+        shutdown,
+        live: BTreeSet::new(),
+        ready: BTreeMap::new(),
+    };
+    bridge.run_all()
+}
+
+impl Bridge {
+    fn run_all(&mut self) -> Result<Vec<Verdict>, BridgeError> {
+        let seeds = self.cfg.seeds.clone();
+        let Some(&first) = seeds.first() else {
+            return Ok(Vec::new());
+        };
+        std::fs::create_dir_all(&self.cfg.work_dir).map_err(|e| {
+            BridgeError::Sumo(format!(
+                "cannot create {}: {e}",
+                self.cfg.work_dir.display()
+            ))
+        })?;
+        let files = self.cfg.scenario.write_sumo_files(
+            &self.cfg.work_dir,
+            first,
+            &self.cfg.sumo.netconvert,
+        )?;
+        let port = traci::free_port()
+            .map_err(|e| BridgeError::Sumo(format!("no free port for SUMO: {e}")))?;
+        let stderr_path = self.cfg.work_dir.join("sumo.log");
+        let args = vec!["-c".to_owned(), files.config.display().to_string()];
+        let (mut sumo, mut client) = SumoProcess::start(
+            &self.cfg.sumo.sumo,
+            &args,
+            port,
+            &stderr_path,
+            Duration::from_secs(30),
+        )?;
+        info!(port, pid = sumo.pid(), "SUMO started");
+        self.wait_ready()?;
+        let mut verdicts = Vec::new();
+        for (episode, &seed) in seeds.iter().enumerate() {
+            if episode > 0 {
+                let files = self.cfg.scenario.write_sumo_files(
+                    &self.cfg.work_dir,
+                    seed,
+                    &self.cfg.sumo.netconvert,
+                )?;
+                client.load(&["-c".to_owned(), files.config.display().to_string()])?;
+            }
+            let verdict = match self.episode(&mut client, episode as u32) {
+                Ok(v) => v,
+                Err(BridgeError::Traci(e)) => {
+                    let tail = sumo.stderr_tail(5);
+                    let reason = if tail.trim().is_empty() {
+                        format!("SUMO failed: {e}")
+                    } else {
+                        format!(
+                            "SUMO failed: {e}; SUMO said: {}",
+                            tail.trim().replace('\n', " | ")
+                        )
+                    };
+                    let verdict = Verdict::Aborted {
+                        reason: reason.clone(),
+                    };
+                    self.report_verdict(episode as u32, verdict);
+                    self.linger();
+                    return Err(BridgeError::Sumo(reason));
+                }
+                Err(e) => return Err(e),
+            };
+            info!(episode, seed, ?verdict, "episode over");
+            verdicts.push(verdict);
+            if self.shutdown.is_triggered() {
+                break;
+            }
+        }
+        let _ = client.close();
+        let _ = sumo.wait_timeout(Duration::from_secs(5));
+        self.linger();
+        Ok(verdicts)
+    }
+
+    /// After the last report, stays on the bus until the coordinator says shutdown or
+    /// goes away, so that the last report is delivered.
+    fn linger(&mut self) {
+        if !self.cfg.expect_coordinator {
+            return;
+        }
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while Instant::now() < deadline && !self.shutdown.is_triggered() {
+            match self
+                .bus
+                .inbox
+                .recv_deadline(Instant::now() + Duration::from_millis(200))
+            {
+                Some(Event::Control(Control::Shutdown)) | Some(Event::CoordinatorGone) => return,
+                _ => {}
+            }
+        }
+    }
+
+    fn report_verdict(&self, episode: u32, verdict: Verdict) {
+        let report = StepReport {
+            episode,
+            step: 0,
+            time_s: 0.0,
+            rows: Vec::new(),
+            decisions: Vec::new(),
+            malformed_dropped: self.bus.malformed.get(),
+            beacons_missed: 0,
+            verdict: Some(verdict),
+        };
+        if let Err(e) = self.bus.send_report(&report) {
+            warn!(%e, "cannot send the final report");
+        }
+    }
+
+    /// Handles events that are not commands; returns the command if it is one.
+    fn handle(&mut self, event: Event) -> Result<Option<Box<Command>>, BridgeError> {
+        match event {
+            Event::Command(c) => return Ok(Some(c)),
+            Event::Ready(r) => {
+                self.ready.insert(r.id.clone(), r);
+            }
+            Event::Alive(id, true) => {
+                self.live.insert(id);
+            }
+            Event::Alive(id, false) => {
+                if self.live.remove(&id) {
+                    warn!(vehicle = %id, "agent gone: no longer waited for");
+                }
+            }
+            Event::Control(Control::Shutdown) => {
+                self.shutdown.trigger();
+                return Err(BridgeError::Interrupted);
+            }
+            Event::CoordinatorGone => {
+                if self.cfg.expect_coordinator {
+                    self.shutdown.trigger();
+                    return Err(BridgeError::Interrupted);
+                }
+            }
+        }
+        Ok(None)
+    }
+
+    /// Waits until every CAV's agent is live, subscribed to its perception and hears
+    /// every other agent, and the coordinator reads the reports.
+    fn wait_ready(&mut self) -> Result<(), BridgeError> {
+        let started = Instant::now();
+        let deadline = started + self.cfg.ready_timeout;
+        let cavs = self.cfg.scenario.convoy.ids();
+        loop {
+            let missing = self.not_ready(&cavs);
+            if missing.is_empty() {
+                info!(
+                    waited_ms = started.elapsed().as_millis() as u64,
+                    "all agents ready"
+                );
+                return Ok(());
+            }
+            if self.shutdown.is_triggered() {
+                return Err(BridgeError::Interrupted);
+            }
+            if Instant::now() >= deadline {
+                return Err(BridgeError::NotReady {
+                    waited: self.cfg.ready_timeout,
+                    missing: missing.join("; "),
+                });
+            }
+            let tick = (Instant::now() + Duration::from_millis(50)).min(deadline);
+            while let Some(event) = self.bus.inbox.recv_deadline(tick) {
+                if let Some(c) = self.handle(event)? {
+                    warn!(vehicle = %c.id, "command before the first step, dropped");
+                }
+            }
+        }
+    }
+
+    fn not_ready(&self, cavs: &[VehicleId]) -> Vec<String> {
+        let mut missing = Vec::new();
+        for id in cavs {
+            if !self.live.contains(id) {
+                missing.push(format!("{id} has no liveliness token"));
+                continue;
+            }
+            let Some(ready) = self.ready.get(id) else {
+                missing.push(format!("{id} has not reported ready"));
+                continue;
+            };
+            let deaf: Vec<&str> = cavs
+                .iter()
+                .filter(|o| *o != id && !ready.heard.contains(o))
+                .map(VehicleId::as_str)
+                .collect();
+            if !deaf.is_empty() {
+                missing.push(format!("{id} does not hear {}", deaf.join(",")));
+            } else if !self.bus.perception_matched(id) {
+                missing.push(format!("{id} is not subscribed to its perception"));
+            }
+        }
+        if missing.is_empty() && self.cfg.expect_coordinator && !self.bus.report_matched() {
+            missing.push("the coordinator is not subscribed to the reports".to_owned());
+        }
+        missing
+    }
+
+    /// Subscribes a vehicle that just departed and stores its first values.
+    fn adopt(&self, client: &mut Client, world: &mut World, id: &str) -> Result<(), BridgeError> {
+        let first = client.subscribe_vehicle(id, &VEHICLE_VARS)?;
+        if let Ok(vid) = id.parse::<VehicleId>() {
+            if world.is_cav(&vid) {
+                client.set_lane_change_mode(id, 0)?;
+                client.set_speed_mode(id, 0)?;
+            }
+        }
+        world
+            .apply(&first.object_id, &first.values)
+            .map_err(|e| BridgeError::Sumo(e.to_string()))
+    }
+
+    /// Applies one step's subscription results to the world.
+    fn absorb(
+        &self,
+        client: &mut Client,
+        world: &mut World,
+        results: Vec<traci::SubscriptionResult>,
+    ) -> Result<(), BridgeError> {
+        let mut departed = Vec::new();
+        for r in results {
+            match r.response_id {
+                constants::vehicle::RESPONSE_SUBSCRIBE => world
+                    .apply(&r.object_id, &r.values)
+                    .map_err(|e| BridgeError::Sumo(e.to_string()))?,
+                constants::simulation::RESPONSE_SUBSCRIBE => {
+                    if let Some(ids) = r.get(constants::sim_var::DEPARTED_IDS) {
+                        departed.extend(ids.as_string_list()?.iter().cloned());
+                    }
+                    if let Some(ids) = r.get(constants::sim_var::ARRIVED_IDS) {
+                        for id in ids.as_string_list()? {
+                            if let Ok(id) = id.parse() {
+                                world.remove(&id);
+                            }
+                        }
+                    }
+                }
+                other => warn!(response = other, "unexpected subscription response"),
+            }
+        }
+        for id in departed {
+            self.adopt(client, world, &id)?;
+        }
+        Ok(())
+    }
+
+    fn episode(&mut self, client: &mut Client, episode: u32) -> Result<Verdict, BridgeError> {
+        let sc = self.cfg.scenario.clone();
+        let cavs = sc.convoy.ids();
+        let road = sc.road.info();
+        let timing = sc.timing();
+        let mut world = World::new(cavs.iter().cloned());
+        client.subscribe_simulation(&[
+            constants::sim_var::DEPARTED_IDS,
+            constants::sim_var::ARRIVED_IDS,
+        ])?;
+        // Step until every CAV is on the road: that state is perception(0).
+        let mut warmup = 0;
+        while world.cavs.len() < cavs.len() {
+            warmup += 1;
+            if warmup > 400 {
+                let absent: Vec<String> = cavs
+                    .iter()
+                    .filter(|c| !world.cavs.contains_key(*c))
+                    .map(|c| c.to_string())
+                    .collect();
+                return Err(BridgeError::Sumo(format!(
+                    "SUMO did not insert {} within 10 s of simulated time",
+                    absent.join(", ")
+                )));
+            }
+            let results = client.step_with(&[])?;
+            self.absorb(client, &mut world, results)?;
+        }
+        let mut channel = RadioChannel::new(sc.run.comm_range, sc.run.beacon_every);
+        let mut memory: BTreeMap<VehicleId, CavMemory> = cavs
+            .iter()
+            .map(|c| (c.clone(), CavMemory::default()))
+            .collect();
+        let mut pending: BTreeMap<VehicleId, Command> = BTreeMap::new();
+        let mut moves: Vec<MoveToXY> = Vec::with_capacity(cavs.len());
+        let mut rows: Vec<StepRow> = Vec::with_capacity(cavs.len());
+        for step in 0..sc.run.max_steps {
+            let time_s = step as f64 * timing.dt;
+            // 1. Perception and rosters.
+            let on_road: Vec<VehicleState> = world.cavs.values().cloned().collect();
+            let live_positions: Vec<(VehicleId, f64)> = on_road
+                .iter()
+                .filter(|v| self.live.contains(&v.id))
+                .map(|v| (v.id.clone(), v.x))
+                .collect();
+            let mut rosters = channel.rosters(step, &live_positions);
+            for ego in &on_road {
+                if !self.live.contains(&ego.id) {
+                    continue;
+                }
+                let perception = Perception {
+                    episode,
+                    step,
+                    time_s,
+                    timing: timing.clone(),
+                    road: road.clone(),
+                    env: world.perceived(ego, sc.run.perception_range, sc.run.perception_max),
+                    roster: rosters.remove(&ego.id).unwrap_or_default(),
+                    ego: ego.clone(),
+                };
+                self.bus.send_perception(&perception)?;
+            }
+            // 2. Commands, until every live CAV on the road has answered or the deadline.
+            let deadline = Instant::now()
+                + if step % u64::from(timing.decision_every) == 0 {
+                    self.cfg.decision_deadline
+                } else {
+                    self.cfg.step_deadline
+                };
+            pending.clear();
+            loop {
+                if self.shutdown.is_triggered() {
+                    return Err(BridgeError::Interrupted);
+                }
+                let waiting = on_road
+                    .iter()
+                    .any(|v| self.live.contains(&v.id) && !pending.contains_key(&v.id));
+                if !waiting {
+                    break;
+                }
+                let Some(event) = self.bus.inbox.recv_deadline(deadline) else {
+                    break;
+                };
+                if let Some(c) = self.handle(event)? {
+                    if c.episode == episode && c.step == step && world.cavs.contains_key(&c.id) {
+                        pending.insert(c.id.clone(), *c);
+                    }
+                }
+            }
+            // 3. Apply: the command, or move the CAV along its lane at its last speed.
+            moves.clear();
+            rows.clear();
+            let mut decisions = Vec::new();
+            for ego in &on_road {
+                let Some(mem) = memory.get_mut(&ego.id) else {
+                    continue;
+                };
+                let (mv, row) = match pending.remove(&ego.id) {
+                    Some(mut c) => {
+                        if let Some(d) = c.decision.take() {
+                            decisions.push(d);
+                        }
+                        mem.health = c.health;
+                        let mv = move_to(ego, c.lane, c.x, c.y, c.heading);
+                        let row = row_of(ego, &c, false);
+                        mem.last = Some(c);
+                        (mv, row)
+                    }
+                    None => {
+                        mem.missed += 1;
+                        let speed = mem.last.as_ref().map_or(ego.speed, |c| c.planned_speed);
+                        let mv = move_to(ego, ego.lane, ego.x + speed * timing.dt, ego.y, 0.0);
+                        let row = match &mem.last {
+                            Some(c) => {
+                                let mut row = row_of(ego, c, true);
+                                row.planned_speed = speed;
+                                row
+                            }
+                            None => StepRow {
+                                vehicle: ego.id.clone(),
+                                x: ego.x,
+                                y: ego.y,
+                                lane: ego.lane,
+                                speed: ego.speed,
+                                planned_speed: speed,
+                                target_lane: ego.lane,
+                                target_speed: speed,
+                                position_error: 0.0,
+                                missed: true,
+                            },
+                        };
+                        (mv, row)
+                    }
+                };
+                moves.push(mv);
+                rows.push(row);
+            }
+            // 4. Step SUMO and read the new state.
+            let results = client.step_with(&moves)?;
+            self.absorb(client, &mut world, results)?;
+            // 5. Judge.
+            let hit = referee::collisions(world.cavs.values(), world.env.values());
+            let verdict = if !hit.is_empty() {
+                Some(Verdict::Collision {
+                    step,
+                    vehicles: hit,
+                })
+            } else if world.lead_x().is_some_and(|x| x >= sc.run.goal_x) {
+                Some(Verdict::Success)
+            } else if world.cavs.is_empty() {
+                Some(Verdict::Timeout {
+                    reason: "every CAV left the road before the goal".to_owned(),
+                })
+            } else if step + 1 >= sc.run.max_steps {
+                Some(Verdict::Timeout {
+                    reason: format!("step limit {} reached", sc.run.max_steps),
+                })
+            } else {
+                None
+            };
+            let report = StepReport {
+                episode,
+                step,
+                time_s,
+                rows: std::mem::take(&mut rows),
+                decisions,
+                malformed_dropped: self.bus.malformed.get()
+                    + memory
+                        .values()
+                        .map(|m| m.health.malformed_dropped)
+                        .sum::<u64>(),
+                beacons_missed: memory.values().map(|m| m.health.beacons_missed).sum(),
+                verdict: verdict.clone(),
+            };
+            self.bus.send_report(&report)?;
+            rows = report.rows;
+            if let Some(v) = verdict {
+                return Ok(v);
+            }
+        }
+        Ok(Verdict::Timeout {
+            reason: "no steps".to_owned(),
+        })
+    }
+}
+
+fn move_to(ego: &VehicleState, lane: u8, x: f64, y: f64, heading: f64) -> MoveToXY {
+    MoveToXY {
+        vehicle: ego.id.to_string(),
+        edge: String::new(),
+        lane: i32::from(lane),
+        x,
+        y,
+        angle: 90.0 - heading.to_degrees(),
+        keep_route: 2,
+        match_threshold: 100.0,
+    }
+}
+
+fn row_of(ego: &VehicleState, c: &Command, missed: bool) -> StepRow {
+    StepRow {
+        vehicle: ego.id.clone(),
+        x: ego.x,
+        y: ego.y,
+        lane: ego.lane,
+        speed: ego.speed,
+        planned_speed: c.planned_speed,
+        target_lane: c.target_lane,
+        target_speed: c.target_speed,
+        position_error: c.position_error,
+        missed,
+    }
+}
