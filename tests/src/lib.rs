@@ -165,3 +165,27 @@ pub fn summary(out: &Path) -> Result<serde_json::Value> {
     let text = std::fs::read_to_string(out.join("summary.json")).context("summary.json")?;
     serde_json::from_str(&text).context("summary.json does not parse")
 }
+
+/// The run id and Zenoh endpoint a run writes to `bus.json`.
+pub fn bus_of(out: &Path) -> Option<(String, String)> {
+    let text = std::fs::read_to_string(out.join("bus.json")).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    Some((
+        v["run"].as_str()?.to_owned(),
+        v["endpoint"].as_str()?.to_owned(),
+    ))
+}
+
+/// Every live process of the run writing to `out`: the bridge and agents (by run id)
+/// and SUMO (by its files under `out`).
+pub fn fleet_processes(out: &Path) -> Vec<(u32, String)> {
+    let mut procs = processes_with(&out.display().to_string());
+    if let Some((run, _)) = bus_of(out) {
+        for p in processes_with(&format!("--run {run} ")) {
+            if !procs.contains(&p) {
+                procs.push(p);
+            }
+        }
+    }
+    procs
+}

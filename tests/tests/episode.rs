@@ -1,0 +1,149 @@
+//! A whole episode over real processes, real SUMO and real Zenoh.
+
+use convoy_e2e::*;
+use std::time::Duration;
+
+fn check_results(out: &std::path::Path) -> anyhow::Result<serde_json::Value> {
+    let s = summary(out)?;
+    for key in [
+        "task",
+        "seed",
+        "env_vehicles",
+        "cavs",
+        "backend",
+        "success",
+        "collision",
+        "degraded",
+        "steps",
+        "sim_time_s",
+        "wall_time_s",
+        "mean_speed_mps",
+        "mean_position_error_m",
+        "decisions",
+        "missed_commands",
+        "missed_commands_by_vehicle",
+        "steps_per_s",
+    ] {
+        assert!(s.get(key).is_some(), "summary.json lacks {key}: {s}");
+    }
+    let csv = std::fs::read_to_string(out.join("steps.csv"))?;
+    let mut lines = csv.lines();
+    assert_eq!(
+        lines.next(),
+        Some("step,vehicle,x,y,lane,speed,planned_speed,target_lane,target_speed,position_error")
+    );
+    let mut last: Option<(u64, u32)> = None;
+    let mut rows = 0;
+    for line in lines {
+        let f: Vec<&str> = line.split(',').collect();
+        assert_eq!(f.len(), 10, "{line}");
+        let key = (
+            f[0].parse::<u64>()?,
+            f[1].trim_start_matches("veh").parse::<u32>()?,
+        );
+        if let Some(prev) = last {
+            assert!(key > prev, "rows out of order: {prev:?} then {key:?}");
+        }
+        for v in &f[2..] {
+            v.parse::<f64>()?;
+        }
+        assert_eq!(
+            f[2].split('.').nth(1).map(str::len),
+            Some(4),
+            "fixed decimals: {line}"
+        );
+        last = Some(key);
+        rows += 1;
+    }
+    assert!(rows > 1000, "only {rows} rows");
+    let decisions = std::fs::read_to_string(out.join("decisions.jsonl"))?;
+    let mut n = 0;
+    for line in decisions.lines() {
+        let d: serde_json::Value = serde_json::from_str(line)?;
+        for key in [
+            "step",
+            "vehicle",
+            "backend",
+            "action",
+            "reasoning",
+            "latency_ms",
+        ] {
+            assert!(d.get(key).is_some(), "decision lacks {key}: {line}");
+        }
+        assert!(d["reasoning"].as_str().unwrap_or("").contains("####"));
+        n += 1;
+    }
+    assert_eq!(Some(n), s["decisions"].as_u64());
+    assert!(n > 0);
+    Ok(s)
+}
+
+/// One avoid episode: one agent process per CAV while it runs, a verdict, results that
+/// parse; the same run again under CPU load gives a byte-identical steps.csv.
+#[test]
+fn avoid_episode_is_deterministic_under_load() -> anyhow::Result<()> {
+    let a = temp_dir("episode-a");
+    let child = spawn_run(&["--env-vehicles", "20", "--seed", "1"], &a)?;
+    // During the run: one convoy-agent process per CAV (and one bridge).
+    let agents = poll(Duration::from_secs(60), "8 agent processes", || {
+        let procs = fleet_processes(&a);
+        let n = procs
+            .iter()
+            .filter(|(_, name)| name == "convoy-agent")
+            .count();
+        (n == 8).then_some(procs)
+    })?;
+    assert_eq!(
+        agents.iter().filter(|(_, n)| n == "convoy-bridge").count(),
+        1
+    );
+    let (code, stdout, stderr) = wait_with_timeout(child, Duration::from_secs(120))?;
+    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    assert!(stdout.contains("verdict: "), "{stdout}");
+    assert!(
+        stdout.contains(&format!("results: {}", a.display())),
+        "{stdout}"
+    );
+    let s = check_results(&a)?;
+    assert_eq!(s["degraded"], false, "{s}");
+    assert_eq!(s["cavs"], 8);
+    // Every child has exited.
+    assert!(fleet_processes(&a).is_empty(), "children left behind");
+
+    // Again, while two CPU-heavy processes compete for the two cores.
+    let mut hogs: Vec<std::process::Child> = (0..2)
+        .map(|_| {
+            std::process::Command::new("sh")
+                .args(["-c", "while :; do :; done"])
+                .spawn()
+        })
+        .collect::<Result<_, _>>()?;
+    let b = temp_dir("episode-b");
+    let result = run_to_end(&["--env-vehicles", "20", "--seed", "1"], &b);
+    for h in &mut hogs {
+        let _ = h.kill();
+        let _ = h.wait();
+    }
+    let (code, stdout, stderr) = result?;
+    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    assert_eq!(summary(&b)?["degraded"], false);
+    let csv_a = std::fs::read(a.join("steps.csv"))?;
+    let csv_b = std::fs::read(b.join("steps.csv"))?;
+    assert!(csv_a == csv_b, "steps.csv differs between identical runs");
+    Ok(())
+}
+
+/// Beacons every 4 steps (10 Hz V2V, dead reckoning in between) still run to a verdict.
+#[test]
+fn ten_hertz_beacons_run_to_a_verdict() -> anyhow::Result<()> {
+    let out = temp_dir("beacon4");
+    let (code, stdout, stderr) = run_to_end(
+        &["--env-vehicles", "30", "--seed", "2", "--beacon-every", "4"],
+        &out,
+    )?;
+    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    let s = check_results(&out)?;
+    assert_eq!(s["beacon_every"], 4);
+    assert_eq!(s["degraded"], false, "{s}");
+    Ok(())
+}
