@@ -155,7 +155,7 @@ impl Brain {
         let nb = Neighbours::find(&view, peers, &perception.env, p);
 
         let every = u64::from(perception.timing.decision_every.max(1));
-        let decision = if perception.step % every == 0 && decides(task, &nb, all_decide) {
+        let decision = if perception.step.is_multiple_of(every) && decides(task, &nb, all_decide) {
             let scene = Scene {
                 step: perception.step,
                 ego,

@@ -117,7 +117,7 @@ impl Neighbours {
             let ahead = dx >= 0.0;
             let dist = dx.abs();
             let env_limit = if ahead { env_ahead } else { env_behind };
-            if !(dist <= p.comm_range) || env_limit < dist {
+            if dist.is_nan() || dist > p.comm_range || env_limit < dist {
                 continue;
             }
             let slot = nb.slot_mut(Slot::of(row, ahead));

@@ -145,11 +145,10 @@ impl Agent {
             }
             match self.bus.inbox.recv_deadline(next_hello) {
                 Some(Event::Perception(p)) => return Ok(Some(p)),
-                Some(Event::V2v(V2v::Hello(from))) => {
-                    if heard.insert(from) {
-                        next_hello = Instant::now();
-                    }
+                Some(Event::V2v(V2v::Hello(from))) if heard.insert(from.clone()) => {
+                    next_hello = Instant::now();
                 }
+                Some(Event::V2v(V2v::Hello(_))) => {}
                 Some(Event::V2v(V2v::Beacon(b))) => {
                     self.peers.on_beacon(&b);
                 }
@@ -237,7 +236,9 @@ impl Agent {
             // perception), so it is not cleared here.
             self.last_roster.clear();
         }
-        let beacon_step = p.step % u64::from(p.timing.beacon_every.max(1)) == 0;
+        let beacon_step = p
+            .step
+            .is_multiple_of(u64::from(p.timing.beacon_every.max(1)));
         if beacon_step {
             let state = self.brain.beacon_state();
             self.bus.send_v2v(&V2v::Beacon(Beacon {

@@ -16,7 +16,7 @@ impl Malformed {
     /// Counts one bad payload on `key`; logs the first and then every 100th.
     pub fn count(&self, key: &str, error: &dyn std::fmt::Display) {
         let n = self.0.fetch_add(1, Ordering::Relaxed) + 1;
-        if n == 1 || n % 100 == 0 {
+        if n == 1 || n.is_multiple_of(100) {
             tracing::warn!(key, %error, dropped = n, "dropped a malformed payload");
         }
     }

@@ -46,7 +46,7 @@ impl RadioChannel {
     }
 
     pub fn is_beacon_step(&self, step: u64) -> bool {
-        step % u64::from(self.beacon_every) == 0
+        step.is_multiple_of(u64::from(self.beacon_every))
     }
 
     /// The roster of every live CAV at `step`, from `(id, x)` of the live CAVs, each

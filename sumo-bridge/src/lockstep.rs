@@ -409,7 +409,7 @@ impl Bridge {
             }
             // 2. Commands, until every live CAV on the road has answered or the deadline.
             let deadline = Instant::now()
-                + if step % u64::from(timing.decision_every) == 0 {
+                + if step.is_multiple_of(u64::from(timing.decision_every)) {
                     self.cfg.decision_deadline
                 } else {
                     self.cfg.step_deadline
