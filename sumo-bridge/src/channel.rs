@@ -89,7 +89,7 @@ mod tests {
     #[test]
     fn range_and_beacon_steps() {
         let v = |n| VehicleId::cav(n);
-        let live = vec![(v(1), 0.0), (v(2), 50.0), (v(3), 120.0)];
+        let live = vec![(v(1), 0.0), (v(2), 50.0), (v(3), 100.0)];
         let mut ch = RadioChannel::new(60.0, 4);
         let r = ch.rosters(0, &live);
         assert_eq!(r[&v(1)], vec![v(2)]);
