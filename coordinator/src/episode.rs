@@ -44,6 +44,11 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
     let started = Instant::now();
     let sumo = SumoBinaries::locate(opts.sumo.as_deref())?;
     let sc = &opts.scenario;
+    let opts = &EpisodeOptions {
+        out: std::path::absolute(&opts.out)
+            .with_context(|| format!("bad results folder {}", opts.out.display()))?,
+        ..opts.clone()
+    };
     std::fs::create_dir_all(&opts.out)
         .with_context(|| format!("cannot create the results folder {}", opts.out.display()))?;
     let scenario_path = opts.out.join("scenario.toml");

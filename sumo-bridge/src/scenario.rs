@@ -436,8 +436,8 @@ impl Scenario {
             dir.join(format!("seed{seed}.sumocfg")),
             &format!(
                 "<configuration>\n  <input>\n    <net-file value=\"{}\"/>\n    <route-files value=\"{}\"/>\n  </input>\n  <time>\n    <step-length value=\"{}\"/>\n  </time>\n  <processing>\n    <max-depart-delay value=\"10\"/>\n    <collision.action value=\"none\"/>\n    <time-to-teleport value=\"-1\"/>\n    <lanechange.duration value=\"1.5\"/>\n  </processing>\n  <random_number>\n    <seed value=\"{seed}\"/>\n  </random_number>\n  <report>\n    <no-warnings value=\"true\"/>\n    <no-step-log value=\"true\"/>\n    <duration-log.disable value=\"true\"/>\n  </report>\n</configuration>\n",
-                net.display(),
-                routes.display(),
+                file_name(&net),
+                file_name(&routes),
                 self.run.dt
             ),
         )?;
@@ -481,6 +481,13 @@ impl Scenario {
         xml.push_str("</routes>\n");
         Ok(xml)
     }
+}
+
+/// A path's file name: SUMO resolves the config's paths relative to the config.
+fn file_name(path: &Path) -> String {
+    path.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default()
 }
 
 #[cfg(test)]

@@ -136,12 +136,21 @@ fn avoid_episode_is_deterministic_under_load() -> anyhow::Result<()> {
 /// Beacons every 4 steps (10 Hz V2V, dead reckoning in between) still run to a verdict.
 #[test]
 fn ten_hertz_beacons_run_to_a_verdict() -> anyhow::Result<()> {
-    let out = temp_dir("beacon4");
-    let (code, stdout, stderr) = run_to_end(
-        &["--env-vehicles", "30", "--seed", "2", "--beacon-every", "4"],
-        &out,
-    )?;
-    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    // Also from another working directory with a relative results folder, as the
+    // README's command runs it.
+    let base = temp_dir("beacon4");
+    let output = convoy()?
+        .current_dir(&base)
+        .args(["run", "--env-vehicles", "30", "--seed", "2", "--beacon-every", "4"])
+        .args(["--out", "rel/results", "--quiet"])
+        .output()?;
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr),
+    );
+    assert_eq!(output.status.code(), Some(0), "{stdout}\n{stderr}");
+    let out = base.join("rel/results");
+    assert!(stdout.contains(&format!("results: {}", out.display())), "{stdout}");
     let s = check_results(&out)?;
     assert_eq!(s["beacon_every"], 4);
     assert_eq!(s["degraded"], false, "{s}");
