@@ -141,7 +141,15 @@ fn ten_hertz_beacons_run_to_a_verdict() -> anyhow::Result<()> {
     let base = temp_dir("beacon4");
     let output = convoy()?
         .current_dir(&base)
-        .args(["run", "--env-vehicles", "30", "--seed", "2", "--beacon-every", "4"])
+        .args([
+            "run",
+            "--env-vehicles",
+            "30",
+            "--seed",
+            "2",
+            "--beacon-every",
+            "4",
+        ])
         .args(["--out", "rel/results", "--quiet"])
         .output()?;
     let (stdout, stderr) = (
@@ -150,7 +158,10 @@ fn ten_hertz_beacons_run_to_a_verdict() -> anyhow::Result<()> {
     );
     assert_eq!(output.status.code(), Some(0), "{stdout}\n{stderr}");
     let out = base.join("rel/results");
-    assert!(stdout.contains(&format!("results: {}", out.display())), "{stdout}");
+    assert!(
+        stdout.contains(&format!("results: {}", out.display())),
+        "{stdout}"
+    );
     let s = check_results(&out)?;
     assert_eq!(s["beacon_every"], 4);
     assert_eq!(s["degraded"], false, "{s}");
