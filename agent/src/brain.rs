@@ -7,7 +7,7 @@ use crate::neighbours::{EgoView, Neighbours};
 use crate::params::Params;
 use crate::peers::Peer;
 use crate::planner::{Plan, Planner};
-use crate::policy::{decides, Backend, Decision, Scene};
+use crate::policy::{decides, exposed, Backend, Decision, Scene};
 use convoy_proto::{Action, Lane, NeighbourIds, Perception, TaskKind, VehicleId, VehicleState};
 
 /// What beacon(k) carries besides the SUMO state: the targets, task and link as they
@@ -155,7 +155,9 @@ impl Brain {
         let nb = Neighbours::find(&view, peers, &perception.env, p);
 
         let every = u64::from(perception.timing.decision_every.max(1));
-        let decision = if perception.step.is_multiple_of(every) && decides(task, &nb, all_decide) {
+        let deciding = decides(task, &nb, all_decide)
+            || (p.guard_followers && exposed(&nb, planner.target_lane(), planner.changing_lanes()));
+        let decision = if perception.step.is_multiple_of(every) && deciding {
             let scene = Scene {
                 step: perception.step,
                 ego,
@@ -199,5 +201,204 @@ impl Brain {
         self.linked = out.linked;
         self.neighbours = nb;
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::peers::fixtures::{peer, road, vehicle};
+    use crate::policy::Rules;
+    use convoy_proto::{RoadInfo, StepTiming};
+
+    /// Always answers `action`; counts its calls.
+    struct Fixed {
+        action: Action,
+        calls: usize,
+    }
+
+    impl Backend for Fixed {
+        fn name(&self) -> &str {
+            "fixed"
+        }
+        fn decide(&mut self, _: &Scene<'_>) -> Decision {
+            self.calls += 1;
+            Decision::answer(self.action, "because")
+        }
+    }
+
+    fn perception(step: u64, ego: VehicleState, env: Vec<VehicleState>) -> Perception {
+        Perception {
+            episode: 0,
+            step,
+            time_s: step as f64 * 0.025,
+            timing: StepTiming {
+                dt: 0.025,
+                decision_every: 10,
+                beacon_every: 1,
+            },
+            road: road(),
+            ego,
+            env,
+            roster: Vec::new(),
+        }
+    }
+
+    fn brain(ego: &VehicleState) -> Brain {
+        let mut b = Brain::new(ego.id.clone(), Params::default());
+        b.reset(ego);
+        b
+    }
+
+    #[test]
+    fn decides_on_decision_steps_only_and_decodes() {
+        let ego = vehicle("veh7", 100.0, 2, 25.0);
+        let mut b = brain(&ego);
+        let mut backend = Fixed {
+            action: Action::Left,
+            calls: 0,
+        };
+        for step in 0..20 {
+            let out = b.step(
+                &perception(step, ego.clone(), vec![]),
+                &[],
+                &mut backend,
+                false,
+            );
+            assert_eq!(out.decision.is_some(), step % 10 == 0, "step {step}");
+            if let Some((d, applied)) = out.decision {
+                assert!(d.reasoning.ends_with("#### 0"));
+                assert_eq!(applied, Action::Idle, "left from the leftmost lane");
+            }
+            assert_eq!(out.target_lane, 2);
+        }
+        assert_eq!(backend.calls, 2);
+        backend.action = Action::Decelerate;
+        let out = b.step(&perception(20, ego, vec![]), &[], &mut backend, false);
+        assert_eq!(out.decision.map(|(_, a)| a), Some(Action::Decelerate));
+        assert_eq!(out.target_speed, 23.0);
+    }
+
+    #[test]
+    fn followers_take_idle_unless_exposed() {
+        let ego = vehicle("veh5", 100.0, 1, 25.0);
+        let mut backend = Fixed {
+            action: Action::Accelerate,
+            calls: 0,
+        };
+        let front = peer(7, 110.0, 1);
+        let mut b = brain(&ego);
+        let out = b.step(
+            &perception(0, ego.clone(), vec![]),
+            std::slice::from_ref(&front),
+            &mut backend,
+            false,
+        );
+        assert!(out.decision.is_none());
+        assert!(out.linked && b.beacon_state().linked);
+        let out = b.step(
+            &perception(10, ego.clone(), vec![]),
+            std::slice::from_ref(&front),
+            &mut backend,
+            true,
+        );
+        assert!(out.decision.is_some(), "all decide");
+        let mut leaving = front;
+        leaving.target_lane = 2;
+        let out = b.step(
+            &perception(20, ego.clone(), vec![]),
+            &[leaving.clone()],
+            &mut backend,
+            false,
+        );
+        assert!(out.decision.is_some(), "its front is leaving the lane");
+        b.params.guard_followers = false;
+        let out = b.step(
+            &perception(30, ego, vec![]),
+            &[leaving],
+            &mut backend,
+            false,
+        );
+        assert!(out.decision.is_none());
+    }
+
+    #[test]
+    fn beacon_state_is_the_state_after_the_previous_step() {
+        let ego = vehicle("veh5", 100.0, 1, 25.0);
+        let mut b = brain(&ego);
+        let s = b.beacon_state();
+        assert_eq!(
+            (s.target_lane, s.target_speed, s.task, s.linked),
+            (1, 25.0, TaskKind::Avoid, false)
+        );
+        let mut backend = Fixed {
+            action: Action::Right,
+            calls: 0,
+        };
+        let out = b.step(
+            &perception(0, ego, vec![]),
+            &[peer(3, 90.0, 1)],
+            &mut backend,
+            false,
+        );
+        assert_eq!(out.target_lane, 0);
+        let s = b.beacon_state();
+        assert_eq!((s.target_lane, s.linked), (0, true));
+        assert!((out.position_error - 0.0).abs() < 1e-12);
+    }
+
+    /// A tiny kinematic world: the ego goes where it plans, SUMO's lane is the one its
+    /// y is in, environment vehicles keep their speed.
+    fn drive(lead_speed: f64, block_sides: bool, steps: u64) -> (f64, Vec<Lane>, f64) {
+        let road: RoadInfo = road();
+        let mut ego = vehicle("veh7", 100.0, 1, 25.0);
+        let mut env = vec![vehicle("slow", 160.0, 1, lead_speed)];
+        if block_sides {
+            // Long walls of traffic alongside at the slow speed.
+            for (i, lane) in [(0, 0), (1, 2)] {
+                for k in 0..8 {
+                    let x = 70.0 + 12.0 * f64::from(k) + f64::from(i);
+                    env.push(vehicle(&format!("w{lane}_{k}"), x, lane, lead_speed));
+                }
+            }
+        }
+        let mut b = brain(&ego);
+        let mut rules = Rules::new();
+        let mut min_gap = f64::INFINITY;
+        let mut lanes = Vec::new();
+        for step in 0..steps {
+            let p = perception(step, ego.clone(), env.clone());
+            let out = b.step(&p, &[], &mut rules, false);
+            for v in &mut env {
+                v.x += v.speed * 0.025;
+            }
+            ego.x = out.plan.x;
+            ego.y = out.plan.y;
+            ego.lane = road.lane_at(ego.y);
+            lanes.push(ego.lane);
+            for v in &env {
+                let overlap_y = (v.y - ego.y).abs() <= 1.8;
+                if overlap_y {
+                    min_gap = min_gap.min((v.x - ego.x).abs() - 4.0);
+                }
+            }
+        }
+        (min_gap, lanes, ego.x - env[0].x)
+    }
+
+    #[test]
+    fn boxed_in_behind_a_slow_vehicle_it_slows_down_in_time() {
+        let (min_gap, lanes, ahead) = drive(15.0, true, 1600);
+        assert!(lanes.iter().all(|&l| l == 1), "no way out");
+        assert!((-60.0..0.0).contains(&ahead), "follows it: {ahead:.1} m");
+        assert!(min_gap >= 10.0, "closest approach {min_gap:.1} m");
+    }
+
+    #[test]
+    fn with_a_free_lane_it_overtakes() {
+        let (min_gap, lanes, ahead) = drive(15.0, false, 1600);
+        assert!(lanes.iter().any(|&l| l != 1), "changes lanes");
+        assert!(ahead > 100.0, "passed it: {ahead:.1} m ahead");
+        assert!(min_gap > 0.0, "closest approach {min_gap:.1} m");
     }
 }

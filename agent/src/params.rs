@@ -56,6 +56,12 @@ pub struct Params {
     /// Lane-change lateral speed is `w_y * (lane_change_reach - d_line)`, m (REFERENCE:
     /// 2.0, so a vehicle at its lane centre starts at 1.8 · 0.2 m/s on a 3.6 m lane).
     pub lane_change_reach: f64,
+    /// Not in the reference (`false` reproduces it): a CAV whose same-lane front
+    /// neighbour is heading for another lane, or which is changing lanes itself, decides
+    /// like a lane leader, and speed coordination skips a front that is heading for
+    /// another lane. Without it such a follower drives on blind into whatever its leader
+    /// uncovers, the commonest collision in our SUMO runs.
+    pub guard_followers: bool,
 }
 
 impl Default for Params {
@@ -83,6 +89,7 @@ impl Default for Params {
             max_speed: 30.0,
             hold_window: 5.0,
             lane_change_reach: 2.0,
+            guard_followers: true,
         }
     }
 }

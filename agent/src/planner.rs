@@ -14,7 +14,8 @@ pub struct Plan {
     pub y: f64,
     /// Radians, 0 = +x, counter-clockwise positive.
     pub heading: f64,
-    /// The longitudinal speed driven this step, m/s: target speed + G.
+    /// The longitudinal speed driven this step, m/s: target speed + G, never below 0
+    /// (the reference does not say; a CAV never backs up here).
     pub planned_speed: f64,
     /// The planner's lane (for `moveToXY`).
     pub lane: Lane,
@@ -108,7 +109,10 @@ impl Planner {
     ) -> Plan {
         self.sync_lane(ego);
         if matches!(self.task, TaskKind::Avoid | TaskKind::Escort) {
-            if let Some(front) = &nb.front {
+            // With `guard_followers`, not with a front that is heading for another lane.
+            let target_lane = self.target_lane;
+            let leaving = |f: &&Peer| p.guard_followers && f.target_lane != target_lane;
+            if let Some(front) = nb.front.as_ref().filter(|f| !leaving(f)) {
                 let blended = self.target_speed + p.w_v * (front.target_speed - self.target_speed);
                 self.target_speed = bound(blended, p.min_speed, p.max_speed);
             }
@@ -300,7 +304,24 @@ mod tests {
         assert!(close(pl.target_speed(), 22.0));
         pl.step(&ego, &road(), &nb, &[], &[], &p);
         assert!(close(pl.target_speed(), 23.0));
-        // Not for the join task.
+        // Not with a front that is heading for another lane (unless reproducing the
+        // reference), and not for the join task.
+        let mut leaving = nb.front.clone().unwrap();
+        leaving.target_lane = 2;
+        leaving.target_speed = 30.0;
+        let nb_leaving = Neighbours {
+            front: Some(leaving),
+            ..Neighbours::default()
+        };
+        pl.step(&ego, &road(), &nb_leaving, &[], &[], &p);
+        assert!(close(pl.target_speed(), 23.0));
+        let reference = Params {
+            guard_followers: false,
+            ..p.clone()
+        };
+        pl.step(&ego, &road(), &nb_leaving, &[], &[], &reference);
+        assert!(close(pl.target_speed(), 26.5));
+        pl.set_targets(1, 23.0);
         pl.set_task(TaskKind::Join);
         pl.step(&ego, &road(), &nb, &[], &[], &p);
         assert!(close(pl.target_speed(), 23.0));
@@ -355,6 +376,23 @@ mod tests {
             (ego.y - y_of(2)).abs() < 0.01,
             "centred in lane 2: {}",
             ego.y
+        );
+    }
+
+    #[test]
+    fn the_lane_switches_when_sumo_reports_the_target_lane() {
+        let (mut ego, mut pl, p) = setup(1);
+        pl.set_targets(2, 25.0);
+        ego.y = y_of(1) + 1.7;
+        pl.step(&ego, &road(), &Neighbours::default(), &[], &[], &p);
+        assert_eq!((pl.lane(), pl.changing_lanes()), (1, true));
+        assert!(pl.lateral_speed() > 0.0);
+        ego.lane = 2; // SUMO now puts it in lane 2, still below lane 2's centre
+        let plan = pl.step(&ego, &road(), &Neighbours::default(), &[], &[], &p);
+        assert_eq!((pl.lane(), plan.lane, pl.changing_lanes()), (2, 2, false));
+        assert!(
+            close(pl.lateral_speed(), 1.8 * (y_of(2) - ego.y)),
+            "keep-lane centres it"
         );
     }
 

@@ -68,6 +68,20 @@ pub fn decides(task: TaskKind, nb: &Neighbours, all_decide: bool) -> bool {
         || matches!(task, TaskKind::Join | TaskKind::Leave | TaskKind::Escort)
 }
 
+/// Whether a CAV that [`decides`] would leave on IDLE is nevertheless exposed to the
+/// road ahead: it is changing lanes itself (its same-lane front is in the target lane,
+/// while the hazards of the lane it is leaving are nobody's), or its same-lane front
+/// neighbour is changing out of the ego's target lane (about to uncover what is ahead).
+/// Not in the reference, where such a follower drives on blind: the brain lets exposed
+/// CAVs decide when [`Params::guard_followers`] is on.
+pub fn exposed(nb: &Neighbours, target_lane: Lane, changing_lanes: bool) -> bool {
+    changing_lanes
+        || nb
+            .front
+            .as_ref()
+            .is_some_and(|f| f.target_lane != target_lane)
+}
+
 // ---------------------------------------------------------------------------------------
 // Gaps and time to collision, shared with the future shield.
 
@@ -80,9 +94,23 @@ pub struct Gap<'a> {
     pub gap: f64,
     /// Speed at which the gap shrinks, m/s (negative when it grows).
     pub closing: f64,
+    /// The other vehicle is ahead of the ego.
+    pub ahead: bool,
 }
 
 impl Gap<'_> {
+    /// The closing speed `t` seconds on if the other vehicle keeps its acceleration,
+    /// counting only the part that makes things worse (a leader braking, a follower
+    /// speeding up).
+    pub fn closing_in(&self, t: f64) -> f64 {
+        let worse = if self.ahead {
+            -self.vehicle.accel
+        } else {
+            self.vehicle.accel
+        };
+        self.closing + t * worse.max(0.0)
+    }
+
     /// Seconds until the gap reaches `keep` metres at the present closing speed.
     pub fn time_to(&self, keep: f64) -> f64 {
         time_to_gap(self.gap, self.closing, keep)
@@ -160,6 +188,7 @@ fn nearest<'a>(
             } else {
                 v.speed - speed
             },
+            ahead,
         })
         .min_by(|a, b| a.gap.total_cmp(&b.gap))
 }
@@ -207,6 +236,13 @@ pub struct Margins {
     /// Escaping a danger by a lane change needs at least this time to collision, s
     /// (the lane line is reached ≈ 1.3 s after the change starts).
     pub lane_change_time: f64,
+    /// How far ahead a braking leader's (or accelerating follower's) acceleration is
+    /// counted into the closing speed, s.
+    pub lookahead: f64,
+    /// A convoy vehicle in the lane changed into needs no gap (the graph spaces it), but
+    /// the two must not close faster than the gap over this, s (G brakes at 4 m/s² at
+    /// most).
+    pub convoy_behind_time: f64,
 }
 
 impl Default for Margins {
@@ -224,23 +260,27 @@ impl Default for Margins {
             above: 1.0,
             merge_window: 15.0,
             lane_change_time: 2.5,
+            lookahead: 1.0,
+            convoy_behind_time: 2.0,
         }
     }
 }
 
 impl Margins {
-    /// Judges the nearest vehicle ahead.
+    /// Judges the nearest vehicle ahead, with its braking over `lookahead` counted in the
+    /// closing speed.
     pub fn assess(&self, lead: Option<&Gap<'_>>) -> Ahead {
         let Some(g) = lead else {
             return Ahead::Free;
         };
+        let closing = g.closing_in(self.lookahead);
         if g.gap < self.min_gap {
             return Ahead::Danger {
-                critical: g.closing > -1.0,
+                critical: closing > -1.0,
             };
         }
-        if g.closing > 0.1 {
-            let to_min = g.time_to(self.min_gap);
+        if closing > 0.1 {
+            let to_min = time_to_gap(g.gap, closing, self.min_gap);
             if to_min < self.critical_time {
                 return Ahead::Danger { critical: true };
             }
@@ -257,7 +297,9 @@ impl Margins {
 
     /// Whether a vehicle behind leaves room to move in front of it.
     pub fn behind_ok(&self, behind: Option<&Gap<'_>>) -> bool {
-        behind.is_none_or(|b| b.gap >= self.min_gap + b.closing.max(0.0) * self.behind_time)
+        behind.is_none_or(|b| {
+            b.gap >= self.min_gap + b.closing_in(self.lookahead).max(0.0) * self.behind_time
+        })
     }
 }
 
@@ -274,6 +316,9 @@ struct LaneOption<'a> {
     action: Action,
     ahead: Option<Gap<'a>>,
     behind: Option<Gap<'a>>,
+    /// The speed the ego will drive at while changing: speed coordination makes it take
+    /// the target speed of a convoy vehicle ahead in that lane at once.
+    speed: f64,
 }
 
 impl Rules {
@@ -285,9 +330,12 @@ impl Rules {
         Self { margins }
     }
 
-    /// The adjacent lanes one can change into now, best first: gaps of `min_gap` ahead
-    /// and behind, room for the closing speed behind, no danger ahead, more room ahead
-    /// than `than` (the present lead's gap), no other CAV moving in alongside.
+    /// The adjacent lanes one can change into now, most room ahead first: gaps of
+    /// `min_gap` ahead and behind, room for the closing speed behind, no danger ahead,
+    /// more room ahead than `than` (the present lead's gap). Convoy vehicles need no gap
+    /// (the graph spaces them), but one alongside would hold the change, one moving in
+    /// at the same time could meet us there, and none there may be closing on us (or
+    /// we on it) too fast.
     fn lane_options<'a>(&self, s: &Scene<'a>, than: f64) -> Vec<LaneOption<'a>> {
         let m = &self.margins;
         let mut out = Vec::new();
@@ -299,26 +347,51 @@ impl Rules {
             let Some(lane) = lane.filter(|l| *l < s.road.lanes) else {
                 continue;
             };
-            let ahead = nearest_ahead(s.ego, s.speed, lane, s.road, s.env);
-            let behind = nearest_behind(s.ego, s.speed, lane, s.road, s.env);
+            let cavs = s
+                .peers
+                .iter()
+                .filter(|p| p.id != s.ego.id && p.task != TaskKind::Left);
+            let coordinated = matches!(s.task, TaskKind::Avoid | TaskKind::Escort);
+            let front_cav = cavs
+                .clone()
+                .filter(|p| p.target_lane == lane && p.x >= s.ego.x)
+                .filter(|p| p.x - s.ego.x <= s.params.comm_range)
+                .min_by(|a, b| a.x.total_cmp(&b.x));
+            let speed = match front_cav {
+                Some(f) if coordinated => s.speed.max(f.target_speed),
+                _ => s.speed,
+            };
+            let ahead = nearest_ahead(s.ego, speed, lane, s.road, s.env);
+            let behind = nearest_behind(s.ego, speed, lane, s.road, s.env);
             let room = ahead.map_or(f64::INFINITY, |a| a.gap);
-            let merging = s.peers.iter().any(|p| {
-                p.id != s.ego.id
-                    && p.target_lane == lane
-                    && p.lane != lane
-                    && (p.x - s.ego.x).abs() < m.merge_window
+            let convoy_blocks = cavs.clone().any(|p| {
+                let dx = p.x - s.ego.x;
+                let gap = dx.abs() - s.ego.length;
+                let alongside = p.lane == lane && dx.abs() <= s.params.hold_window + 1.0;
+                let merging = p.target_lane == lane && p.lane != lane && dx.abs() < m.merge_window;
+                // Closing on each other, ahead or behind, faster than the graph brakes.
+                let closing = if dx < 0.0 {
+                    p.speed - speed
+                } else {
+                    speed - p.speed
+                };
+                let rushing = (p.lane == lane || p.target_lane == lane)
+                    && closing > 0.0
+                    && gap < closing * m.convoy_behind_time;
+                alongside || merging || rushing
             });
             if room >= m.min_gap
                 && room > than
                 && !matches!(m.assess(ahead.as_ref()), Ahead::Danger { .. })
                 && m.behind_ok(behind.as_ref())
-                && !merging
+                && !convoy_blocks
             {
                 out.push(LaneOption {
                     lane,
                     action,
                     ahead,
                     behind,
+                    speed,
                 });
             }
         }
@@ -327,6 +400,14 @@ impl Rules {
             room(b).total_cmp(&room(a))
         });
         out
+    }
+
+    /// Whether the ego, driving at `speed` from now on, stays clear of `lead` in its
+    /// present lane while it crosses into the next one.
+    fn crossing_safe(&self, s: &Scene<'_>, lead: &Gap<'_>, speed: f64) -> bool {
+        let m = &self.margins;
+        let closing = lead.closing_in(m.lookahead) + (speed - s.speed);
+        time_to_collision(lead.gap, closing) > m.lane_change_time
     }
 
     fn speed_keeping(&self, s: &Scene<'_>, why: &mut String) -> Action {
@@ -359,7 +440,14 @@ impl Backend for Rules {
 
     fn decide(&mut self, s: &Scene<'_>) -> Decision {
         let m = &self.margins;
-        if let Some(front) = &s.neighbours.front {
+        let staying = |f: &&Peer| f.target_lane == s.target_lane;
+        if let Some(front) = s
+            .neighbours
+            .front
+            .as_ref()
+            .filter(staying)
+            .filter(|_| !s.changing_lanes)
+        {
             let why = format!(
                 "Convoy vehicle {} is {:.1} m ahead in my lane, so I follow it.",
                 front.id,
@@ -371,9 +459,19 @@ impl Backend for Rules {
         if s.changing_lanes {
             lanes.push(s.target_lane);
         }
+        // What is ahead: environment vehicles, and a convoy front that is leaving our
+        // lane but still in it (nobody else spaces us from it any more).
+        let mut ahead_of_us = s.env.to_vec();
+        ahead_of_us.extend(
+            s.neighbours
+                .front
+                .iter()
+                .filter(|f| f.target_lane != s.target_lane && lanes.contains(&f.lane))
+                .map(|f| as_vehicle(f, s.ego)),
+        );
         let lead = lanes
             .iter()
-            .filter_map(|&l| nearest_ahead(s.ego, s.speed, l, s.road, s.env).map(|g| (l, g)))
+            .filter_map(|&l| nearest_ahead(s.ego, s.speed, l, s.road, &ahead_of_us).map(|g| (l, g)))
             .min_by(|a, b| a.1.gap.total_cmp(&b.1.gap));
         let mut why = format!("I drive at {:.1} m/s in lane {}", s.speed, s.lane);
         if s.changing_lanes {
@@ -395,14 +493,14 @@ impl Backend for Rules {
         let action = match assessment {
             Ahead::Danger { critical } => {
                 let escape = options
-                    .first()
-                    .filter(|_| time_to_collision(lead.gap, lead.closing) > m.lane_change_time);
-                if let Some(o) = escape {
-                    lane_change_text(&mut why, o, "to get away from it");
-                    o.action
-                } else if lead.gap < m.min_gap && lead.closing < -1.0 {
+                    .iter()
+                    .find(|o| self.crossing_safe(s, &lead, o.speed));
+                if lead.gap < m.min_gap && lead.closing_in(m.lookahead) < -1.0 {
                     let _ = write!(why, " It is pulling away, so I keep my speed.");
                     Action::Idle
+                } else if let Some(o) = escape {
+                    lane_change_text(&mut why, o, "to get away from it");
+                    o.action
                 } else if !critical && s.target_speed <= m.min_speed {
                     let _ = write!(why, " I am at my lowest cruising speed; I keep it.");
                     Action::Idle
@@ -414,10 +512,11 @@ impl Backend for Rules {
             Ahead::Following => {
                 let slow = lead.vehicle.speed < s.params.desired_speed - m.below;
                 let better = options.iter().find(|o| {
-                    o.ahead.is_none_or(|a| {
-                        m.assess(Some(&a)) == Ahead::Free
-                            || a.vehicle.speed > lead.vehicle.speed + 1.0
-                    })
+                    self.crossing_safe(s, &lead, o.speed)
+                        && o.ahead.is_none_or(|a| {
+                            m.assess(Some(&a)) == Ahead::Free
+                                || a.vehicle.speed > lead.vehicle.speed + 1.0
+                        })
                 });
                 match better {
                     Some(o) if slow => {
@@ -478,6 +577,21 @@ fn lane_change_text(why: &mut String, o: &LaneOption<'_>, purpose: &str) {
     );
 }
 
+/// A convoy vehicle as an obstacle, with the ego's size (beacons carry none).
+fn as_vehicle(p: &Peer, ego: &VehicleState) -> VehicleState {
+    VehicleState {
+        id: p.id.clone(),
+        x: p.x,
+        y: p.y,
+        speed: p.speed,
+        accel: 0.0,
+        lane: p.lane,
+        heading: 0.0,
+        length: ego.length,
+        width: ego.width,
+    }
+}
+
 /// The action, or IDLE where the decoder would make it IDLE anyway.
 fn possible(action: Action, s: &Scene<'_>) -> Action {
     let p = s.params;
@@ -485,5 +599,229 @@ fn possible(action: Action, s: &Scene<'_>) -> Action {
         Action::Accelerate if s.target_speed >= p.max_speed => Action::Idle,
         Action::Decelerate if s.target_speed <= p.min_speed => Action::Idle,
         a => a,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::peers::fixtures::{peer, road, vehicle};
+
+    /// The ego `veh5` in lane 1 at x = 100, driving and targeting `speed`.
+    struct Setup {
+        ego: VehicleState,
+        speed: f64,
+        target_speed: f64,
+        target_lane: Lane,
+        env: Vec<VehicleState>,
+        nb: Neighbours,
+        peers: Vec<Peer>,
+        road: RoadInfo,
+        params: Params,
+    }
+
+    impl Setup {
+        fn new(speed: f64, env: Vec<VehicleState>) -> Self {
+            Self {
+                ego: vehicle("veh5", 100.0, 1, speed),
+                speed,
+                target_speed: speed,
+                target_lane: 1,
+                env,
+                nb: Neighbours::default(),
+                peers: Vec::new(),
+                road: road(),
+                params: Params::default(),
+            }
+        }
+
+        fn decide(&self) -> Decision {
+            let scene = Scene {
+                step: 0,
+                ego: &self.ego,
+                speed: self.speed,
+                lane: self.ego.lane,
+                target_lane: self.target_lane,
+                target_speed: self.target_speed,
+                changing_lanes: self.target_lane != self.ego.lane,
+                road: &self.road,
+                env: &self.env,
+                neighbours: &self.nb,
+                peers: &self.peers,
+                task: TaskKind::Avoid,
+                params: &self.params,
+            };
+            let d = Rules::new().decide(&scene);
+            let last = d.reasoning.lines().last().unwrap_or_default();
+            assert_eq!(last, format!("#### {}", d.action.id()), "{}", d.reasoning);
+            d
+        }
+    }
+
+    #[test]
+    fn gap_helpers() {
+        let ego = vehicle("veh5", 100.0, 1, 25.0);
+        let env = [vehicle("a", 130.0, 1, 20.0), vehicle("b", 70.0, 1, 27.0)];
+        let ahead = nearest_ahead(&ego, 25.0, 1, &road(), &env).unwrap();
+        assert_eq!(
+            (ahead.vehicle.id.as_str(), ahead.gap, ahead.closing),
+            ("a", 26.0, 5.0)
+        );
+        assert!((time_to_collision(ahead.gap, ahead.closing) - 5.2).abs() < 1e-12);
+        assert!((ahead.time_to(16.0) - 2.0).abs() < 1e-12);
+        let behind = nearest_behind(&ego, 25.0, 1, &road(), &env).unwrap();
+        assert_eq!((behind.gap, behind.closing), (26.0, 2.0));
+        assert_eq!(time_to_collision(10.0, -1.0), f64::INFINITY);
+        assert!(nearest_ahead(&ego, 25.0, 2, &road(), &env).is_none());
+        // A vehicle straddling lanes 1 and 2 takes up room in both.
+        let mut straddling = vehicle("c", 120.0, 1, 20.0);
+        straddling.y = road().lane_center(1) + 1.8;
+        assert!(occupies(&straddling, 2, &road(), 1.8, 0.3));
+        assert!(!occupies(&vehicle("d", 0.0, 0, 0.0), 2, &road(), 1.8, 0.3));
+        // A braking leader closes faster soon.
+        let mut braking = vehicle("e", 150.0, 1, 25.0);
+        braking.accel = -4.0;
+        let g = nearest_ahead(&ego, 25.0, 1, &road(), std::slice::from_ref(&braking)).unwrap();
+        assert_eq!((g.closing, g.closing_in(1.0)), (0.0, 4.0));
+    }
+
+    #[test]
+    fn closing_fast_on_a_slow_vehicle_changes_lane_or_slows_down() {
+        let mut s = Setup::new(25.0, vec![vehicle("slow", 130.0, 1, 15.0)]);
+        assert_eq!(
+            s.decide().action,
+            Action::Left,
+            "both adjacent lanes are free"
+        );
+        s.env.push(vehicle("left", 100.0, 2, 25.0));
+        assert_eq!(s.decide().action, Action::Right);
+        s.env.push(vehicle("right", 102.0, 0, 25.0));
+        let d = s.decide();
+        assert_eq!(d.action, Action::Decelerate, "{}", d.reasoning);
+        assert!(d.reasoning.contains("slow"), "{}", d.reasoning);
+    }
+
+    #[test]
+    fn reacts_early_to_a_closing_vehicle() {
+        // 45 m ahead, closing at 8 m/s: 15 m reached in under 4 s.
+        let mut s = Setup::new(25.0, vec![vehicle("slow", 149.0, 1, 17.0)]);
+        s.env.push(vehicle("left", 101.0, 2, 25.0));
+        s.env.push(vehicle("right", 99.0, 0, 25.0));
+        assert_eq!(s.decide().action, Action::Decelerate);
+        // The same gap at the same speed is no danger.
+        s.env[0].speed = 25.0;
+        assert_ne!(s.decide().action, Action::Decelerate);
+    }
+
+    #[test]
+    fn does_not_change_into_a_lane_with_a_vehicle_closing_from_behind() {
+        let mut s = Setup::new(20.0, vec![vehicle("slow", 125.0, 1, 12.0)]);
+        s.env.push(vehicle("right", 100.0, 0, 20.0)); // alongside: lane 0 is out
+        s.env.push(vehicle("fast", 78.0, 2, 26.0)); // 18 m behind, closing at 6 m/s
+        assert_eq!(s.decide().action, Action::Decelerate);
+        s.env[2].speed = 19.0; // falling behind: lane 2 is fine
+        assert_eq!(s.decide().action, Action::Left);
+        s.env[2].x = 90.0; // but 6 m behind is too close anyway
+        assert_eq!(s.decide().action, Action::Decelerate);
+    }
+
+    #[test]
+    fn holds_the_desired_speed_when_free() {
+        let mut s = Setup::new(20.0, Vec::new());
+        assert_eq!(s.decide().action, Action::Accelerate);
+        s.target_speed = 24.0;
+        assert_eq!(s.decide().action, Action::Accelerate);
+        s.target_speed = 25.0;
+        assert_eq!(s.decide().action, Action::Idle);
+        s.target_speed = 27.0;
+        assert_eq!(s.decide().action, Action::Decelerate);
+        s.target_speed = 20.0;
+        s.env.push(vehicle("far", 260.0, 1, 20.0)); // 156 m ahead
+        assert_eq!(s.decide().action, Action::Accelerate);
+    }
+
+    #[test]
+    fn idle_behind_a_convoy_vehicle() {
+        let mut s = Setup::new(25.0, vec![vehicle("slow", 135.0, 1, 15.0)]);
+        s.nb.front = Some(peer(7, 110.0, 1));
+        let d = s.decide();
+        assert_eq!(d.action, Action::Idle);
+        assert!(d.reasoning.contains("veh7"), "{}", d.reasoning);
+        // Once that convoy vehicle heads for another lane, the ego looks for itself.
+        let mut leaving = peer(7, 110.0, 1);
+        leaving.target_lane = 2;
+        s.nb.front = Some(leaving);
+        assert_ne!(s.decide().action, Action::Idle);
+    }
+
+    #[test]
+    fn a_leaving_convoy_front_still_in_the_lane_is_an_obstacle() {
+        // Our front veh7 heads for lane 2 but is still in lane 1, slow and close.
+        let mut s = Setup::new(25.0, Vec::new());
+        s.env.push(vehicle("left", 100.0, 2, 25.0));
+        s.env.push(vehicle("right", 100.0, 0, 25.0));
+        let mut leaving = peer(7, 120.0, 1);
+        leaving.speed = 12.0;
+        leaving.target_lane = 2;
+        s.nb.front = Some(leaving);
+        let d = s.decide();
+        assert_eq!(d.action, Action::Decelerate, "{}", d.reasoning);
+        assert!(d.reasoning.contains("veh7"), "{}", d.reasoning);
+        // Staying in our lane, the graph spaces us from it: IDLE.
+        if let Some(f) = s.nb.front.as_mut() {
+            f.target_lane = 1;
+        }
+        assert_eq!(s.decide().action, Action::Idle);
+    }
+
+    #[test]
+    fn convoy_vehicles_need_no_gap_but_block_when_alongside_or_rushing() {
+        let mut s = Setup::new(25.0, vec![vehicle("slow", 130.0, 1, 15.0)]);
+        s.env.push(vehicle("right", 100.0, 0, 25.0));
+        s.peers = vec![peer(7, 112.0, 2)]; // 12 m ahead in lane 2: ignored
+        assert_eq!(s.decide().action, Action::Left);
+        s.peers = vec![peer(7, 103.0, 2)]; // alongside: the planner would hold
+        assert_eq!(s.decide().action, Action::Decelerate);
+        let mut rushing = peer(7, 90.0, 2); // 6 m gap, closing at 5 m/s
+        rushing.speed = 30.0;
+        s.peers = vec![rushing];
+        assert_eq!(s.decide().action, Action::Decelerate);
+    }
+
+    #[test]
+    fn a_close_vehicle_pulling_away_needs_no_reaction() {
+        let mut s = Setup::new(20.0, vec![vehicle("near", 114.0, 1, 25.0)]); // 10 m
+        assert_eq!(s.decide().action, Action::Idle);
+        s.env[0].speed = 20.0; // not pulling away: restore 15 m, here by a lane change
+        assert_eq!(s.decide().action, Action::Left);
+    }
+
+    #[test]
+    fn impossible_actions_are_not_returned() {
+        let mut s = Setup::new(30.0, Vec::new());
+        s.params.desired_speed = 32.0;
+        s.target_speed = 30.0;
+        assert_eq!(s.decide().action, Action::Idle);
+    }
+
+    #[test]
+    fn who_decides() {
+        let follower = Neighbours {
+            front: Some(peer(7, 110.0, 1)),
+            ..Neighbours::default()
+        };
+        let leader = Neighbours {
+            back: Some(peer(3, 90.0, 1)),
+            ..Neighbours::default()
+        };
+        assert!(decides(TaskKind::Avoid, &leader, false));
+        assert!(!decides(TaskKind::Avoid, &follower, false));
+        assert!(decides(TaskKind::Avoid, &follower, true));
+        for task in [TaskKind::Join, TaskKind::Leave, TaskKind::Escort] {
+            assert!(decides(task, &follower, false));
+        }
+        assert!(!exposed(&follower, 1, false));
+        assert!(exposed(&follower, 1, true));
+        assert!(exposed(&follower, 2, false), "its front stays in lane 1");
     }
 }
