@@ -206,7 +206,8 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
         backend: opts.backend.clone(),
         beacon_every: sc.run.beacon_every,
     };
-    let mut summary = recorder.finish(
+    recorder.count_malformed(malformed.get());
+    let summary = recorder.finish(
         &meta,
         &verdict,
         sc.run.dt,
@@ -214,7 +215,6 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
         loop_time,
         failures,
     )?;
-    summary.malformed_messages += malformed.get();
     let _ = session.close().wait();
     Ok(EpisodeOutcome {
         summary,

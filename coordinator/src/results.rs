@@ -70,10 +70,10 @@ pub struct Recorder {
     speed_sum: f64,
     error_sum: f64,
     steps_seen: u64,
-    last_time_s: f64,
     decision_count: u64,
     missed: BTreeMap<String, u64>,
     malformed: u64,
+    own_malformed: u64,
     beacons_missed: u64,
 }
 
@@ -96,10 +96,10 @@ impl Recorder {
             speed_sum: 0.0,
             error_sum: 0.0,
             steps_seen: 0,
-            last_time_s: 0.0,
             decision_count: 0,
             missed: BTreeMap::new(),
             malformed: 0,
+            own_malformed: 0,
             beacons_missed: 0,
         })
     }
@@ -121,6 +121,11 @@ impl Recorder {
         }
     }
 
+    /// Counts payloads the coordinator itself dropped (bad reports).
+    pub fn count_malformed(&mut self, n: u64) {
+        self.own_malformed = n;
+    }
+
     /// Appends one step report.
     pub fn record(&mut self, r: &StepReport) -> Result<()> {
         self.malformed = self.malformed.max(r.malformed_dropped);
@@ -129,7 +134,6 @@ impl Recorder {
             return Ok(());
         }
         self.steps_seen += 1;
-        self.last_time_s = r.time_s + 0.0;
         for row in &r.rows {
             writeln!(
                 self.steps,
@@ -230,7 +234,7 @@ impl Recorder {
             decisions: self.decision_count,
             missed_commands: missed,
             missed_commands_by_vehicle: self.missed,
-            malformed_messages: self.malformed,
+            malformed_messages: self.malformed + self.own_malformed,
             beacons_missed: self.beacons_missed,
             steps_per_s: round(
                 if loop_time_s > 0.0 {

@@ -64,7 +64,6 @@ pub enum BridgeError {
 struct CavMemory {
     /// The last command received from its agent.
     last: Option<Command>,
-    missed: u64,
     health: AgentHealth,
 }
 
@@ -454,7 +453,6 @@ impl Bridge {
                         (mv, row)
                     }
                     None => {
-                        mem.missed += 1;
                         let speed = mem.last.as_ref().map_or(ego.speed, |c| c.planned_speed);
                         let mv = move_to(ego, ego.lane, ego.x + speed * timing.dt, ego.y, 0.0);
                         let row = match &mem.last {

@@ -14,15 +14,20 @@ fn pid_of(out: &std::path::Path, name: &str, arg: Option<&str>) -> Option<u32> {
     })
 }
 
+/// Waits until the run writing to `out` has more than `lines` lines of steps.csv.
+fn wait_for_rows(out: &std::path::Path, lines: usize) -> anyhow::Result<()> {
+    poll(Duration::from_secs(60), "the run to get going", || {
+        (csv_lines(out) > lines).then_some(())
+    })
+}
+
 /// kill -9 of one agent mid-run: its vehicle goes on along its lane, its misses are
 /// counted by vehicle, the run ends degraded with a verdict, every child exits.
 #[test]
 fn killed_agent_degrades_the_run_but_it_ends() -> anyhow::Result<()> {
     let out = temp_dir("kill-agent");
     let child = spawn_run(&["--env-vehicles", "20", "--seed", "3"], &out)?;
-    poll(Duration::from_secs(60), "the run to get going", || {
-        (csv_lines(&out) > 800).then_some(())
-    })?;
+    wait_for_rows(&out, 800)?;
     let pid = poll(Duration::from_secs(5), "veh3's process", || {
         pid_of(&out, "convoy-agent", Some("--id veh3 "))
     })?;
@@ -65,9 +70,7 @@ fn killed_agent_degrades_the_run_but_it_ends() -> anyhow::Result<()> {
 fn sumo_dying_mid_run_aborts_cleanly() -> anyhow::Result<()> {
     let out = temp_dir("kill-sumo");
     let child = spawn_run(&["--env-vehicles", "20", "--seed", "4"], &out)?;
-    poll(Duration::from_secs(60), "the run to get going", || {
-        (csv_lines(&out) > 400).then_some(())
-    })?;
+    wait_for_rows(&out, 400)?;
     let pid = poll(Duration::from_secs(5), "SUMO", || {
         pid_of(&out, "sumo", None)
     })?;
@@ -86,9 +89,7 @@ fn sumo_dying_mid_run_aborts_cleanly() -> anyhow::Result<()> {
 fn interrupt_stops_everything() -> anyhow::Result<()> {
     let out = temp_dir("sigint");
     let child = spawn_run(&["--env-vehicles", "20", "--seed", "5"], &out)?;
-    poll(Duration::from_secs(60), "the run to get going", || {
-        (csv_lines(&out) > 100).then_some(())
-    })?;
+    wait_for_rows(&out, 100)?;
     kill(Pid::from_raw(child.id() as i32), Signal::SIGINT)?;
     let (code, stdout, stderr) = wait_with_timeout(child, Duration::from_secs(30))?;
     assert_eq!(code, 2, "{stdout}\n{stderr}");
@@ -105,9 +106,7 @@ fn malformed_payloads_and_unknown_ids_are_refused() -> anyhow::Result<()> {
     let out = temp_dir("garbage");
     let child = spawn_run(&["--env-vehicles", "20", "--seed", "6"], &out)?;
     let (run, endpoint) = poll(Duration::from_secs(30), "bus.json", || bus_of(&out))?;
-    poll(Duration::from_secs(60), "the run to get going", || {
-        (csv_lines(&out) > 50).then_some(())
-    })?;
+    wait_for_rows(&out, 50)?;
     let status = std::process::Command::new(bin("convoy-fault-publisher"))
         .args([
             endpoint.as_str(),
