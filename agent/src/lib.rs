@@ -11,6 +11,7 @@
 //! - [`planner`]: the graph control law, speed coordination and lateral rules.
 //! - [`decoder`]: actions into target lane and target speed.
 //! - [`policy`]: the decision-backend seam and the `rules` backend.
+//! - [`reasoning`]: scene descriptions, prompts, answers, and the language-model backends.
 //! - [`brain`]: the pure per-step core tying the above together.
 //! - [`bus`]: the agent's Zenoh adapter (the only I/O).
 //! - [`node`]: the step loop gluing bus and brain.
@@ -24,5 +25,6 @@ pub mod params;
 pub mod peers;
 pub mod planner;
 pub mod policy;
+pub mod reasoning;
 
-pub use node::{run, AgentConfig, AgentError, Exit};
+pub use node::{run, AgentConfig, AgentError, Exit, PromptLogging};

@@ -2,7 +2,7 @@
 
 use anyhow::Context;
 use clap::{Parser, ValueEnum};
-use convoy_agent::{params::Params, policy::Rules, AgentConfig};
+use convoy_agent::{params::Params, policy::Rules, AgentConfig, PromptLogging};
 use convoy_node::{BusConfig, Shutdown};
 use convoy_proto::{RunId, VehicleId};
 use std::path::PathBuf;
@@ -48,6 +48,16 @@ struct Args {
     /// Every CAV decides on decision steps, not only lane leaders.
     #[arg(long)]
     all_decide: bool,
+    /// Safety additions beyond the paper: the per-step longitudinal guard and exposed
+    /// followers deciding. `off` reproduces the paper's setting.
+    #[arg(long, value_enum, default_value = "on")]
+    shield: Switch,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum Switch {
+    On,
+    Off,
 }
 
 fn main() -> std::process::ExitCode {
@@ -78,7 +88,12 @@ fn real_main() -> anyhow::Result<()> {
         beacon_timeout: secs("beacon-timeout", args.beacon_timeout)?,
         fleet_timeout: secs("fleet-timeout", args.fleet_timeout)?,
         all_decide: args.all_decide,
-        params: Params::default(),
+        params: Params {
+            longitudinal_guard: args.shield == Switch::On,
+            guard_followers: args.shield == Switch::On,
+            ..Params::default()
+        },
+        log_prompts: PromptLogging::Full,
     };
     let mut backend = match args.llm {
         Llm::Rules => Rules::new(),

@@ -10,7 +10,8 @@ use crate::peers::PeerTable;
 use crate::policy::{Backend, Decision, Scene};
 use convoy_node::{BusConfig, BusError, Shutdown};
 use convoy_proto::{
-    AgentHealth, Beacon, Command, Control, DecisionRecord, Perception, Ready, RunId, V2v, VehicleId,
+    AgentHealth, Beacon, ChatMessage, Command, Control, DecisionRecord, Perception, PromptLog,
+    Ready, RunId, V2v, VehicleId,
 };
 use std::collections::BTreeSet;
 use std::time::{Duration, Instant};
@@ -31,6 +32,41 @@ pub struct AgentConfig {
     /// Every CAV decides on decision steps, not only lane leaders.
     pub all_decide: bool,
     pub params: Params,
+    /// How the decision log keeps prompts.
+    pub log_prompts: PromptLogging,
+}
+
+/// How decision records carry the prompt (`--log-prompts`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum PromptLogging {
+    /// The messages as sent.
+    #[default]
+    Full,
+    /// Their sha256 only.
+    Hash,
+}
+
+impl PromptLogging {
+    pub fn log(self, prompt: Option<Vec<ChatMessage>>) -> Option<PromptLog> {
+        let prompt = prompt?;
+        Some(match self {
+            PromptLogging::Full => PromptLog::Full(prompt),
+            PromptLogging::Hash => PromptLog::Hash(prompt_hash(&prompt)),
+        })
+    }
+}
+
+/// sha256 over the messages, each as `role\ncontent\n`, in hex.
+pub fn prompt_hash(messages: &[ChatMessage]) -> String {
+    use sha2::Digest;
+    let mut h = sha2::Sha256::new();
+    for m in messages {
+        h.update(m.role.as_str().as_bytes());
+        h.update(b"\n");
+        h.update(m.content.as_bytes());
+        h.update(b"\n");
+    }
+    h.finalize().iter().map(|b| format!("{b:02x}")).collect()
 }
 
 /// Why an agent stopped.
@@ -300,13 +336,28 @@ impl Agent {
         };
         let out = self.brain.step(p, &peers, &mut timed, self.cfg.all_decide);
         let backend_name = timed.name().to_owned();
-        let decision = out.decision.map(|(d, applied)| DecisionRecord {
-            step: p.step,
-            vehicle: self.cfg.id.clone(),
-            backend: backend_name,
-            action: applied,
-            reasoning: d.reasoning,
-            latency_ms: timed.elapsed.as_secs_f64() * 1000.0,
+        let log_prompts = self.cfg.log_prompts;
+        let decision = out.decision.map(|(d, applied)| {
+            let t = d.trace;
+            DecisionRecord {
+                step: p.step,
+                vehicle: self.cfg.id.clone(),
+                backend: backend_name,
+                action: applied,
+                reasoning: d.reasoning,
+                latency_ms: timed.elapsed.as_secs_f64() * 1000.0,
+                model: t.model,
+                raw_action: t.raw_action,
+                source: t.source,
+                fallback_reason: t.fallback_reason,
+                response: t.response,
+                prompt: log_prompts.log(t.prompt),
+                prompt_tokens: t.prompt_tokens,
+                completion_tokens: t.completion_tokens,
+                llm_calls: t.llm_calls,
+                scores: t.scores,
+                scene: t.scene,
+            }
         });
         self.health.malformed_dropped = self.bus.malformed.get();
         self.bus.send_command(&Command {

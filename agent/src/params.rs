@@ -62,6 +62,21 @@ pub struct Params {
     /// another lane. Without it such a follower drives on blind into whatever its leader
     /// uncovers, the commonest collision in our SUMO runs.
     pub guard_followers: bool,
+    /// Not in the reference (`false` reproduces it; SPEC §9): the per-step longitudinal
+    /// guard. The planned speed is capped so that the ego can always brake at
+    /// `guard_brake` to the speed of the vehicle ahead in its path before the gap falls
+    /// below `guard_min_gap` plus `guard_headway` seconds of that vehicle's speed
+    /// (convoy peers: `guard_min_gap` only, they are coordinated by G).
+    pub longitudinal_guard: bool,
+    /// Smallest bumper-to-bumper gap the guard keeps, m.
+    pub guard_min_gap: f64,
+    /// Time headway the guard adds to the gap behind an environment vehicle, s.
+    pub guard_headway: f64,
+    /// Braking the guard plans with, m/s².
+    pub guard_brake: f64,
+    /// Inside the kept gap the ego drives `(gap − kept) / guard_relax` slower than the
+    /// vehicle ahead, s.
+    pub guard_relax: f64,
 }
 
 impl Default for Params {
@@ -90,6 +105,11 @@ impl Default for Params {
             hold_window: 5.0,
             lane_change_reach: 2.0,
             guard_followers: true,
+            longitudinal_guard: true,
+            guard_min_gap: 2.0,
+            guard_headway: 0.5,
+            guard_brake: 3.0,
+            guard_relax: 1.0,
         }
     }
 }

@@ -121,7 +121,12 @@ impl Planner {
         let limited = bound(raw, self.g - p.g_fall * p.dt, self.g + p.g_rise * p.dt);
         self.g = bound(limited, p.g_min(), p.g_max);
 
-        let long = finite_or(self.target_speed + self.g, 0.0).max(0.0);
+        let mut long = finite_or(self.target_speed + self.g, 0.0).max(0.0);
+        if p.longitudinal_guard {
+            if let Some(cap) = guard_speed(ego, self.lane, self.target_lane, env, peers, p) {
+                long = long.min(finite_or(cap, 0.0).max(0.0));
+            }
+        }
         let lat = finite_or(self.lateral_speed_for(ego, road, env, peers, p), 0.0);
         self.speed = long;
         self.lateral = lat;
@@ -188,6 +193,52 @@ pub fn next_lane_occupied(
         || peers
             .iter()
             .any(|v| v.id != ego.id && v.lane == lane && near(v.x))
+}
+
+/// The per-step longitudinal guard (SPEC §9; `Params::longitudinal_guard`): the highest
+/// speed at which the ego can still brake at `guard_brake` to the speed of the nearest
+/// vehicle ahead in its path before the bumper gap falls below the kept gap, or `None`
+/// with nobody ahead. In the path: in the ego's lane as SUMO reports it, in the
+/// planner's lane or target lane, or laterally overlapping the ego (a vehicle half-way
+/// through a lane change). Kept gap: `guard_min_gap`, plus `guard_headway` seconds of the
+/// leader's speed behind an environment vehicle. Inside the kept gap the cap is below
+/// the leader's speed, so the gap opens again.
+pub fn guard_speed(
+    ego: &VehicleState,
+    lane: Lane,
+    target_lane: Lane,
+    env: &[VehicleState],
+    peers: &[Peer],
+    p: &Params,
+) -> Option<f64> {
+    let in_path = |id: &convoy_proto::VehicleId, l: Lane, y: f64, width: f64| {
+        id != &ego.id
+            && (l == ego.lane
+                || l == lane
+                || l == target_lane
+                || (y - ego.y).abs() < (width + ego.width) / 2.0 + 0.3)
+    };
+    let env_ahead = env
+        .iter()
+        .filter(|v| v.x > ego.x && in_path(&v.id, v.lane, v.y, v.width))
+        .map(|v| (v.x - v.length - ego.x, v.speed, p.guard_headway));
+    let peers_ahead = peers
+        .iter()
+        .filter(|v| v.x > ego.x && in_path(&v.id, v.lane, v.y, ego.width))
+        .map(|v| (v.x - ego.length - ego.x, v.speed, 0.0));
+    env_ahead
+        .chain(peers_ahead)
+        .map(|(gap, v_lead, headway)| {
+            let v_lead = v_lead.max(0.0);
+            let spare = gap - p.guard_min_gap - headway * v_lead;
+            if spare >= 0.0 {
+                v_lead + (2.0 * p.guard_brake * spare).sqrt()
+            } else {
+                v_lead + spare / p.guard_relax.max(1e-3)
+            }
+        })
+        .filter(|v| v.is_finite())
+        .reduce(f64::min)
 }
 
 /// G before rate limiting: the mean over the used slots of front w_f·(Δx − D), back
@@ -457,5 +508,79 @@ mod tests {
             .iter()
             .all(|v| v.is_finite()));
         assert_eq!(pl.g(), 0.0);
+    }
+
+    #[test]
+    fn guard_brakes_for_a_slow_vehicle_ahead_in_the_path() {
+        let (ego, mut pl, p) = setup(1);
+        // 20 m/s env vehicle 12 m ahead (8 m gap) in the ego's lane: kept gap 2 + 0.5·20
+        // = 12 m, so the ego drives 4 m/s slower than it.
+        let slow = vehicle("env3", 112.0, 1, 20.0);
+        let plan = pl.step(
+            &ego,
+            &road(),
+            &Neighbours::default(),
+            std::slice::from_ref(&slow),
+            &[],
+            &p,
+        );
+        assert!(close(plan.planned_speed, 16.0), "{}", plan.planned_speed);
+        // Far ahead it caps nothing; in another lane it is not in the path.
+        let far = vehicle("env3", 200.0, 1, 20.0);
+        let other_lane = vehicle("env3", 112.0, 2, 20.0);
+        for v in [far, other_lane] {
+            let plan = pl.step(&ego, &road(), &Neighbours::default(), &[v], &[], &p);
+            assert!(close(plan.planned_speed, 25.0), "{}", plan.planned_speed);
+        }
+        // Half-way into the ego's lane (lane index still 2, y overlapping): in the path.
+        let mut merging = vehicle("env3", 112.0, 2, 20.0);
+        merging.y = ego.y + 1.5;
+        let plan = pl.step(&ego, &road(), &Neighbours::default(), &[merging], &[], &p);
+        assert!(plan.planned_speed < 20.0);
+        // The target lane counts while changing lanes.
+        pl.set_targets(2, 25.0);
+        let plan = pl.step(
+            &ego,
+            &road(),
+            &Neighbours::default(),
+            std::slice::from_ref(&slow),
+            &[],
+            &p,
+        );
+        assert!(plan.planned_speed < 20.0);
+        // Off reproduces the reference: nothing reacts to the vehicle ahead.
+        let reference = Params {
+            longitudinal_guard: false,
+            ..p.clone()
+        };
+        let (ego, mut pl, _) = setup(1);
+        let plan = pl.step(
+            &ego,
+            &road(),
+            &Neighbours::default(),
+            &[slow],
+            &[],
+            &reference,
+        );
+        assert!(close(plan.planned_speed, 25.0));
+    }
+
+    #[test]
+    fn guard_braking_profile_and_peers() {
+        let p = Params::default();
+        let ego = vehicle("veh5", 100.0, 1, 25.0);
+        // 40 m gap behind a 15 m/s vehicle: spare 40 − 2 − 7.5 = 30.5 m → 15 + √(6·30.5).
+        let slow = vehicle("env3", 144.0, 1, 15.0);
+        let cap = guard_speed(&ego, 1, 1, &[slow], &[], &p).unwrap();
+        assert!(close(cap, 15.0 + (6.0f64 * 30.5).sqrt()));
+        // A convoy peer at D_safe (6 m gap) keeps only the minimum gap: no cap below G's.
+        let cap = guard_speed(&ego, 1, 1, &[], &[peer(7, 110.0, 1)], &p).unwrap();
+        assert!(close(cap, 25.0 + (6.0f64 * 4.0).sqrt()));
+        // Nobody ahead, or only behind: no cap; the ego itself is never its own leader.
+        assert_eq!(guard_speed(&ego, 1, 1, &[], &[peer(3, 90.0, 1)], &p), None);
+        assert_eq!(guard_speed(&ego, 1, 1, &[], &[peer(5, 120.0, 1)], &p), None);
+        // Already too close: slower than the leader, so the gap opens.
+        let tight = vehicle("env3", 108.0, 1, 20.0);
+        assert!(guard_speed(&ego, 1, 1, &[tight], &[], &p).unwrap() < 20.0);
     }
 }

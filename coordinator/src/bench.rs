@@ -52,6 +52,7 @@ pub fn loop_bench(out: &Path, sumo: Option<PathBuf>, shutdown: &Shutdown) -> Res
             decision_deadline: 120.0,
             ready_timeout: 60.0,
             all_decide: false,
+            shield: true,
             sumo: sumo.clone(),
             progress: false,
         };

@@ -26,6 +26,8 @@ pub struct EpisodeOptions {
     pub decision_deadline: f64,
     pub ready_timeout: f64,
     pub all_decide: bool,
+    /// The safety additions beyond the paper (`--shield`); off reproduces the paper.
+    pub shield: bool,
     pub sumo: Option<PathBuf>,
     /// Show the live progress line.
     pub progress: bool,
@@ -131,6 +133,8 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
             sc.run.beacon_every.to_string(),
             "--fleet-timeout".to_owned(),
             opts.ready_timeout.to_string(),
+            "--shield".to_owned(),
+            if opts.shield { "on" } else { "off" }.to_owned(),
         ]);
         if opts.all_decide {
             args.push("--all-decide".to_owned());
@@ -205,6 +209,7 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
         cavs: sc.convoy.cavs,
         backend: opts.backend.clone(),
         beacon_every: sc.run.beacon_every,
+        shield: opts.shield,
     };
     recorder.count_malformed(malformed.get());
     let summary = recorder.finish(

@@ -9,6 +9,13 @@ use convoy_sumo_bridge::scenario::Scenario;
 use std::path::PathBuf;
 
 /// Dynamic multi-lane convoy control with language models, over SUMO and Zenoh.
+/// An on/off flag value.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum Switch {
+    On,
+    Off,
+}
+
 #[derive(Debug, Parser)]
 #[command(name = "convoy", version)]
 struct Cli {
@@ -79,6 +86,10 @@ struct RunArgs {
     /// Every CAV decides on decision steps, not only lane leaders.
     #[arg(long)]
     all_decide: bool,
+    /// Safety additions beyond the paper (the per-step longitudinal guard, exposed
+    /// followers deciding); `off` reproduces the paper's setting.
+    #[arg(long, value_enum, default_value = "on")]
+    shield: Switch,
     /// Deadline for commands on ordinary steps, seconds.
     #[arg(long, default_value_t = 2.0)]
     step_deadline: f64,
@@ -174,6 +185,7 @@ fn run(args: RunArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
         decision_deadline: args.decision_deadline,
         ready_timeout: args.ready_timeout,
         all_decide: args.all_decide,
+        shield: args.shield == Switch::On,
         sumo: args.sumo,
         progress: !args.quiet,
     };

@@ -29,6 +29,8 @@ pub struct Summary {
     pub cavs: u32,
     pub backend: String,
     pub beacon_every: u32,
+    /// The safety additions beyond the paper were on (`--shield`).
+    pub shield: bool,
     pub success: bool,
     /// `success`, `collision`, `timeout` or `aborted`.
     pub verdict: String,
@@ -58,6 +60,7 @@ pub struct RunMeta {
     pub cavs: u32,
     pub backend: String,
     pub beacon_every: u32,
+    pub shield: bool,
 }
 
 /// Writes a run's files as its reports arrive.
@@ -214,6 +217,7 @@ impl Recorder {
             cavs: meta.cavs,
             backend: meta.backend.clone(),
             beacon_every: meta.beacon_every,
+            shield: meta.shield,
             success: matches!(verdict, Verdict::Success),
             verdict: name.to_owned(),
             verdict_detail: detail,

@@ -9,6 +9,7 @@
 //!
 //! - [`ids`]: `VehicleId` and `RunId`, validated newtypes, ordered the way people read them.
 //! - [`msg`]: the messages: perception, beacon, command, step report, control.
+//! - [`reasoning`]: chat messages, the structured scene description, decision sources.
 //! - [`keys`]: one function per key expression, naming its payload and publisher.
 //! - [`codec`]: `encode` / `decode` and the protocol version.
 
@@ -16,7 +17,9 @@ pub mod codec;
 pub mod ids;
 pub mod keys;
 pub mod msg;
+pub mod reasoning;
 
 pub use codec::{decode, encode, DecodeError, Frame, PROTOCOL_VERSION};
 pub use ids::{IdError, RunId, VehicleId};
 pub use msg::*;
+pub use reasoning::*;

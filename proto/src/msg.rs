@@ -1,6 +1,7 @@
 //! The messages of the step protocol (SPEC section 3), in the order they flow.
 
 use crate::ids::VehicleId;
+use crate::reasoning::{DecisionSource, PromptLog, SceneDescription};
 use serde::{Deserialize, Serialize};
 
 /// Index of a lane on the road; 0 is the rightmost lane.
@@ -167,6 +168,23 @@ pub struct DecisionRecord {
     pub action: Action,
     pub reasoning: String,
     pub latency_ms: f64,
+    /// The model asked (`rules`, `replay` for those backends).
+    pub model: String,
+    /// The action id the model named, `None` when it named none (or was not asked).
+    pub raw_action: Option<u8>,
+    pub source: DecisionSource,
+    pub fallback_reason: Option<String>,
+    /// The model's raw answer(s), checker answer after the first.
+    pub response: Option<String>,
+    pub prompt: Option<PromptLog>,
+    pub prompt_tokens: u32,
+    pub completion_tokens: u32,
+    /// Requests to a model for this decision, checker re-prompts included.
+    pub llm_calls: u32,
+    /// The model's scores for the five actions, by id, when it was asked to score them.
+    pub scores: Vec<f32>,
+    /// What the prompt described.
+    pub scene: Option<SceneDescription>,
 }
 
 /// The six neighbour slots, in the reference's order.

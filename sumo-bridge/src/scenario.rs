@@ -91,6 +91,13 @@ pub struct Convoy {
     pub max_speed: f64,
     pub length: f64,
     pub width: f64,
+    /// The CAV type's `decel`, m/s². CAVs are moved kinematically, so this is only what
+    /// SUMO assumes of them: when it inserts an environment vehicle just ahead of a CAV
+    /// and when environment vehicles follow one. The reference has 50, which lets SUMO
+    /// insert vehicles a few metres ahead of a CAV at speed; 8 keeps insertions honest.
+    pub decel: f64,
+    /// The CAV type's `emergencyDecel`, m/s² (the reference: 50).
+    pub emergency_decel: f64,
 }
 
 impl Default for Convoy {
@@ -104,6 +111,8 @@ impl Default for Convoy {
             max_speed: 30.0,
             length: 4.0,
             width: 1.8,
+            decel: 8.0,
+            emergency_decel: 9.0,
         }
     }
 }
@@ -141,7 +150,14 @@ pub struct Traffic {
     /// Max-speed classes and their probabilities: `[[20.0, 0.6], [22.0, 0.3], [25.0, 0.1]]`.
     pub max_speeds: Vec<[f64; 2]>,
     /// Smallest front-to-front distance to any vehicle in the same lane at insertion, m.
+    /// SUMO refuses to insert an IDM vehicle at speed much closer than this, and a
+    /// refused vehicle would otherwise appear seconds later wherever the road is free.
     pub min_clearance: f64,
+    /// SUMO's `max-depart-delay`, s: how long a vehicle SUMO cannot insert at time 0 may
+    /// wait before it is dropped. The reference has 10, which lets vehicles appear
+    /// suddenly next to a moving convoy; 0 drops them at once (with `eager-insert`, one
+    /// refused vehicle no longer holds back the others).
+    pub max_depart_delay: f64,
 }
 
 impl Default for Traffic {
@@ -149,7 +165,8 @@ impl Default for Traffic {
         Self {
             env_vehicles: 20,
             max_speeds: vec![[20.0, 0.6], [22.0, 0.3], [25.0, 0.1]],
-            min_clearance: 12.0,
+            min_clearance: 25.0,
+            max_depart_delay: 0.0,
         }
     }
 }
@@ -286,7 +303,13 @@ impl Scenario {
         if !(c.depart_speed > 0.0 && c.depart_speed <= c.max_speed) {
             return bad("convoy.depart_speed must be in (0, max_speed]".into());
         }
+        if !(c.decel > 0.0 && c.emergency_decel >= c.decel && c.emergency_decel.is_finite()) {
+            return bad("convoy.decel must be positive and convoy.emergency_decel ≥ decel".into());
+        }
         let t = &self.traffic;
+        if !(t.max_depart_delay >= 0.0 && t.max_depart_delay.is_finite()) {
+            return bad("traffic.max_depart_delay must be ≥ 0 s".into());
+        }
         let total: f64 = t.max_speeds.iter().map(|p| p[1]).sum();
         if t.env_vehicles > 0
             && (t.max_speeds.is_empty()
@@ -435,10 +458,11 @@ impl Scenario {
         let config = write(
             dir.join(format!("seed{seed}.sumocfg")),
             &format!(
-                "<configuration>\n  <input>\n    <net-file value=\"{}\"/>\n    <route-files value=\"{}\"/>\n  </input>\n  <time>\n    <step-length value=\"{}\"/>\n  </time>\n  <processing>\n    <max-depart-delay value=\"10\"/>\n    <collision.action value=\"none\"/>\n    <time-to-teleport value=\"-1\"/>\n    <lanechange.duration value=\"1.5\"/>\n  </processing>\n  <random_number>\n    <seed value=\"{seed}\"/>\n  </random_number>\n  <report>\n    <no-warnings value=\"true\"/>\n    <no-step-log value=\"true\"/>\n    <duration-log.disable value=\"true\"/>\n  </report>\n</configuration>\n",
+                "<configuration>\n  <input>\n    <net-file value=\"{}\"/>\n    <route-files value=\"{}\"/>\n  </input>\n  <time>\n    <step-length value=\"{}\"/>\n  </time>\n  <processing>\n    <max-depart-delay value=\"{}\"/>\n    <eager-insert value=\"true\"/>\n    <collision.action value=\"none\"/>\n    <time-to-teleport value=\"-1\"/>\n    <lanechange.duration value=\"1.5\"/>\n  </processing>\n  <random_number>\n    <seed value=\"{seed}\"/>\n  </random_number>\n  <report>\n    <no-warnings value=\"true\"/>\n    <no-step-log value=\"true\"/>\n    <duration-log.disable value=\"true\"/>\n  </report>\n</configuration>\n",
                 file_name(&net),
                 file_name(&routes),
-                self.run.dt
+                self.run.dt,
+                self.traffic.max_depart_delay
             ),
         )?;
         Ok(SumoFiles {
@@ -454,8 +478,8 @@ impl Scenario {
         let mut xml = String::from("<routes>\n");
         let _ = writeln!(
             xml,
-            "  <vType id=\"cav\" length=\"{}\" width=\"{}\" maxSpeed=\"{}\" accel=\"1.0\" decel=\"50\" emergencyDecel=\"50\" sigma=\"0\" tau=\"0.025\" minGap=\"0\" lcKeepRight=\"0\" color=\"yellow\"/>",
-            c.length, c.width, c.max_speed
+            "  <vType id=\"cav\" length=\"{}\" width=\"{}\" maxSpeed=\"{}\" accel=\"1.0\" decel=\"{}\" emergencyDecel=\"{}\" sigma=\"0\" tau=\"0.025\" minGap=\"0\" lcKeepRight=\"0\" color=\"yellow\"/>",
+            c.length, c.width, c.max_speed, c.decel, c.emergency_decel
         );
         for [speed, _] in &self.traffic.max_speeds {
             let _ = writeln!(

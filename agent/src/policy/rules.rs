@@ -1,200 +1,12 @@
-//! The decision-backend seam ([`Backend`], [`Scene`], [`Decision`]), who decides
-//! ([`decides`]), and the `rules` backend: the avoid task's driving intentions (REFERENCE,
-//! Prompts) applied as rules that check gaps and closing speeds themselves.
-//!
-//! The gap and time-to-collision helpers are public so that the safety shield can judge
-//! any backend's action by the same measures.
+//! The `rules` backend: the avoid task's driving intentions (REFERENCE, Prompts) applied
+//! as rules that check gaps and closing speeds themselves, writing their reasoning in the
+//! answer format a model would use.
 
-use crate::neighbours::Neighbours;
-use crate::params::Params;
+use super::gaps::*;
+use super::{Backend, Decision, Scene};
 use crate::peers::Peer;
-use convoy_proto::{Action, Lane, RoadInfo, TaskKind, VehicleState};
+use convoy_proto::{Action, Lane, TaskKind, VehicleState};
 use std::fmt::Write as _;
-
-/// Everything a backend may look at when it decides.
-#[derive(Debug, Clone, Copy)]
-pub struct Scene<'a> {
-    pub step: u64,
-    /// The ego as SUMO reports it (its `speed` is SUMO's, which can differ from the
-    /// planned one).
-    pub ego: &'a VehicleState,
-    /// The speed the ego drives at: last step's planned longitudinal speed, m/s.
-    pub speed: f64,
-    /// The planner's lane.
-    pub lane: Lane,
-    pub target_lane: Lane,
-    pub target_speed: f64,
-    pub changing_lanes: bool,
-    pub road: &'a RoadInfo,
-    /// Perceived environment vehicles, nearest first.
-    pub env: &'a [VehicleState],
-    pub neighbours: &'a Neighbours,
-    /// Every CAV heard this step (neighbours or not).
-    pub peers: &'a [Peer],
-    pub task: TaskKind,
-    pub params: &'a Params,
-}
-
-/// A backend's answer: the action and the text that led to it, formatted as a model's
-/// answer (reasoning, then a last line `#### <action id>`).
-#[derive(Debug, Clone, PartialEq)]
-pub struct Decision {
-    pub action: Action,
-    pub reasoning: String,
-}
-
-impl Decision {
-    /// `why`, then the line `#### <id>` of `action`.
-    pub fn answer(action: Action, why: &str) -> Self {
-        Self {
-            action,
-            reasoning: format!("{}\n#### {}", why.trim_end(), action.id()),
-        }
-    }
-}
-
-/// A decision backend. Object-safe: the agent holds a `&mut dyn Backend`.
-pub trait Backend {
-    fn name(&self) -> &str;
-    fn decide(&mut self, scene: &Scene<'_>) -> Decision;
-}
-
-/// Whether a CAV decides this round: lane leaders (no same-lane front neighbour) and any
-/// CAV whose task is join, leave or escort; all of them with `all_decide`. The others
-/// take IDLE.
-pub fn decides(task: TaskKind, nb: &Neighbours, all_decide: bool) -> bool {
-    all_decide
-        || nb.front.is_none()
-        || matches!(task, TaskKind::Join | TaskKind::Leave | TaskKind::Escort)
-}
-
-/// Whether a CAV that [`decides`] would leave on IDLE is nevertheless exposed to the
-/// road ahead: it is changing lanes itself (its same-lane front is in the target lane,
-/// while the hazards of the lane it is leaving are nobody's), or its same-lane front
-/// neighbour is changing out of the ego's target lane (about to uncover what is ahead).
-/// Not in the reference, where such a follower drives on blind: the brain lets exposed
-/// CAVs decide when [`Params::guard_followers`] is on.
-pub fn exposed(nb: &Neighbours, target_lane: Lane, changing_lanes: bool) -> bool {
-    changing_lanes
-        || nb
-            .front
-            .as_ref()
-            .is_some_and(|f| f.target_lane != target_lane)
-}
-
-// ---------------------------------------------------------------------------------------
-// Gaps and time to collision, shared with the future shield.
-
-/// Another vehicle seen from the ego in one lane.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Gap<'a> {
-    pub vehicle: &'a VehicleState,
-    /// Free space along the road as the referee measures overlap: |Δx| − (l_ego + l)/2,
-    /// m (negative when the boxes overlap longitudinally).
-    pub gap: f64,
-    /// Speed at which the gap shrinks, m/s (negative when it grows).
-    pub closing: f64,
-    /// The other vehicle is ahead of the ego.
-    pub ahead: bool,
-}
-
-impl Gap<'_> {
-    /// The closing speed `t` seconds on if the other vehicle keeps its acceleration,
-    /// counting only the part that makes things worse (a leader braking, a follower
-    /// speeding up).
-    pub fn closing_in(&self, t: f64) -> f64 {
-        let worse = if self.ahead {
-            -self.vehicle.accel
-        } else {
-            self.vehicle.accel
-        };
-        self.closing + t * worse.max(0.0)
-    }
-
-    /// Seconds until the gap reaches `keep` metres at the present closing speed.
-    pub fn time_to(&self, keep: f64) -> f64 {
-        time_to_gap(self.gap, self.closing, keep)
-    }
-}
-
-/// Seconds until `gap` shrinks to `keep` at `closing` m/s: ∞ when not closing, 0 when
-/// already there.
-pub fn time_to_gap(gap: f64, closing: f64, keep: f64) -> f64 {
-    if gap <= keep {
-        0.0
-    } else if closing > 0.0 {
-        (gap - keep) / closing
-    } else {
-        f64::INFINITY
-    }
-}
-
-/// Time to collision, s: [`time_to_gap`] to zero.
-pub fn time_to_collision(gap: f64, closing: f64) -> f64 {
-    time_to_gap(gap, closing, 0.0)
-}
-
-/// Whether `v` takes up room in `lane`: SUMO puts it there, or it is laterally close
-/// enough to its centre to touch a vehicle of width `ego_width` centred there.
-pub fn occupies(
-    v: &VehicleState,
-    lane: Lane,
-    road: &RoadInfo,
-    ego_width: f64,
-    margin: f64,
-) -> bool {
-    v.lane == lane || (v.y - road.lane_center(lane)).abs() < (v.width + ego_width) / 2.0 + margin
-}
-
-/// The nearest vehicle of `env` in `lane` ahead of the ego (Δx ≥ 0), the ego driving at
-/// `speed`.
-pub fn nearest_ahead<'a>(
-    ego: &VehicleState,
-    speed: f64,
-    lane: Lane,
-    road: &RoadInfo,
-    env: &'a [VehicleState],
-) -> Option<Gap<'a>> {
-    nearest(ego, speed, lane, road, env, true)
-}
-
-/// The nearest vehicle of `env` in `lane` behind the ego (Δx < 0).
-pub fn nearest_behind<'a>(
-    ego: &VehicleState,
-    speed: f64,
-    lane: Lane,
-    road: &RoadInfo,
-    env: &'a [VehicleState],
-) -> Option<Gap<'a>> {
-    nearest(ego, speed, lane, road, env, false)
-}
-
-fn nearest<'a>(
-    ego: &VehicleState,
-    speed: f64,
-    lane: Lane,
-    road: &RoadInfo,
-    env: &'a [VehicleState],
-    ahead: bool,
-) -> Option<Gap<'a>> {
-    env.iter()
-        .filter(|v| v.id != ego.id && occupies(v, lane, road, ego.width, LATERAL_MARGIN))
-        .filter(|v| (v.x - ego.x >= 0.0) == ahead)
-        .map(|v| Gap {
-            vehicle: v,
-            gap: (v.x - ego.x).abs() - (v.length + ego.length) / 2.0,
-            closing: if ahead {
-                speed - v.speed
-            } else {
-                v.speed - speed
-            },
-            ahead,
-        })
-        .min_by(|a, b| a.gap.total_cmp(&b.gap))
-}
-
-/// Lateral slack in [`occupies`] for the rules, m.
-const LATERAL_MARGIN: f64 = 0.3;
 
 /// How the way ahead looks.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -605,7 +417,10 @@ fn possible(action: Action, s: &Scene<'_>) -> Action {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::neighbours::Neighbours;
+    use crate::params::Params;
     use crate::peers::fixtures::{peer, road, vehicle};
+    use convoy_proto::RoadInfo;
 
     /// The ego `veh5` in lane 1 at x = 100, driving and targeting `speed`.
     struct Setup {
@@ -656,33 +471,6 @@ mod tests {
             assert_eq!(last, format!("#### {}", d.action.id()), "{}", d.reasoning);
             d
         }
-    }
-
-    #[test]
-    fn gap_helpers() {
-        let ego = vehicle("veh5", 100.0, 1, 25.0);
-        let env = [vehicle("a", 130.0, 1, 20.0), vehicle("b", 70.0, 1, 27.0)];
-        let ahead = nearest_ahead(&ego, 25.0, 1, &road(), &env).unwrap();
-        assert_eq!(
-            (ahead.vehicle.id.as_str(), ahead.gap, ahead.closing),
-            ("a", 26.0, 5.0)
-        );
-        assert!((time_to_collision(ahead.gap, ahead.closing) - 5.2).abs() < 1e-12);
-        assert!((ahead.time_to(16.0) - 2.0).abs() < 1e-12);
-        let behind = nearest_behind(&ego, 25.0, 1, &road(), &env).unwrap();
-        assert_eq!((behind.gap, behind.closing), (26.0, 2.0));
-        assert_eq!(time_to_collision(10.0, -1.0), f64::INFINITY);
-        assert!(nearest_ahead(&ego, 25.0, 2, &road(), &env).is_none());
-        // A vehicle straddling lanes 1 and 2 takes up room in both.
-        let mut straddling = vehicle("c", 120.0, 1, 20.0);
-        straddling.y = road().lane_center(1) + 1.8;
-        assert!(occupies(&straddling, 2, &road(), 1.8, 0.3));
-        assert!(!occupies(&vehicle("d", 0.0, 0, 0.0), 2, &road(), 1.8, 0.3));
-        // A braking leader closes faster soon.
-        let mut braking = vehicle("e", 150.0, 1, 25.0);
-        braking.accel = -4.0;
-        let g = nearest_ahead(&ego, 25.0, 1, &road(), std::slice::from_ref(&braking)).unwrap();
-        assert_eq!((g.closing, g.closing_in(1.0)), (0.0, 4.0));
     }
 
     #[test]
@@ -802,26 +590,5 @@ mod tests {
         s.params.desired_speed = 32.0;
         s.target_speed = 30.0;
         assert_eq!(s.decide().action, Action::Idle);
-    }
-
-    #[test]
-    fn who_decides() {
-        let follower = Neighbours {
-            front: Some(peer(7, 110.0, 1)),
-            ..Neighbours::default()
-        };
-        let leader = Neighbours {
-            back: Some(peer(3, 90.0, 1)),
-            ..Neighbours::default()
-        };
-        assert!(decides(TaskKind::Avoid, &leader, false));
-        assert!(!decides(TaskKind::Avoid, &follower, false));
-        assert!(decides(TaskKind::Avoid, &follower, true));
-        for task in [TaskKind::Join, TaskKind::Leave, TaskKind::Escort] {
-            assert!(decides(task, &follower, false));
-        }
-        assert!(!exposed(&follower, 1, false));
-        assert!(exposed(&follower, 1, true));
-        assert!(exposed(&follower, 2, false), "its front stays in lane 1");
     }
 }
