@@ -157,7 +157,8 @@ impl Brain {
         let every = u64::from(perception.timing.decision_every.max(1));
         let deciding = decides(task, &nb, all_decide)
             || (p.guard_followers && exposed(&nb, planner.target_lane(), planner.changing_lanes()));
-        let decision = if perception.step.is_multiple_of(every) && deciding {
+        let scripted = backend.scripted(perception.step);
+        let decision = if (perception.step.is_multiple_of(every) && deciding) || scripted {
             let scene = Scene {
                 step: perception.step,
                 ego,
@@ -173,7 +174,12 @@ impl Brain {
                 task,
                 params: p,
             };
-            let d = backend.decide(&scene);
+            let mut d = backend.decide(&scene);
+            // Every decision's log line keeps the scene it was taken in (the memory
+            // learns from rules decisions too).
+            if d.trace.scene.is_none() {
+                d.trace.scene = Some(crate::reasoning::scene::describe(&scene));
+            }
             let decoded = decode(
                 d.action,
                 planner.lane(),

@@ -15,9 +15,11 @@
 //! - [`brain`]: the pure per-step core tying the above together.
 //! - [`bus`]: the agent's Zenoh adapter (the only I/O).
 //! - [`node`]: the step loop gluing bus and brain.
+//! - [`cli`]: the reasoning flags, shared with `convoy run`.
 
 pub mod brain;
 pub mod bus;
+pub mod cli;
 pub mod decoder;
 pub mod neighbours;
 pub mod node;

@@ -1,18 +1,13 @@
 //! `convoy-agent --id vehN`: one CAV. Normally started by `convoy run`.
 
 use anyhow::Context;
-use clap::{Parser, ValueEnum};
-use convoy_agent::{params::Params, policy::Rules, AgentConfig, PromptLogging};
+use clap::Parser;
+use convoy_agent::cli::{ReasoningArgs, Switch};
+use convoy_agent::{params::Params, AgentConfig};
 use convoy_node::{BusConfig, Shutdown};
 use convoy_proto::{RunId, VehicleId};
 use std::path::PathBuf;
 use std::time::Duration;
-
-#[derive(Debug, Clone, Copy, ValueEnum)]
-enum Llm {
-    /// The avoid task's driving intentions applied as rules.
-    Rules,
-}
 
 /// One convoy vehicle over Zenoh.
 #[derive(Debug, Parser)]
@@ -33,9 +28,8 @@ struct Args {
     /// Zenoh configuration file (JSON5), handed to Zenoh as is.
     #[arg(long, env = "CONVOY_ZENOH_CONFIG")]
     zenoh_config: Option<PathBuf>,
-    /// Decision backend.
-    #[arg(long, value_enum, default_value = "rules")]
-    llm: Llm,
+    #[command(flatten)]
+    reasoning: ReasoningArgs,
     /// Publish a beacon every N steps (must match the bridge; default: the bridge's).
     #[arg(long)]
     beacon_every: Option<u32>,
@@ -54,12 +48,6 @@ struct Args {
     shield: Switch,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-enum Switch {
-    On,
-    Off,
-}
-
 fn main() -> std::process::ExitCode {
     convoy_node::telemetry::init("convoy-agent");
     match real_main() {
@@ -76,6 +64,7 @@ fn real_main() -> anyhow::Result<()> {
     let secs = |name: &str, s: f64| {
         Duration::try_from_secs_f64(s).with_context(|| format!("--{name} {s}: not a duration"))
     };
+    let mut backend = args.reasoning.backend(&args.id)?;
     let config = AgentConfig {
         id: args.id,
         run: args.run,
@@ -93,13 +82,10 @@ fn real_main() -> anyhow::Result<()> {
             guard_followers: args.shield == Switch::On,
             ..Params::default()
         },
-        log_prompts: PromptLogging::Full,
-    };
-    let mut backend = match args.llm {
-        Llm::Rules => Rules::new(),
+        log_prompts: args.reasoning.prompt_logging(),
     };
     let shutdown = Shutdown::on_signals().context("cannot install signal handlers")?;
-    let exit = convoy_agent::run(config, &mut backend, shutdown)?;
+    let exit = convoy_agent::run(config, backend.as_mut(), shutdown)?;
     tracing::info!(?exit, "agent done");
     Ok(())
 }

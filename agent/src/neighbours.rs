@@ -52,6 +52,18 @@ impl Slot {
         }
     }
 
+    /// `front-right`, `back-right`, `front`, `back`, `front-left`, `back-left`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Slot::FrontRight => "front-right",
+            Slot::BackRight => "back-right",
+            Slot::Front => "front",
+            Slot::Back => "back",
+            Slot::FrontLeft => "front-left",
+            Slot::BackLeft => "back-left",
+        }
+    }
+
     pub fn is_front(self) -> bool {
         matches!(self, Slot::FrontRight | Slot::Front | Slot::FrontLeft)
     }

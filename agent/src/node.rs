@@ -100,6 +100,9 @@ impl Backend for Timed<'_> {
         self.elapsed += start.elapsed();
         d
     }
+    fn scripted(&self, step: u64) -> bool {
+        self.inner.scripted(step)
+    }
 }
 
 /// How the loop ended without error.
@@ -129,6 +132,7 @@ pub fn run(
             fleet: names.join(", "),
         });
     }
+    backend.on_fleet(fleet.cavs.len());
     bus.declare_alive()?;
     info!(vehicle = %cfg.id, backend = backend.name(), "agent up");
     let mut agent = Agent {

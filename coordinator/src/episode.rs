@@ -20,6 +20,8 @@ pub struct EpisodeOptions {
     pub scenario: Scenario,
     pub task: String,
     pub backend: String,
+    /// The reasoning flags every agent gets (`ReasoningArgs::to_args`).
+    pub agent_args: Vec<String>,
     pub out: PathBuf,
     pub run_id: RunId,
     pub step_deadline: f64,
@@ -127,8 +129,6 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
         args.extend([
             "--id".to_owned(),
             id.to_string(),
-            "--llm".to_owned(),
-            opts.backend.clone(),
             "--beacon-every".to_owned(),
             sc.run.beacon_every.to_string(),
             "--fleet-timeout".to_owned(),
@@ -139,6 +139,7 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
         if opts.all_decide {
             args.push("--all-decide".to_owned());
         }
+        args.extend(opts.agent_args.iter().cloned());
         fleet.spawn(id.as_str(), &bins.join("convoy-agent"), &args, &logs)?;
     }
 

@@ -2,6 +2,8 @@
 
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
+use convoy_agent::cli::{Llm, LocalModeArg, ReasoningArgs, Switch};
+use convoy_agent::reasoning::local::{check_model_file, LocalMode};
 use convoy_coordinator::{bench, episode, new_run_id};
 use convoy_node::Shutdown;
 use convoy_proto::Verdict;
@@ -9,13 +11,6 @@ use convoy_sumo_bridge::scenario::Scenario;
 use std::path::PathBuf;
 
 /// Dynamic multi-lane convoy control with language models, over SUMO and Zenoh.
-/// An on/off flag value.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-enum Switch {
-    On,
-    Off,
-}
-
 #[derive(Debug, Parser)]
 #[command(name = "convoy", version)]
 struct Cli {
@@ -48,18 +43,30 @@ enum BenchCmd {
         #[arg(long, env = "CONVOY_SUMO")]
         sumo: Option<PathBuf>,
     },
+    /// Decision latency of the local model on recorded scenes.
+    Llm {
+        /// Print the figures as JSON.
+        #[arg(long)]
+        json: bool,
+        /// The local model file (default: the setup's).
+        #[arg(long, env = "CONVOY_LOCAL_MODEL")]
+        model: Option<PathBuf>,
+        /// How the model answers.
+        #[arg(long, value_enum, default_value = "score")]
+        local_mode: LocalModeArg,
+        /// llama.cpp threads.
+        #[arg(long, default_value_t = 1)]
+        llm_threads: u32,
+        /// Passes over the recorded scenes.
+        #[arg(long, default_value_t = 2)]
+        rounds: usize,
+    },
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
 enum Task {
     /// Avoid obstacles among environment vehicles.
     Avoid,
-}
-
-#[derive(Debug, Clone, Copy, ValueEnum)]
-enum Llm {
-    /// The driving intentions applied as rules.
-    Rules,
 }
 
 #[derive(Debug, Args)]
@@ -74,9 +81,8 @@ struct RunArgs {
     env_vehicles: Option<u32>,
     #[arg(long)]
     seed: Option<u64>,
-    /// Decision backend.
-    #[arg(long, value_enum, default_value = "rules")]
-    llm: Llm,
+    #[command(flatten)]
+    reasoning: ReasoningArgs,
     /// Results folder (default: results/<task>-s<seed>-<time>).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -141,6 +147,30 @@ fn real_main() -> Result<std::process::ExitCode> {
             }
             Ok(std::process::ExitCode::SUCCESS)
         }
+        Cmd::Bench {
+            which:
+                BenchCmd::Llm {
+                    json,
+                    model,
+                    local_mode,
+                    llm_threads,
+                    rounds,
+                },
+        } => {
+            let model = model.unwrap_or_else(convoy_agent::cli::default_model_path);
+            check_model_file(&model, true)?;
+            let mode = match local_mode {
+                LocalModeArg::Score => LocalMode::Score,
+                LocalModeArg::Generate => LocalMode::Generate,
+            };
+            let figures = bench::llm::llm_bench(&model, mode, llm_threads, rounds)?;
+            if json {
+                println!("{}", serde_json::to_string(&figures)?);
+            } else {
+                println!("{}", serde_json::to_string_pretty(&figures)?);
+            }
+            Ok(std::process::ExitCode::SUCCESS)
+        }
     }
 }
 
@@ -165,9 +195,26 @@ fn run(args: RunArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
     let task = match args.task {
         Task::Avoid => "avoid",
     };
-    let backend = match args.llm {
-        Llm::Rules => "rules",
-    };
+    let mut reasoning = args.reasoning.clone();
+    match reasoning.llm {
+        Llm::Local => {
+            let path = reasoning.model_path();
+            check_model_file(&path, true)?;
+            reasoning.model = Some(std::path::absolute(&path)?);
+        }
+        Llm::Replay => {
+            let path = reasoning
+                .replay
+                .as_ref()
+                .context("--llm replay needs --replay FILE (a decisions.jsonl)")?;
+            if !path.is_file() {
+                anyhow::bail!("--replay {}: no such file", path.display());
+            }
+            reasoning.replay = Some(std::path::absolute(path)?);
+        }
+        Llm::Rules => {}
+    }
+    let backend = reasoning.llm.as_str();
     let out = args.out.unwrap_or_else(|| {
         let secs = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
@@ -179,6 +226,7 @@ fn run(args: RunArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
         scenario: sc,
         task: task.to_owned(),
         backend: backend.to_owned(),
+        agent_args: reasoning.to_args(),
         out,
         run_id: new_run_id(),
         step_deadline: args.step_deadline,

@@ -2,7 +2,7 @@
 //! reports arrive (so a crash loses nothing already seen), `summary.json` at the end.
 
 use anyhow::{Context, Result};
-use convoy_proto::{StepReport, Verdict};
+use convoy_proto::{DecisionSource, PromptLog, StepReport, Verdict};
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -43,12 +43,45 @@ pub struct Summary {
     pub mean_speed_mps: f64,
     pub mean_position_error_m: f64,
     pub decisions: u64,
+    /// Decisions by source (`model`, `checker`, `fallback`, `skipped`, `rules`, `replay`).
+    pub decision_sources: BTreeMap<String, u64>,
+    /// Decisions where the model gave nothing usable and the rules decided.
+    pub fallbacks: u64,
+    /// Requests to a model, checker re-prompts and retries included.
+    pub llm_calls: u64,
+    /// Decision latency over the decisions that were not skipped, ms.
+    pub decision_latency_ms: LatencySummary,
     pub missed_commands: u64,
     pub missed_commands_by_vehicle: BTreeMap<String, u64>,
     pub malformed_messages: u64,
     pub beacons_missed: u64,
     pub steps_per_s: f64,
     pub child_failures: Vec<String>,
+}
+
+/// p50, p95 and max of a set of latencies, ms (zeros for none).
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct LatencySummary {
+    pub p50: f64,
+    pub p95: f64,
+    pub max: f64,
+}
+
+impl LatencySummary {
+    /// Nearest-rank percentiles of `ms`.
+    pub fn of(ms: &[f64]) -> Self {
+        let mut v: Vec<f64> = ms.iter().copied().filter(|x| x.is_finite()).collect();
+        if v.is_empty() {
+            return Self::default();
+        }
+        v.sort_by(f64::total_cmp);
+        let rank = |p: f64| v[((p * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1];
+        Self {
+            p50: round(rank(0.5), 3),
+            p95: round(rank(0.95), 3),
+            max: round(v[v.len() - 1], 3),
+        }
+    }
 }
 
 /// What the run is, for the summary.
@@ -74,6 +107,9 @@ pub struct Recorder {
     error_sum: f64,
     steps_seen: u64,
     decision_count: u64,
+    sources: BTreeMap<String, u64>,
+    llm_calls: u64,
+    latencies_ms: Vec<f64>,
     missed: BTreeMap<String, u64>,
     malformed: u64,
     own_malformed: u64,
@@ -100,6 +136,9 @@ impl Recorder {
             error_sum: 0.0,
             steps_seen: 0,
             decision_count: 0,
+            sources: BTreeMap::new(),
+            llm_calls: 0,
+            latencies_ms: Vec::new(),
             missed: BTreeMap::new(),
             malformed: 0,
             own_malformed: 0,
@@ -168,9 +207,39 @@ impl Recorder {
                 "action_name": d.action.name(),
                 "reasoning": d.reasoning,
                 "latency_ms": (d.latency_ms * 1000.0).round() / 1000.0,
+                "model": d.model,
+                "raw_action": d.raw_action,
+                "source": d.source.as_str(),
+                "fallback_reason": d.fallback_reason,
+                "response": d.response,
+                "prompt": match &d.prompt {
+                    None => serde_json::Value::Null,
+                    Some(PromptLog::Full(msgs)) => serde_json::json!(msgs
+                        .iter()
+                        .map(|m| serde_json::json!({"role": m.role.as_str(), "content": m.content}))
+                        .collect::<Vec<_>>()),
+                    Some(PromptLog::Hash(_)) => serde_json::Value::Null,
+                },
+                "prompt_hash": match &d.prompt {
+                    Some(PromptLog::Hash(h)) => serde_json::json!(h),
+                    _ => serde_json::Value::Null,
+                },
+                "prompt_tokens": d.prompt_tokens,
+                "completion_tokens": d.completion_tokens,
+                "llm_calls": d.llm_calls,
+                "scores": d.scores,
+                "scene": d.scene,
             });
             writeln!(self.decisions, "{line}")?;
             self.decision_count += 1;
+            *self
+                .sources
+                .entry(d.source.as_str().to_owned())
+                .or_default() += 1;
+            self.llm_calls += u64::from(d.llm_calls);
+            if d.source != DecisionSource::Skipped {
+                self.latencies_ms.push(d.latency_ms);
+            }
         }
         Ok(())
     }
@@ -236,6 +305,10 @@ impl Recorder {
                 4,
             ),
             decisions: self.decision_count,
+            fallbacks: self.sources.get("fallback").copied().unwrap_or(0),
+            decision_sources: self.sources,
+            llm_calls: self.llm_calls,
+            decision_latency_ms: LatencySummary::of(&self.latencies_ms),
             missed_commands: missed,
             missed_commands_by_vehicle: self.missed,
             malformed_messages: self.malformed + self.own_malformed,

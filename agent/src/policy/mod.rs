@@ -113,6 +113,8 @@ pub trait Backend {
     fn scripted(&self, _step: u64) -> bool {
         false
     }
+    /// The fleet is known: `cavs` vehicles in the convoy. Default: nothing.
+    fn on_fleet(&mut self, _cavs: usize) {}
 }
 
 /// Whether a CAV decides this round: lane leaders (no same-lane front neighbour) and any

@@ -3,8 +3,17 @@
 //!
 //! # Layout
 //!
+//! - [`scene`]: the scene description, as a value and as text; material change.
+//! - [`prompt`]: system message, intentions, actions, few-shot turns, checker re-prompt.
 //! - [`answer`]: the action id after the last `####`.
-//! - [`model`]: the [`model::ChatModel`] seam and what a model answers or fails with.
+//! - [`model`]: the [`model::ChatModel`] seam, and [`model::ModelBackend`]: any chat
+//!   model as a decision backend (checker re-prompt, `rules` fallback, skipping).
+//! - [`local`]: SmolLM2 in-process through llama.cpp.
+//! - [`replay`]: decisions read back from a decision log.
 
 pub mod answer;
+pub mod local;
 pub mod model;
+pub mod prompt;
+pub mod replay;
+pub mod scene;

@@ -3,7 +3,11 @@
 //! [`Backend`]: scene description, prompt, answer parsing, one checker re-prompt, and
 //! the `rules` fallback when the model gives nothing usable (SPEC §5).
 
-use convoy_proto::ChatMessage;
+use super::answer;
+use super::prompt::{self, Example, Mission};
+use super::scene::{self, Fingerprint};
+use crate::policy::{Backend, Decision, Rules, Scene, Trace};
+use convoy_proto::{Action, ChatMessage, DecisionSource, TaskKind};
 use std::time::Duration;
 
 /// One answer of a chat model.
@@ -52,4 +56,416 @@ pub trait ChatModel {
     fn model(&self) -> &str;
     /// One request. Bounded in time: a model that cannot answer returns an error.
     fn complete(&mut self, messages: &[ChatMessage]) -> Result<Completion, ModelError>;
+    /// Requests the last [`ChatModel::complete`] made (retries included).
+    fn last_requests(&self) -> u32 {
+        1
+    }
+}
+
+/// Longest model response the decision log keeps, bytes.
+const RESPONSE_LOG_CAP: usize = 16 * 1024;
+
+/// When a model is not asked again (`source: skipped`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SkipPolicy {
+    /// Skip when the scene's [`Fingerprint`] is the one the model last answered.
+    pub unchanged: bool,
+    /// Ask again anyway once this many steps have passed since the last answer.
+    pub reask_after: u64,
+}
+
+impl SkipPolicy {
+    pub const NEVER: SkipPolicy = SkipPolicy {
+        unchanged: false,
+        reask_after: 0,
+    };
+}
+
+/// Where few-shot examples come from (the shared memory); none means zero-shot.
+pub trait ExampleSource {
+    fn examples(&mut self, task: TaskKind, description: &str) -> Vec<Example>;
+}
+
+/// Any [`ChatModel`] as a decision [`Backend`]: describe the scene, build the prompt,
+/// ask, parse; one checker re-prompt when the answer names no action; the `rules`
+/// policy when there is still nothing usable, or the model failed (SPEC §5).
+pub struct ModelBackend<M> {
+    name: String,
+    model: M,
+    mission: Mission,
+    fallback: Rules,
+    skip: SkipPolicy,
+    examples: Option<Box<dyn ExampleSource>>,
+    /// The fingerprint and step of the model's last usable answer.
+    last: Option<(Fingerprint, u64)>,
+}
+
+impl<M> std::fmt::Debug for ModelBackend<M> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ModelBackend")
+            .field("name", &self.name)
+            .field("skip", &self.skip)
+            .finish_non_exhaustive()
+    }
+}
+
+impl<M: ChatModel> ModelBackend<M> {
+    /// `name` is the backend's (`local`, `openai`).
+    pub fn new(name: &str, model: M, mission: Mission, skip: SkipPolicy) -> Self {
+        Self {
+            name: name.to_owned(),
+            model,
+            mission,
+            fallback: Rules::new(),
+            skip,
+            examples: None,
+            last: None,
+        }
+    }
+
+    pub fn with_examples(mut self, source: Box<dyn ExampleSource>) -> Self {
+        self.examples = Some(source);
+        self
+    }
+
+    pub fn model(&self) -> &M {
+        &self.model
+    }
+
+    /// One request; its token counts go to the trace.
+    fn ask(
+        &mut self,
+        messages: &[ChatMessage],
+        trace: &mut Trace,
+    ) -> Result<Completion, ModelError> {
+        let r = self.model.complete(messages);
+        trace.llm_calls += self.model.last_requests();
+        if let Ok(c) = &r {
+            trace.prompt_tokens += c.prompt_tokens;
+            trace.completion_tokens += c.completion_tokens;
+            if !c.scores.is_empty() {
+                trace.scores.clone_from(&c.scores);
+            }
+            let logged = capped(&c.text);
+            trace.response = Some(match trace.response.take() {
+                None => logged,
+                Some(first) => format!("{first}\n--- checker ---\n{logged}"),
+            });
+        }
+        r
+    }
+
+    fn fall_back(&mut self, s: &Scene<'_>, mut trace: Trace, reason: String) -> Decision {
+        tracing::warn!(vehicle = %s.ego.id, step = s.step, %reason, "decision falls back to rules");
+        let d = self.fallback.decide(s);
+        trace.source = DecisionSource::Fallback;
+        trace.fallback_reason = Some(reason);
+        Decision { trace, ..d }
+    }
+}
+
+impl<M: ChatModel> Backend for ModelBackend<M> {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn on_fleet(&mut self, cavs: usize) {
+        self.mission.cavs = u32::try_from(cavs).unwrap_or(u32::MAX);
+    }
+
+    fn decide(&mut self, s: &Scene<'_>) -> Decision {
+        let desc = scene::describe(s);
+        let fingerprint = Fingerprint::of(&desc);
+        let mut trace = Trace::new(DecisionSource::Model, self.model.model());
+        if self.skip.unchanged {
+            if let Some((last, at)) = &self.last {
+                if *last == fingerprint && s.step.saturating_sub(*at) < self.skip.reask_after {
+                    let at = *at;
+                    trace.source = DecisionSource::Skipped;
+                    trace.scene = Some(desc);
+                    return Decision {
+                        action: Action::Idle,
+                        reasoning: format!(
+                            "The scene has not changed materially since step {at}: targets kept.\n#### 1"
+                        ),
+                        trace,
+                    };
+                }
+            }
+        }
+        let text = scene::text(&desc);
+        let mission = Mission {
+            task: s.task,
+            ..self.mission.clone()
+        };
+        let examples = self
+            .examples
+            .as_mut()
+            .map(|e| e.examples(s.task, &text))
+            .unwrap_or_default();
+        let messages = prompt::build(&mission, &text, &examples);
+        trace.scene = Some(desc);
+        trace.prompt = Some(messages.clone());
+
+        let first = match self.ask(&messages, &mut trace) {
+            Ok(c) => c,
+            Err(e) => return self.fall_back(s, trace, e.reason()),
+        };
+        trace.raw_action = answer::raw_id(&first.text);
+        let (action, reasoning) = match answer::parse(&first.text) {
+            Ok(a) => (a, first.text),
+            Err(why) => {
+                let again = prompt::checker(&messages, &first.text);
+                match self.ask(&again, &mut trace) {
+                    Err(e) => {
+                        return self.fall_back(s, trace, format!("{why}; checker: {}", e.reason()))
+                    }
+                    Ok(c) => match answer::parse(&c.text) {
+                        Ok(a) => {
+                            trace.source = DecisionSource::Checker;
+                            trace.raw_action = Some(a.id());
+                            (a, c.text)
+                        }
+                        Err(why2) => {
+                            if trace.raw_action.is_none() {
+                                trace.raw_action = answer::raw_id(&c.text);
+                            }
+                            return self.fall_back(s, trace, format!("{why}; checker: {why2}"));
+                        }
+                    },
+                }
+            }
+        };
+        self.last = Some((fingerprint, s.step));
+        Decision {
+            action,
+            reasoning: capped(&reasoning),
+            trace,
+        }
+    }
+}
+
+/// `text`, cut to [`RESPONSE_LOG_CAP`] bytes at a character boundary.
+fn capped(text: &str) -> String {
+    if text.len() <= RESPONSE_LOG_CAP {
+        return text.to_owned();
+    }
+    let mut end = RESPONSE_LOG_CAP;
+    while !text.is_char_boundary(end) {
+        end -= 1;
+    }
+    format!("{}… [{} bytes cut]", &text[..end], text.len() - end)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::neighbours::Neighbours;
+    use crate::params::Params;
+    use crate::peers::fixtures::{road, vehicle};
+    use std::collections::VecDeque;
+
+    /// Answers from a script, one per request; records what it was asked.
+    struct Scripted {
+        answers: VecDeque<Result<&'static str, ModelError>>,
+        asked: Vec<Vec<ChatMessage>>,
+    }
+
+    impl Scripted {
+        fn new(answers: Vec<Result<&'static str, ModelError>>) -> Self {
+            Self {
+                answers: answers.into(),
+                asked: Vec::new(),
+            }
+        }
+    }
+
+    impl ChatModel for Scripted {
+        fn model(&self) -> &str {
+            "scripted"
+        }
+        fn complete(&mut self, messages: &[ChatMessage]) -> Result<Completion, ModelError> {
+            self.asked.push(messages.to_vec());
+            let a = self
+                .answers
+                .pop_front()
+                .unwrap_or(Err(ModelError::Engine("script ran out".into())))?;
+            Ok(Completion {
+                text: a.to_owned(),
+                prompt_tokens: 100,
+                completion_tokens: 10,
+                scores: Vec::new(),
+            })
+        }
+    }
+
+    fn decide_at(backend: &mut ModelBackend<Scripted>, step: u64, env_x: f64) -> Decision {
+        let ego = vehicle("veh3", 100.0, 1, 25.0);
+        let env = [vehicle("env1", env_x, 1, 20.0)];
+        let p = Params::default();
+        let r = road();
+        let nb = Neighbours::default();
+        let s = Scene {
+            step,
+            ego: &ego,
+            speed: 25.0,
+            lane: 1,
+            target_lane: 1,
+            target_speed: 25.0,
+            changing_lanes: false,
+            road: &r,
+            env: &env,
+            neighbours: &nb,
+            peers: &[],
+            task: TaskKind::Avoid,
+            params: &p,
+        };
+        backend.decide(&s)
+    }
+
+    fn backend(answers: Vec<Result<&'static str, ModelError>>) -> ModelBackend<Scripted> {
+        ModelBackend::new(
+            "test",
+            Scripted::new(answers),
+            Mission::avoid(8),
+            SkipPolicy::NEVER,
+        )
+    }
+
+    #[test]
+    fn a_good_answer_is_the_decision() {
+        let mut b = backend(vec![Ok("The lane ahead is free.\n#### 3")]);
+        let d = decide_at(&mut b, 10, 300.0);
+        assert_eq!(d.action, Action::Accelerate);
+        let t = &d.trace;
+        assert_eq!(
+            (t.source, t.raw_action, t.llm_calls),
+            (DecisionSource::Model, Some(3), 1)
+        );
+        assert_eq!((t.prompt_tokens, t.completion_tokens), (100, 10));
+        assert_eq!(t.model, "scripted");
+        assert!(t.scene.is_some() && t.prompt.is_some() && t.fallback_reason.is_none());
+        assert_eq!(
+            t.response.as_deref(),
+            Some("The lane ahead is free.\n#### 3")
+        );
+    }
+
+    #[test]
+    fn no_marker_gets_one_checker_prompt() {
+        let mut b = backend(vec![Ok("I would slow down."), Ok("#### 4")]);
+        let d = decide_at(&mut b, 10, 130.0);
+        assert_eq!(d.action, Action::Decelerate);
+        assert_eq!(d.trace.source, DecisionSource::Checker);
+        assert_eq!(d.trace.llm_calls, 2);
+        let asked = &b.model().asked;
+        assert_eq!(asked.len(), 2);
+        assert_eq!(
+            asked[1].len(),
+            asked[0].len() + 2,
+            "answer and checker appended"
+        );
+        assert!(d.trace.response.unwrap().contains("--- checker ---"));
+    }
+
+    #[test]
+    fn nothing_usable_falls_back_to_rules_with_the_reason() {
+        // Out of range, then still out of range.
+        let mut b = backend(vec![Ok("#### 7"), Ok("#### 9")]);
+        let d = decide_at(&mut b, 10, 130.0);
+        assert_eq!(d.trace.source, DecisionSource::Fallback);
+        assert_eq!(d.trace.raw_action, Some(7));
+        let reason = d.trace.fallback_reason.clone().unwrap();
+        assert!(reason.contains("7 is not one of 0-4"), "{reason}");
+        assert_eq!(d.action, Rules::new().decide(&scene_for_rules()).action);
+        // A transport error: no checker, straight to the rules.
+        let mut b = backend(vec![Err(ModelError::Transport("refused".into()))]);
+        let d = decide_at(&mut b, 10, 130.0);
+        assert_eq!(d.trace.source, DecisionSource::Fallback);
+        assert_eq!(d.trace.fallback_reason.as_deref(), Some("transport error"));
+        assert_eq!(d.trace.llm_calls, 1);
+        // A timeout on the checker.
+        let mut b = backend(vec![
+            Ok("hmm"),
+            Err(ModelError::Timeout(Duration::from_secs(30))),
+        ]);
+        let d = decide_at(&mut b, 10, 130.0);
+        assert_eq!(
+            d.trace.fallback_reason.as_deref(),
+            Some("the answer has no `####`; checker: timeout after 30.0 s")
+        );
+    }
+
+    fn scene_for_rules() -> Scene<'static> {
+        use std::sync::OnceLock;
+        static PARTS: OnceLock<(
+            convoy_proto::VehicleState,
+            [convoy_proto::VehicleState; 1],
+            Params,
+            convoy_proto::RoadInfo,
+            Neighbours,
+        )> = OnceLock::new();
+        let (ego, env, p, r, nb) = PARTS.get_or_init(|| {
+            (
+                vehicle("veh3", 100.0, 1, 25.0),
+                [vehicle("env1", 130.0, 1, 20.0)],
+                Params::default(),
+                road(),
+                Neighbours::default(),
+            )
+        });
+        Scene {
+            step: 10,
+            ego,
+            speed: 25.0,
+            lane: 1,
+            target_lane: 1,
+            target_speed: 25.0,
+            changing_lanes: false,
+            road: r,
+            env,
+            neighbours: nb,
+            peers: &[],
+            task: TaskKind::Avoid,
+            params: p,
+        }
+    }
+
+    #[test]
+    fn an_unchanged_scene_is_not_asked_again_until_reask_after() {
+        let mut b = ModelBackend::new(
+            "test",
+            Scripted::new(vec![Ok("#### 1"), Ok("#### 3"), Ok("#### 4")]),
+            Mission::avoid(8),
+            SkipPolicy {
+                unchanged: true,
+                reask_after: 40,
+            },
+        );
+        assert_eq!(
+            decide_at(&mut b, 10, 300.0).trace.source,
+            DecisionSource::Model
+        );
+        let skipped = decide_at(&mut b, 20, 300.5);
+        assert_eq!(
+            (skipped.action, skipped.trace.source),
+            (Action::Idle, DecisionSource::Skipped)
+        );
+        assert_eq!(skipped.trace.llm_calls, 0);
+        // A material change is asked about at once; so is the same scene 40 steps on.
+        assert_eq!(decide_at(&mut b, 30, 130.0).action, Action::Accelerate);
+        assert_eq!(decide_at(&mut b, 70, 130.0).action, Action::Decelerate);
+        assert_eq!(b.model().asked.len(), 3);
+    }
+
+    #[test]
+    fn huge_answers_are_cut_in_the_log() {
+        let big: &'static str =
+            Box::leak(format!("{}\n#### 1", "x".repeat(100_000)).into_boxed_str());
+        let mut b = backend(vec![Ok(big)]);
+        let d = decide_at(&mut b, 10, 300.0);
+        assert_eq!(d.action, Action::Idle);
+        assert!(d.reasoning.len() < 20_000 && d.reasoning.contains("bytes cut"));
+        assert!(d.trace.response.unwrap().len() < 20_000);
+    }
 }

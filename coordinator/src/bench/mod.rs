@@ -1,7 +1,10 @@
 //! `convoy bench loop`: closed-loop throughput of the real fleet (bridge, 8 agent
 //! processes, `rules`, lockstep) with beacons every step and every 4 steps, beside bare
 //! SUMO stepping the same scenario through the same TraCI client with nothing to
-//! control, all in one run.
+//! control, all in one run. [`llm`]: `convoy bench llm`, the local model's decision
+//! latency on recorded scenes.
+
+pub mod llm;
 
 use crate::episode::{run_episode, EpisodeOptions};
 use anyhow::{Context, Result};
@@ -46,6 +49,7 @@ pub fn loop_bench(out: &Path, sumo: Option<PathBuf>, shutdown: &Shutdown) -> Res
             scenario: sc,
             task: "avoid".to_owned(),
             backend: "rules".to_owned(),
+            agent_args: vec!["--llm".to_owned(), "rules".to_owned()],
             out: out.join(format!("closed-loop-beacon{beacon_every}")),
             run_id: crate::new_run_id(),
             step_deadline: 2.0,
