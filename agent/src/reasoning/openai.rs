@@ -1,0 +1,587 @@
+//! [`OpenAi`]: a [`ChatModel`] that is a client of any OpenAI-compatible chat-completions
+//! endpoint (Ollama's `/v1`, vLLM, the llama.cpp server, OpenAI). Blocking: the agent's
+//! step loop is synchronous, so a decision waits for its answer on the calling thread.
+//!
+//! The endpoint is untrusted input: every answer is read with a size cap and a deadline,
+//! and whatever it sends becomes a [`ModelError`], never a panic.
+
+use super::model::{ChatModel, Completion, ModelError};
+use convoy_proto::ChatMessage;
+use reqwest::blocking::{Client, Response};
+use reqwest::header::{HeaderValue, AUTHORIZATION, CONTENT_TYPE};
+use serde::Serialize;
+use std::io::Read;
+use std::time::{Duration, Instant};
+use tracing::{debug, warn};
+
+/// The largest answer body read: a chat answer is a few KiB, anything past this is a
+/// misbehaving endpoint and is not buffered.
+pub const MAX_RESPONSE_BYTES: usize = 1024 * 1024;
+
+/// How much of an error body is read (the excerpt keeps [`EXCERPT_CHARS`] of it).
+const MAX_ERROR_BODY_BYTES: usize = 4 * 1024;
+
+/// The longest excerpt of a body quoted in an error.
+pub const EXCERPT_CHARS: usize = 200;
+
+/// The environment variables read by [`OpenAiConfig::api_key_from_env`], first set wins.
+pub const API_KEY_VARS: [&str; 2] = ["CONVOY_LLM_API_KEY", "OPENAI_API_KEY"];
+
+/// Where and how to ask. [`OpenAiConfig::new`] gives the defaults.
+#[derive(Clone, PartialEq)]
+pub struct OpenAiConfig {
+    /// The API root, e.g. `http://localhost:11434/v1`; requests go to
+    /// `{base_url}/chat/completions` (a trailing slash is tolerated).
+    pub base_url: String,
+    /// The model name sent in every request and reported by [`ChatModel::model`].
+    pub model: String,
+    /// Sent as `Authorization: Bearer …` when set; never printed by `Debug`.
+    pub api_key: Option<String>,
+    /// Sampling temperature (default 0: the most likely answer).
+    pub temperature: f32,
+    /// Longest answer, tokens (default 256).
+    pub max_tokens: u32,
+    /// Deadline of one HTTP request: connect, send, and the whole answer (default 30 s).
+    pub timeout: Duration,
+    /// Further requests after a retryable failure (default 2).
+    pub retries: u32,
+    /// Wait before the first retry, doubled for each next one (default 0.5 s).
+    pub backoff: Duration,
+}
+
+impl OpenAiConfig {
+    /// The defaults for `model` at `base_url`, with no API key.
+    pub fn new(base_url: impl Into<String>, model: impl Into<String>) -> Self {
+        Self {
+            base_url: base_url.into(),
+            model: model.into(),
+            api_key: None,
+            temperature: 0.0,
+            max_tokens: 256,
+            timeout: Duration::from_secs(30),
+            retries: 2,
+            backoff: Duration::from_millis(500),
+        }
+    }
+
+    /// The API key from `CONVOY_LLM_API_KEY`, else `OPENAI_API_KEY`; an empty variable
+    /// counts as unset.
+    pub fn api_key_from_env() -> Option<String> {
+        api_key_from(|name| std::env::var(name).ok())
+    }
+
+    /// The worst-case duration of one [`ChatModel::complete`] call:
+    /// `(retries + 1) × timeout + backoff × (2^retries − 1)`.
+    pub fn worst_case(&self) -> Duration {
+        let requests = self.retries.saturating_add(1);
+        let sleeps = (0..self.retries).fold(Duration::ZERO, |sum, retry| {
+            sum.saturating_add(backoff_before(self.backoff, retry))
+        });
+        self.timeout.saturating_mul(requests).saturating_add(sleeps)
+    }
+}
+
+impl std::fmt::Debug for OpenAiConfig {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("OpenAiConfig")
+            .field("base_url", &self.base_url)
+            .field("model", &self.model)
+            .field("api_key", &self.api_key.as_ref().map(|_| "<redacted>"))
+            .field("temperature", &self.temperature)
+            .field("max_tokens", &self.max_tokens)
+            .field("timeout", &self.timeout)
+            .field("retries", &self.retries)
+            .field("backoff", &self.backoff)
+            .finish()
+    }
+}
+
+fn api_key_from(lookup: impl Fn(&str) -> Option<String>) -> Option<String> {
+    API_KEY_VARS
+        .iter()
+        .filter_map(|name| lookup(name))
+        .find(|key| !key.is_empty())
+}
+
+/// The wait before retry number `retry` (0-based): `backoff × 2^retry`, saturating.
+fn backoff_before(backoff: Duration, retry: u32) -> Duration {
+    backoff.saturating_mul(1u32.checked_shl(retry).unwrap_or(u32::MAX))
+}
+
+/// A client of an OpenAI-compatible chat-completions endpoint.
+///
+/// One [`ChatModel::complete`] call makes at most `retries + 1` HTTP requests
+/// ([`OpenAi::last_requests`] tells how many it made). It retries, after
+/// `backoff × 2^n`, on transport errors (refused or reset connections) and on HTTP 429
+/// and 5xx; not on other 4xx, not on a malformed answer (asking again gets the same), and
+/// **not on a timeout**: a request that ran out its `timeout` has already spent the time
+/// the decision had, and another would overrun the step's decision deadline. Each request
+/// is bounded by `timeout` from connecting to the last byte of the answer, so a call
+/// lasts at most `(retries + 1) × timeout + backoff × (2^retries − 1)`
+/// ([`OpenAiConfig::worst_case`]): 91.5 s with the defaults. That bound is reached only
+/// by an endpoint that fails slowly with 5xx; one that stalls costs `timeout` once.
+pub struct OpenAi {
+    config: OpenAiConfig,
+    client: Client,
+    /// `{base_url}/chat/completions`, checked at construction.
+    endpoint: reqwest::Url,
+    /// `Bearer {api_key}`, marked sensitive.
+    auth: Option<HeaderValue>,
+    last_requests: u32,
+}
+
+impl std::fmt::Debug for OpenAi {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("OpenAi")
+            .field("config", &self.config)
+            .field("endpoint", &self.endpoint.as_str())
+            .field("last_requests", &self.last_requests)
+            .finish_non_exhaustive()
+    }
+}
+
+impl OpenAi {
+    /// A client for `config`. Fails when the base URL is not a URL, the API key is not a
+    /// valid header value, or the HTTP client cannot be built; nothing is sent yet.
+    ///
+    /// Do not create, use or drop it inside an async runtime (a Zenoh callback): the
+    /// blocking client runs its own runtime on a thread of its own.
+    pub fn new(config: OpenAiConfig) -> Result<Self, ModelError> {
+        let url = format!("{}/chat/completions", config.base_url.trim_end_matches('/'));
+        let endpoint = reqwest::Url::parse(&url)
+            .map_err(|e| ModelError::Transport(format!("invalid base URL {url:?}: {e}")))?;
+        if !matches!(endpoint.scheme(), "http" | "https") {
+            return Err(ModelError::Transport(format!(
+                "base URL {url:?} is not http or https"
+            )));
+        }
+        let auth = match &config.api_key {
+            Some(key) => {
+                let mut value = HeaderValue::try_from(format!("Bearer {key}")).map_err(|_| {
+                    ModelError::Transport("the API key is not a valid header value".to_owned())
+                })?;
+                value.set_sensitive(true);
+                Some(value)
+            }
+            None => None,
+        };
+        let client = Client::builder()
+            .timeout(config.timeout)
+            .connect_timeout(config.timeout)
+            // A redirect would turn the POST into a GET somewhere else: report it instead.
+            .redirect(reqwest::redirect::Policy::none())
+            .user_agent(concat!("convoy-agent/", env!("CARGO_PKG_VERSION")))
+            .build()
+            .map_err(|e| ModelError::Transport(format!("cannot build the HTTP client: {e}")))?;
+        Ok(Self {
+            config,
+            client,
+            endpoint,
+            auth,
+            last_requests: 0,
+        })
+    }
+
+    pub fn config(&self) -> &OpenAiConfig {
+        &self.config
+    }
+
+    /// How many HTTP requests the last [`ChatModel::complete`] call made, retries
+    /// included (0 before the first call), for the decision log's `llm_calls`.
+    pub fn last_requests(&self) -> u32 {
+        self.last_requests
+    }
+
+    /// One HTTP request and its answer, read and parsed.
+    fn request(&self, body: &[u8]) -> Result<Completion, ModelError> {
+        let timeout = self.config.timeout;
+        let started = Instant::now();
+        let mut request = self
+            .client
+            .post(self.endpoint.clone())
+            // The per-request timeout also bounds reading the body, as one deadline.
+            .timeout(timeout)
+            .header(CONTENT_TYPE, "application/json")
+            .body(body.to_vec());
+        if let Some(auth) = &self.auth {
+            request = request.header(AUTHORIZATION, auth.clone());
+        }
+        let response = request
+            .send()
+            .map_err(|e| send_error(&e, timeout, started))?;
+        let status = response.status();
+        if !status.is_success() {
+            // The excerpt is best effort: an error body that cannot be read is no reason
+            // to hide the status.
+            let body = read_capped(response, MAX_ERROR_BODY_BYTES, timeout, started)
+                .map(|(bytes, _)| excerpt(&bytes))
+                .unwrap_or_default();
+            return Err(ModelError::Http {
+                status: status.as_u16(),
+                body,
+            });
+        }
+        // A declared length past the cap is refused before reading.
+        if response
+            .content_length()
+            .is_some_and(|n| n > MAX_RESPONSE_BYTES as u64)
+        {
+            return Err(too_large());
+        }
+        let (bytes, complete) = read_capped(response, MAX_RESPONSE_BYTES, timeout, started)?;
+        if !complete {
+            return Err(too_large());
+        }
+        parse_completion(&bytes)
+    }
+}
+
+impl ChatModel for OpenAi {
+    fn model(&self) -> &str {
+        &self.config.model
+    }
+
+    fn complete(&mut self, messages: &[ChatMessage]) -> Result<Completion, ModelError> {
+        self.last_requests = 0;
+        let body = request_body(&self.config, messages)?;
+        let mut retry = 0;
+        loop {
+            self.last_requests += 1;
+            let result = self.request(&body);
+            match result {
+                Ok(completion) => {
+                    debug!(
+                        model = %self.config.model,
+                        requests = self.last_requests,
+                        prompt_tokens = completion.prompt_tokens,
+                        completion_tokens = completion.completion_tokens,
+                        "chat completion"
+                    );
+                    return Ok(completion);
+                }
+                Err(error) if retry < self.config.retries && is_retryable(&error) => {
+                    let wait = backoff_before(self.config.backoff, retry);
+                    warn!(
+                        model = %self.config.model,
+                        %error,
+                        retry = retry + 1,
+                        wait_ms = wait.as_millis() as u64,
+                        "chat completion failed, retrying"
+                    );
+                    std::thread::sleep(wait);
+                    retry += 1;
+                }
+                Err(error) => {
+                    warn!(
+                        model = %self.config.model,
+                        %error,
+                        requests = self.last_requests,
+                        "chat completion failed"
+                    );
+                    return Err(error);
+                }
+            }
+        }
+    }
+}
+
+/// Transport errors and the statuses that say "try again later".
+fn is_retryable(error: &ModelError) -> bool {
+    match error {
+        ModelError::Transport(_) => true,
+        ModelError::Http { status, .. } => *status == 429 || (500..600).contains(status),
+        ModelError::Timeout(_) | ModelError::Malformed(_) | ModelError::Engine(_) => false,
+    }
+}
+
+#[derive(Serialize)]
+struct RequestBody<'a> {
+    model: &'a str,
+    messages: Vec<WireMessage<'a>>,
+    temperature: f32,
+    max_tokens: u32,
+    stream: bool,
+}
+
+/// The API's message shape, kept apart from `ChatMessage`'s own serde (the wire type).
+#[derive(Serialize)]
+struct WireMessage<'a> {
+    role: &'static str,
+    content: &'a str,
+}
+
+fn request_body(config: &OpenAiConfig, messages: &[ChatMessage]) -> Result<Vec<u8>, ModelError> {
+    let body = RequestBody {
+        model: &config.model,
+        messages: messages
+            .iter()
+            .map(|m| WireMessage {
+                role: m.role.as_str(),
+                content: &m.content,
+            })
+            .collect(),
+        temperature: config.temperature,
+        max_tokens: config.max_tokens,
+        stream: false,
+    };
+    // Fails only for a non-finite temperature.
+    serde_json::to_vec(&body)
+        .map_err(|e| ModelError::Engine(format!("cannot encode the request: {e}")))
+}
+
+/// A send error as the caller should see it: a timeout (also one reqwest reports in other
+/// words once the deadline has passed) or a transport error with its causes.
+fn send_error(error: &reqwest::Error, timeout: Duration, started: Instant) -> ModelError {
+    if error.is_timeout() || started.elapsed() >= timeout {
+        ModelError::Timeout(timeout)
+    } else {
+        ModelError::Transport(error_chain(error))
+    }
+}
+
+/// Up to `limit` bytes of the body, and whether that was all of it: never more than
+/// `limit + 1` bytes are read or buffered.
+fn read_capped(
+    response: Response,
+    limit: usize,
+    timeout: Duration,
+    started: Instant,
+) -> Result<(Vec<u8>, bool), ModelError> {
+    let capacity = response
+        .content_length()
+        .map_or(8 * 1024, |n| n.min(limit as u64) as usize);
+    let mut bytes = Vec::with_capacity(capacity);
+    let read = response.take(limit as u64 + 1).read_to_end(&mut bytes);
+    match read {
+        Ok(_) if bytes.len() > limit => {
+            bytes.truncate(limit);
+            Ok((bytes, false))
+        }
+        Ok(_) => Ok((bytes, true)),
+        Err(e) if is_timeout_io(&e) || started.elapsed() >= timeout => {
+            Err(ModelError::Timeout(timeout))
+        }
+        Err(e) => Err(ModelError::Transport(format!(
+            "reading the answer: {}",
+            error_chain(&e)
+        ))),
+    }
+}
+
+fn is_timeout_io(error: &std::io::Error) -> bool {
+    if error.kind() == std::io::ErrorKind::TimedOut {
+        return true;
+    }
+    let mut source = error
+        .get_ref()
+        .map(|e| e as &(dyn std::error::Error + 'static));
+    while let Some(e) = source {
+        if e.downcast_ref::<reqwest::Error>()
+            .is_some_and(reqwest::Error::is_timeout)
+        {
+            return true;
+        }
+        source = e.source();
+    }
+    false
+}
+
+fn too_large() -> ModelError {
+    ModelError::Malformed(format!(
+        "response larger than {} MiB",
+        MAX_RESPONSE_BYTES / (1024 * 1024)
+    ))
+}
+
+/// The text, token counts and nothing else of a chat-completions answer. Lenient where
+/// the API is optional (`usage`), strict where the answer is (`choices[0].message.content`).
+fn parse_completion(bytes: &[u8]) -> Result<Completion, ModelError> {
+    let value: serde_json::Value = serde_json::from_slice(bytes)
+        .map_err(|e| ModelError::Malformed(format!("not JSON ({e}): {:?}", excerpt(bytes))))?;
+    let Some(text) = value
+        .pointer("/choices/0/message/content")
+        .and_then(serde_json::Value::as_str)
+    else {
+        // Some servers answer 200 with an `error` object; say what it said.
+        let detail = match value.get("error") {
+            Some(error) => format!(": error {:?}", excerpt(error.to_string().as_bytes())),
+            None => String::new(),
+        };
+        return Err(ModelError::Malformed(format!(
+            "no choices[0].message.content{detail}"
+        )));
+    };
+    let tokens = |pointer: &str| {
+        value
+            .pointer(pointer)
+            .and_then(serde_json::Value::as_u64)
+            .map_or(0, |n| u32::try_from(n).unwrap_or(u32::MAX))
+    };
+    Ok(Completion {
+        text: text.to_owned(),
+        prompt_tokens: tokens("/usage/prompt_tokens"),
+        completion_tokens: tokens("/usage/completion_tokens"),
+        scores: Vec::new(),
+    })
+}
+
+/// At most [`EXCERPT_CHARS`] characters of a body (`…` ending a cut one), lossily
+/// decoded, control characters escaped so an excerpt stays one log line.
+fn excerpt(bytes: &[u8]) -> String {
+    let text = String::from_utf8_lossy(&bytes[..bytes.len().min(EXCERPT_CHARS * 4)]);
+    let mut chars = text.chars().flat_map(|c| {
+        let escaped: Vec<char> = if c.is_control() {
+            c.escape_default().collect()
+        } else {
+            vec![c]
+        };
+        escaped
+    });
+    let mut out: String = chars.by_ref().take(EXCERPT_CHARS).collect();
+    if chars.next().is_some() || bytes.len() > EXCERPT_CHARS * 4 {
+        out.pop();
+        out.push('…');
+    }
+    out
+}
+
+/// An error and its causes, `: `-separated, without repeats.
+fn error_chain(error: &(dyn std::error::Error + 'static)) -> String {
+    let mut out = error.to_string();
+    let mut source = error.source();
+    while let Some(e) = source {
+        let text = e.to_string();
+        if !out.contains(&text) {
+            out.push_str(": ");
+            out.push_str(&text);
+        }
+        source = e.source();
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use convoy_proto::Role;
+
+    #[test]
+    fn api_key_prefers_convoy_and_skips_empty() {
+        fn vars<'a>(pairs: &'a [(&str, &str)]) -> impl Fn(&str) -> Option<String> + 'a {
+            move |name: &str| {
+                pairs
+                    .iter()
+                    .find(|(k, _)| *k == name)
+                    .map(|(_, v)| (*v).to_owned())
+            }
+        }
+        let both = [("CONVOY_LLM_API_KEY", "c"), ("OPENAI_API_KEY", "o")];
+        assert_eq!(api_key_from(vars(&both)), Some("c".to_owned()));
+        assert_eq!(
+            api_key_from(vars(&[("OPENAI_API_KEY", "o")])),
+            Some("o".to_owned())
+        );
+        let empty = [("CONVOY_LLM_API_KEY", ""), ("OPENAI_API_KEY", "o")];
+        assert_eq!(api_key_from(vars(&empty)), Some("o".to_owned()));
+        assert_eq!(api_key_from(vars(&[])), None);
+    }
+
+    #[test]
+    fn worst_case_of_the_defaults() {
+        let config = OpenAiConfig::new("http://localhost:11434/v1", "m");
+        assert_eq!(config.worst_case(), Duration::from_millis(91_500));
+        let huge = OpenAiConfig {
+            retries: 40,
+            ..config
+        };
+        // Saturates instead of overflowing.
+        assert!(huge.worst_case() > Duration::from_secs(1_000_000));
+    }
+
+    #[test]
+    fn request_body_has_the_api_shape() {
+        let config = OpenAiConfig::new("http://x/v1", "llama3.3");
+        let messages = [
+            ChatMessage::new(Role::System, "be safe"),
+            ChatMessage::new(Role::User, "lane?"),
+        ];
+        let body: serde_json::Value =
+            serde_json::from_slice(&request_body(&config, &messages).unwrap()).unwrap();
+        assert_eq!(
+            body,
+            serde_json::json!({
+                "model": "llama3.3",
+                "messages": [
+                    {"role": "system", "content": "be safe"},
+                    {"role": "user", "content": "lane?"},
+                ],
+                "temperature": 0.0,
+                "max_tokens": 256,
+                "stream": false,
+            })
+        );
+    }
+
+    #[test]
+    fn parses_text_and_optional_usage() {
+        let answer = br##"{"choices":[{"message":{"role":"assistant","content":"ok #### 2"}}],
+            "usage":{"prompt_tokens":12,"completion_tokens":3}}"##;
+        let c = parse_completion(answer).unwrap();
+        assert_eq!(
+            (c.text.as_str(), c.prompt_tokens, c.completion_tokens),
+            ("ok #### 2", 12, 3)
+        );
+        assert!(c.scores.is_empty());
+        let no_usage = br#"{"choices":[{"message":{"content":"x"}}],"usage":{"prompt_tokens":-1}}"#;
+        let c = parse_completion(no_usage).unwrap();
+        assert_eq!((c.prompt_tokens, c.completion_tokens), (0, 0));
+    }
+
+    #[test]
+    fn a_200_error_object_is_quoted() {
+        let err = parse_completion(br#"{"error":{"message":"model not found"}}"#).unwrap_err();
+        let ModelError::Malformed(text) = err else {
+            panic!("{err:?}")
+        };
+        assert!(text.contains("model not found"), "{text}");
+    }
+
+    #[test]
+    fn excerpt_is_short_and_one_line() {
+        let long = "é".repeat(1000) + "\n";
+        let e = excerpt(long.as_bytes());
+        assert_eq!(e.chars().count(), EXCERPT_CHARS);
+        assert!(e.ends_with('…'));
+        assert_eq!(excerpt(b"short"), "short");
+        assert!(excerpt(b"a\nb\xff").starts_with("a\\nb"));
+    }
+
+    #[test]
+    fn construction_checks_the_url_and_key_but_sends_nothing() {
+        assert!(OpenAi::new(OpenAiConfig::new("not a url", "m")).is_err());
+        assert!(OpenAi::new(OpenAiConfig::new("ftp://host/v1", "m")).is_err());
+        let bad_key = OpenAiConfig {
+            api_key: Some("line\nbreak".to_owned()),
+            ..OpenAiConfig::new("http://localhost:1/v1", "m")
+        };
+        assert!(OpenAi::new(bad_key).is_err());
+        let ok = OpenAi::new(OpenAiConfig::new("http://localhost:11434/v1/", "m")).unwrap();
+        assert_eq!(
+            ok.endpoint.as_str(),
+            "http://localhost:11434/v1/chat/completions"
+        );
+        assert_eq!(ok.model(), "m");
+        assert_eq!(ok.last_requests(), 0);
+    }
+
+    #[test]
+    fn debug_hides_the_key() {
+        let config = OpenAiConfig {
+            api_key: Some("sk-secret".to_owned()),
+            ..OpenAiConfig::new("http://localhost:11434/v1", "m")
+        };
+        assert!(!format!("{config:?}").contains("sk-secret"));
+        let client = OpenAi::new(config).unwrap();
+        assert!(!format!("{client:?}").contains("sk-secret"));
+    }
+}
