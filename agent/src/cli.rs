@@ -4,6 +4,7 @@
 use crate::policy::{Backend, Rules};
 use crate::reasoning::local::{LocalConfig, LocalMode, LocalModel, MODEL_FILE};
 use crate::reasoning::model::{ModelBackend, SkipPolicy};
+use crate::reasoning::openai::{OpenAi, OpenAiConfig};
 use crate::reasoning::prompt::Mission;
 use crate::reasoning::replay::Replay;
 use crate::PromptLogging;
@@ -17,6 +18,8 @@ use std::path::PathBuf;
 pub enum Llm {
     /// SmolLM2-135M-Instruct in-process (llama.cpp), no server.
     Local,
+    /// Any OpenAI-compatible chat-completions endpoint (`--llm-url`, `--llm-model`).
+    Openai,
     /// The avoid task's driving intentions applied as rules: instant, deterministic.
     Rules,
     /// Decisions read from a decision log (`--replay FILE`).
@@ -27,6 +30,7 @@ impl Llm {
     pub fn as_str(self) -> &'static str {
         match self {
             Llm::Local => "local",
+            Llm::Openai => "openai",
             Llm::Rules => "rules",
             Llm::Replay => "replay",
         }
@@ -72,9 +76,27 @@ pub struct ReasoningArgs {
     /// How the local model answers.
     #[arg(long, value_enum, default_value = "score")]
     pub local_mode: LocalModeArg,
-    /// Longest generated answer, tokens.
-    #[arg(long, default_value_t = 96)]
-    pub llm_max_tokens: u32,
+    /// Longest generated answer, tokens (local: 96 when unset; openai: 256).
+    #[arg(long)]
+    pub llm_max_tokens: Option<u32>,
+    /// The API root of an OpenAI-compatible endpoint (`--llm openai`), e.g. Ollama's
+    /// `http://localhost:11434/v1`. The key comes from CONVOY_LLM_API_KEY or
+    /// OPENAI_API_KEY.
+    #[arg(long)]
+    pub llm_url: Option<String>,
+    /// The model to ask at `--llm-url` (e.g. `llama3.3`).
+    #[arg(long)]
+    pub llm_model: Option<String>,
+    /// Sampling temperature of `--llm openai`.
+    #[arg(long, default_value_t = 0.0)]
+    pub llm_temperature: f32,
+    /// Deadline of one request to the endpoint, seconds. With the retries and one
+    /// checker re-prompt, a decision's worst case stays under the decision deadline.
+    #[arg(long, default_value_t = 20.0)]
+    pub llm_timeout: f64,
+    /// Further requests after a transport error, HTTP 429 or 5xx (not after a timeout).
+    #[arg(long, default_value_t = 1)]
+    pub llm_retries: u32,
     /// Do not ask the model again while the scene has not changed materially (the
     /// decision keeps the targets and is logged as `skipped`). Default: on for `local`,
     /// off otherwise.
@@ -105,8 +127,12 @@ impl ReasoningArgs {
                 LocalModeArg::Generate => "generate",
             }
             .to_owned(),
-            "--llm-max-tokens".to_owned(),
-            self.llm_max_tokens.to_string(),
+            "--llm-temperature".to_owned(),
+            self.llm_temperature.to_string(),
+            "--llm-timeout".to_owned(),
+            self.llm_timeout.to_string(),
+            "--llm-retries".to_owned(),
+            self.llm_retries.to_string(),
             "--reask-after".to_owned(),
             self.reask_after.to_string(),
             "--log-prompts".to_owned(),
@@ -116,6 +142,15 @@ impl ReasoningArgs {
             }
             .to_owned(),
         ];
+        if let Some(n) = self.llm_max_tokens {
+            a.extend(["--llm-max-tokens".to_owned(), n.to_string()]);
+        }
+        if let Some(u) = &self.llm_url {
+            a.extend(["--llm-url".to_owned(), u.clone()]);
+        }
+        if let Some(m) = &self.llm_model {
+            a.extend(["--llm-model".to_owned(), m.clone()]);
+        }
         if let Some(m) = &self.model {
             a.extend(["--model".to_owned(), m.display().to_string()]);
         }
@@ -151,6 +186,35 @@ impl ReasoningArgs {
         }
     }
 
+    /// The endpoint settings of `--llm openai`.
+    pub fn openai_config(&self) -> anyhow::Result<OpenAiConfig> {
+        let url = self
+            .llm_url
+            .clone()
+            .context("--llm openai needs --llm-url (e.g. http://localhost:11434/v1)")?;
+        let model = self
+            .llm_model
+            .clone()
+            .context("--llm openai needs --llm-model (e.g. llama3.3)")?;
+        let timeout = std::time::Duration::try_from_secs_f64(self.llm_timeout)
+            .ok()
+            .filter(|d| !d.is_zero())
+            .with_context(|| {
+                format!(
+                    "--llm-timeout {}: not a positive duration",
+                    self.llm_timeout
+                )
+            })?;
+        Ok(OpenAiConfig {
+            api_key: OpenAiConfig::api_key_from_env(),
+            temperature: self.llm_temperature,
+            max_tokens: self.llm_max_tokens.unwrap_or(256),
+            timeout,
+            retries: self.llm_retries,
+            ..OpenAiConfig::new(url, model)
+        })
+    }
+
     /// The backend of vehicle `id`.
     pub fn backend(&self, id: &VehicleId) -> anyhow::Result<Box<dyn Backend>> {
         Ok(match self.llm {
@@ -162,6 +226,17 @@ impl ReasoningArgs {
                     .context("--llm replay needs --replay FILE (a decisions.jsonl)")?;
                 Box::new(Replay::load(path, id)?)
             }
+            Llm::Openai => {
+                let config = self.openai_config()?;
+                let model =
+                    OpenAi::new(config).map_err(|e| anyhow::anyhow!("--llm openai: {e}"))?;
+                Box::new(ModelBackend::new(
+                    "openai",
+                    model,
+                    Mission::avoid(8),
+                    self.skip(false),
+                ))
+            }
             Llm::Local => {
                 let cfg = LocalConfig {
                     threads: self.llm_threads,
@@ -169,7 +244,7 @@ impl ReasoningArgs {
                         LocalModeArg::Score => LocalMode::Score,
                         LocalModeArg::Generate => LocalMode::Generate,
                     },
-                    max_tokens: self.llm_max_tokens,
+                    max_tokens: self.llm_max_tokens.unwrap_or(96),
                     ..LocalConfig::new(self.model_path())
                 };
                 let model = LocalModel::load(&cfg)?;

@@ -21,7 +21,7 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Cmd {
     /// Run one episode and write its results.
-    Run(RunArgs),
+    Run(Box<RunArgs>),
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -131,7 +131,7 @@ fn real_main() -> Result<std::process::ExitCode> {
     let cli = Cli::parse();
     let shutdown = Shutdown::on_signals().context("cannot install signal handlers")?;
     match cli.command {
-        Cmd::Run(args) => run(args, &shutdown),
+        Cmd::Run(args) => run(*args, &shutdown),
         Cmd::Bench {
             which: BenchCmd::Loop { json, out, sumo },
         } => {
@@ -211,6 +211,10 @@ fn run(args: RunArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
                 anyhow::bail!("--replay {}: no such file", path.display());
             }
             reasoning.replay = Some(std::path::absolute(path)?);
+        }
+        Llm::Openai => {
+            // Refuse missing flags here, once, rather than in every agent.
+            reasoning.openai_config()?;
         }
         Llm::Rules => {}
     }

@@ -83,7 +83,10 @@ fn check_results(out: &std::path::Path) -> anyhow::Result<serde_json::Value> {
 #[test]
 fn avoid_episode_is_deterministic_under_load() -> anyhow::Result<()> {
     let a = temp_dir("episode-a");
-    let child = spawn_run(&["--env-vehicles", "20", "--seed", "1"], &a)?;
+    let child = spawn_run(
+        &["--llm", "rules", "--env-vehicles", "20", "--seed", "1"],
+        &a,
+    )?;
     // During the run: one convoy-agent process per CAV (and one bridge).
     let agents = poll(Duration::from_secs(60), "8 agent processes", || {
         let procs = fleet_processes(&a);
@@ -119,7 +122,10 @@ fn avoid_episode_is_deterministic_under_load() -> anyhow::Result<()> {
         })
         .collect::<Result<_, _>>()?;
     let b = temp_dir("episode-b");
-    let result = run_to_end(&["--env-vehicles", "20", "--seed", "1"], &b);
+    let result = run_to_end(
+        &["--llm", "rules", "--env-vehicles", "20", "--seed", "1"],
+        &b,
+    );
     for h in &mut hogs {
         let _ = h.kill();
         let _ = h.wait();
@@ -143,6 +149,8 @@ fn ten_hertz_beacons_run_to_a_verdict() -> anyhow::Result<()> {
         .current_dir(&base)
         .args([
             "run",
+            "--llm",
+            "rules",
             "--env-vehicles",
             "30",
             "--seed",

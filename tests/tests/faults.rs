@@ -26,7 +26,10 @@ fn wait_for_rows(out: &std::path::Path, lines: usize) -> anyhow::Result<()> {
 #[test]
 fn killed_agent_degrades_the_run_but_it_ends() -> anyhow::Result<()> {
     let out = temp_dir("kill-agent");
-    let child = spawn_run(&["--env-vehicles", "20", "--seed", "3"], &out)?;
+    let child = spawn_run(
+        &["--llm", "rules", "--env-vehicles", "20", "--seed", "3"],
+        &out,
+    )?;
     wait_for_rows(&out, 800)?;
     let pid = poll(Duration::from_secs(5), "veh3's process", || {
         pid_of(&out, "convoy-agent", Some("--id veh3 "))
@@ -69,7 +72,10 @@ fn killed_agent_degrades_the_run_but_it_ends() -> anyhow::Result<()> {
 #[test]
 fn sumo_dying_mid_run_aborts_cleanly() -> anyhow::Result<()> {
     let out = temp_dir("kill-sumo");
-    let child = spawn_run(&["--env-vehicles", "20", "--seed", "4"], &out)?;
+    let child = spawn_run(
+        &["--llm", "rules", "--env-vehicles", "20", "--seed", "4"],
+        &out,
+    )?;
     wait_for_rows(&out, 400)?;
     let pid = poll(Duration::from_secs(5), "SUMO", || {
         pid_of(&out, "sumo", None)
@@ -88,7 +94,10 @@ fn sumo_dying_mid_run_aborts_cleanly() -> anyhow::Result<()> {
 #[test]
 fn interrupt_stops_everything() -> anyhow::Result<()> {
     let out = temp_dir("sigint");
-    let child = spawn_run(&["--env-vehicles", "20", "--seed", "5"], &out)?;
+    let child = spawn_run(
+        &["--llm", "rules", "--env-vehicles", "20", "--seed", "5"],
+        &out,
+    )?;
     wait_for_rows(&out, 100)?;
     kill(Pid::from_raw(child.id() as i32), Signal::SIGINT)?;
     let (code, stdout, stderr) = wait_with_timeout(child, Duration::from_secs(30))?;
@@ -104,7 +113,10 @@ fn interrupt_stops_everything() -> anyhow::Result<()> {
 #[test]
 fn malformed_payloads_and_unknown_ids_are_refused() -> anyhow::Result<()> {
     let out = temp_dir("garbage");
-    let child = spawn_run(&["--env-vehicles", "20", "--seed", "6"], &out)?;
+    let child = spawn_run(
+        &["--llm", "rules", "--env-vehicles", "20", "--seed", "6"],
+        &out,
+    )?;
     let (run, endpoint) = poll(Duration::from_secs(30), "bus.json", || bus_of(&out))?;
     wait_for_rows(&out, 50)?;
     let status = std::process::Command::new(bin("convoy-fault-publisher"))

@@ -9,11 +9,14 @@
 //! - [`model`]: the [`model::ChatModel`] seam, and [`model::ModelBackend`]: any chat
 //!   model as a decision backend (checker re-prompt, `rules` fallback, skipping).
 //! - [`local`]: SmolLM2 in-process through llama.cpp.
+//! - [`openai`]: [`openai::OpenAi`], a client of an OpenAI-compatible chat-completions
+//!   endpoint (Ollama, vLLM, llama.cpp server, OpenAI).
 //! - [`replay`]: decisions read back from a decision log.
 
 pub mod answer;
 pub mod local;
 pub mod model;
+pub mod openai;
 pub mod prompt;
 pub mod replay;
 pub mod scene;

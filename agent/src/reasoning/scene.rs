@@ -1,7 +1,9 @@
 //! The scene description (REFERENCE, Prompts: scenario description): what the agent
 //! knows, as a value for the decision log ([`describe`]) and as compact text for the
-//! model ([`text`]). Every number the model reads costs prompt time on a small CPU
-//! model, so distances are whole metres and speeds have one decimal.
+//! model ([`text`]). Every digit the model reads is a token of prompt time on a small
+//! CPU model, so the text is terse: whole metres, whole m/s for other vehicles, an
+//! acceleration only when it is at least 0.5 m/s², no ids for environment vehicles
+//! (the value keeps all of it, exactly).
 //!
 //! [`Fingerprint`] says when a scene has changed materially, so that a model need not
 //! be asked again about the same situation.
@@ -102,7 +104,7 @@ pub fn text(d: &SceneDescription) -> String {
             };
             let _ = writeln!(
                 t,
-                "- {}: {} in lane {}, {:.0} m {dir}, {:.1} m/s.",
+                "- {}: {}, lane {}, {:.0} m {dir}, {:.0} m/s.",
                 n.slot, n.id, n.lane, n.distance, n.speed
             );
         }
@@ -113,10 +115,16 @@ pub fn text(d: &SceneDescription) -> String {
 fn sighting_text(s: Option<&Sighting>, dir: &str) -> String {
     match s {
         None => format!("no vehicle {dir}"),
-        Some(s) => format!(
-            "{dir} {} at {:.0} m, {:.1} m/s, accel {:.1} m/s²",
-            s.id, s.distance, s.speed, s.accel
-        ),
+        Some(s) => {
+            let accel = if s.accel <= -0.5 {
+                format!(", braking {:.1} m/s²", -s.accel)
+            } else if s.accel >= 0.5 {
+                format!(", speeding up {:.1} m/s²", s.accel)
+            } else {
+                String::new()
+            };
+            format!("{dir} {:.0} m at {:.0} m/s{accel}", s.distance, s.speed)
+        }
     }
 }
 
@@ -210,7 +218,9 @@ mod tests {
     fn golden_avoid_scene() {
         let mut slow = vehicle("env5", 155.3, 1, 20.14);
         slow.accel = -0.52;
-        let env = [slow, vehicle("env2", 80.0, 0, 22.0)];
+        let mut other = vehicle("env2", 80.0, 0, 22.0);
+        other.accel = 0.3;
+        let env = [slow, other];
         let nb = Neighbours {
             back: Some(peer(1, 110.0, 1)),
             front_left: Some(peer(4, 125.2, 2)),
@@ -222,12 +232,12 @@ mod tests {
             "Road: 3 lanes, lane 0 rightmost, lane 2 leftmost.\n\
              You: veh3, convoy vehicle in lane 1, at 120 m, 24.8 m/s (target 25.0 m/s), keeping your lane.\n\
              Other vehicles:\n\
-             - lane 0: no vehicle ahead; behind env2 at 40 m, 22.0 m/s, accel 0.0 m/s².\n\
-             - lane 1: ahead env5 at 35 m, 20.1 m/s, accel -0.5 m/s²; no vehicle behind.\n\
+             - lane 0: no vehicle ahead; behind 40 m at 22 m/s.\n\
+             - lane 1: ahead 35 m at 20 m/s, braking 0.5 m/s²; no vehicle behind.\n\
              - lane 2: no vehicle ahead; no vehicle behind.\n\
              Convoy neighbours:\n\
-             - back: veh1 in lane 1, 10 m behind, 25.0 m/s.\n\
-             - front-left: veh4 in lane 2, 5 m ahead, 25.0 m/s.\n"
+             - back: veh1, lane 1, 10 m behind, 25 m/s.\n\
+             - front-left: veh4, lane 2, 5 m ahead, 25 m/s.\n"
         );
         assert_eq!(d.traffic.len(), 3);
         assert_eq!(d.traffic[1].ahead.as_ref().map(|s| s.distance), Some(35.3));

@@ -1,0 +1,105 @@
+//! The `local` backend on a real scene with real inference: SmolLM2 through llama.cpp,
+//! from the file the setup command fetched.
+
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
+use convoy_agent::cli::default_model_path;
+use convoy_agent::neighbours::Neighbours;
+use convoy_agent::params::Params;
+use convoy_agent::policy::{Backend, Scene};
+use convoy_agent::reasoning::local::{LocalConfig, LocalMode, LocalModel};
+use convoy_agent::reasoning::model::{ModelBackend, SkipPolicy};
+use convoy_agent::reasoning::prompt::Mission;
+use convoy_proto::{DecisionSource, RoadInfo, TaskKind, VehicleId, VehicleState};
+
+fn vehicle(id: &str, x: f64, lane: u8, speed: f64) -> VehicleState {
+    VehicleState {
+        id: id.parse().expect("id"),
+        x,
+        y: -3.6 + 3.6 * f64::from(lane),
+        speed,
+        accel: 0.0,
+        lane,
+        heading: 0.0,
+        length: 4.0,
+        width: 1.8,
+    }
+}
+
+fn decide(mode: LocalMode) -> convoy_agent::policy::Decision {
+    let cfg = LocalConfig {
+        mode,
+        max_tokens: 48,
+        ..LocalConfig::new(default_model_path())
+    };
+    let model = LocalModel::load(&cfg).expect("the local model loads (run scripts/setup)");
+    let mut backend = ModelBackend::new("local", model, Mission::avoid(8), SkipPolicy::NEVER);
+    let ego = vehicle(VehicleId::cav(7).as_str(), 200.0, 1, 25.0);
+    let env = [
+        vehicle("env3", 225.0, 1, 18.0),
+        vehicle("env4", 260.0, 2, 22.0),
+    ];
+    let road = RoadInfo {
+        lanes: 3,
+        lane_width: 3.6,
+        lane0_y: -3.6,
+        length: 1000.0,
+        speed_limit: 35.0,
+    };
+    let p = Params::default();
+    let nb = Neighbours::default();
+    let scene = Scene {
+        step: 100,
+        ego: &ego,
+        speed: 25.0,
+        lane: 1,
+        target_lane: 1,
+        target_speed: 25.0,
+        changing_lanes: false,
+        road: &road,
+        env: &env,
+        neighbours: &nb,
+        peers: &[],
+        task: TaskKind::Avoid,
+        params: &p,
+    };
+    backend.decide(&scene)
+}
+
+#[test]
+fn scoring_gives_a_legal_action_and_the_five_scores() {
+    let d = decide(LocalMode::Score);
+    assert_eq!(
+        d.trace.source,
+        DecisionSource::Model,
+        "{:?}",
+        d.trace.fallback_reason
+    );
+    assert_eq!(d.trace.scores.len(), 5);
+    let best = d
+        .trace
+        .scores
+        .iter()
+        .enumerate()
+        .max_by(|a, b| a.1.total_cmp(b.1))
+        .map(|(i, _)| i)
+        .expect("scores");
+    assert_eq!(usize::from(d.action.id()), best);
+    assert!(d.trace.scores.iter().all(|s| s.is_finite() && *s <= 0.0));
+    assert!(d.trace.prompt_tokens > 100);
+}
+
+#[test]
+fn generation_writes_the_models_own_text() {
+    let d = decide(LocalMode::Generate);
+    let response = d.trace.response.clone().expect("a response");
+    assert!(!response.trim().is_empty());
+    assert!(d.trace.completion_tokens > 0);
+    // A 135M model may or may not follow the format: either it did, or the checker and
+    // the fallback took over, and it says which.
+    match d.trace.source {
+        DecisionSource::Model | DecisionSource::Checker => assert!(d.trace.raw_action.is_some()),
+        DecisionSource::Fallback => assert!(d.trace.fallback_reason.is_some()),
+        other => panic!("unexpected source {other:?}"),
+    }
+}

@@ -1,0 +1,206 @@
+//! The reasoning module end to end: the local model deciding in a real run, an
+//! OpenAI-compatible endpoint that misbehaves in every way, and exact replay.
+
+use anyhow::Context;
+use convoy_e2e::*;
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+
+fn decisions(out: &std::path::Path) -> anyhow::Result<Vec<serde_json::Value>> {
+    let text = std::fs::read_to_string(out.join("decisions.jsonl"))?;
+    text.lines()
+        .map(|l| serde_json::from_str(l).context("decisions.jsonl line"))
+        .collect()
+}
+
+#[test]
+fn replay_reproduces_a_recorded_run_byte_for_byte() -> anyhow::Result<()> {
+    let dir = temp_dir("replay");
+    let (a, b) = (dir.join("a"), dir.join("b"));
+    let (code, _, stderr) = run_to_end(
+        &["--llm", "rules", "--env-vehicles", "20", "--seed", "3"],
+        &a,
+    )?;
+    assert_eq!(code, 0, "{stderr}");
+    let log = a.join("decisions.jsonl");
+    let log = log.to_str().context("path")?;
+    let (code, stdout, stderr) = run_to_end(
+        &[
+            "--llm",
+            "replay",
+            "--replay",
+            log,
+            "--env-vehicles",
+            "20",
+            "--seed",
+            "3",
+        ],
+        &b,
+    )?;
+    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    let csv_a = std::fs::read(a.join("steps.csv"))?;
+    let csv_b = std::fs::read(b.join("steps.csv"))?;
+    assert!(
+        csv_a == csv_b,
+        "replayed steps.csv differs from the recorded one"
+    );
+    let (da, db) = (decisions(&a)?, decisions(&b)?);
+    assert_eq!(da.len(), db.len());
+    for (x, y) in da.iter().zip(&db) {
+        assert_eq!(
+            (&x["step"], &x["vehicle"], &x["action"]),
+            (&y["step"], &y["vehicle"], &y["action"])
+        );
+        assert_eq!(y["source"], "replay");
+    }
+    // A missing replay file is a clear error before anything starts.
+    let (code, _, stderr) = run_to_end(
+        &["--llm", "replay", "--replay", "/nonexistent.jsonl"],
+        &dir.join("c"),
+    )?;
+    assert_eq!(code, 2);
+    assert!(stderr.contains("no such file"), "{stderr}");
+    Ok(())
+}
+
+#[test]
+fn a_misbehaving_endpoint_gets_checker_prompts_and_fallbacks_and_the_run_goes_on(
+) -> anyhow::Result<()> {
+    let mut server = Command::new(bin("convoy-fake-llm"))
+        .args(["--stall-ms", "3000"])
+        .stdout(Stdio::piped())
+        .spawn()?;
+    let mut line = String::new();
+    BufReader::new(server.stdout.take().context("stdout")?).read_line(&mut line)?;
+    let port = line
+        .trim()
+        .strip_prefix("port ")
+        .context("port line")?
+        .to_owned();
+    let url = format!("http://127.0.0.1:{port}/v1");
+    let out = temp_dir("openai").join("r");
+    let result = run_to_end(
+        &[
+            "--llm",
+            "openai",
+            "--llm-url",
+            &url,
+            "--llm-model",
+            "fake",
+            "--llm-timeout",
+            "0.5",
+            "--env-vehicles",
+            "20",
+            "--seed",
+            "1",
+            "--max-steps",
+            "200",
+        ],
+        &out,
+    );
+    let _ = server.kill();
+    let _ = server.wait();
+    let (code, stdout, stderr) = result?;
+    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    let s = summary(&out)?;
+    assert_ne!(s["verdict"], "aborted", "{s}");
+    let sources = &s["decision_sources"];
+    for src in ["model", "checker", "fallback"] {
+        assert!(
+            sources[src].as_u64().unwrap_or(0) > 0,
+            "no {src} decision: {s}"
+        );
+    }
+    assert_eq!(s["fallbacks"], sources["fallback"]);
+    let lines = decisions(&out)?;
+    let reasons: Vec<&str> = lines
+        .iter()
+        .filter(|d| d["source"] == "fallback")
+        .map(|d| d["fallback_reason"].as_str().unwrap_or(""))
+        .collect();
+    // An answer without `####` and an out-of-range id both go to the checker, which
+    // this endpoint answers; a body that is not JSON and a stall fall back.
+    for needle in ["malformed response", "timeout"] {
+        assert!(
+            reasons.iter().any(|r| r.contains(needle)),
+            "no fallback for {needle}: {reasons:?}"
+        );
+    }
+    for d in &lines {
+        assert_eq!(d["model"], "fake");
+        assert!(d["prompt"].is_array(), "{d}");
+        assert!(d["scene"].is_object(), "{d}");
+        let action = d["action"].as_u64().unwrap_or(99);
+        assert!(action <= 4, "{d}");
+        if d["source"] == "model" {
+            assert_eq!(d["raw_action"], 3, "{d}");
+            assert_eq!(d["prompt_tokens"], 321);
+        }
+        if d["source"] == "checker" {
+            // The first answer, the checker's, and any retry after an HTTP 500.
+            assert!(d["llm_calls"].as_u64().unwrap_or(0) >= 2, "{d}");
+            assert!(d["response"]
+                .as_str()
+                .unwrap_or("")
+                .contains("--- checker ---"));
+        }
+    }
+    let calls: u64 = lines
+        .iter()
+        .map(|d| d["llm_calls"].as_u64().unwrap_or(0))
+        .sum();
+    assert_eq!(s["llm_calls"].as_u64(), Some(calls));
+    Ok(())
+}
+
+#[test]
+fn the_local_model_decides_in_a_real_run_and_its_scores_are_logged() -> anyhow::Result<()> {
+    let out = temp_dir("local").join("r");
+    let (code, stdout, stderr) = run_to_end(
+        &[
+            "--env-vehicles",
+            "20",
+            "--seed",
+            "1",
+            "--max-steps",
+            "60",
+            "--log-prompts",
+            "hash",
+        ],
+        &out,
+    )?;
+    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    let s = summary(&out)?;
+    assert_eq!(s["backend"], "local");
+    let lines = decisions(&out)?;
+    let asked: Vec<&serde_json::Value> = lines.iter().filter(|d| d["source"] == "model").collect();
+    assert!(!asked.is_empty(), "the model was never asked: {s}");
+    for d in asked {
+        assert_eq!(d["model"], "SmolLM2-135M-Instruct");
+        let scores = d["scores"].as_array().context("scores")?;
+        assert_eq!(scores.len(), 5, "{d}");
+        assert!(
+            scores.iter().all(|x| x.as_f64().is_some_and(|v| v <= 0.0)),
+            "{d}"
+        );
+        // The applied action is the best-scored one (all five are legal here or IDLE).
+        assert_eq!(
+            d["raw_action"],
+            d["response"]
+                .as_str()
+                .unwrap_or("")
+                .rsplit("#### ")
+                .next()
+                .unwrap_or("")
+                .parse::<u64>()
+                .unwrap_or(99)
+        );
+        assert!(
+            d["prompt"].is_null() && d["prompt_hash"].as_str().is_some_and(|h| h.len() == 64),
+            "{d}"
+        );
+        assert!(d["prompt_tokens"].as_u64().unwrap_or(0) > 100, "{d}");
+    }
+    assert_eq!(s["fallbacks"], 0, "{s}");
+    Ok(())
+}
