@@ -8,7 +8,6 @@ use crate::reasoning::openai::{OpenAi, OpenAiConfig};
 use crate::reasoning::prompt::Mission;
 use crate::reasoning::replay::Replay;
 use crate::PromptLogging;
-use anyhow::Context as _;
 use clap::ValueEnum;
 use convoy_proto::VehicleId;
 use std::path::PathBuf;
@@ -51,6 +50,15 @@ pub enum LocalModeArg {
     Score,
     /// Generate a reasoning text and `#### <id>`.
     Generate,
+}
+
+impl From<LocalModeArg> for LocalMode {
+    fn from(m: LocalModeArg) -> Self {
+        match m {
+            LocalModeArg::Score => LocalMode::Score,
+            LocalModeArg::Generate => LocalMode::Generate,
+        }
+    }
 }
 
 /// How decision logs keep prompts.
@@ -187,24 +195,33 @@ impl ReasoningArgs {
     }
 
     /// The endpoint settings of `--llm openai`.
-    pub fn openai_config(&self) -> anyhow::Result<OpenAiConfig> {
-        let url = self
-            .llm_url
-            .clone()
-            .context("--llm openai needs --llm-url (e.g. http://localhost:11434/v1)")?;
+    pub fn openai_config(&self) -> Result<OpenAiConfig, CliError> {
+        let bad = |s: String| CliError::Flag(s);
+        let url = self.llm_url.clone().ok_or_else(|| {
+            bad("--llm openai needs --llm-url (e.g. http://localhost:11434/v1)".into())
+        })?;
         let model = self
             .llm_model
             .clone()
-            .context("--llm openai needs --llm-model (e.g. llama3.3)")?;
+            .ok_or_else(|| bad("--llm openai needs --llm-model (e.g. llama3.3)".into()))?;
         let timeout = std::time::Duration::try_from_secs_f64(self.llm_timeout)
             .ok()
             .filter(|d| !d.is_zero())
-            .with_context(|| {
-                format!(
+            .ok_or_else(|| {
+                bad(format!(
                     "--llm-timeout {}: not a positive duration",
                     self.llm_timeout
-                )
+                ))
             })?;
+        if !(self.llm_temperature.is_finite() && (0.0..=2.0).contains(&self.llm_temperature)) {
+            return Err(bad(format!(
+                "--llm-temperature {}: must be in 0-2",
+                self.llm_temperature
+            )));
+        }
+        if self.llm_max_tokens == Some(0) {
+            return Err(bad("--llm-max-tokens 0: the model could not answer".into()));
+        }
         Ok(OpenAiConfig {
             api_key: OpenAiConfig::api_key_from_env(),
             temperature: self.llm_temperature,
@@ -216,20 +233,18 @@ impl ReasoningArgs {
     }
 
     /// The backend of vehicle `id`.
-    pub fn backend(&self, id: &VehicleId) -> anyhow::Result<Box<dyn Backend>> {
+    pub fn backend(&self, id: &VehicleId) -> Result<Box<dyn Backend>, CliError> {
         Ok(match self.llm {
             Llm::Rules => Box::new(Rules::new()),
             Llm::Replay => {
-                let path = self
-                    .replay
-                    .as_ref()
-                    .context("--llm replay needs --replay FILE (a decisions.jsonl)")?;
+                let path = self.replay.as_ref().ok_or_else(|| {
+                    CliError::Flag("--llm replay needs --replay FILE (a decisions.jsonl)".into())
+                })?;
                 Box::new(Replay::load(path, id)?)
             }
             Llm::Openai => {
                 let config = self.openai_config()?;
-                let model =
-                    OpenAi::new(config).map_err(|e| anyhow::anyhow!("--llm openai: {e}"))?;
+                let model = OpenAi::new(config).map_err(CliError::Endpoint)?;
                 Box::new(ModelBackend::new(
                     "openai",
                     model,
@@ -238,12 +253,14 @@ impl ReasoningArgs {
                 ))
             }
             Llm::Local => {
+                if self.llm_max_tokens == Some(0) {
+                    return Err(CliError::Flag(
+                        "--llm-max-tokens 0: the model could not answer".into(),
+                    ));
+                }
                 let cfg = LocalConfig {
                     threads: self.llm_threads,
-                    mode: match self.local_mode {
-                        LocalModeArg::Score => LocalMode::Score,
-                        LocalModeArg::Generate => LocalMode::Generate,
-                    },
+                    mode: self.local_mode.into(),
                     max_tokens: self.llm_max_tokens.unwrap_or(96),
                     ..LocalConfig::new(self.model_path())
                 };
@@ -257,6 +274,19 @@ impl ReasoningArgs {
             }
         })
     }
+}
+
+/// Why a backend cannot be built from the flags.
+#[derive(Debug, thiserror::Error)]
+pub enum CliError {
+    #[error("{0}")]
+    Flag(String),
+    #[error(transparent)]
+    Local(#[from] crate::reasoning::local::LocalError),
+    #[error(transparent)]
+    Replay(#[from] crate::reasoning::replay::ReplayError),
+    #[error("--llm openai: {0}")]
+    Endpoint(crate::reasoning::model::ModelError),
 }
 
 /// `$CONVOY_CACHE/models/<file>`, `$CONVOY_CACHE` defaulting to `~/.cache/convoy`.

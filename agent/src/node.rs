@@ -66,7 +66,7 @@ pub fn prompt_hash(messages: &[ChatMessage]) -> String {
         h.update(m.content.as_bytes());
         h.update(b"\n");
     }
-    h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+    crate::reasoning::hex(&h.finalize())
 }
 
 /// Why an agent stopped.

@@ -124,7 +124,13 @@ impl Planner {
         let mut long = finite_or(self.target_speed + self.g, 0.0).max(0.0);
         if p.longitudinal_guard {
             if let Some(cap) = guard_speed(ego, self.lane, self.target_lane, env, peers, p) {
-                long = long.min(finite_or(cap, 0.0).max(0.0));
+                let cap = finite_or(cap, 0.0).max(0.0);
+                if cap < long {
+                    // Never harder than the CAV can brake: a kinematic jump would only
+                    // hand the danger to whoever follows.
+                    let floor = self.speed - p.guard_max_decel * p.dt;
+                    long = cap.max(floor).min(long).max(0.0);
+                }
             }
         }
         let lat = finite_or(self.lateral_speed_for(ego, road, env, peers, p), 0.0);
@@ -211,21 +217,23 @@ pub fn guard_speed(
     peers: &[Peer],
     p: &Params,
 ) -> Option<f64> {
-    let in_path = |id: &convoy_proto::VehicleId, l: Lane, y: f64, width: f64| {
-        id != &ego.id
-            && (l == ego.lane
-                || l == lane
-                || l == target_lane
-                || (y - ego.y).abs() < (width + ego.width) / 2.0 + 0.3)
+    // In the ego's own lane (or overlapping it), a vehicle is a leader as soon as its
+    // front is ahead; in the lane it is heading for, only once it is wholly ahead (one
+    // alongside is the lane-change hold's business, not a reason to brake).
+    let in_path = |id: &convoy_proto::VehicleId, l: Lane, y: f64, width: f64, gap: f64| {
+        let here = l == ego.lane || (y - ego.y).abs() < (width + ego.width) / 2.0 + 0.3;
+        id != &ego.id && (here || ((l == lane || l == target_lane) && gap > 0.0))
     };
     let env_ahead = env
         .iter()
-        .filter(|v| v.x > ego.x && in_path(&v.id, v.lane, v.y, v.width))
-        .map(|v| (v.x - v.length - ego.x, v.speed, p.guard_headway));
+        .map(|v| (v, v.x - v.length - ego.x))
+        .filter(|(v, gap)| v.x > ego.x && in_path(&v.id, v.lane, v.y, v.width, *gap))
+        .map(|(v, gap)| (gap, v.speed, p.guard_headway));
     let peers_ahead = peers
         .iter()
-        .filter(|v| v.x > ego.x && in_path(&v.id, v.lane, v.y, ego.width))
-        .map(|v| (v.x - ego.length - ego.x, v.speed, 0.0));
+        .map(|v| (v, v.x - ego.length - ego.x))
+        .filter(|(v, gap)| v.x > ego.x && in_path(&v.id, v.lane, v.y, ego.width, *gap))
+        .map(|(v, gap)| (gap, v.speed, 0.0));
     env_ahead
         .chain(peers_ahead)
         .map(|(gap, v_lead, headway)| {
@@ -514,7 +522,8 @@ mod tests {
     fn guard_brakes_for_a_slow_vehicle_ahead_in_the_path() {
         let (ego, mut pl, p) = setup(1);
         // 20 m/s env vehicle 12 m ahead (8 m gap) in the ego's lane: kept gap 2 + 0.5·20
-        // = 12 m, so the ego drives 4 m/s slower than it.
+        // = 12 m, so the ego should drive 4 m/s slower than it; it brakes towards that
+        // at the guard's limit, 9 m/s², never harder.
         let slow = vehicle("env3", 112.0, 1, 20.0);
         let plan = pl.step(
             &ego,
@@ -524,7 +533,30 @@ mod tests {
             &[],
             &p,
         );
-        assert!(close(plan.planned_speed, 16.0), "{}", plan.planned_speed);
+        assert!(close(
+            guard_speed(&ego, 1, 1, std::slice::from_ref(&slow), &[], &p).unwrap(),
+            16.0
+        ));
+        assert!(
+            close(plan.planned_speed, 25.0 - 9.0 * 0.025),
+            "{}",
+            plan.planned_speed
+        );
+        let mut speeds = Vec::new();
+        for _ in 0..60 {
+            let plan = pl.step(
+                &ego,
+                &road(),
+                &Neighbours::default(),
+                std::slice::from_ref(&slow),
+                &[],
+                &p,
+            );
+            speeds.push(plan.planned_speed);
+        }
+        assert!(speeds.windows(2).all(|w| w[0] - w[1] <= 9.0 * 0.025 + 1e-9));
+        assert!(close(*speeds.last().unwrap(), 16.0), "{speeds:?}");
+        let (ego, mut pl, p) = setup(1);
         // Far ahead it caps nothing; in another lane it is not in the path.
         let far = vehicle("env3", 200.0, 1, 20.0);
         let other_lane = vehicle("env3", 112.0, 2, 20.0);
@@ -535,19 +567,20 @@ mod tests {
         // Half-way into the ego's lane (lane index still 2, y overlapping): in the path.
         let mut merging = vehicle("env3", 112.0, 2, 20.0);
         merging.y = ego.y + 1.5;
-        let plan = pl.step(&ego, &road(), &Neighbours::default(), &[merging], &[], &p);
-        assert!(plan.planned_speed < 20.0);
-        // The target lane counts while changing lanes.
-        pl.set_targets(2, 25.0);
-        let plan = pl.step(
-            &ego,
-            &road(),
-            &Neighbours::default(),
-            std::slice::from_ref(&slow),
-            &[],
-            &p,
+        assert!(guard_speed(&ego, 1, 1, std::slice::from_ref(&merging), &[], &p).unwrap() < 20.0);
+        // The target lane counts while changing lanes, once the vehicle is wholly ahead;
+        // one alongside is no leader.
+        let ahead_in_target = vehicle("env3", 112.0, 2, 20.0);
+        assert!(
+            guard_speed(&ego, 1, 2, std::slice::from_ref(&ahead_in_target), &[], &p).unwrap()
+                < 20.0
         );
-        assert!(plan.planned_speed < 20.0);
+        let alongside = vehicle("env3", 102.0, 2, 20.0);
+        assert_eq!(
+            guard_speed(&ego, 1, 2, std::slice::from_ref(&alongside), &[], &p),
+            None
+        );
+        pl.set_targets(2, 25.0);
         // Off reproduces the reference: nothing reacts to the vehicle ahead.
         let reference = Params {
             longitudinal_guard: false,

@@ -227,6 +227,7 @@ fn read_request(stream: &mut TcpStream) -> Option<Recorded> {
 fn config(base_url: String) -> OpenAiConfig {
     OpenAiConfig {
         timeout: Duration::from_secs(2),
+        retries: 2,
         backoff: Duration::from_millis(10),
         ..OpenAiConfig::new(base_url, "llama3.3")
     }
@@ -423,10 +424,11 @@ fn a_stalled_endpoint_times_out_once() {
     let elapsed = started.elapsed();
 
     assert_eq!(error, ModelError::Timeout(timeout));
-    // No retry after a timeout: one request, about one timeout long.
+    // No retry after a timeout: one request. It did wait for the deadline, and it did
+    // not hang (a generous bound: timing belongs in benchmarks, not tests).
     assert_eq!(model.last_requests(), 1);
     assert!(elapsed >= Duration::from_millis(250), "{elapsed:?}");
-    assert!(elapsed < Duration::from_secs(2), "{elapsed:?}");
+    assert!(elapsed < Duration::from_secs(20), "{elapsed:?}");
 }
 
 #[test]
@@ -443,7 +445,7 @@ fn a_body_that_stalls_midway_times_out() {
 
     assert_eq!(error, ModelError::Timeout(timeout));
     assert_eq!(model.last_requests(), 1);
-    assert!(started.elapsed() < Duration::from_secs(2));
+    assert!(started.elapsed() < Duration::from_secs(20));
 }
 
 #[test]

@@ -3,7 +3,7 @@
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use convoy_agent::cli::{Llm, LocalModeArg, ReasoningArgs, Switch};
-use convoy_agent::reasoning::local::{check_model_file, LocalMode};
+use convoy_agent::reasoning::local::check_model_file;
 use convoy_coordinator::{bench, episode, new_run_id};
 use convoy_node::Shutdown;
 use convoy_proto::Verdict;
@@ -159,11 +159,7 @@ fn real_main() -> Result<std::process::ExitCode> {
         } => {
             let model = model.unwrap_or_else(convoy_agent::cli::default_model_path);
             check_model_file(&model, true)?;
-            let mode = match local_mode {
-                LocalModeArg::Score => LocalMode::Score,
-                LocalModeArg::Generate => LocalMode::Generate,
-            };
-            let figures = bench::llm::llm_bench(&model, mode, llm_threads, rounds)?;
+            let figures = bench::llm::llm_bench(&model, local_mode.into(), llm_threads, rounds)?;
             if json {
                 println!("{}", serde_json::to_string(&figures)?);
             } else {
@@ -210,11 +206,22 @@ fn run(args: RunArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
             if !path.is_file() {
                 anyhow::bail!("--replay {}: no such file", path.display());
             }
+            convoy_agent::reasoning::replay::Replay::check(path)?;
             reasoning.replay = Some(std::path::absolute(path)?);
         }
         Llm::Openai => {
-            // Refuse missing flags here, once, rather than in every agent.
-            reasoning.openai_config()?;
+            // Refuse bad flags here, once, rather than in every agent.
+            let cfg = reasoning.openai_config()?;
+            // A decision is at most two calls (the answer and one checker re-prompt).
+            let worst = 2.0 * cfg.worst_case().as_secs_f64();
+            if worst >= args.decision_deadline {
+                anyhow::bail!(
+                    "--llm-timeout {} s with --llm-retries {} can take {worst:.1} s per decision, over --decision-deadline {} s: lower the timeout or the retries, or raise the deadline",
+                    reasoning.llm_timeout,
+                    reasoning.llm_retries,
+                    args.decision_deadline
+                );
+            }
         }
         Llm::Rules => {}
     }

@@ -214,10 +214,7 @@ impl Recorder {
                 "response": d.response,
                 "prompt": match &d.prompt {
                     None => serde_json::Value::Null,
-                    Some(PromptLog::Full(msgs)) => serde_json::json!(msgs
-                        .iter()
-                        .map(|m| serde_json::json!({"role": m.role.as_str(), "content": m.content}))
-                        .collect::<Vec<_>>()),
+                    Some(PromptLog::Full(msgs)) => serde_json::to_value(msgs)?,
                     Some(PromptLog::Hash(_)) => serde_json::Value::Null,
                 },
                 "prompt_hash": match &d.prompt {

@@ -141,3 +141,74 @@ pub enum PromptLog {
     /// sha256 of the messages, hex (`--log-prompts hash`).
     Hash(String),
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::msg::{Action, DecisionRecord};
+    use crate::{decode, encode};
+
+    #[test]
+    fn variant_order_is_pinned() {
+        // Protocol version 2, then the variant index: appending keeps these.
+        assert_eq!(encode(&DecisionSource::Model), vec![0x02, 0x00]);
+        assert_eq!(encode(&DecisionSource::Replay), vec![0x02, 0x05]);
+        assert_eq!(encode(&Role::Assistant), vec![0x02, 0x02]);
+    }
+
+    #[test]
+    fn a_full_decision_record_round_trips() {
+        let scene = SceneDescription {
+            task: TaskKind::Avoid,
+            lanes: 3,
+            ego: EgoDescription {
+                id: VehicleId::cav(3),
+                lane: 1,
+                x: 120.0,
+                speed: 24.8,
+                target_speed: 25.0,
+                target_lane: 1,
+                changing_lanes: false,
+            },
+            traffic: vec![LaneTraffic {
+                lane: 0,
+                ahead: Some(Sighting {
+                    id: "env5".parse().unwrap(),
+                    x: 150.0,
+                    distance: 30.0,
+                    speed: 20.0,
+                    accel: -0.5,
+                }),
+                behind: None,
+            }],
+            neighbours: vec![NeighbourSighting {
+                slot: "back".into(),
+                id: VehicleId::cav(1),
+                lane: 1,
+                x: 110.0,
+                distance: 10.0,
+                speed: 25.0,
+            }],
+        };
+        let record = DecisionRecord {
+            step: 40,
+            vehicle: VehicleId::cav(3),
+            backend: "local".into(),
+            action: Action::Idle,
+            reasoning: "#### 1".into(),
+            latency_ms: 12.5,
+            model: "m".into(),
+            raw_action: Some(9),
+            source: DecisionSource::Checker,
+            fallback_reason: None,
+            response: Some("#### 9\n--- checker ---\n#### 1".into()),
+            prompt: Some(PromptLog::Full(vec![ChatMessage::new(Role::User, "s")])),
+            prompt_tokens: 300,
+            completion_tokens: 2,
+            llm_calls: 2,
+            scores: vec![-1.0, -0.5],
+            scene: Some(scene),
+        };
+        assert_eq!(decode::<DecisionRecord>(&encode(&record)), Ok(record));
+    }
+}

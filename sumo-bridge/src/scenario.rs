@@ -554,11 +554,11 @@ mod tests {
             assert!(v.x >= 4.0 && v.x < 700.0 && v.lane < 3);
             for w in &a {
                 if v.id != w.id && v.lane == w.lane {
-                    assert!((v.x - w.x).abs() >= 11.99, "{v:?} {w:?}");
+                    assert!((v.x - w.x).abs() >= 24.99, "{v:?} {w:?}");
                 }
             }
             for c in s.convoy.slots() {
-                assert!(c.lane != v.lane || (c.x - v.x).abs() >= 11.99);
+                assert!(c.lane != v.lane || (c.x - v.x).abs() >= 24.99);
             }
         }
         s.traffic.env_vehicles = 1000;

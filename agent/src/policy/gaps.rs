@@ -3,8 +3,6 @@
 
 use convoy_proto::{Lane, RoadInfo, VehicleState};
 
-// Gaps and time to collision, shared with the future shield.
-
 /// Another vehicle seen from the ego in one lane.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Gap<'a> {

@@ -108,8 +108,9 @@ impl Trace {
 pub trait Backend {
     fn name(&self) -> &str;
     fn decide(&mut self, scene: &Scene<'_>) -> Decision;
-    /// Whether this backend has a decision of its own for `vehicle` at `step`, whether
-    /// or not the CAV would decide then (a replayed log, a script). Default: never.
+    /// Whether this backend has a decision of its own for its vehicle at `step`,
+    /// whether or not the CAV would decide then (a replayed log, a script). Default:
+    /// never.
     fn scripted(&self, _step: u64) -> bool {
         false
     }

@@ -14,8 +14,8 @@ pub enum AnswerError {
 }
 
 /// The action id after the last `####`: leading spaces and markup (`*`, `` ` ``, `:`,
-/// `[`, `<`) are skipped, then the digits are read; anything after them is ignored.
-/// Returns the id as said, and the action when it is one of 0-4.
+/// `[`, `<`, `(`, `#`, `=`) are skipped, then the digits are read; anything after them
+/// is ignored. A decimal, or an id outside 0-4, is an error.
 pub fn parse(answer: &str) -> Result<Action, AnswerError> {
     let (_, tail) = answer.rsplit_once("####").ok_or(AnswerError::NoMarker)?;
     let tail = tail.trim_start_matches(|c: char| {

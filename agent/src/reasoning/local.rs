@@ -110,7 +110,7 @@ pub fn check_model_file(path: &Path, full: bool) -> Result<(), LocalError> {
         let mut h = sha2::Sha256::new();
         h.update(magic);
         std::io::copy(&mut f, &mut h).map_err(|e| corrupt(e.to_string()))?;
-        let hex: String = h.finalize().iter().map(|b| format!("{b:02x}")).collect();
+        let hex = super::hex(&h.finalize());
         if hex != MODEL_SHA256 {
             return Err(corrupt(format!("sha256 {hex}")));
         }
@@ -261,6 +261,11 @@ impl LocalModel {
         tokens.extend_from_slice(&self.answer_prefix);
         let logits = self.feed(&tokens)?;
         let scores = log_softmax_at(&logits, &self.answer_tokens);
+        if let Some(bad) = scores.iter().find(|s| !s.is_finite()) {
+            return Err(ModelError::Engine(format!(
+                "the model scored an action {bad}"
+            )));
+        }
         let best = scores
             .iter()
             .enumerate()

@@ -13,6 +13,17 @@
 //!   endpoint (Ollama, vLLM, llama.cpp server, OpenAI).
 //! - [`replay`]: decisions read back from a decision log.
 
+/// Lower-case hex of `bytes` (digests in logs).
+pub fn hex(bytes: &[u8]) -> String {
+    use std::fmt::Write as _;
+    bytes
+        .iter()
+        .fold(String::with_capacity(2 * bytes.len()), |mut s, b| {
+            let _ = write!(s, "{b:02x}");
+            s
+        })
+}
+
 pub mod answer;
 pub mod local;
 pub mod model;

@@ -64,6 +64,8 @@ pub trait ChatModel {
 
 /// Longest model response the decision log keeps, bytes.
 const RESPONSE_LOG_CAP: usize = 16 * 1024;
+/// Longest part of a bad answer the checker re-prompt quotes back, bytes.
+const CHECKER_ECHO_CAP: usize = 2 * 1024;
 
 /// When a model is not asked again (`source: skipped`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -179,7 +181,8 @@ impl<M: ChatModel> Backend for ModelBackend<M> {
         let mut trace = Trace::new(DecisionSource::Model, self.model.model());
         if self.skip.unchanged {
             if let Some((last, at)) = &self.last {
-                if *last == fingerprint && s.step.saturating_sub(*at) < self.skip.reask_after {
+                // Steps restart with an episode: a step before `at` is a new episode.
+                if *last == fingerprint && s.step >= *at && s.step - *at < self.skip.reask_after {
                     let at = *at;
                     trace.source = DecisionSource::Skipped;
                     trace.scene = Some(desc);
@@ -215,7 +218,7 @@ impl<M: ChatModel> Backend for ModelBackend<M> {
         let (action, reasoning) = match answer::parse(&first.text) {
             Ok(a) => (a, first.text),
             Err(why) => {
-                let again = prompt::checker(&messages, &first.text);
+                let again = prompt::checker(&messages, tail(&first.text, CHECKER_ECHO_CAP));
                 match self.ask(&again, &mut trace) {
                     Err(e) => {
                         return self.fall_back(s, trace, format!("{why}; checker: {}", e.reason()))
@@ -245,16 +248,31 @@ impl<M: ChatModel> Backend for ModelBackend<M> {
     }
 }
 
-/// `text`, cut to [`RESPONSE_LOG_CAP`] bytes at a character boundary.
+/// `text` within [`RESPONSE_LOG_CAP`] bytes: its first quarter and its end (where the
+/// `#### id` is), the middle cut at character boundaries.
 fn capped(text: &str) -> String {
     if text.len() <= RESPONSE_LOG_CAP {
         return text.to_owned();
     }
-    let mut end = RESPONSE_LOG_CAP;
-    while !text.is_char_boundary(end) {
-        end -= 1;
+    let mut head = RESPONSE_LOG_CAP / 4;
+    while !text.is_char_boundary(head) {
+        head -= 1;
     }
-    format!("{}… [{} bytes cut]", &text[..end], text.len() - end)
+    let end = tail(text, RESPONSE_LOG_CAP - head);
+    let cut = text.len() - head - end.len();
+    format!("{}… [{cut} bytes cut] …{end}", &text[..head])
+}
+
+/// The last `max` bytes of `text` or fewer, starting at a character boundary.
+fn tail(text: &str, max: usize) -> &str {
+    if text.len() <= max {
+        return text;
+    }
+    let mut start = text.len() - max;
+    while !text.is_char_boundary(start) {
+        start += 1;
+    }
+    &text[start..]
 }
 
 #[cfg(test)]
@@ -456,6 +474,21 @@ mod tests {
         assert_eq!(decide_at(&mut b, 30, 130.0).action, Action::Accelerate);
         assert_eq!(decide_at(&mut b, 70, 130.0).action, Action::Decelerate);
         assert_eq!(b.model().asked.len(), 3);
+        // A new episode (steps start again) asks at once.
+        let mut b = ModelBackend::new(
+            "test",
+            Scripted::new(vec![Ok("#### 1"), Ok("#### 1")]),
+            Mission::avoid(8),
+            SkipPolicy {
+                unchanged: true,
+                reask_after: 40,
+            },
+        );
+        decide_at(&mut b, 500, 300.0);
+        assert_eq!(
+            decide_at(&mut b, 0, 300.0).trace.source,
+            DecisionSource::Model
+        );
     }
 
     #[test]
@@ -466,6 +499,11 @@ mod tests {
         let d = decide_at(&mut b, 10, 300.0);
         assert_eq!(d.action, Action::Idle);
         assert!(d.reasoning.len() < 20_000 && d.reasoning.contains("bytes cut"));
+        assert!(d.reasoning.ends_with("#### 1"), "the id survives the cut");
         assert!(d.trace.response.unwrap().len() < 20_000);
+        // A multi-byte character at the cut does not panic.
+        let wide = "é".repeat(20_000);
+        assert!(capped(&wide).len() <= RESPONSE_LOG_CAP + 64);
+        assert_eq!(tail("añb", 2), "b");
     }
 }

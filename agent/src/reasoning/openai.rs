@@ -41,9 +41,9 @@ pub struct OpenAiConfig {
     pub temperature: f32,
     /// Longest answer, tokens (default 256).
     pub max_tokens: u32,
-    /// Deadline of one HTTP request: connect, send, and the whole answer (default 30 s).
+    /// Deadline of one HTTP request: connect, send, and the whole answer (default 20 s).
     pub timeout: Duration,
-    /// Further requests after a retryable failure (default 2).
+    /// Further requests after a retryable failure (default 1).
     pub retries: u32,
     /// Wait before the first retry, doubled for each next one (default 0.5 s).
     pub backoff: Duration,
@@ -58,8 +58,8 @@ impl OpenAiConfig {
             api_key: None,
             temperature: 0.0,
             max_tokens: 256,
-            timeout: Duration::from_secs(30),
-            retries: 2,
+            timeout: Duration::from_secs(20),
+            retries: 1,
             backoff: Duration::from_millis(500),
         }
     }
@@ -111,14 +111,14 @@ fn backoff_before(backoff: Duration, retry: u32) -> Duration {
 /// A client of an OpenAI-compatible chat-completions endpoint.
 ///
 /// One [`ChatModel::complete`] call makes at most `retries + 1` HTTP requests
-/// ([`OpenAi::last_requests`] tells how many it made). It retries, after
+/// ([`ChatModel::last_requests`] tells how many it made). It retries, after
 /// `backoff × 2^n`, on transport errors (refused or reset connections) and on HTTP 429
 /// and 5xx; not on other 4xx, not on a malformed answer (asking again gets the same), and
 /// **not on a timeout**: a request that ran out its `timeout` has already spent the time
 /// the decision had, and another would overrun the step's decision deadline. Each request
 /// is bounded by `timeout` from connecting to the last byte of the answer, so a call
 /// lasts at most `(retries + 1) × timeout + backoff × (2^retries − 1)`
-/// ([`OpenAiConfig::worst_case`]): 91.5 s with the defaults. That bound is reached only
+/// ([`OpenAiConfig::worst_case`]): 40.5 s with the defaults. That bound is reached only
 /// by an endpoint that fails slowly with 5xx; one that stalls costs `timeout` once.
 pub struct OpenAi {
     config: OpenAiConfig,
@@ -186,12 +186,6 @@ impl OpenAi {
         &self.config
     }
 
-    /// How many HTTP requests the last [`ChatModel::complete`] call made, retries
-    /// included (0 before the first call), for the decision log's `llm_calls`.
-    pub fn last_requests(&self) -> u32 {
-        self.last_requests
-    }
-
     /// One HTTP request and its answer, read and parsed.
     fn request(&self, body: &[u8]) -> Result<Completion, ModelError> {
         let timeout = self.config.timeout;
@@ -241,6 +235,7 @@ impl ChatModel for OpenAi {
         &self.config.model
     }
 
+    /// HTTP requests of the last call, retries included (0 before the first).
     fn last_requests(&self) -> u32 {
         self.last_requests
     }
@@ -493,7 +488,7 @@ mod tests {
     #[test]
     fn worst_case_of_the_defaults() {
         let config = OpenAiConfig::new("http://localhost:11434/v1", "m");
-        assert_eq!(config.worst_case(), Duration::from_millis(91_500));
+        assert_eq!(config.worst_case(), Duration::from_millis(40_500));
         let huge = OpenAiConfig {
             retries: 40,
             ..config

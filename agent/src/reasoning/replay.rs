@@ -50,8 +50,31 @@ impl Replay {
         Self::parse(&text, path, vehicle)
     }
 
+    /// Checks every line of `path`, for every vehicle; returns the number of decisions.
+    pub fn check(path: &Path) -> Result<usize, ReplayError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ReplayError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        Ok(Self::parse_all(&text, path)?
+            .values()
+            .map(BTreeMap::len)
+            .sum())
+    }
+
     fn parse(text: &str, path: &Path, vehicle: &VehicleId) -> Result<Self, ReplayError> {
-        let mut actions = BTreeMap::new();
+        let mut all = Self::parse_all(text, path)?;
+        Ok(Self {
+            source: path.display().to_string(),
+            actions: all.remove(vehicle).unwrap_or_default(),
+        })
+    }
+
+    fn parse_all(
+        text: &str,
+        path: &Path,
+    ) -> Result<BTreeMap<VehicleId, BTreeMap<u64, Action>>, ReplayError> {
+        let mut all: BTreeMap<VehicleId, BTreeMap<u64, Action>> = BTreeMap::new();
         for (i, raw) in text.lines().enumerate() {
             let err = |why: String| ReplayError::Line {
                 path: path.to_owned(),
@@ -68,17 +91,12 @@ impl Replay {
                 .map_err(|e| err(format!("vehicle {:?}: {e}", l.vehicle)))?;
             let action = Action::from_id(l.action)
                 .ok_or_else(|| err(format!("action {} is not one of 0-4", l.action)))?;
-            if &id != vehicle {
-                continue;
-            }
+            let actions = all.entry(id.clone()).or_default();
             if actions.insert(l.step, action).is_some() {
                 return Err(err(format!("a second line for {id} at step {}", l.step)));
             }
         }
-        Ok(Self {
-            source: path.display().to_string(),
-            actions,
-        })
+        Ok(all)
     }
 
     /// Decisions held for this vehicle.

@@ -147,11 +147,11 @@ impl Fingerprint {
             e.target_speed.round() as i64,
             band(e.speed, 2.0),
         ];
-        let id_num = |id: &convoy_proto::VehicleId| {
-            id.as_str()
-                .bytes()
+        let id_num_str = |s: &str| {
+            s.bytes()
                 .fold(0i64, |h, b| h.wrapping_mul(131).wrapping_add(i64::from(b)))
         };
+        let id_num = |id: &convoy_proto::VehicleId| id_num_str(id.as_str());
         for l in &d.traffic {
             for s in [&l.ahead, &l.behind] {
                 match s {
@@ -163,7 +163,7 @@ impl Fingerprint {
             }
         }
         for n in &d.neighbours {
-            v.extend([n.slot.len() as i64, id_num(&n.id), i64::from(n.lane)]);
+            v.extend([id_num_str(&n.slot), id_num(&n.id), i64::from(n.lane)]);
         }
         Self(v)
     }

@@ -4,6 +4,7 @@
 //! system message into the KV cache and is reported apart (`cold_ms`); the percentiles
 //! are over the others, which reuse it as every decision in a run does.
 
+use crate::results::LatencySummary;
 use anyhow::{Context, Result};
 use convoy_agent::reasoning::local::{LocalConfig, LocalMode, LocalModel, MODEL_NAME};
 use convoy_agent::reasoning::model::ChatModel;
@@ -73,15 +74,8 @@ pub fn llm_bench(model: &Path, mode: LocalMode, threads: u32, rounds: usize) -> 
     }
     let requests = times.len();
     let cold = times.remove(0);
-    let mut warm = times;
-    warm.sort_by(f64::total_cmp);
-    let pct = |p: f64| {
-        if warm.is_empty() {
-            cold
-        } else {
-            warm[((p * warm.len() as f64).ceil() as usize).clamp(1, warm.len()) - 1]
-        }
-    };
+    let warm = if times.is_empty() { vec![cold] } else { times };
+    let lat = LatencySummary::of(&warm);
     let r = |x: f64| (x * 10.0).round() / 10.0;
     Ok(LlmBench {
         model: MODEL_NAME.to_owned(),
@@ -95,14 +89,10 @@ pub fn llm_bench(model: &Path, mode: LocalMode, threads: u32, rounds: usize) -> 
         requests,
         mean_prompt_tokens: r(tokens as f64 / requests as f64),
         cold_ms: r(cold),
-        p50_ms: r(pct(0.5)),
-        p95_ms: r(pct(0.95)),
-        max_ms: r(warm.last().copied().unwrap_or(cold)),
-        mean_ms: r(if warm.is_empty() {
-            cold
-        } else {
-            warm.iter().sum::<f64>() / warm.len() as f64
-        }),
+        p50_ms: r(lat.p50),
+        p95_ms: r(lat.p95),
+        max_ms: r(lat.max),
+        mean_ms: r(warm.iter().sum::<f64>() / warm.len() as f64),
         legal_answers: legal,
     })
 }
