@@ -77,8 +77,6 @@ pub struct Params {
     /// Inside the kept gap the ego drives `(gap − kept) / guard_relax` slower than the
     /// vehicle ahead, s.
     pub guard_relax: f64,
-    /// The guard never brakes harder than this, m/s² (the CAV type's emergencyDecel).
-    pub guard_max_decel: f64,
 }
 
 impl Default for Params {
@@ -112,7 +110,6 @@ impl Default for Params {
             guard_headway: 0.5,
             guard_brake: 3.0,
             guard_relax: 1.0,
-            guard_max_decel: 9.0,
         }
     }
 }

@@ -124,13 +124,11 @@ impl Planner {
         let mut long = finite_or(self.target_speed + self.g, 0.0).max(0.0);
         if p.longitudinal_guard {
             if let Some(cap) = guard_speed(ego, self.lane, self.target_lane, env, peers, p) {
-                let cap = finite_or(cap, 0.0).max(0.0);
-                if cap < long {
-                    // Never harder than the CAV can brake: a kinematic jump would only
-                    // hand the danger to whoever follows.
-                    let floor = self.speed - p.guard_max_decel * p.dt;
-                    long = cap.max(floor).min(long).max(0.0);
-                }
+                // As hard as it takes: convoy leaders are moved kinematically and can
+                // slow down at any rate, so a guard bounded to a physical deceleration
+                // lets the gap collapse behind them (seen with a 9 m/s² bound: veh4
+                // into veh6, local backend, seed 8).
+                long = long.min(finite_or(cap, 0.0).max(0.0));
             }
         }
         let lat = finite_or(self.lateral_speed_for(ego, road, env, peers, p), 0.0);
@@ -522,8 +520,7 @@ mod tests {
     fn guard_brakes_for_a_slow_vehicle_ahead_in_the_path() {
         let (ego, mut pl, p) = setup(1);
         // 20 m/s env vehicle 12 m ahead (8 m gap) in the ego's lane: kept gap 2 + 0.5·20
-        // = 12 m, so the ego should drive 4 m/s slower than it; it brakes towards that
-        // at the guard's limit, 9 m/s², never harder.
+        // = 12 m, so the ego drives 4 m/s slower than it.
         let slow = vehicle("env3", 112.0, 1, 20.0);
         let plan = pl.step(
             &ego,
@@ -537,25 +534,7 @@ mod tests {
             guard_speed(&ego, 1, 1, std::slice::from_ref(&slow), &[], &p).unwrap(),
             16.0
         ));
-        assert!(
-            close(plan.planned_speed, 25.0 - 9.0 * 0.025),
-            "{}",
-            plan.planned_speed
-        );
-        let mut speeds = Vec::new();
-        for _ in 0..60 {
-            let plan = pl.step(
-                &ego,
-                &road(),
-                &Neighbours::default(),
-                std::slice::from_ref(&slow),
-                &[],
-                &p,
-            );
-            speeds.push(plan.planned_speed);
-        }
-        assert!(speeds.windows(2).all(|w| w[0] - w[1] <= 9.0 * 0.025 + 1e-9));
-        assert!(close(*speeds.last().unwrap(), 16.0), "{speeds:?}");
+        assert!(close(plan.planned_speed, 16.0), "{}", plan.planned_speed);
         let (ego, mut pl, p) = setup(1);
         // Far ahead it caps nothing; in another lane it is not in the path.
         let far = vehicle("env3", 200.0, 1, 20.0);
