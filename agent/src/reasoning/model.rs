@@ -317,7 +317,8 @@ mod tests {
         }
     }
 
-    fn decide_at(backend: &mut ModelBackend<Scripted>, step: u64, env_x: f64) -> Decision {
+    /// `backend`'s decision for veh3 at x = 100 in lane 1, one vehicle at `env_x` ahead.
+    fn decide_at(backend: &mut dyn Backend, step: u64, env_x: f64) -> Decision {
         let ego = vehicle("veh3", 100.0, 1, 25.0);
         let env = [vehicle("env1", env_x, 1, 20.0)];
         let p = Params::default();
@@ -395,7 +396,7 @@ mod tests {
         assert_eq!(d.trace.raw_action, Some(7));
         let reason = d.trace.fallback_reason.clone().unwrap();
         assert!(reason.contains("7 is not one of 0-4"), "{reason}");
-        assert_eq!(d.action, Rules::new().decide(&scene_for_rules()).action);
+        assert_eq!(d.action, decide_at(&mut Rules::new(), 10, 130.0).action);
         // A transport error: no checker, straight to the rules.
         let mut b = backend(vec![Err(ModelError::Transport("refused".into()))]);
         let d = decide_at(&mut b, 10, 130.0);
@@ -412,41 +413,6 @@ mod tests {
             d.trace.fallback_reason.as_deref(),
             Some("the answer has no `####`; checker: timeout after 30.0 s")
         );
-    }
-
-    fn scene_for_rules() -> Scene<'static> {
-        use std::sync::OnceLock;
-        static PARTS: OnceLock<(
-            convoy_proto::VehicleState,
-            [convoy_proto::VehicleState; 1],
-            Params,
-            convoy_proto::RoadInfo,
-            Neighbours,
-        )> = OnceLock::new();
-        let (ego, env, p, r, nb) = PARTS.get_or_init(|| {
-            (
-                vehicle("veh3", 100.0, 1, 25.0),
-                [vehicle("env1", 130.0, 1, 20.0)],
-                Params::default(),
-                road(),
-                Neighbours::default(),
-            )
-        });
-        Scene {
-            step: 10,
-            ego,
-            speed: 25.0,
-            lane: 1,
-            target_lane: 1,
-            target_speed: 25.0,
-            changing_lanes: false,
-            road: r,
-            env,
-            neighbours: nb,
-            peers: &[],
-            task: TaskKind::Avoid,
-            params: p,
-        }
     }
 
     #[test]
