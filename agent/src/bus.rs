@@ -184,6 +184,11 @@ impl AgentBus {
         Ok(None)
     }
 
+    /// The Zenoh session (for the memory client).
+    pub fn session(&self) -> &Session {
+        &self.session
+    }
+
     /// Declares this agent's liveliness token: from now on the bridge waits for it.
     pub fn declare_alive(&mut self) -> Result<(), BusError> {
         let token = self

@@ -7,7 +7,7 @@ use crate::reasoning::model::{ModelBackend, SkipPolicy};
 use crate::reasoning::openai::{OpenAi, OpenAiConfig};
 use crate::reasoning::prompt::Mission;
 use crate::reasoning::replay::Replay;
-use crate::PromptLogging;
+use crate::{MemorySettings, PromptLogging};
 use clap::ValueEnum;
 use convoy_proto::VehicleId;
 use std::path::PathBuf;
@@ -119,6 +119,14 @@ pub struct ReasoningArgs {
     /// Whether decision logs keep whole prompts or their sha256.
     #[arg(long, value_enum, default_value = "full")]
     pub log_prompts: LogPrompts,
+    /// Few-shot examples per model decision, retrieved from the shared memory (the
+    /// paper's k = 3); 0 decides zero-shot and does not use the memory.
+    #[arg(long, default_value_t = 3)]
+    pub few_shot: u32,
+    /// Longest wait for the memory's examples, seconds; past it, or with the memory
+    /// down, the decision goes zero-shot (counted as a memory miss).
+    #[arg(long, default_value_t = 2.0)]
+    pub memory_timeout: f64,
 }
 
 impl ReasoningArgs {
@@ -143,6 +151,10 @@ impl ReasoningArgs {
             self.llm_retries.to_string(),
             "--reask-after".to_owned(),
             self.reask_after.to_string(),
+            "--few-shot".to_owned(),
+            self.few_shot.to_string(),
+            "--memory-timeout".to_owned(),
+            self.memory_timeout.to_string(),
             "--log-prompts".to_owned(),
             match self.log_prompts {
                 LogPrompts::Full => "full",
@@ -192,6 +204,39 @@ impl ReasoningArgs {
             unchanged: on,
             reask_after: self.reask_after,
         }
+    }
+
+    /// Whether the backend asks a language model (and so can use few-shot examples).
+    pub fn uses_model(&self) -> bool {
+        matches!(self.llm, Llm::Local | Llm::Openai)
+    }
+
+    /// How agents ask the memory: `None` with `--few-shot 0` or a backend that asks no
+    /// model.
+    pub fn memory(&self) -> Result<Option<MemorySettings>, CliError> {
+        if self.few_shot == 0 || !self.uses_model() {
+            return Ok(None);
+        }
+        if self.few_shot > convoy_memory::service::MAX_K {
+            return Err(CliError::Flag(format!(
+                "--few-shot {}: at most {}",
+                self.few_shot,
+                convoy_memory::service::MAX_K
+            )));
+        }
+        let timeout = std::time::Duration::try_from_secs_f64(self.memory_timeout)
+            .ok()
+            .filter(|d| !d.is_zero())
+            .ok_or_else(|| {
+                CliError::Flag(format!(
+                    "--memory-timeout {}: not a positive duration",
+                    self.memory_timeout
+                ))
+            })?;
+        Ok(Some(MemorySettings {
+            few_shot: self.few_shot,
+            timeout,
+        }))
     }
 
     /// The endpoint settings of `--llm openai`.
@@ -294,11 +339,4 @@ pub fn default_model_path() -> PathBuf {
     cache_dir().join("models").join(MODEL_FILE)
 }
 
-/// The setup's cache folder.
-pub fn cache_dir() -> PathBuf {
-    if let Some(c) = std::env::var_os("CONVOY_CACHE") {
-        return PathBuf::from(c);
-    }
-    let home = std::env::var_os("HOME").map_or_else(|| PathBuf::from("."), PathBuf::from);
-    home.join(".cache").join("convoy")
-}
+pub use convoy_node::paths::cache_dir;

@@ -13,6 +13,7 @@
 //! - [`policy`]: the decision-backend seam and the `rules` backend.
 //! - [`reasoning`]: scene descriptions, prompts, answers, and the language-model backends.
 //! - [`brain`]: the pure per-step core tying the above together.
+//! - [`memory`]: few-shot examples from the shared memory, zero-shot when it is away.
 //! - [`bus`]: the agent's Zenoh adapter (the only I/O).
 //! - [`node`]: the step loop gluing bus and brain.
 //! - [`cli`]: the reasoning flags, shared with `convoy run`.
@@ -21,6 +22,7 @@ pub mod brain;
 pub mod bus;
 pub mod cli;
 pub mod decoder;
+pub mod memory;
 pub mod neighbours;
 pub mod node;
 pub mod params;
@@ -29,4 +31,4 @@ pub mod planner;
 pub mod policy;
 pub mod reasoning;
 
-pub use node::{run, AgentConfig, AgentError, Exit, PromptLogging};
+pub use node::{run, AgentConfig, AgentError, Exit, MemorySettings, PromptLogging};

@@ -83,6 +83,7 @@ fn real_main() -> anyhow::Result<()> {
             ..Params::default()
         },
         log_prompts: args.reasoning.prompt_logging(),
+        memory: args.reasoning.memory()?,
     };
     let shutdown = Shutdown::on_signals().context("cannot install signal handlers")?;
     let exit = convoy_agent::run(config, backend.as_mut(), shutdown)?;

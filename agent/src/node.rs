@@ -5,9 +5,11 @@
 
 use crate::brain::Brain;
 use crate::bus::{AgentBus, Event};
+use crate::memory::MemoryExamples;
 use crate::params::Params;
 use crate::peers::PeerTable;
 use crate::policy::{Backend, Decision, Scene};
+use convoy_memory::MemoryClient;
 use convoy_node::{BusConfig, BusError, Shutdown};
 use convoy_proto::{
     AgentHealth, Beacon, ChatMessage, Command, Control, DecisionRecord, Perception, PromptLog,
@@ -34,6 +36,17 @@ pub struct AgentConfig {
     pub params: Params,
     /// How the decision log keeps prompts.
     pub log_prompts: PromptLogging,
+    /// Few-shot examples from the run's shared memory; `None`: zero-shot.
+    pub memory: Option<MemorySettings>,
+}
+
+/// How an agent asks the shared memory.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MemorySettings {
+    /// Examples per decision (k).
+    pub few_shot: u32,
+    /// Longest wait for the memory's answer; past it the decision goes zero-shot.
+    pub timeout: Duration,
 }
 
 /// How decision records carry the prompt (`--log-prompts`).
@@ -133,6 +146,10 @@ pub fn run(
         });
     }
     backend.on_fleet(fleet.cavs.len());
+    if let Some(m) = &cfg.memory {
+        let client = MemoryClient::new(bus.session().clone(), cfg.run.clone(), m.timeout);
+        backend.use_examples(Box::new(MemoryExamples::new(client, m.few_shot)));
+    }
     bus.declare_alive()?;
     info!(vehicle = %cfg.id, backend = backend.name(), "agent up");
     let mut agent = Agent {
@@ -361,6 +378,7 @@ impl Agent {
                 llm_calls: t.llm_calls,
                 scores: t.scores,
                 scene: t.scene,
+                memory: t.memory,
             }
         });
         self.health.malformed_dropped = self.bus.malformed.get();

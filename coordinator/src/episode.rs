@@ -4,8 +4,10 @@
 //! whatever happens to its children.
 
 use crate::fleet::{self, Fleet};
-use crate::results::{Recorder, RunMeta, Summary};
+use crate::memory::{self, MemoryPlan};
+use crate::results::{Recorder, RunMeta, Summary, WritebackSummary};
 use anyhow::{Context, Result};
+use convoy_memory::MemoryClient;
 use convoy_node::{bus, BusConfig, Inbox, Malformed, Shutdown};
 use convoy_proto::{decode, encode, keys, Control, RunId, StepReport, Verdict};
 use convoy_sumo_bridge::{locate::SumoBinaries, scenario::Scenario, traci};
@@ -33,6 +35,10 @@ pub struct EpisodeOptions {
     pub sumo: Option<PathBuf>,
     /// Show the live progress line.
     pub progress: bool,
+    /// The run's shared memory; `None`: no memory service.
+    pub memory: Option<MemoryPlan>,
+    /// The episode's number, recorded in the experiences it writes back.
+    pub episode: u32,
 }
 
 /// What an episode produced.
@@ -108,6 +114,22 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
         "--connect".to_owned(),
         endpoint.clone(),
     ];
+    // The memory first, so that the first decision already finds it: what a run
+    // retrieves depends only on the memory's contents at its start.
+    let mut memory_fleet = Fleet::default();
+    let memory_client = match &opts.memory {
+        None => None,
+        Some(plan) => Some(start_memory(
+            plan,
+            &common,
+            &session,
+            run,
+            &bins,
+            &logs,
+            &mut memory_fleet,
+            opts.ready_timeout,
+        )?),
+    };
     let mut bridge_args = common.clone();
     bridge_args.extend([
         "--scenario".to_owned(),
@@ -169,6 +191,11 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
         if let Some(v) = ended {
             break v;
         }
+        for (name, status, last) in memory_fleet.reap() {
+            let line = format!("{name} exited ({status}): {last}");
+            progress.message(&format!("warning: {line} (decisions go zero-shot)"));
+            failures.push(line);
+        }
         let mut bridge_died = None;
         for (name, status, last) in fleet.reap() {
             let line = format!("{name} exited ({status}): {last}");
@@ -203,6 +230,21 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
             failures.push(format!("{name} exited ({status}): {last}"));
         }
     }
+    let writeback = match (&opts.memory, &memory_client) {
+        (Some(plan), Some(client)) => Some(write_back(
+            plan,
+            client,
+            recorder.take_candidates(),
+            &verdict,
+            run.as_str(),
+            opts.episode,
+        )),
+        _ => None,
+    };
+    for (name, status, last) in memory_fleet.reap() {
+        failures.push(format!("{name} exited ({status}): {last}"));
+    }
+    memory_fleet.terminate(Duration::from_secs(3));
     let meta = RunMeta {
         task: opts.task.clone(),
         seed: sc.run.seed,
@@ -220,6 +262,7 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
         started.elapsed().as_secs_f64(),
         loop_time,
         failures,
+        writeback,
     )?;
     let _ = session.close().wait();
     Ok(EpisodeOutcome {
@@ -227,6 +270,95 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
         verdict,
         dir: opts.out.clone(),
     })
+}
+
+/// Starts the run's memory service and waits until it answers.
+#[allow(clippy::too_many_arguments)]
+fn start_memory(
+    plan: &MemoryPlan,
+    common: &[String],
+    session: &zenoh::Session,
+    run: &convoy_proto::RunId,
+    bins: &std::path::Path,
+    logs: &std::path::Path,
+    memory_fleet: &mut Fleet,
+    ready_timeout: f64,
+) -> Result<MemoryClient> {
+    if let Some(dir) = plan.store.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    let mut args = common.to_vec();
+    args.extend([
+        "--store".to_owned(),
+        std::path::absolute(&plan.store)?.display().to_string(),
+        "--follow-coordinator".to_owned(),
+    ]);
+    args.extend(plan.embedder_args.iter().cloned());
+    memory_fleet.spawn("memory", &bins.join("convoy-memory"), &args, logs)?;
+    let client = MemoryClient::new(session.clone(), run.clone(), Duration::from_secs(5));
+    let deadline = Instant::now() + Duration::from_secs_f64(ready_timeout);
+    loop {
+        if let Some((_, status, last)) = memory_fleet.reap().pop() {
+            anyhow::bail!("the memory service exited ({status}): {last}");
+        }
+        match client.count() {
+            Ok(c) => {
+                tracing::info!(
+                    store = %plan.store.display(),
+                    embedder = %c.embedder,
+                    experiences = c.total(),
+                    "memory ready"
+                );
+                return Ok(client);
+            }
+            Err(e) if Instant::now() >= deadline => {
+                anyhow::bail!("the memory service did not answer within {ready_timeout} s: {e}")
+            }
+            Err(_) => std::thread::sleep(Duration::from_millis(100)),
+        }
+    }
+}
+
+/// Applies the write-back policy to the episode's decisions.
+fn write_back(
+    plan: &MemoryPlan,
+    client: &MemoryClient,
+    candidates: Vec<memory::Candidate>,
+    verdict: &Verdict,
+    run: &str,
+    episode: u32,
+) -> WritebackSummary {
+    let chosen = memory::select(
+        candidates,
+        plan.writeback,
+        plan.every,
+        verdict,
+        run,
+        episode,
+    );
+    let mut summary = WritebackSummary {
+        policy: plan.writeback.as_str().to_owned(),
+        offered: chosen.len() as u64,
+        ..WritebackSummary::default()
+    };
+    if chosen.is_empty() {
+        return summary;
+    }
+    match memory::write_back(client, chosen) {
+        Ok(r) => {
+            summary.added = u64::from(r.added);
+            summary.replaced = u64::from(r.replaced);
+            summary.rejected = r.rejected.len() as u64;
+            for (i, why) in r.rejected.iter().take(5) {
+                tracing::warn!(index = i, %why, "the memory refused an experience");
+            }
+        }
+        Err(e) => {
+            tracing::error!(error = %e, "write-back failed");
+            summary.error = Some(e.to_string());
+        }
+    }
+    summary
 }
 
 /// The live progress line on standard error.

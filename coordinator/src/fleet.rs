@@ -115,6 +115,18 @@ impl Fleet {
         self.members.iter().find(|m| m.name == name)
     }
 
+    /// Asks every member to stop now (SIGTERM: a member that is not meant to exit by
+    /// itself, like the memory service), then waits as [`Fleet::stop`] does.
+    pub fn terminate(&mut self, grace: Duration) {
+        for m in &mut self.members {
+            if m.exited.is_none() {
+                tracing::debug!(member = %m.name, "terminating");
+                let _ = kill(Pid::from_raw(m.child.id() as i32), Signal::SIGTERM);
+            }
+        }
+        self.stop(grace);
+    }
+
     /// Waits up to `grace` for every member to exit, then SIGTERM, then SIGKILL.
     pub fn stop(&mut self, grace: Duration) {
         let deadline = Instant::now() + grace;

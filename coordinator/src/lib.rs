@@ -7,11 +7,13 @@
 //! - [`episode`]: one episode over a fleet of processes, to its verdict.
 //! - [`fleet`]: child processes, their logs, their orderly shutdown.
 //! - [`results`]: `steps.csv`, `decisions.jsonl`, `summary.json`.
+//! - [`memory`]: the run's memory service, the write-back policy, `convoy memory`.
 //! - [`bench`]: `convoy bench loop`.
 
 pub mod bench;
 pub mod episode;
 pub mod fleet;
+pub mod memory;
 pub mod results;
 
 use convoy_proto::RunId;

@@ -4,7 +4,8 @@ use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use convoy_agent::cli::{Llm, LocalModeArg, ReasoningArgs, Switch};
 use convoy_agent::reasoning::local::check_model_file;
-use convoy_coordinator::{bench, episode, new_run_id};
+use convoy_coordinator::memory::{MemoryArgs, MemoryPlan};
+use convoy_coordinator::{bench, episode, memory, new_run_id};
 use convoy_node::Shutdown;
 use convoy_proto::Verdict;
 use convoy_sumo_bridge::scenario::Scenario;
@@ -26,6 +27,60 @@ enum Cmd {
     Bench {
         #[command(subcommand)]
         which: BenchCmd,
+    },
+    /// The shared memory: counts, export, import, seeding.
+    Memory {
+        #[command(subcommand)]
+        which: MemoryCmd,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum MemoryCmd {
+    /// Experiences per pool, and the store's embedder.
+    Stats {
+        /// The memory store (default: $CONVOY_CACHE/memory.redb).
+        #[arg(long, env = "CONVOY_MEMORY")]
+        memory: Option<PathBuf>,
+        /// Print the counts as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Every experience as JSON lines (a header line, then one per line).
+    Export {
+        #[arg(long, env = "CONVOY_MEMORY")]
+        memory: Option<PathBuf>,
+        /// Output file (default: standard output).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Adds the experiences of a JSONL file; bad lines are reported and skipped.
+    Import {
+        /// The JSONL file (`-`: standard input).
+        file: PathBuf,
+        #[command(flatten)]
+        memory: MemoryArgs,
+    },
+    /// Runs `rules` episodes of every task and stores their decisions, so that a fresh
+    /// install starts with useful examples.
+    Seed {
+        #[command(flatten)]
+        memory: MemoryArgs,
+        /// Episodes per task (seeds 1..N).
+        #[arg(long, default_value_t = 3)]
+        episodes: u32,
+        /// Environment vehicles of the avoid episodes.
+        #[arg(long, default_value_t = 20)]
+        env_vehicles: u32,
+        /// Do nothing when the memory already holds experiences.
+        #[arg(long)]
+        if_empty: bool,
+        /// Where the seeding episodes' results go (default: a temporary folder).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// The `sumo` binary (default: $SUMO_HOME/bin/sumo).
+        #[arg(long, env = "CONVOY_SUMO")]
+        sumo: Option<PathBuf>,
     },
 }
 
@@ -61,6 +116,24 @@ enum BenchCmd {
         #[arg(long, default_value_t = 2)]
         rounds: usize,
     },
+    /// Retrieval latency and add throughput of the memory service, over Zenoh.
+    Memory {
+        /// Print the figures as JSON.
+        #[arg(long)]
+        json: bool,
+        /// Store sizes to measure at.
+        #[arg(long, value_delimiter = ',', default_value = "1000,10000")]
+        sizes: Vec<usize>,
+        /// Retrievals measured per size and kind (an end-to-end one embeds a scene:
+        /// about 0.1 s each with minilm here).
+        #[arg(long, default_value_t = 300)]
+        queries: usize,
+        /// Where the benchmark's store goes (default: a temporary folder).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[command(flatten)]
+        embedder: convoy_memory::embed::EmbedderArgs,
+    },
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -83,6 +156,8 @@ struct RunArgs {
     seed: Option<u64>,
     #[command(flatten)]
     reasoning: ReasoningArgs,
+    #[command(flatten)]
+    memory: MemoryArgs,
     /// Results folder (default: results/<task>-s<seed>-<time>).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -167,7 +242,220 @@ fn real_main() -> Result<std::process::ExitCode> {
             }
             Ok(std::process::ExitCode::SUCCESS)
         }
+        Cmd::Bench {
+            which:
+                BenchCmd::Memory {
+                    json,
+                    sizes,
+                    queries,
+                    out,
+                    embedder,
+                },
+        } => {
+            let out = match out {
+                Some(o) => o,
+                None => {
+                    std::env::temp_dir().join(format!("convoy-bench-memory-{}", std::process::id()))
+                }
+            };
+            let figures = bench::memory::memory_bench(&out, &embedder, &sizes, queries, &shutdown)?;
+            if json {
+                println!("{}", serde_json::to_string(&figures)?);
+            } else {
+                println!("{}", serde_json::to_string_pretty(&figures)?);
+            }
+            Ok(std::process::ExitCode::SUCCESS)
+        }
+        Cmd::Memory { which } => memory_cmd(which, &shutdown),
     }
+}
+
+fn memory_cmd(which: MemoryCmd, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
+    use std::io::Write;
+    match which {
+        MemoryCmd::Stats { memory, json } => {
+            let path = memory.unwrap_or_else(convoy_node::paths::memory_store);
+            let store = memory::open_existing(&path)?;
+            let c = convoy_memory::service::counts(&store);
+            if json {
+                println!("{}", serde_json::to_string(&c)?);
+            } else {
+                println!(
+                    "memory {} ({} embeddings, dimension {})",
+                    path.display(),
+                    c.embedder,
+                    c.dim
+                );
+                for (pool, n) in [
+                    ("avoid", c.avoid),
+                    ("join", c.join),
+                    ("leave", c.leave),
+                    ("escort", c.escort),
+                ] {
+                    println!("  {pool:<7}{n:>8}");
+                }
+                println!("  {:<7}{:>8}", "total", c.total());
+            }
+        }
+        MemoryCmd::Export { memory, out } => {
+            let path = memory.unwrap_or_else(convoy_node::paths::memory_store);
+            let store = memory::open_existing(&path)?;
+            let n = match &out {
+                Some(file) => {
+                    let tmp = file.with_extension("jsonl.part");
+                    let mut w = std::io::BufWriter::new(
+                        std::fs::File::create(&tmp)
+                            .with_context(|| format!("cannot create {}", tmp.display()))?,
+                    );
+                    let n = convoy_memory::jsonl::export(&store, &mut w)?;
+                    w.into_inner()
+                        .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", tmp.display()))?
+                        .sync_all()?;
+                    std::fs::rename(&tmp, file)
+                        .with_context(|| format!("cannot write {}", file.display()))?;
+                    n
+                }
+                None => {
+                    let stdout = std::io::stdout();
+                    let mut lock = stdout.lock();
+                    let n = convoy_memory::jsonl::export(&store, &mut lock)?;
+                    lock.flush()?;
+                    n
+                }
+            };
+            eprintln!("exported {n} experiences from {}", path.display());
+        }
+        MemoryCmd::Import { file, memory } => {
+            let path = memory.store();
+            if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(dir)?;
+            }
+            // The store's own embedder if it exists, else the flags'.
+            let mut embedder = memory.embedder.load();
+            let info = if path.is_file() {
+                convoy_memory::Store::embedder_of(&path)?
+            } else {
+                match &embedder {
+                    Ok(e) => e.info(),
+                    Err(e) => anyhow::bail!("cannot create {}: {e}", path.display()),
+                }
+            };
+            let mut store = convoy_memory::Store::open(&path, &info)?;
+            let embedder_ref: Option<&mut dyn convoy_memory::Embedder> = match &mut embedder {
+                Ok(e) if e.info() == info => Some(e.as_mut()),
+                Ok(e) => {
+                    eprintln!(
+                        "warning: the store holds {} embeddings, the flags load {}: lines that need embedding are refused",
+                        info.name,
+                        e.info().name
+                    );
+                    None
+                }
+                Err(e) => {
+                    eprintln!("warning: no embedder ({e}): lines that need embedding are refused");
+                    None
+                }
+            };
+            let report = if file.as_os_str() == "-" {
+                let stdin = std::io::stdin();
+                convoy_memory::jsonl::import(&mut store, embedder_ref, &mut stdin.lock())?
+            } else {
+                let f = std::fs::File::open(&file)
+                    .with_context(|| format!("cannot open {}", file.display()))?;
+                convoy_memory::jsonl::import(
+                    &mut store,
+                    embedder_ref,
+                    &mut std::io::BufReader::new(f),
+                )?
+            };
+            for (line, why) in report.bad.iter().take(20) {
+                eprintln!("{}:{line}: {why}", file.display());
+            }
+            if report.bad.len() > 20 {
+                eprintln!("… and {} more bad lines", report.bad.len() - 20);
+            }
+            println!(
+                "imported into {}: {} added, {} replaced, {} embedded again, {} bad lines",
+                path.display(),
+                report.added,
+                report.replaced,
+                report.embedded,
+                report.bad.len()
+            );
+            if !report.bad.is_empty() {
+                return Ok(std::process::ExitCode::from(1));
+            }
+        }
+        MemoryCmd::Seed {
+            memory: margs,
+            episodes,
+            env_vehicles,
+            if_empty,
+            out,
+            sumo,
+        } => {
+            let path = margs.store();
+            if if_empty && path.is_file() {
+                let store = memory::open_existing(&path)?;
+                let n = convoy_memory::service::counts(&store).total();
+                if n > 0 {
+                    println!(
+                        "memory {} holds {n} experiences: not seeding",
+                        path.display()
+                    );
+                    return Ok(std::process::ExitCode::SUCCESS);
+                }
+            }
+            let out = out.unwrap_or_else(|| {
+                std::env::temp_dir().join(format!("convoy-seed-{}", std::process::id()))
+            });
+            let plan = MemoryPlan {
+                writeback: margs.memory_writeback.unwrap_or(memory::Writeback::Success),
+                ..MemoryPlan::of(&margs, true).context("no memory plan")?
+            };
+            let mut added = 0;
+            for task in ["avoid"] {
+                for seed in 1..=episodes {
+                    if shutdown.is_triggered() {
+                        anyhow::bail!("interrupted");
+                    }
+                    let mut sc = Scenario::default();
+                    sc.traffic.env_vehicles = env_vehicles;
+                    sc.run.seed = u64::from(seed);
+                    sc.validate()?;
+                    let opts = episode::EpisodeOptions {
+                        scenario: sc,
+                        task: task.to_owned(),
+                        backend: "rules".to_owned(),
+                        agent_args: vec!["--llm".to_owned(), "rules".to_owned()],
+                        out: out.join(format!("{task}-s{seed}")),
+                        run_id: new_run_id(),
+                        step_deadline: 2.0,
+                        decision_deadline: 120.0,
+                        ready_timeout: 60.0,
+                        all_decide: false,
+                        shield: true,
+                        sumo: sumo.clone(),
+                        progress: false,
+                        memory: Some(plan.clone()),
+                        episode: seed,
+                    };
+                    let o = episode::run_episode(&opts, shutdown)?;
+                    let w = o.summary.memory_writeback.clone().unwrap_or_default();
+                    if let Some(e) = &w.error {
+                        anyhow::bail!("seeding {task} seed {seed}: the write-back failed: {e}");
+                    }
+                    added += w.added;
+                    println!(
+                        "seed {task} s{seed}: {}, {} experiences added, {} replaced",
+                        o.summary.verdict, w.added, w.replaced
+                    );
+                }
+            }
+            println!("seeded {} with {added} experiences", path.display());
+        }
+    }
+    Ok(std::process::ExitCode::SUCCESS)
 }
 
 fn run(args: RunArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
@@ -247,6 +535,8 @@ fn run(args: RunArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
         shield: args.shield == Switch::On,
         sumo: args.sumo,
         progress: !args.quiet,
+        memory: MemoryPlan::of(&args.memory, reasoning.memory()?.is_some()),
+        episode: 0,
     };
     let outcome = episode::run_episode(&opts, shutdown)?;
     let s = &outcome.summary;
@@ -278,6 +568,21 @@ fn run(args: RunArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
             .map(|(v, n)| format!("{v} {n}"))
             .collect();
         println!("missed commands: {} ({})", s.missed_commands, by.join(", "));
+    }
+    if reasoning.memory()?.is_some() {
+        println!(
+            "memory: {} decisions with examples, {} zero-shot (memory away)",
+            s.memory_hits, s.memory_misses
+        );
+    }
+    if let Some(w) = &s.memory_writeback {
+        match &w.error {
+            Some(e) => println!("memory write-back ({}): failed: {e}", w.policy),
+            None => println!(
+                "memory write-back ({}): {} added, {} replaced, {} refused",
+                w.policy, w.added, w.replaced, w.rejected
+            ),
+        }
     }
     println!("results: {}", outcome.dir.display());
     // A collision or a timeout is a result, not a failure of the program.

@@ -1,8 +1,9 @@
 //! The results folder of a run: `steps.csv` and `decisions.jsonl` written as the
 //! reports arrive (so a crash loses nothing already seen), `summary.json` at the end.
 
+use crate::memory::Candidate;
 use anyhow::{Context, Result};
-use convoy_proto::{DecisionSource, PromptLog, StepReport, Verdict};
+use convoy_proto::{DecisionSource, MemoryLookup, PromptLog, StepReport, Verdict};
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -51,12 +52,33 @@ pub struct Summary {
     pub llm_calls: u64,
     /// Decision latency over the decisions that were not skipped, ms.
     pub decision_latency_ms: LatencySummary,
+    /// Model decisions that got the memory's examples (possibly none from an empty pool).
+    pub memory_hits: u64,
+    /// Model decisions that went zero-shot because the memory was down, slow or failed.
+    pub memory_misses: u64,
+    /// What the write-back policy did after the episode (`null` without the memory).
+    pub memory_writeback: Option<WritebackSummary>,
     pub missed_commands: u64,
     pub missed_commands_by_vehicle: BTreeMap<String, u64>,
     pub malformed_messages: u64,
     pub beacons_missed: u64,
     pub steps_per_s: f64,
     pub child_failures: Vec<String>,
+}
+
+/// The write-back of an episode.
+#[derive(Debug, Clone, Default, Serialize, PartialEq, Eq)]
+pub struct WritebackSummary {
+    /// `success`, `never` or `always`.
+    pub policy: String,
+    /// Decisions offered to the memory (every Nth eligible one).
+    pub offered: u64,
+    pub added: u64,
+    /// Offered experiences that updated one with the same description.
+    pub replaced: u64,
+    pub rejected: u64,
+    /// Why the write-back failed, if it did (nothing offered was acknowledged).
+    pub error: Option<String>,
 }
 
 /// p50, p95 and max of a set of latencies, ms (zeros for none).
@@ -110,6 +132,9 @@ pub struct Recorder {
     sources: BTreeMap<String, u64>,
     llm_calls: u64,
     latencies_ms: Vec<f64>,
+    memory_hits: u64,
+    memory_misses: u64,
+    candidates: Vec<Candidate>,
     missed: BTreeMap<String, u64>,
     malformed: u64,
     own_malformed: u64,
@@ -139,6 +164,9 @@ impl Recorder {
             sources: BTreeMap::new(),
             llm_calls: 0,
             latencies_ms: Vec::new(),
+            memory_hits: 0,
+            memory_misses: 0,
+            candidates: Vec::new(),
             missed: BTreeMap::new(),
             malformed: 0,
             own_malformed: 0,
@@ -226,6 +254,7 @@ impl Recorder {
                 "llm_calls": d.llm_calls,
                 "scores": d.scores,
                 "scene": d.scene,
+                "memory": d.memory,
             });
             writeln!(self.decisions, "{line}")?;
             self.decision_count += 1;
@@ -237,11 +266,25 @@ impl Recorder {
             if d.source != DecisionSource::Skipped {
                 self.latencies_ms.push(d.latency_ms);
             }
+            match d.memory {
+                MemoryLookup::NotAsked => {}
+                MemoryLookup::Hit { .. } => self.memory_hits += 1,
+                MemoryLookup::Miss { .. } => self.memory_misses += 1,
+            }
+            if let Some(c) = Candidate::of(d) {
+                self.candidates.push(c);
+            }
         }
         Ok(())
     }
 
+    /// The decisions seen so far that the memory could take.
+    pub fn take_candidates(&mut self) -> Vec<Candidate> {
+        std::mem::take(&mut self.candidates)
+    }
+
     /// Flushes the files and writes `summary.json`.
+    #[allow(clippy::too_many_arguments)]
     pub fn finish(
         mut self,
         meta: &RunMeta,
@@ -250,6 +293,7 @@ impl Recorder {
         wall_time_s: f64,
         loop_time_s: f64,
         child_failures: Vec<String>,
+        memory_writeback: Option<WritebackSummary>,
     ) -> Result<Summary> {
         self.steps.flush().context("cannot write steps.csv")?;
         self.decisions
@@ -306,6 +350,9 @@ impl Recorder {
             decision_sources: self.sources,
             llm_calls: self.llm_calls,
             decision_latency_ms: LatencySummary::of(&self.latencies_ms),
+            memory_hits: self.memory_hits,
+            memory_misses: self.memory_misses,
+            memory_writeback,
             missed_commands: missed,
             missed_commands_by_vehicle: self.missed,
             malformed_messages: self.malformed + self.own_malformed,

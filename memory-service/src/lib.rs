@@ -6,7 +6,19 @@
 //!
 //! - [`store`]: the durable store (redb): schema version, the embedder it was built
 //!   with, the pools, exact top-k search over an in-memory mirror of the embeddings.
+//! - [`embed`]: the embedders (all-MiniLM-L6-v2 in-process, an OpenAI-compatible
+//!   endpoint).
+//! - [`service`]: the `convoy-memory` process's loop: queryables for retrieve, add and
+//!   count, a liveliness token.
+//! - [`client`]: the blocking, time-bounded client the agents and the coordinator use.
+//! - [`jsonl`]: export and import of a store as JSON lines, every line validated.
 
+pub mod client;
+pub mod embed;
+pub mod jsonl;
+pub mod service;
 pub mod store;
 
+pub use client::{ClientError, MemoryClient};
+pub use embed::{EmbedError, Embedder};
 pub use store::{Added, EmbedderInfo, Hit, Pool, Store, StoreError};

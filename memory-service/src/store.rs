@@ -131,7 +131,7 @@ impl Store {
         if embedder.dim == 0 {
             return Err(StoreError::Invalid("an embedder of dimension 0".into()));
         }
-        let db = Database::create(path).map_err(|e| db_err(&e))?;
+        let db = create(path)?;
         let tx = db.begin_write().map_err(|e| db_err(&e))?;
         {
             let mut meta = tx.open_table(META).map_err(|e| db_err(&e))?;
@@ -188,6 +188,41 @@ impl Store {
         };
         store.load_mirrors()?;
         Ok(store)
+    }
+
+    /// The embedder the store at `path` was built with (its schema checked), without
+    /// loading anything else.
+    pub fn embedder_of(path: &Path) -> Result<EmbedderInfo, StoreError> {
+        let db_err = |e: &dyn std::fmt::Display| StoreError::Db {
+            path: path.to_owned(),
+            why: e.to_string(),
+        };
+        let db = create(path)?;
+        let tx = db.begin_read().map_err(|e| db_err(&e))?;
+        let meta = tx
+            .open_table(META)
+            .map_err(|e| db_err(&format!("not a convoy memory store ({e})")))?;
+        let get = |k: &str| -> Result<Option<Vec<u8>>, StoreError> {
+            Ok(meta
+                .get(k)
+                .map_err(|e| db_err(&e))?
+                .map(|v| v.value().to_vec()))
+        };
+        let found = get("schema")?
+            .as_deref()
+            .and_then(u32_of)
+            .ok_or_else(|| db_err(&"no schema version: not a convoy memory store"))?;
+        if found != SCHEMA_VERSION {
+            return Err(StoreError::Schema {
+                path: path.to_owned(),
+                found,
+            });
+        }
+        let name = get("embedder")?
+            .map(|v| String::from_utf8_lossy(&v).into_owned())
+            .unwrap_or_default();
+        let dim = get("dim")?.as_deref().and_then(u32_of).unwrap_or(0);
+        Ok(EmbedderInfo { name, dim })
     }
 
     fn db_err(&self, e: &dyn std::fmt::Display) -> StoreError {
@@ -264,39 +299,95 @@ impl Store {
     /// Adds `exp` durably (committed before this returns), replacing the experience of
     /// its pool with the same description if there is one.
     pub fn add(&mut self, exp: &Experience) -> Result<Added, StoreError> {
-        let pool = self.validate(exp)?;
-        let bytes = postcard::to_allocvec(exp).map_err(|e| StoreError::Invalid(e.to_string()))?;
-        let mirror = self.mirrors.entry(pool).or_default();
-        let existing = mirror.by_description.get(&exp.description).copied();
-        let id = existing.map_or(mirror.next_id, |i| mirror.ids[i]);
+        let mut results = self.add_many(std::slice::from_ref(exp))?;
+        results
+            .pop()
+            .unwrap_or_else(|| Err(StoreError::Invalid("nothing added".into())))
+    }
+
+    /// Adds every valid experience of `batch` in one durable transaction (committed
+    /// before this returns); each gets its own result, an invalid one its reason. A
+    /// description already in its pool, or earlier in the batch, replaces that one. The
+    /// outer error means nothing was written.
+    pub fn add_many(
+        &mut self,
+        batch: &[Experience],
+    ) -> Result<Vec<Result<Added, StoreError>>, StoreError> {
+        // Plan every write against the mirror and the batch so far.
+        let mut planned: HashMap<(Pool, &str), u64> = HashMap::new();
+        let mut next: HashMap<Pool, u64> = HashMap::new();
+        let mut results = Vec::with_capacity(batch.len());
+        let mut writes: Vec<(Pool, u64, Vec<u8>, usize)> = Vec::new();
+        for (i, exp) in batch.iter().enumerate() {
+            let pool = match self.validate(exp) {
+                Ok(p) => p,
+                Err(e) => {
+                    results.push(Err(e));
+                    continue;
+                }
+            };
+            let bytes = match postcard::to_allocvec(exp) {
+                Ok(b) => b,
+                Err(e) => {
+                    results.push(Err(StoreError::Invalid(e.to_string())));
+                    continue;
+                }
+            };
+            let mirror = self.mirrors.entry(pool).or_default();
+            let existing = planned
+                .get(&(pool, exp.description.as_str()))
+                .copied()
+                .or_else(|| {
+                    mirror
+                        .by_description
+                        .get(&exp.description)
+                        .map(|&row| mirror.ids[row])
+                });
+            let id = existing.unwrap_or_else(|| {
+                let n = next.entry(pool).or_insert(mirror.next_id);
+                *n += 1;
+                *n - 1
+            });
+            planned.insert((pool, exp.description.as_str()), id);
+            results.push(Ok(Added {
+                pool,
+                id,
+                replaced: existing.is_some(),
+            }));
+            writes.push((pool, id, bytes, i));
+        }
+        if writes.is_empty() {
+            return Ok(results);
+        }
         let tx = self.db.begin_write().map_err(|e| self.db_err(&e))?;
-        {
+        for pool in Pool::ALL {
             let mut table = tx.open_table(pool.records()).map_err(|e| self.db_err(&e))?;
-            table
-                .insert(id, bytes.as_slice())
-                .map_err(|e| self.db_err(&e))?;
+            for (_, id, bytes, _) in writes.iter().filter(|w| w.0 == pool) {
+                table
+                    .insert(*id, bytes.as_slice())
+                    .map_err(|e| self.db_err(&e))?;
+            }
         }
         tx.commit().map_err(|e| self.db_err(&e))?;
         // Only once it is on disk does the mirror change.
         let dim = self.embedder.dim as usize;
-        let unit = unit(&exp.embedding).unwrap_or_default();
-        let mirror = self.mirrors.entry(pool).or_default();
-        match existing {
-            Some(i) => mirror.vectors[i * dim..(i + 1) * dim].copy_from_slice(&unit),
-            None => {
-                mirror
-                    .by_description
-                    .insert(exp.description.clone(), mirror.ids.len());
-                mirror.ids.push(id);
-                mirror.vectors.extend(unit);
-                mirror.next_id = id + 1;
+        for (pool, id, _, i) in writes {
+            let exp = &batch[i];
+            let unit = unit(&exp.embedding).unwrap_or_default();
+            let mirror = self.mirrors.entry(pool).or_default();
+            match mirror.by_description.get(&exp.description).copied() {
+                Some(row) => mirror.vectors[row * dim..(row + 1) * dim].copy_from_slice(&unit),
+                None => {
+                    mirror
+                        .by_description
+                        .insert(exp.description.clone(), mirror.ids.len());
+                    mirror.ids.push(id);
+                    mirror.vectors.extend(unit);
+                    mirror.next_id = mirror.next_id.max(id + 1);
+                }
             }
         }
-        Ok(Added {
-            pool,
-            id,
-            replaced: existing.is_some(),
-        })
+        Ok(results)
     }
 
     /// Experiences in `pool`.
@@ -320,21 +411,7 @@ impl Store {
             return Ok(Vec::new());
         };
         let dim = self.embedder.dim as usize;
-        let mut scored: Vec<(f32, usize)> = mirror
-            .vectors
-            .chunks_exact(dim)
-            .map(|v| v.iter().zip(&q).map(|(a, b)| a * b).sum::<f32>())
-            .enumerate()
-            .map(|(i, s)| (s, i))
-            .collect();
-        let k = k.min(scored.len());
-        if k == 0 {
-            return Ok(Vec::new());
-        }
-        let by_score = |a: &(f32, usize), b: &(f32, usize)| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1));
-        scored.select_nth_unstable_by(k - 1, by_score);
-        scored.truncate(k);
-        scored.sort_by(by_score);
+        let scored = top_k(&mirror.vectors, dim, &q, k)?;
         let tx = self.db.begin_read().map_err(|e| self.db_err(&e))?;
         let table = tx.open_table(pool.records()).map_err(|e| self.db_err(&e))?;
         scored
@@ -372,8 +449,108 @@ impl Store {
     }
 }
 
+/// Opens or creates the database file, saying plainly when another process holds it.
+fn create(path: &Path) -> Result<Database, StoreError> {
+    Database::create(path).map_err(|e| StoreError::Db {
+        path: path.to_owned(),
+        why: match e {
+            redb::DatabaseError::DatabaseAlreadyOpen => {
+                "in use by another process (a running convoy-memory or convoy run?): stop it, or use another --memory".to_owned()
+            }
+            other => other.to_string(),
+        },
+    })
+}
+
 fn u32_of(b: &[u8]) -> Option<u32> {
     Some(u32::from_le_bytes(b.try_into().ok()?))
+}
+
+/// Rows scanned per thread before a search is split across the cores.
+const ROWS_PER_THREAD: usize = 2048;
+
+/// Higher score first; ties to the older (lower) row.
+fn by_score(a: &(f32, usize), b: &(f32, usize)) -> std::cmp::Ordering {
+    b.0.total_cmp(&a.0).then(a.1.cmp(&b.1))
+}
+
+/// The best `k` rows of `vectors` (`dim` values each) by dot product with the unit
+/// query `q`, best first, as (score, row). Large pools are scanned in parallel, one
+/// contiguous part per core; the result is the same either way.
+fn top_k(
+    vectors: &[f32],
+    dim: usize,
+    q: &[f32],
+    k: usize,
+) -> Result<Vec<(f32, usize)>, StoreError> {
+    let rows = vectors.len() / dim;
+    let k = k.min(rows);
+    if k == 0 {
+        return Ok(Vec::new());
+    }
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let parts = (rows / ROWS_PER_THREAD).clamp(1, cores.min(8));
+    if parts == 1 {
+        return Ok(scan(vectors, dim, q, k, 0));
+    }
+    let per = rows.div_ceil(parts);
+    let mut best: Vec<(f32, usize)> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..parts)
+            .map(|p| {
+                let lo = (p * per).min(rows);
+                let hi = ((p + 1) * per).min(rows);
+                let part = &vectors[lo * dim..hi * dim];
+                scope.spawn(move || scan(part, dim, q, k, lo))
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join())
+            .collect::<Result<Vec<_>, _>>()
+    })
+    .map_err(|_| StoreError::Invalid("a search thread failed".into()))?
+    .into_iter()
+    .flatten()
+    .collect();
+    best.sort_by(by_score);
+    best.truncate(k);
+    Ok(best)
+}
+
+/// One sequential pass keeping the best `k` (a sorted list: k is small).
+fn scan(vectors: &[f32], dim: usize, q: &[f32], k: usize, first_row: usize) -> Vec<(f32, usize)> {
+    let mut best: Vec<(f32, usize)> = Vec::with_capacity(k + 1);
+    for (i, v) in vectors.chunks_exact(dim).enumerate() {
+        let score = dot(v, q);
+        // Strictly better than the worst kept: an equal score keeps the older row.
+        if best.len() == k && best[k - 1].0.total_cmp(&score).is_ge() {
+            continue;
+        }
+        let row = first_row + i;
+        let at = best.partition_point(|b| by_score(b, &(score, row)).is_lt());
+        best.insert(at, (score, row));
+        best.truncate(k);
+    }
+    best
+}
+
+/// The dot product, in eight lanes so that the compiler vectorises it (a plain
+/// sequential sum cannot be reordered).
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for ((s, x), y) in acc.iter_mut().zip(x).zip(y) {
+            *s += x * y;
+        }
+    }
+    acc.iter().sum::<f32>() + tail
 }
 
 /// `v` scaled to length 1, or `None` if it is zero or not finite.
@@ -508,6 +685,66 @@ mod tests {
             Store::open(&junk, &info()),
             Err(StoreError::Db { .. })
         ));
+    }
+
+    #[test]
+    fn a_batch_is_one_transaction_with_a_result_each() {
+        let path = temp("batch");
+        let mut s = Store::open(&path, &info()).unwrap();
+        s.add(&exp(TaskKind::Avoid, "old", [1.0, 0.0, 0.0]))
+            .unwrap();
+        let batch = [
+            exp(TaskKind::Avoid, "a", [0.0, 1.0, 0.0]),
+            exp(TaskKind::Avoid, "x", [0.0, 0.0, 0.0]),
+            exp(TaskKind::Avoid, "old", [0.0, 0.0, 1.0]),
+            exp(TaskKind::Join, "a", [0.0, 1.0, 0.0]),
+            exp(TaskKind::Avoid, "a", [1.0, 1.0, 0.0]),
+        ];
+        let r = s.add_many(&batch).unwrap();
+        let ok: Vec<(u64, bool)> = r
+            .iter()
+            .filter_map(|r| r.as_ref().ok())
+            .map(|a| (a.id, a.replaced))
+            .collect();
+        assert!(r[1].is_err(), "the zero embedding is refused alone");
+        assert_eq!(ok, [(1, false), (0, true), (0, false), (1, true)]);
+        assert_eq!((s.count(Pool::Avoid), s.count(Pool::Join)), (2, 1));
+        drop(s);
+        let s = Store::open(&path, &info()).unwrap();
+        let hit = &s.search(Pool::Avoid, &[1.0, 1.0, 0.0], 1).unwrap()[0];
+        assert_eq!((hit.id, hit.experience.description.as_str()), (1, "a"));
+        assert_eq!(s.all(Pool::Avoid).unwrap().len(), 2);
+    }
+
+    #[test]
+    fn parallel_top_k_is_the_exact_top_k_with_ties_to_the_older() {
+        // 9,000 rows of dimension 4, with many exact duplicates (ties).
+        let dim = 4;
+        let mut x = 0x9E37_79B9_u32;
+        let mut vectors = Vec::new();
+        for _ in 0..9000 {
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            let v: Vec<f32> = (0..dim)
+                .map(|j| ((x >> (j * 8)) % 7) as f32 - 3.0)
+                .collect();
+            vectors.extend(unit(&v).unwrap_or_else(|| vec![0.5; dim]));
+        }
+        let q = unit(&[1.0, -2.0, 0.5, 3.0]).unwrap();
+        for k in [1, 3, 32] {
+            let got = top_k(&vectors, dim, &q, k).unwrap();
+            let mut all: Vec<(f32, usize)> = vectors
+                .chunks_exact(dim)
+                .map(|v| dot(v, &q))
+                .enumerate()
+                .map(|(i, s)| (s, i))
+                .collect();
+            all.sort_by(by_score);
+            all.truncate(k);
+            assert_eq!(got, all, "k = {k}");
+        }
+        assert!(top_k(&vectors, dim, &q, 0).unwrap().is_empty());
     }
 
     #[test]

@@ -73,6 +73,28 @@ pub fn coordinator_alive(run: &RunId) -> String {
     format!("convoy/{run}/alive/coordinator")
 }
 
+/// Queryable answering [`crate::RetrieveRequest`] with [`crate::Retrieved`]; declared by
+/// the memory service.
+pub fn memory_retrieve(run: &RunId) -> String {
+    format!("convoy/{run}/memory/retrieve")
+}
+
+/// Queryable answering [`crate::AddRequest`] with [`crate::AddReply`]; declared by the
+/// memory service.
+pub fn memory_add(run: &RunId) -> String {
+    format!("convoy/{run}/memory/add")
+}
+
+/// Queryable answering [`crate::MemoryCounts`]; declared by the memory service.
+pub fn memory_count(run: &RunId) -> String {
+    format!("convoy/{run}/memory/count")
+}
+
+/// Liveliness token of the memory service.
+pub fn memory_alive(run: &RunId) -> String {
+    format!("convoy/{run}/alive/memory")
+}
+
 /// The vehicle id at the end of a per-vehicle key (`convoy/r/command/veh3` → `veh3`).
 pub fn vehicle_of(key: &str) -> Option<VehicleId> {
     key.rsplit('/').next()?.parse().ok()

@@ -34,7 +34,9 @@ pub struct Experience {
     pub task: TaskKind,
     /// The scene description text; an experience with the same one replaces it.
     pub description: String,
-    /// The description's embedding (the store's embedder and dimension).
+    /// The description's embedding (the store's embedder and dimension). Empty in a
+    /// hand-written import line: the importer embeds the description.
+    #[serde(default)]
     pub embedding: Vec<f32>,
     /// The human message of the decision.
     pub human: String,
@@ -43,4 +45,155 @@ pub struct Experience {
     pub action: Action,
     pub outcome: Outcome,
     pub provenance: Provenance,
+}
+
+/// An experience as it is offered to the memory: everything but the embedding, which
+/// the service computes with its own embedder.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NewExperience {
+    pub task: TaskKind,
+    pub description: String,
+    pub human: String,
+    pub response: String,
+    pub action: Action,
+    pub outcome: Outcome,
+    pub provenance: Provenance,
+}
+
+impl NewExperience {
+    /// The experience with its embedding.
+    pub fn with_embedding(self, embedding: Vec<f32>) -> Experience {
+        Experience {
+            task: self.task,
+            description: self.description,
+            embedding,
+            human: self.human,
+            response: self.response,
+            action: self.action,
+            outcome: self.outcome,
+            provenance: self.provenance,
+        }
+    }
+}
+
+/// agent → memory (query on [`crate::keys::memory_retrieve`]): the `k` experiences of
+/// `task`'s pool most similar to `description`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RetrieveRequest {
+    pub task: TaskKind,
+    pub description: String,
+    pub k: u32,
+    /// The description's embedding, when the asker has one from the store's embedder:
+    /// the service then searches with it and does not embed (benchmarks, tools).
+    pub embedding: Option<Vec<f32>>,
+}
+
+/// One retrieved experience, as a few-shot pair.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RetrievedExample {
+    /// The experience's id in its pool.
+    pub id: u64,
+    /// Cosine similarity to the query's description.
+    pub score: f32,
+    pub human: String,
+    pub response: String,
+    pub action: Action,
+}
+
+/// memory → agent: the hits, best first, and what the search cost.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Retrieved {
+    pub examples: Vec<RetrievedExample>,
+    /// Time to embed the description, µs.
+    pub embed_us: u64,
+    /// Time to search the pool, µs.
+    pub search_us: u64,
+}
+
+/// coordinator → memory (query on [`crate::keys::memory_add`]): experiences to add, in
+/// one durable transaction.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AddRequest {
+    pub experiences: Vec<NewExperience>,
+}
+
+/// memory → coordinator: the batch is on disk (those not rejected).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct AddReply {
+    /// New experiences.
+    pub added: u32,
+    /// Experiences that replaced one with the same description.
+    pub replaced: u32,
+    /// `(index in the request, why)` of each refused experience.
+    pub rejected: Vec<(u32, String)>,
+}
+
+/// memory → anyone (query on [`crate::keys::memory_count`]): experiences per pool and
+/// the store's embedder.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct MemoryCounts {
+    pub avoid: u64,
+    pub join: u64,
+    pub leave: u64,
+    pub escort: u64,
+    pub embedder: String,
+    pub dim: u32,
+}
+
+impl MemoryCounts {
+    pub fn total(&self) -> u64 {
+        self.avoid + self.join + self.leave + self.escort
+    }
+}
+
+/// The memory's answer to any query: the reply, or why there is none.
+pub type MemoryReply<T> = Result<T, String>;
+
+/// How one decision used the memory.
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MemoryLookup {
+    /// Zero-shot by configuration (`--few-shot 0`), or not a model decision.
+    #[default]
+    NotAsked,
+    /// The memory answered with these experiences (possibly none, from an empty pool).
+    Hit { ids: Vec<u64> },
+    /// The memory was down, slow or failed: the decision went zero-shot.
+    Miss { reason: String },
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{decode, encode};
+
+    #[test]
+    fn memory_messages_round_trip_and_lookup_variants_are_pinned() {
+        let r = RetrieveRequest {
+            task: TaskKind::Escort,
+            description: "scene".into(),
+            k: 3,
+            embedding: Some(vec![0.5, -0.5]),
+        };
+        assert_eq!(decode::<RetrieveRequest>(&encode(&r)), Ok(r));
+        let reply: MemoryReply<AddReply> = Ok(AddReply {
+            added: 2,
+            replaced: 1,
+            rejected: vec![(3, "no pool".into())],
+        });
+        assert_eq!(decode::<MemoryReply<AddReply>>(&encode(&reply)), Ok(reply));
+        let refused: MemoryReply<MemoryCounts> = Err("malformed query".into());
+        assert_eq!(
+            decode::<MemoryReply<MemoryCounts>>(&encode(&refused)),
+            Ok(refused)
+        );
+        assert_eq!(encode(&MemoryLookup::NotAsked), vec![0x03, 0x00]);
+        assert_eq!(
+            serde_json::to_string(&MemoryLookup::Miss {
+                reason: "memory down".into()
+            })
+            .ok(),
+            Some("{\"miss\":{\"reason\":\"memory down\"}}".to_owned())
+        );
+    }
 }

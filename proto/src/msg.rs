@@ -1,6 +1,7 @@
 //! The messages of the step protocol (SPEC section 3), in the order they flow.
 
 use crate::ids::VehicleId;
+use crate::memory::MemoryLookup;
 use crate::reasoning::{DecisionSource, PromptLog, SceneDescription};
 use serde::{Deserialize, Serialize};
 
@@ -185,6 +186,8 @@ pub struct DecisionRecord {
     pub scores: Vec<f32>,
     /// What the prompt described.
     pub scene: Option<SceneDescription>,
+    /// How the few-shot examples were found.
+    pub memory: MemoryLookup,
 }
 
 /// The six neighbour slots, in the reference's order.

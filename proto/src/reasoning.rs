@@ -150,10 +150,10 @@ mod tests {
 
     #[test]
     fn variant_order_is_pinned() {
-        // Protocol version 2, then the variant index: appending keeps these.
-        assert_eq!(encode(&DecisionSource::Model), vec![0x02, 0x00]);
-        assert_eq!(encode(&DecisionSource::Replay), vec![0x02, 0x05]);
-        assert_eq!(encode(&Role::Assistant), vec![0x02, 0x02]);
+        // Protocol version 3, then the variant index: appending keeps these.
+        assert_eq!(encode(&DecisionSource::Model), vec![0x03, 0x00]);
+        assert_eq!(encode(&DecisionSource::Replay), vec![0x03, 0x05]);
+        assert_eq!(encode(&Role::Assistant), vec![0x03, 0x02]);
     }
 
     #[test]
@@ -208,6 +208,7 @@ mod tests {
             llm_calls: 2,
             scores: vec![-1.0, -0.5],
             scene: Some(scene),
+            memory: crate::MemoryLookup::Hit { ids: vec![3, 1] },
         };
         assert_eq!(decode::<DecisionRecord>(&encode(&record)), Ok(record));
     }

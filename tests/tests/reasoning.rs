@@ -95,6 +95,8 @@ fn a_misbehaving_endpoint_gets_checker_prompts_and_fallbacks_and_the_run_goes_on
             "1",
             "--max-steps",
             "200",
+            "--few-shot",
+            "0",
         ],
         &out,
     );
@@ -155,9 +157,13 @@ fn a_misbehaving_endpoint_gets_checker_prompts_and_fallbacks_and_the_run_goes_on
 
 #[test]
 fn the_local_model_decides_in_a_real_run_and_its_scores_are_logged() -> anyhow::Result<()> {
-    let out = temp_dir("local").join("r");
+    let dir = temp_dir("local");
+    let out = dir.join("r");
+    let memory = dir.join("memory.redb");
     let (code, stdout, stderr) = run_to_end(
         &[
+            "--memory",
+            memory.to_str().context("path")?,
             "--env-vehicles",
             "20",
             "--seed",
@@ -202,5 +208,8 @@ fn the_local_model_decides_in_a_real_run_and_its_scores_are_logged() -> anyhow::
         assert!(d["prompt_tokens"].as_u64().unwrap_or(0) > 100, "{d}");
     }
     assert_eq!(s["fallbacks"], 0, "{s}");
+    // The (empty) memory answered every model decision.
+    assert_eq!(s["memory_misses"], 0, "{s}");
+    assert!(s["memory_hits"].as_u64() > Some(0), "{s}");
     Ok(())
 }

@@ -16,7 +16,8 @@ use crate::neighbours::Neighbours;
 use crate::params::Params;
 use crate::peers::Peer;
 use convoy_proto::{
-    Action, ChatMessage, DecisionSource, Lane, RoadInfo, SceneDescription, TaskKind, VehicleState,
+    Action, ChatMessage, DecisionSource, Lane, MemoryLookup, RoadInfo, SceneDescription, TaskKind,
+    VehicleState,
 };
 
 /// Everything a backend may look at when it decides.
@@ -84,6 +85,8 @@ pub struct Trace {
     /// The model's scores of the five actions, by id, when it scored them.
     pub scores: Vec<f32>,
     pub scene: Option<SceneDescription>,
+    /// How the few-shot examples were found.
+    pub memory: MemoryLookup,
 }
 
 impl Trace {
@@ -100,6 +103,7 @@ impl Trace {
             llm_calls: 0,
             scores: Vec::new(),
             scene: None,
+            memory: MemoryLookup::NotAsked,
         }
     }
 }
@@ -116,6 +120,9 @@ pub trait Backend {
     }
     /// The fleet is known: `cavs` vehicles in the convoy. Default: nothing.
     fn on_fleet(&mut self, _cavs: usize) {}
+    /// Few-shot examples are available from `source` (the shared memory). Default:
+    /// this backend does not use them.
+    fn use_examples(&mut self, _source: Box<dyn crate::reasoning::model::ExampleSource>) {}
 }
 
 /// Whether a CAV decides this round: lane leaders (no same-lane front neighbour) and any

@@ -7,7 +7,7 @@ use super::answer;
 use super::prompt::{self, Example, Mission};
 use super::scene::{self, Fingerprint};
 use crate::policy::{Backend, Decision, Rules, Scene, Trace};
-use convoy_proto::{Action, ChatMessage, DecisionSource, TaskKind};
+use convoy_proto::{Action, ChatMessage, DecisionSource, MemoryLookup, TaskKind};
 use std::time::Duration;
 
 /// One answer of a chat model.
@@ -85,7 +85,10 @@ impl SkipPolicy {
 
 /// Where few-shot examples come from (the shared memory); none means zero-shot.
 pub trait ExampleSource {
-    fn examples(&mut self, task: TaskKind, description: &str) -> Vec<Example>;
+    /// The examples for a scene of `task` described by `description`, best first; or why
+    /// there are none this time (the memory is down, slow or failed), and the decision
+    /// goes zero-shot. Bounded in time.
+    fn examples(&mut self, task: TaskKind, description: &str) -> Result<Vec<Example>, String>;
 }
 
 /// Any [`ChatModel`] as a decision [`Backend`]: describe the scene, build the prompt,
@@ -175,6 +178,10 @@ impl<M: ChatModel> Backend for ModelBackend<M> {
         self.mission.cavs = u32::try_from(cavs).unwrap_or(u32::MAX);
     }
 
+    fn use_examples(&mut self, source: Box<dyn ExampleSource>) {
+        self.examples = Some(source);
+    }
+
     fn decide(&mut self, s: &Scene<'_>) -> Decision {
         let desc = scene::describe(s);
         let fingerprint = Fingerprint::of(&desc);
@@ -201,11 +208,20 @@ impl<M: ChatModel> Backend for ModelBackend<M> {
             task: s.task,
             ..self.mission.clone()
         };
-        let examples = self
-            .examples
-            .as_mut()
-            .map(|e| e.examples(s.task, &text))
-            .unwrap_or_default();
+        let examples = match self.examples.as_mut().map(|e| e.examples(s.task, &text)) {
+            None => Vec::new(),
+            Some(Ok(examples)) => {
+                trace.memory = MemoryLookup::Hit {
+                    ids: examples.iter().map(|e| e.id).collect(),
+                };
+                examples
+            }
+            Some(Err(reason)) => {
+                tracing::debug!(vehicle = %s.ego.id, step = s.step, %reason, "zero-shot: no examples");
+                trace.memory = MemoryLookup::Miss { reason };
+                Vec::new()
+            }
+        };
         let messages = prompt::build(&mission, &text, &examples);
         trace.scene = Some(desc);
         trace.prompt = Some(messages.clone());

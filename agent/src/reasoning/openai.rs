@@ -6,23 +6,17 @@
 //! and whatever it sends becomes a [`ModelError`], never a panic.
 
 use super::model::{ChatModel, Completion, ModelError};
+use convoy_node::http::{self, excerpt, HttpError, JsonEndpoint};
 use convoy_proto::ChatMessage;
-use reqwest::blocking::{Client, Response};
-use reqwest::header::{HeaderValue, AUTHORIZATION, CONTENT_TYPE};
 use serde::Serialize;
-use std::io::Read;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 use tracing::{debug, warn};
+
+pub use convoy_node::http::EXCERPT_CHARS;
 
 /// The largest answer body read: a chat answer is a few KiB, anything past this is a
 /// misbehaving endpoint and is not buffered.
 pub const MAX_RESPONSE_BYTES: usize = 1024 * 1024;
-
-/// How much of an error body is read (the excerpt keeps [`EXCERPT_CHARS`] of it).
-const MAX_ERROR_BODY_BYTES: usize = 4 * 1024;
-
-/// The longest excerpt of a body quoted in an error.
-pub const EXCERPT_CHARS: usize = 200;
 
 /// The environment variables read by [`OpenAiConfig::api_key_from_env`], first set wins.
 pub const API_KEY_VARS: [&str; 2] = ["CONVOY_LLM_API_KEY", "OPENAI_API_KEY"];
@@ -67,17 +61,13 @@ impl OpenAiConfig {
     /// The API key from `CONVOY_LLM_API_KEY`, else `OPENAI_API_KEY`; an empty variable
     /// counts as unset.
     pub fn api_key_from_env() -> Option<String> {
-        api_key_from(|name| std::env::var(name).ok())
+        http::api_key_from_env(&API_KEY_VARS)
     }
 
     /// The worst-case duration of one [`ChatModel::complete`] call:
     /// `(retries + 1) × timeout + backoff × (2^retries − 1)`.
     pub fn worst_case(&self) -> Duration {
-        let requests = self.retries.saturating_add(1);
-        let sleeps = (0..self.retries).fold(Duration::ZERO, |sum, retry| {
-            sum.saturating_add(backoff_before(self.backoff, retry))
-        });
-        self.timeout.saturating_mul(requests).saturating_add(sleeps)
+        http::worst_case(self.timeout, self.retries, self.backoff)
     }
 }
 
@@ -96,18 +86,6 @@ impl std::fmt::Debug for OpenAiConfig {
     }
 }
 
-fn api_key_from(lookup: impl Fn(&str) -> Option<String>) -> Option<String> {
-    API_KEY_VARS
-        .iter()
-        .filter_map(|name| lookup(name))
-        .find(|key| !key.is_empty())
-}
-
-/// The wait before retry number `retry` (0-based): `backoff × 2^retry`, saturating.
-fn backoff_before(backoff: Duration, retry: u32) -> Duration {
-    backoff.saturating_mul(1u32.checked_shl(retry).unwrap_or(u32::MAX))
-}
-
 /// A client of an OpenAI-compatible chat-completions endpoint.
 ///
 /// One [`ChatModel::complete`] call makes at most `retries + 1` HTTP requests
@@ -122,11 +100,8 @@ fn backoff_before(backoff: Duration, retry: u32) -> Duration {
 /// by an endpoint that fails slowly with 5xx; one that stalls costs `timeout` once.
 pub struct OpenAi {
     config: OpenAiConfig,
-    client: Client,
-    /// `{base_url}/chat/completions`, checked at construction.
-    endpoint: reqwest::Url,
-    /// `Bearer {api_key}`, marked sensitive.
-    auth: Option<HeaderValue>,
+    /// `POST {base_url}/chat/completions`, checked at construction.
+    endpoint: JsonEndpoint,
     last_requests: u32,
 }
 
@@ -134,7 +109,7 @@ impl std::fmt::Debug for OpenAi {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("OpenAi")
             .field("config", &self.config)
-            .field("endpoint", &self.endpoint.as_str())
+            .field("endpoint", &self.endpoint.url())
             .field("last_requests", &self.last_requests)
             .finish_non_exhaustive()
     }
@@ -148,85 +123,25 @@ impl OpenAi {
     /// blocking client runs its own runtime on a thread of its own.
     pub fn new(config: OpenAiConfig) -> Result<Self, ModelError> {
         let url = format!("{}/chat/completions", config.base_url.trim_end_matches('/'));
-        let endpoint = reqwest::Url::parse(&url)
-            .map_err(|e| ModelError::Transport(format!("invalid base URL {url:?}: {e}")))?;
-        if !matches!(endpoint.scheme(), "http" | "https") {
-            return Err(ModelError::Transport(format!(
-                "base URL {url:?} is not http or https"
-            )));
-        }
-        let auth = match &config.api_key {
-            Some(key) => {
-                let mut value = HeaderValue::try_from(format!("Bearer {key}")).map_err(|_| {
-                    ModelError::Transport("the API key is not a valid header value".to_owned())
-                })?;
-                value.set_sensitive(true);
-                Some(value)
-            }
-            None => None,
-        };
-        let client = Client::builder()
-            .timeout(config.timeout)
-            .connect_timeout(config.timeout)
-            // A redirect would turn the POST into a GET somewhere else: report it instead.
-            .redirect(reqwest::redirect::Policy::none())
-            .user_agent(concat!("convoy-agent/", env!("CARGO_PKG_VERSION")))
-            .build()
-            .map_err(|e| ModelError::Transport(format!("cannot build the HTTP client: {e}")))?;
+        let endpoint = JsonEndpoint::new(
+            &url,
+            config.api_key.as_deref(),
+            config.timeout,
+            config.retries,
+            config.backoff,
+            MAX_RESPONSE_BYTES,
+            concat!("convoy-agent/", env!("CARGO_PKG_VERSION")),
+        )
+        .map_err(model_error)?;
         Ok(Self {
             config,
-            client,
             endpoint,
-            auth,
             last_requests: 0,
         })
     }
 
     pub fn config(&self) -> &OpenAiConfig {
         &self.config
-    }
-
-    /// One HTTP request and its answer, read and parsed.
-    fn request(&self, body: &[u8]) -> Result<Completion, ModelError> {
-        let timeout = self.config.timeout;
-        let started = Instant::now();
-        let mut request = self
-            .client
-            .post(self.endpoint.clone())
-            // The per-request timeout also bounds reading the body, as one deadline.
-            .timeout(timeout)
-            .header(CONTENT_TYPE, "application/json")
-            .body(body.to_vec());
-        if let Some(auth) = &self.auth {
-            request = request.header(AUTHORIZATION, auth.clone());
-        }
-        let response = request
-            .send()
-            .map_err(|e| send_error(&e, timeout, started))?;
-        let status = response.status();
-        if !status.is_success() {
-            // The excerpt is best effort: an error body that cannot be read is no reason
-            // to hide the status.
-            let body = read_capped(response, MAX_ERROR_BODY_BYTES, timeout, started)
-                .map(|(bytes, _)| excerpt(&bytes))
-                .unwrap_or_default();
-            return Err(ModelError::Http {
-                status: status.as_u16(),
-                body,
-            });
-        }
-        // A declared length past the cap is refused before reading.
-        if response
-            .content_length()
-            .is_some_and(|n| n > MAX_RESPONSE_BYTES as u64)
-        {
-            return Err(too_large());
-        }
-        let (bytes, complete) = read_capped(response, MAX_RESPONSE_BYTES, timeout, started)?;
-        if !complete {
-            return Err(too_large());
-        }
-        parse_completion(&bytes)
     }
 }
 
@@ -243,53 +158,45 @@ impl ChatModel for OpenAi {
     fn complete(&mut self, messages: &[ChatMessage]) -> Result<Completion, ModelError> {
         self.last_requests = 0;
         let body = request_body(&self.config, messages)?;
-        let mut retry = 0;
-        loop {
-            self.last_requests += 1;
-            let result = self.request(&body);
-            match result {
-                Ok(completion) => {
-                    debug!(
-                        model = %self.config.model,
-                        requests = self.last_requests,
-                        prompt_tokens = completion.prompt_tokens,
-                        completion_tokens = completion.completion_tokens,
-                        "chat completion"
-                    );
-                    return Ok(completion);
-                }
-                Err(error) if retry < self.config.retries && is_retryable(&error) => {
-                    let wait = backoff_before(self.config.backoff, retry);
-                    warn!(
-                        model = %self.config.model,
-                        %error,
-                        retry = retry + 1,
-                        wait_ms = wait.as_millis() as u64,
-                        "chat completion failed, retrying"
-                    );
-                    std::thread::sleep(wait);
-                    retry += 1;
-                }
-                Err(error) => {
-                    warn!(
-                        model = %self.config.model,
-                        %error,
-                        requests = self.last_requests,
-                        "chat completion failed"
-                    );
-                    return Err(error);
-                }
+        let answer = self.endpoint.post(&body);
+        self.last_requests = self.endpoint.last_requests();
+        // A malformed answer is not retried: asking again gets the same.
+        match answer
+            .map_err(model_error)
+            .and_then(|bytes| parse_completion(&bytes))
+        {
+            Ok(completion) => {
+                debug!(
+                    model = %self.config.model,
+                    requests = self.last_requests,
+                    prompt_tokens = completion.prompt_tokens,
+                    completion_tokens = completion.completion_tokens,
+                    "chat completion"
+                );
+                Ok(completion)
+            }
+            Err(error) => {
+                warn!(
+                    model = %self.config.model,
+                    %error,
+                    requests = self.last_requests,
+                    "chat completion failed"
+                );
+                Err(error)
             }
         }
     }
 }
 
-/// Transport errors and the statuses that say "try again later".
-fn is_retryable(error: &ModelError) -> bool {
+/// The transport's error as the decision log knows it: a bad URL or key is a transport
+/// error (the model cannot be reached), an oversized answer a malformed one.
+fn model_error(error: HttpError) -> ModelError {
     match error {
-        ModelError::Transport(_) => true,
-        ModelError::Http { status, .. } => *status == 429 || (500..600).contains(status),
-        ModelError::Timeout(_) | ModelError::Malformed(_) | ModelError::Engine(_) => false,
+        HttpError::Config(detail) | HttpError::Transport(detail) => ModelError::Transport(detail),
+        HttpError::Timeout(timeout) => ModelError::Timeout(timeout),
+        HttpError::Status { status, body } => ModelError::Http { status, body },
+        // "response larger than 1 MiB".
+        too_large @ HttpError::TooLarge { .. } => ModelError::Malformed(too_large.to_string()),
     }
 }
 
@@ -328,70 +235,6 @@ fn request_body(config: &OpenAiConfig, messages: &[ChatMessage]) -> Result<Vec<u
         .map_err(|e| ModelError::Engine(format!("cannot encode the request: {e}")))
 }
 
-/// A send error as the caller should see it: a timeout (also one reqwest reports in other
-/// words once the deadline has passed) or a transport error with its causes.
-fn send_error(error: &reqwest::Error, timeout: Duration, started: Instant) -> ModelError {
-    if error.is_timeout() || started.elapsed() >= timeout {
-        ModelError::Timeout(timeout)
-    } else {
-        ModelError::Transport(error_chain(error))
-    }
-}
-
-/// Up to `limit` bytes of the body, and whether that was all of it: never more than
-/// `limit + 1` bytes are read or buffered.
-fn read_capped(
-    response: Response,
-    limit: usize,
-    timeout: Duration,
-    started: Instant,
-) -> Result<(Vec<u8>, bool), ModelError> {
-    let capacity = response
-        .content_length()
-        .map_or(8 * 1024, |n| n.min(limit as u64) as usize);
-    let mut bytes = Vec::with_capacity(capacity);
-    let read = response.take(limit as u64 + 1).read_to_end(&mut bytes);
-    match read {
-        Ok(_) if bytes.len() > limit => {
-            bytes.truncate(limit);
-            Ok((bytes, false))
-        }
-        Ok(_) => Ok((bytes, true)),
-        Err(e) if is_timeout_io(&e) || started.elapsed() >= timeout => {
-            Err(ModelError::Timeout(timeout))
-        }
-        Err(e) => Err(ModelError::Transport(format!(
-            "reading the answer: {}",
-            error_chain(&e)
-        ))),
-    }
-}
-
-fn is_timeout_io(error: &std::io::Error) -> bool {
-    if error.kind() == std::io::ErrorKind::TimedOut {
-        return true;
-    }
-    let mut source = error
-        .get_ref()
-        .map(|e| e as &(dyn std::error::Error + 'static));
-    while let Some(e) = source {
-        if e.downcast_ref::<reqwest::Error>()
-            .is_some_and(reqwest::Error::is_timeout)
-        {
-            return true;
-        }
-        source = e.source();
-    }
-    false
-}
-
-fn too_large() -> ModelError {
-    ModelError::Malformed(format!(
-        "response larger than {} MiB",
-        MAX_RESPONSE_BYTES / (1024 * 1024)
-    ))
-}
-
 /// The text, token counts and nothing else of a chat-completions answer. Lenient where
 /// the API is optional (`usage`), strict where the answer is (`choices[0].message.content`).
 fn parse_completion(bytes: &[u8]) -> Result<Completion, ModelError> {
@@ -424,41 +267,6 @@ fn parse_completion(bytes: &[u8]) -> Result<Completion, ModelError> {
     })
 }
 
-/// At most [`EXCERPT_CHARS`] characters of a body (`…` ending a cut one), lossily
-/// decoded, control characters escaped so an excerpt stays one log line.
-fn excerpt(bytes: &[u8]) -> String {
-    let text = String::from_utf8_lossy(&bytes[..bytes.len().min(EXCERPT_CHARS * 4)]);
-    let mut chars = text.chars().flat_map(|c| {
-        let escaped: Vec<char> = if c.is_control() {
-            c.escape_default().collect()
-        } else {
-            vec![c]
-        };
-        escaped
-    });
-    let mut out: String = chars.by_ref().take(EXCERPT_CHARS).collect();
-    if chars.next().is_some() || bytes.len() > EXCERPT_CHARS * 4 {
-        out.pop();
-        out.push('…');
-    }
-    out
-}
-
-/// An error and its causes, `: `-separated, without repeats.
-fn error_chain(error: &(dyn std::error::Error + 'static)) -> String {
-    let mut out = error.to_string();
-    let mut source = error.source();
-    while let Some(e) = source {
-        let text = e.to_string();
-        if !out.contains(&text) {
-            out.push_str(": ");
-            out.push_str(&text);
-        }
-        source = e.source();
-    }
-    out
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -475,14 +283,20 @@ mod tests {
             }
         }
         let both = [("CONVOY_LLM_API_KEY", "c"), ("OPENAI_API_KEY", "o")];
-        assert_eq!(api_key_from(vars(&both)), Some("c".to_owned()));
         assert_eq!(
-            api_key_from(vars(&[("OPENAI_API_KEY", "o")])),
+            http::api_key_from(&API_KEY_VARS, vars(&both)),
+            Some("c".to_owned())
+        );
+        assert_eq!(
+            http::api_key_from(&API_KEY_VARS, vars(&[("OPENAI_API_KEY", "o")])),
             Some("o".to_owned())
         );
         let empty = [("CONVOY_LLM_API_KEY", ""), ("OPENAI_API_KEY", "o")];
-        assert_eq!(api_key_from(vars(&empty)), Some("o".to_owned()));
-        assert_eq!(api_key_from(vars(&[])), None);
+        assert_eq!(
+            http::api_key_from(&API_KEY_VARS, vars(&empty)),
+            Some("o".to_owned())
+        );
+        assert_eq!(http::api_key_from(&API_KEY_VARS, vars(&[])), None);
     }
 
     #[test]
@@ -546,16 +360,6 @@ mod tests {
     }
 
     #[test]
-    fn excerpt_is_short_and_one_line() {
-        let long = "é".repeat(1000) + "\n";
-        let e = excerpt(long.as_bytes());
-        assert_eq!(e.chars().count(), EXCERPT_CHARS);
-        assert!(e.ends_with('…'));
-        assert_eq!(excerpt(b"short"), "short");
-        assert!(excerpt(b"a\nb\xff").starts_with("a\\nb"));
-    }
-
-    #[test]
     fn construction_checks_the_url_and_key_but_sends_nothing() {
         assert!(OpenAi::new(OpenAiConfig::new("not a url", "m")).is_err());
         assert!(OpenAi::new(OpenAiConfig::new("ftp://host/v1", "m")).is_err());
@@ -566,7 +370,7 @@ mod tests {
         assert!(OpenAi::new(bad_key).is_err());
         let ok = OpenAi::new(OpenAiConfig::new("http://localhost:11434/v1/", "m")).unwrap();
         assert_eq!(
-            ok.endpoint.as_str(),
+            ok.endpoint.url(),
             "http://localhost:11434/v1/chat/completions"
         );
         assert_eq!(ok.model(), "m");

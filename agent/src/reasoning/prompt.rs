@@ -44,6 +44,8 @@ impl Mission {
 /// A past success, as the memory returns it.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Example {
+    /// The experience's id in its memory pool.
+    pub id: u64,
     /// The human message of that decision.
     pub human: String,
     /// The model's response to it.
@@ -236,6 +238,7 @@ Answer with your reasoning in one or two short sentences, then a last line `####
     #[test]
     fn examples_come_before_the_question_as_turns() {
         let ex = [Example {
+            id: 7,
             human: "old scene".into(),
             response: "It was free.\n#### 3".into(),
         }];

@@ -2,9 +2,11 @@
 //! processes, `rules`, lockstep) with beacons every step and every 4 steps, beside bare
 //! SUMO stepping the same scenario through the same TraCI client with nothing to
 //! control, all in one run. [`llm`]: `convoy bench llm`, the local model's decision
-//! latency on recorded scenes.
+//! latency on recorded scenes. [`memory`]: `convoy bench memory`, retrieval through
+//! the real service at 1,000 and 10,000 experiences.
 
 pub mod llm;
+pub mod memory;
 
 use crate::episode::{run_episode, EpisodeOptions};
 use anyhow::{Context, Result};
@@ -59,6 +61,8 @@ pub fn loop_bench(out: &Path, sumo: Option<PathBuf>, shutdown: &Shutdown) -> Res
             shield: true,
             sumo: sumo.clone(),
             progress: false,
+            memory: None,
+            episode: 0,
         };
         let outcome = run_episode(&opts, shutdown)?;
         if outcome.summary.degraded {

@@ -10,7 +10,10 @@
 //! - n % 6 == 4: a body that is not JSON;
 //! - n % 6 == 5: a stall longer than any sane timeout, then the connection is dropped.
 //!
-//! Usage: `convoy-fake-llm [--stall-ms N]` (default 3000).
+//! With `--good`, every request gets a good answer (`#### 1`) after `--delay-ms` (0),
+//! for runs that need a well-behaved, slow-enough model.
+//!
+//! Usage: `convoy-fake-llm [--stall-ms N] [--good] [--delay-ms N]`.
 
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{TcpListener, TcpStream};
@@ -20,11 +23,15 @@ use std::time::Duration;
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
-    let stall_ms = args
-        .iter()
-        .position(|a| a == "--stall-ms")
-        .and_then(|i| args.get(i + 1))
-        .map_or(Ok(3000), |s| s.parse::<u64>())?;
+    let number = |flag: &str, default: u64| {
+        args.iter()
+            .position(|a| a == flag)
+            .and_then(|i| args.get(i + 1))
+            .map_or(Ok(default), |s| s.parse::<u64>())
+    };
+    let stall_ms = number("--stall-ms", 3000)?;
+    let delay_ms = number("--delay-ms", 0)?;
+    let good = args.iter().any(|a| a == "--good");
     let listener = TcpListener::bind("127.0.0.1:0")?;
     println!("port {}", listener.local_addr()?.port());
     std::io::stdout().flush()?;
@@ -33,13 +40,18 @@ fn main() -> anyhow::Result<()> {
         let Ok(stream) = stream else { continue };
         let counter = Arc::clone(&counter);
         std::thread::spawn(move || {
-            let _ = serve(stream, &counter, stall_ms);
+            let _ = serve(stream, &counter, stall_ms, good.then_some(delay_ms));
         });
     }
     Ok(())
 }
 
-fn serve(stream: TcpStream, counter: &AtomicU64, stall_ms: u64) -> anyhow::Result<()> {
+fn serve(
+    stream: TcpStream,
+    counter: &AtomicU64,
+    stall_ms: u64,
+    good: Option<u64>,
+) -> anyhow::Result<()> {
     stream.set_read_timeout(Some(Duration::from_secs(10)))?;
     let mut reader = BufReader::new(stream.try_clone()?);
     loop {
@@ -67,6 +79,11 @@ fn serve(stream: TcpStream, counter: &AtomicU64, stall_ms: u64) -> anyhow::Resul
             .and_then(|m| m["content"].as_str())
             .unwrap_or("");
         let mut out = stream.try_clone()?;
+        if let Some(delay) = good {
+            std::thread::sleep(Duration::from_millis(delay));
+            respond(&mut out, 200, &chat("Keep the lane.\n#### 1"))?;
+            continue;
+        }
         if last.contains("Reply with just that line") {
             respond(&mut out, 200, &chat("#### 1"))?;
             continue;

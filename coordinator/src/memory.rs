@@ -1,0 +1,342 @@
+//! The coordinator's side of the shared memory (SPEC §6): starting the run's memory
+//! service, the write-back policy applied after an episode, and `convoy memory
+//! stats|export|import|seed`.
+//!
+//! Write-back is a policy, never a prompt: `success` (the default) adds an episode's
+//! decisions when it ended in success, `always` whatever the verdict, `never` keeps
+//! the memory as it was (a study's fixed memory). Every `--memory-every`-th eligible
+//! decision is added (5, as in the paper); eligible are the decisions that answered
+//! (not `skipped`) with a scene and a response that names the applied action.
+
+use anyhow::{Context, Result};
+use convoy_agent::reasoning::{answer, prompt, scene};
+use convoy_memory::embed::EmbedderArgs;
+use convoy_memory::{ClientError, MemoryClient};
+use convoy_proto::{
+    AddReply, AddRequest, DecisionRecord, DecisionSource, NewExperience, Outcome, Provenance,
+    TaskKind, Verdict,
+};
+use std::path::PathBuf;
+use std::time::Duration;
+
+/// When an episode's decisions go into the memory.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Writeback {
+    /// After an episode that ended in success.
+    Success,
+    /// Never: the memory stays as it was at the start.
+    Never,
+    /// After every episode, whatever its verdict (the outcome is recorded).
+    Always,
+}
+
+impl Writeback {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Writeback::Success => "success",
+            Writeback::Never => "never",
+            Writeback::Always => "always",
+        }
+    }
+}
+
+/// The memory flags of `convoy run` (and `convoy memory`).
+#[derive(Debug, Clone, clap::Args)]
+pub struct MemoryArgs {
+    /// The memory store (default: $CONVOY_CACHE/memory.redb).
+    #[arg(long, env = "CONVOY_MEMORY")]
+    pub memory: Option<PathBuf>,
+    /// When the episode's decisions are added to the memory. Default: `success` when the
+    /// run uses the memory (a model backend with --few-shot > 0); the memory is not
+    /// started otherwise unless this is given.
+    #[arg(long, value_enum)]
+    pub memory_writeback: Option<Writeback>,
+    /// Add every Nth eligible decision (the paper's 5).
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..))]
+    pub memory_every: u32,
+    #[command(flatten)]
+    pub embedder: EmbedderArgs,
+}
+
+impl MemoryArgs {
+    /// The store's path.
+    pub fn store(&self) -> PathBuf {
+        self.memory
+            .clone()
+            .unwrap_or_else(convoy_node::paths::memory_store)
+    }
+}
+
+/// What the run does with the memory.
+#[derive(Debug, Clone)]
+pub struct MemoryPlan {
+    pub store: PathBuf,
+    pub writeback: Writeback,
+    pub every: u32,
+    /// The `convoy-memory` flags for its embedder.
+    pub embedder_args: Vec<String>,
+}
+
+impl MemoryPlan {
+    /// The plan of a run whose agents ask the memory (`retrieves`) or not; `None` when
+    /// the run needs no memory at all.
+    pub fn of(args: &MemoryArgs, retrieves: bool) -> Option<Self> {
+        let writeback = match (args.memory_writeback, retrieves) {
+            (Some(w), _) => w,
+            (None, true) => Writeback::Success,
+            (None, false) => return None,
+        };
+        if !retrieves && writeback == Writeback::Never {
+            return None;
+        }
+        Some(Self {
+            store: args.store(),
+            writeback,
+            every: args.memory_every,
+            embedder_args: args.embedder.to_args(),
+        })
+    }
+}
+
+/// One decision that may go into the memory.
+#[derive(Debug, Clone)]
+pub struct Candidate {
+    pub task: TaskKind,
+    pub description: String,
+    pub human: String,
+    pub response: String,
+    pub record_step: u64,
+    pub vehicle: convoy_proto::VehicleId,
+    pub backend: String,
+    pub action: convoy_proto::Action,
+}
+
+impl Candidate {
+    /// The decision as an experience candidate, if it is eligible.
+    pub fn of(d: &DecisionRecord) -> Option<Self> {
+        if d.source == DecisionSource::Skipped {
+            return None;
+        }
+        let desc = d.scene.as_ref()?;
+        // The response must name the action that was applied.
+        if answer::parse(&d.reasoning).ok()? != d.action {
+            return None;
+        }
+        let description = scene::text(desc);
+        Some(Self {
+            task: desc.task,
+            human: prompt::human(&description, false),
+            description,
+            response: d.reasoning.clone(),
+            record_step: d.step,
+            vehicle: d.vehicle.clone(),
+            backend: d.backend.clone(),
+            action: d.action,
+        })
+    }
+}
+
+/// The outcome of a verdict, as experiences record it.
+pub fn outcome(v: &Verdict) -> Outcome {
+    match v {
+        Verdict::Success => Outcome::Success,
+        Verdict::Collision { .. } => Outcome::Collision,
+        Verdict::Timeout { .. } => Outcome::Timeout,
+        Verdict::Aborted { .. } => Outcome::Aborted,
+    }
+}
+
+/// The experiences `policy` adds from an episode's candidates: none unless the verdict
+/// qualifies; then every `every`-th, in (step, vehicle) order.
+pub fn select(
+    mut candidates: Vec<Candidate>,
+    policy: Writeback,
+    every: u32,
+    verdict: &Verdict,
+    run: &str,
+    episode: u32,
+) -> Vec<NewExperience> {
+    let qualifies = match policy {
+        Writeback::Never => false,
+        Writeback::Success => matches!(verdict, Verdict::Success),
+        Writeback::Always => true,
+    };
+    if !qualifies {
+        return Vec::new();
+    }
+    candidates.sort_by(|a, b| (a.record_step, &a.vehicle).cmp(&(b.record_step, &b.vehicle)));
+    let outcome = outcome(verdict);
+    candidates
+        .into_iter()
+        .enumerate()
+        .filter(|(i, _)| (*i as u64 + 1).is_multiple_of(u64::from(every.max(1))))
+        .map(|(_, c)| NewExperience {
+            task: c.task,
+            description: c.description,
+            human: c.human,
+            response: c.response,
+            action: c.action,
+            outcome,
+            provenance: Provenance {
+                run: run.to_owned(),
+                episode,
+                vehicle: c.vehicle,
+                step: c.record_step,
+                backend: c.backend,
+            },
+        })
+        .collect()
+}
+
+/// Adds `experiences` through the run's memory service, in batches; the summed reply.
+pub fn write_back(
+    client: &MemoryClient,
+    experiences: Vec<NewExperience>,
+) -> Result<AddReply, ClientError> {
+    let mut total = AddReply {
+        added: 0,
+        replaced: 0,
+        rejected: Vec::new(),
+    };
+    for chunk in experiences.chunks(256) {
+        // Embedding takes ~10 ms a description here: give a batch ample time.
+        let timeout = Duration::from_secs(30) + Duration::from_millis(200) * chunk.len() as u32;
+        let r = client.add(
+            &AddRequest {
+                experiences: chunk.to_vec(),
+            },
+            timeout,
+        )?;
+        total.added += r.added;
+        total.replaced += r.replaced;
+        total.rejected.extend(r.rejected);
+    }
+    Ok(total)
+}
+
+/// Opens the store at `path` with the embedder it was built with (for stats and export:
+/// no embedder is loaded). A store in use by a running service is refused clearly.
+pub fn open_existing(path: &std::path::Path) -> Result<convoy_memory::Store> {
+    if !path.is_file() {
+        anyhow::bail!(
+            "no memory store at {} (a run with the memory, or `convoy memory seed`, creates it)",
+            path.display()
+        );
+    }
+    let info = convoy_memory::Store::embedder_of(path)?;
+    convoy_memory::Store::open(path, &info).context("cannot open the memory store")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use convoy_proto::{Action, VehicleId};
+
+    fn candidate(step: u64, veh: u32) -> Candidate {
+        Candidate {
+            task: TaskKind::Avoid,
+            description: format!("scene {step} {veh}"),
+            human: format!("scene {step} {veh}\nWhich action do you take?"),
+            response: "#### 1".into(),
+            record_step: step,
+            vehicle: VehicleId::cav(veh),
+            backend: "rules".into(),
+            action: Action::Idle,
+        }
+    }
+
+    #[test]
+    fn the_policy_decides_and_every_nth_is_offered_in_step_order() {
+        let all: Vec<Candidate> = (0..12)
+            .rev()
+            .map(|i| candidate(i / 2 * 10, 1 + (i % 2) as u32))
+            .collect();
+        let collision = Verdict::Collision {
+            step: 5,
+            vehicles: vec![VehicleId::cav(1)],
+        };
+        assert!(select(all.clone(), Writeback::Never, 5, &Verdict::Success, "r", 0).is_empty());
+        assert!(select(all.clone(), Writeback::Success, 5, &collision, "r", 0).is_empty());
+        let picked = select(
+            all.clone(),
+            Writeback::Success,
+            5,
+            &Verdict::Success,
+            "r",
+            3,
+        );
+        let at: Vec<(u64, String)> = picked
+            .iter()
+            .map(|e| (e.provenance.step, e.provenance.vehicle.to_string()))
+            .collect();
+        // Sorted: (0,veh1) (0,veh2) (10,veh1) (10,veh2) (20,veh1) ... the 5th and 10th.
+        assert_eq!(at, [(20, "veh1".to_owned()), (40, "veh2".to_owned())]);
+        assert!(picked
+            .iter()
+            .all(|e| e.outcome == Outcome::Success && e.provenance.episode == 3));
+        let kept = select(all.clone(), Writeback::Always, 1, &collision, "r", 0);
+        assert_eq!(kept.len(), 12);
+        assert!(kept.iter().all(|e| e.outcome == Outcome::Collision));
+    }
+
+    #[test]
+    fn only_answered_decisions_whose_response_names_the_applied_action_qualify() {
+        let scene = convoy_proto::SceneDescription {
+            task: TaskKind::Avoid,
+            lanes: 3,
+            ego: convoy_proto::EgoDescription {
+                id: VehicleId::cav(3),
+                lane: 1,
+                x: 100.0,
+                speed: 25.0,
+                target_speed: 25.0,
+                target_lane: 1,
+                changing_lanes: false,
+            },
+            traffic: Vec::new(),
+            neighbours: Vec::new(),
+        };
+        let record = DecisionRecord {
+            step: 40,
+            vehicle: VehicleId::cav(3),
+            backend: "local".into(),
+            action: Action::Left,
+            reasoning: "Free on the left.\n#### 0".into(),
+            latency_ms: 1.0,
+            model: "m".into(),
+            raw_action: Some(0),
+            source: DecisionSource::Model,
+            fallback_reason: None,
+            response: None,
+            prompt: None,
+            prompt_tokens: 0,
+            completion_tokens: 0,
+            llm_calls: 1,
+            scores: Vec::new(),
+            scene: Some(scene),
+            memory: convoy_proto::MemoryLookup::NotAsked,
+        };
+        let c = Candidate::of(&record).expect("eligible");
+        assert_eq!(
+            c.human,
+            format!("{}Which action do you take?", c.description)
+        );
+        assert!(c.description.starts_with("Road: 3 lanes"));
+        let skipped = DecisionRecord {
+            source: DecisionSource::Skipped,
+            ..record.clone()
+        };
+        assert!(Candidate::of(&skipped).is_none());
+        // The model said LEFT, the decoder applied IDLE: not an example of either.
+        let decoded = DecisionRecord {
+            action: Action::Idle,
+            ..record.clone()
+        };
+        assert!(Candidate::of(&decoded).is_none());
+        let no_scene = DecisionRecord {
+            scene: None,
+            ..record
+        };
+        assert!(Candidate::of(&no_scene).is_none());
+    }
+}

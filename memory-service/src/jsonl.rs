@@ -1,0 +1,353 @@
+//! A store as JSON lines, for backups, sharing and hand-made examples: a header line
+//! naming the schema and the embedder, then one [`Experience`] per line, pool by pool,
+//! oldest first.
+//!
+//! Import is hostile-input parsing: every line is parsed and validated on its own, a
+//! bad one is reported with its line number and skipped, the good ones are added in
+//! durable batches. A line without an embedding, or a file written with another
+//! embedder, has its description embedded again by the store's embedder.
+
+use crate::embed::Embedder;
+use crate::store::{Pool, Store, SCHEMA_VERSION};
+use convoy_proto::Experience;
+use serde::{Deserialize, Serialize};
+use std::io::{BufRead, Write};
+
+/// The first line of an export.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Header {
+    pub convoy_memory: HeaderBody,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct HeaderBody {
+    pub schema: u32,
+    pub embedder: String,
+    pub dim: u32,
+}
+
+/// Experiences added per transaction on import.
+const BATCH: usize = 512;
+/// Longest line read, bytes (a record is a few KiB).
+const MAX_LINE: usize = 1024 * 1024;
+
+/// Why an export or import stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum JsonlError {
+    #[error("i/o: {0}")]
+    Io(#[from] std::io::Error),
+    #[error(transparent)]
+    Store(#[from] crate::store::StoreError),
+}
+
+/// Writes every experience of `store` to `out`; returns how many.
+pub fn export(store: &Store, out: &mut dyn Write) -> Result<u64, JsonlError> {
+    let info = store.embedder();
+    let header = Header {
+        convoy_memory: HeaderBody {
+            schema: SCHEMA_VERSION,
+            embedder: info.name.clone(),
+            dim: info.dim,
+        },
+    };
+    serde_json::to_writer(&mut *out, &header).map_err(std::io::Error::other)?;
+    out.write_all(b"\n")?;
+    let mut n = 0;
+    for pool in Pool::ALL {
+        for exp in store.all(pool)? {
+            serde_json::to_writer(&mut *out, &exp).map_err(std::io::Error::other)?;
+            out.write_all(b"\n")?;
+            n += 1;
+        }
+    }
+    out.flush()?;
+    Ok(n)
+}
+
+/// What an import did.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct ImportReport {
+    pub added: u64,
+    pub replaced: u64,
+    /// `(line number, why)` of every line not imported.
+    pub bad: Vec<(u64, String)>,
+    /// Lines whose description was embedded again.
+    pub embedded: u64,
+}
+
+/// Imports `input` into `store`. `embedder` embeds lines that need it; without one they
+/// are reported bad.
+pub fn import(
+    store: &mut Store,
+    mut embedder: Option<&mut dyn Embedder>,
+    input: &mut dyn BufRead,
+) -> Result<ImportReport, JsonlError> {
+    let mut report = ImportReport::default();
+    let mut pending: Vec<(u64, Experience, bool)> = Vec::new();
+    let mut foreign = false;
+    let mut line_no = 0u64;
+    let mut buf = Vec::new();
+    loop {
+        buf.clear();
+        let n =
+            std::io::Read::take(&mut *input, MAX_LINE as u64 + 1).read_until(b'\n', &mut buf)?;
+        if n == 0 {
+            break;
+        }
+        line_no += 1;
+        if buf.len() > MAX_LINE && !buf.ends_with(b"\n") {
+            report
+                .bad
+                .push((line_no, format!("a line over {MAX_LINE} bytes")));
+            // Skip the rest of the line.
+            let mut rest = Vec::new();
+            input.read_until(b'\n', &mut rest)?;
+            continue;
+        }
+        let text = match std::str::from_utf8(&buf) {
+            Ok(t) => t.trim(),
+            Err(_) => {
+                report.bad.push((line_no, "not UTF-8".into()));
+                continue;
+            }
+        };
+        if text.is_empty() {
+            continue;
+        }
+        if line_no == 1 {
+            if let Ok(h) = serde_json::from_str::<Header>(text) {
+                let info = store.embedder();
+                foreign = h.convoy_memory.embedder != info.name || h.convoy_memory.dim != info.dim;
+                if foreign {
+                    tracing::info!(
+                        file = %h.convoy_memory.embedder,
+                        store = %info.name,
+                        "the file's embeddings are another embedder's: embedding again"
+                    );
+                }
+                continue;
+            }
+        }
+        let exp: Experience = match serde_json::from_str(text) {
+            Ok(e) => e,
+            Err(e) => {
+                report
+                    .bad
+                    .push((line_no, format!("not an experience: {e}")));
+                continue;
+            }
+        };
+        let embed = foreign || exp.embedding.is_empty();
+        pending.push((line_no, exp, embed));
+        if pending.len() >= BATCH {
+            let e: Option<&mut dyn Embedder> = match embedder {
+                Some(ref mut e) => Some(&mut **e),
+                None => None,
+            };
+            flush(store, e, &mut pending, &mut report)?;
+        }
+    }
+    flush(store, embedder, &mut pending, &mut report)?;
+    Ok(report)
+}
+
+fn flush(
+    store: &mut Store,
+    embedder: Option<&mut dyn Embedder>,
+    pending: &mut Vec<(u64, Experience, bool)>,
+    report: &mut ImportReport,
+) -> Result<(), JsonlError> {
+    if pending.is_empty() {
+        return Ok(());
+    }
+    let mut lines = Vec::with_capacity(pending.len());
+    let mut batch = Vec::with_capacity(pending.len());
+    let need: Vec<usize> = (0..pending.len()).filter(|&i| pending[i].2).collect();
+    let mut vectors: Vec<Option<Vec<f32>>> = vec![None; pending.len()];
+    if !need.is_empty() {
+        match embedder {
+            None => {
+                for &i in &need {
+                    report.bad.push((
+                        pending[i].0,
+                        "needs embedding and no embedder is loaded".into(),
+                    ));
+                }
+            }
+            Some(e) => {
+                let texts: Vec<&str> = need
+                    .iter()
+                    .map(|&i| pending[i].1.description.as_str())
+                    .collect();
+                match e.embed(&texts) {
+                    Ok(vs) if vs.len() == need.len() => {
+                        for (&i, v) in need.iter().zip(vs) {
+                            vectors[i] = Some(v);
+                        }
+                    }
+                    Ok(_) => {
+                        for &i in &need {
+                            report
+                                .bad
+                                .push((pending[i].0, "the embedder gave too few vectors".into()));
+                        }
+                    }
+                    Err(err) => {
+                        for &i in &need {
+                            report.bad.push((pending[i].0, err.to_string()));
+                        }
+                    }
+                }
+            }
+        }
+    }
+    for (i, (line, mut exp, embed)) in pending.drain(..).enumerate() {
+        if embed {
+            match vectors[i].take() {
+                Some(v) => {
+                    exp.embedding = v;
+                    report.embedded += 1;
+                }
+                None => continue,
+            }
+        }
+        lines.push(line);
+        batch.push(exp);
+    }
+    for (line, r) in lines.into_iter().zip(store.add_many(&batch)?) {
+        match r {
+            Ok(a) if a.replaced => report.replaced += 1,
+            Ok(_) => report.added += 1,
+            Err(e) => report.bad.push((line, e.to_string())),
+        }
+    }
+    report.bad.sort_by_key(|b| b.0);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::store::EmbedderInfo;
+    use convoy_proto::{Action, Outcome, Provenance, TaskKind, VehicleId};
+
+    fn info() -> EmbedderInfo {
+        EmbedderInfo {
+            name: "test".into(),
+            dim: 3,
+        }
+    }
+
+    fn exp(task: TaskKind, description: &str, embedding: [f32; 3]) -> Experience {
+        Experience {
+            task,
+            description: description.into(),
+            embedding: embedding.to_vec(),
+            human: format!("{description}\nWhich action do you take?"),
+            response: "Free ahead, \"quoted\" and ünïcode.\n#### 3".into(),
+            action: Action::Accelerate,
+            outcome: Outcome::Success,
+            provenance: Provenance {
+                run: "r".into(),
+                episode: 2,
+                vehicle: VehicleId::cav(5),
+                step: 120,
+                backend: "local".into(),
+            },
+        }
+    }
+
+    fn temp(name: &str) -> std::path::PathBuf {
+        let dir = std::env::temp_dir().join(format!("convoy-jsonl-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        dir.join("m.redb")
+    }
+
+    /// Embeds by counting three letters: enough to give every text a vector.
+    struct Letters;
+    impl Embedder for Letters {
+        fn info(&self) -> EmbedderInfo {
+            info()
+        }
+        fn embed(&mut self, texts: &[&str]) -> Result<Vec<Vec<f32>>, crate::EmbedError> {
+            Ok(texts
+                .iter()
+                .map(|t| {
+                    ['a', 'e', 'o']
+                        .iter()
+                        .map(|c| 1.0 + t.matches(*c).count() as f32)
+                        .collect()
+                })
+                .collect())
+        }
+    }
+
+    #[test]
+    fn export_then_import_round_trips() {
+        let mut a = Store::open(&temp("a"), &info()).unwrap();
+        let originals = [
+            exp(TaskKind::Avoid, "one", [1.0, 0.0, 0.0]),
+            exp(TaskKind::Avoid, "two", [0.0, 1.0, 0.0]),
+            exp(TaskKind::Escort, "three", [0.0, 0.5, 0.5]),
+        ];
+        for e in &originals {
+            a.add(e).unwrap();
+        }
+        let mut text = Vec::new();
+        assert_eq!(export(&a, &mut text).unwrap(), 3);
+        let mut b = Store::open(&temp("b"), &info()).unwrap();
+        let report = import(&mut b, None, &mut text.as_slice()).unwrap();
+        assert_eq!((report.added, report.replaced, report.embedded), (3, 0, 0));
+        assert!(report.bad.is_empty(), "{:?}", report.bad);
+        for pool in Pool::ALL {
+            assert_eq!(
+                a.all(pool).unwrap(),
+                b.all(pool).unwrap(),
+                "{}",
+                pool.name()
+            );
+        }
+        // Importing again updates in place.
+        let again = import(&mut b, None, &mut text.as_slice()).unwrap();
+        assert_eq!((again.added, again.replaced), (0, 3));
+    }
+
+    #[test]
+    fn bad_lines_are_reported_and_the_good_ones_added() {
+        let mut s = Store::open(&temp("bad"), &info()).unwrap();
+        let good = serde_json::to_string(&exp(TaskKind::Avoid, "good", [1.0, 2.0, 3.0])).unwrap();
+        let wrong_dim = good.replace("[1.0,2.0,3.0]", "[1.0,2.0]");
+        let no_pool = good
+            .replace("\"Avoid\"", "\"Left\"")
+            .replace("good", "nopool");
+        let unembedded = serde_json::to_string(&exp(TaskKind::Join, "to embed", [0.0; 3]))
+            .unwrap()
+            .replace(",\"embedding\":[0.0,0.0,0.0]", "");
+        assert!(!unembedded.contains("embedding"), "{unembedded}");
+        let input = format!("{good}\nnot json at all\n\n{wrong_dim}\n{{\"task\":\"Avoid\"}}\n{no_pool}\n{unembedded}\n");
+        // Without an embedder the line that needs one is refused too.
+        let r = import(&mut s, None, &mut input.as_bytes()).unwrap();
+        let lines: Vec<u64> = r.bad.iter().map(|b| b.0).collect();
+        assert_eq!(r.added, 1);
+        assert_eq!(lines, [2, 4, 5, 6, 7], "{:?}", r.bad);
+        assert!(r.bad[1].1.contains("2 values"), "{:?}", r.bad[1]);
+        assert!(r.bad[4].1.contains("embedder"), "{:?}", r.bad[4]);
+        // With one, it is embedded and added.
+        let r = import(&mut s, Some(&mut Letters), &mut input.as_bytes()).unwrap();
+        assert_eq!((r.added, r.replaced, r.embedded), (1, 1, 1));
+        assert_eq!(s.count(Pool::Join), 1);
+    }
+
+    #[test]
+    fn a_file_of_another_embedder_is_embedded_again() {
+        let mut s = Store::open(&temp("foreign"), &info()).unwrap();
+        let header = "{\"convoy_memory\":{\"schema\":1,\"embedder\":\"other\",\"dim\":3}}";
+        let line = serde_json::to_string(&exp(TaskKind::Avoid, "aaa", [0.0, 0.0, 1.0])).unwrap();
+        let input = format!("{header}\n{line}\n");
+        let r = import(&mut s, Some(&mut Letters), &mut input.as_bytes()).unwrap();
+        assert_eq!((r.added, r.embedded), (1, 1));
+        let stored = &s.all(Pool::Avoid).unwrap()[0];
+        assert_eq!(stored.embedding, vec![4.0, 1.0, 1.0]);
+    }
+}

@@ -1,0 +1,293 @@
+//! The memory service's loop: three queryables (retrieve, add, count) and a liveliness
+//! token under the run's keys. Zenoh's callbacks only queue the query; one worker
+//! thread owns the store and the embedder, decodes each query, answers it and counts
+//! what it could not use. Every answer is a [`MemoryReply`]: the result, or why not.
+//! An add is answered only once its batch is committed to disk.
+
+use crate::embed::Embedder;
+use crate::store::{Pool, Store};
+use convoy_node::{BusConfig, BusError, Inbox, Malformed, Shutdown};
+use convoy_proto::{
+    decode, encode, keys, AddReply, AddRequest, MemoryCounts, MemoryReply, RetrieveRequest,
+    Retrieved, RetrievedExample, RunId,
+};
+use std::time::{Duration, Instant};
+use zenoh::{query::Query, sample::SampleKind, Wait};
+
+/// Most experiences one retrieval returns.
+pub const MAX_K: u32 = 32;
+/// Most experiences one add carries.
+pub const MAX_BATCH: usize = 10_000;
+
+/// What the service counted while it ran.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ServiceStats {
+    pub retrieved: u64,
+    pub added: u64,
+    pub replaced: u64,
+    pub rejected: u64,
+    /// Queries refused with an error answer (malformed, invalid, failed).
+    pub errors: u64,
+}
+
+/// Why the service stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    #[error(transparent)]
+    Bus(#[from] BusError),
+}
+
+/// How the service ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Exit {
+    Shutdown,
+    CoordinatorGone,
+}
+
+enum Event {
+    Retrieve(Query),
+    Add(Query),
+    Count(Query),
+    CoordinatorGone,
+}
+
+fn zerr(e: impl std::fmt::Display) -> BusError {
+    BusError::Zenoh(e.to_string())
+}
+
+/// Serves `store` with `embedder` on `run`'s keys until `shutdown` (or, with
+/// `follow_coordinator`, until the run's coordinator is gone).
+pub fn serve(
+    mut store: Store,
+    mut embedder: Box<dyn Embedder>,
+    bus: &BusConfig,
+    run: &RunId,
+    follow_coordinator: bool,
+    shutdown: &Shutdown,
+) -> Result<(Exit, ServiceStats), ServiceError> {
+    let session = bus.open()?;
+    let inbox: Inbox<Event> = Inbox::new();
+    let mut queryables = Vec::new();
+    for (key, kind) in [
+        (keys::memory_retrieve(run), 0u8),
+        (keys::memory_add(run), 1),
+        (keys::memory_count(run), 2),
+    ] {
+        let tx = inbox.sender();
+        queryables.push(
+            session
+                .declare_queryable(key)
+                .callback(move |q| {
+                    let _ = tx.send(match kind {
+                        0 => Event::Retrieve(q),
+                        1 => Event::Add(q),
+                        _ => Event::Count(q),
+                    });
+                })
+                .wait()
+                .map_err(zerr)?,
+        );
+    }
+    let _coordinator = if follow_coordinator {
+        let tx = inbox.sender();
+        Some(
+            session
+                .liveliness()
+                .declare_subscriber(keys::coordinator_alive(run))
+                .callback(move |s| {
+                    if s.kind() == SampleKind::Delete {
+                        let _ = tx.send(Event::CoordinatorGone);
+                    }
+                })
+                .wait()
+                .map_err(zerr)?,
+        )
+    } else {
+        None
+    };
+    let _token = session
+        .liveliness()
+        .declare_token(keys::memory_alive(run))
+        .wait()
+        .map_err(zerr)?;
+    let at_start = counts(&store);
+    tracing::info!(
+        run = %run,
+        embedder = %at_start.embedder,
+        avoid = at_start.avoid,
+        join = at_start.join,
+        leave = at_start.leave,
+        escort = at_start.escort,
+        "memory service ready"
+    );
+
+    let malformed = Malformed::default();
+    let mut stats = ServiceStats::default();
+    let exit = loop {
+        if shutdown.is_triggered() {
+            break Exit::Shutdown;
+        }
+        let Some(event) = inbox.recv_deadline(Instant::now() + Duration::from_millis(100)) else {
+            continue;
+        };
+        match event {
+            Event::CoordinatorGone => break Exit::CoordinatorGone,
+            Event::Retrieve(q) => {
+                let reply = decode_query::<RetrieveRequest>(&q, &malformed)
+                    .and_then(|r| retrieve(&store, embedder.as_mut(), &r));
+                if reply.is_ok() {
+                    stats.retrieved += 1;
+                }
+                answer(&q, reply, &mut stats);
+            }
+            Event::Add(q) => {
+                let reply = decode_query::<AddRequest>(&q, &malformed)
+                    .and_then(|r| add(&mut store, embedder.as_mut(), r));
+                if let Ok(a) = &reply {
+                    stats.added += u64::from(a.added);
+                    stats.replaced += u64::from(a.replaced);
+                    stats.rejected += a.rejected.len() as u64;
+                }
+                answer(&q, reply, &mut stats);
+            }
+            Event::Count(q) => answer(&q, Ok(counts(&store)), &mut stats),
+        }
+    };
+    tracing::info!(
+        ?exit,
+        ?stats,
+        malformed = malformed.get(),
+        "memory service done"
+    );
+    Ok((exit, stats))
+}
+
+fn decode_query<T: serde::de::DeserializeOwned>(
+    q: &Query,
+    malformed: &Malformed,
+) -> Result<T, String> {
+    let Some(payload) = q.payload() else {
+        malformed.count(q.key_expr().as_str(), &"a query without a payload");
+        return Err("a query without a payload".into());
+    };
+    decode::<T>(&payload.to_bytes()).map_err(|e| {
+        malformed.count(q.key_expr().as_str(), &e);
+        format!("malformed query: {e}")
+    })
+}
+
+fn answer<T: serde::Serialize>(q: &Query, reply: MemoryReply<T>, stats: &mut ServiceStats) {
+    if let Err(why) = &reply {
+        stats.errors += 1;
+        tracing::debug!(key = %q.key_expr(), %why, "memory query refused");
+    }
+    if let Err(e) = q.reply(q.key_expr().clone(), encode(&reply)).wait() {
+        tracing::warn!(key = %q.key_expr(), error = %e, "cannot answer a memory query");
+    }
+}
+
+/// Experiences per pool and the embedder.
+pub fn counts(store: &Store) -> MemoryCounts {
+    let n = |p| store.count(p) as u64;
+    MemoryCounts {
+        avoid: n(Pool::Avoid),
+        join: n(Pool::Join),
+        leave: n(Pool::Leave),
+        escort: n(Pool::Escort),
+        embedder: store.embedder().name.clone(),
+        dim: store.embedder().dim,
+    }
+}
+
+/// One retrieval: embed the description (unless the query brings its embedding), then
+/// the top-k of the task's pool.
+pub fn retrieve(
+    store: &Store,
+    embedder: &mut dyn Embedder,
+    r: &RetrieveRequest,
+) -> MemoryReply<Retrieved> {
+    let pool = Pool::of(r.task).ok_or_else(|| format!("task {} has no pool", r.task.as_str()))?;
+    if r.k > MAX_K {
+        return Err(format!("k = {} (at most {MAX_K})", r.k));
+    }
+    if r.description.trim().is_empty() && r.embedding.is_none() {
+        return Err("an empty description".into());
+    }
+    let started = Instant::now();
+    let query = match &r.embedding {
+        Some(v) => v.clone(),
+        None => embedder
+            .embed(&[r.description.as_str()])
+            .map_err(|e| e.to_string())?
+            .pop()
+            .ok_or("the embedder gave no vector")?,
+    };
+    let embedded = Instant::now();
+    let hits = store
+        .search(pool, &query, r.k as usize)
+        .map_err(|e| e.to_string())?;
+    let searched = Instant::now();
+    Ok(Retrieved {
+        examples: hits
+            .into_iter()
+            .map(|h| RetrievedExample {
+                id: h.id,
+                score: h.score,
+                human: h.experience.human,
+                response: h.experience.response,
+                action: h.experience.action,
+            })
+            .collect(),
+        embed_us: micros(embedded - started),
+        search_us: micros(searched - embedded),
+    })
+}
+
+/// One add: embed every description in one call, then one durable transaction.
+pub fn add(store: &mut Store, embedder: &mut dyn Embedder, r: AddRequest) -> MemoryReply<AddReply> {
+    if r.experiences.len() > MAX_BATCH {
+        return Err(format!(
+            "{} experiences in one add (at most {MAX_BATCH})",
+            r.experiences.len()
+        ));
+    }
+    let texts: Vec<&str> = r
+        .experiences
+        .iter()
+        .map(|e| e.description.as_str())
+        .collect();
+    let vectors = embedder.embed(&texts).map_err(|e| e.to_string())?;
+    if vectors.len() != texts.len() {
+        return Err(format!(
+            "the embedder gave {} vectors for {} descriptions",
+            vectors.len(),
+            texts.len()
+        ));
+    }
+    let batch: Vec<_> = r
+        .experiences
+        .into_iter()
+        .zip(vectors)
+        .map(|(e, v)| e.with_embedding(v))
+        .collect();
+    let results = store.add_many(&batch).map_err(|e| e.to_string())?;
+    let mut reply = AddReply {
+        added: 0,
+        replaced: 0,
+        rejected: Vec::new(),
+    };
+    for (i, r) in results.into_iter().enumerate() {
+        match r {
+            Ok(a) if a.replaced => reply.replaced += 1,
+            Ok(_) => reply.added += 1,
+            Err(e) => reply
+                .rejected
+                .push((u32::try_from(i).unwrap_or(u32::MAX), e.to_string())),
+        }
+    }
+    Ok(reply)
+}
+
+fn micros(d: Duration) -> u64 {
+    u64::try_from(d.as_micros()).unwrap_or(u64::MAX)
+}

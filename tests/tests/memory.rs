@@ -1,0 +1,259 @@
+//! The shared memory end to end: a run whose prompts carry the memory's examples, whose
+//! agents keep deciding zero-shot while the memory service is killed and use it again
+//! once it is back, and whose successful episode is written back; then `convoy memory`
+//! stats, export and import on the same store.
+
+use anyhow::Context;
+use convoy_e2e::*;
+use std::io::{BufRead, BufReader, Write};
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+fn decisions(out: &std::path::Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(out.join("decisions.jsonl"))
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect()
+}
+
+fn is_hit(d: &serde_json::Value) -> bool {
+    d["memory"].get("hit").is_some()
+}
+
+fn is_miss(d: &serde_json::Value) -> bool {
+    d["memory"].get("miss").is_some()
+}
+
+fn memory_cli(args: &[&str]) -> anyhow::Result<(i32, String, String)> {
+    let out = convoy()?.arg("memory").args(args).output()?;
+    Ok((
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    ))
+}
+
+const SEEDS: [&str; 3] = [
+    "Road: 3 lanes, lane 0 rightmost, lane 2 leftmost.\nYou: veh7, convoy vehicle in lane 1, at 300 m, 24.0 m/s (target 25.0 m/s), keeping your lane.\nOther vehicles:\n- lane 1: ahead 30 m at 20 m/s; no vehicle behind.\nConvoy neighbours: none.\n",
+    "Road: 3 lanes, lane 0 rightmost, lane 2 leftmost.\nYou: veh8, convoy vehicle in lane 0, at 500 m, 22.0 m/s (target 22.0 m/s), keeping your lane.\nOther vehicles:\n- lane 0: no vehicle ahead; no vehicle behind.\nConvoy neighbours: none.\n",
+    "Road: 3 lanes, lane 0 rightmost, lane 2 leftmost.\nYou: veh7, convoy vehicle in lane 1, at 100 m, 25.0 m/s (target 25.0 m/s), keeping your lane.\nOther vehicles:\n- lane 2: ahead 12 m at 21 m/s; behind 8 m at 23 m/s.\nConvoy neighbours: none.\n",
+];
+
+#[test]
+fn few_shot_from_the_memory_survives_its_crash_and_is_written_back() -> anyhow::Result<()> {
+    let dir = temp_dir("memory");
+    let store = dir.join("memory.redb");
+    let store_s = store.to_str().context("path")?;
+
+    // A few hand-written experiences, without embeddings: the import embeds them.
+    let seeds = dir.join("seeds.jsonl");
+    let mut f = std::fs::File::create(&seeds)?;
+    for (i, d) in SEEDS.iter().enumerate() {
+        let line = serde_json::json!({
+            "task": "Avoid",
+            "description": d,
+            "human": format!("{d}Which action do you take?"),
+            "response": "The lane ahead is clear enough.\n#### 1",
+            "action": "Idle",
+            "outcome": "success",
+            "provenance": {"run": "hand", "episode": 0, "vehicle": "veh7", "step": i, "backend": "rules"},
+        });
+        writeln!(f, "{line}")?;
+    }
+    writeln!(f, "{{\"task\": \"Avoid\", \"description\": 7}}")?;
+    drop(f);
+    let (code, stdout, stderr) = memory_cli(&[
+        "import",
+        seeds.to_str().context("path")?,
+        "--memory",
+        store_s,
+    ])?;
+    assert_eq!(
+        code, 1,
+        "a bad line makes the import exit 1\n{stdout}\n{stderr}"
+    );
+    assert!(
+        stdout.contains("3 added") && stdout.contains("1 bad lines"),
+        "{stdout}"
+    );
+    assert!(stderr.contains(":4: not an experience"), "{stderr}");
+
+    // A well-behaved model, slow enough that the run outlives a memory restart.
+    let mut server = Command::new(bin("convoy-fake-llm"))
+        .args(["--good", "--delay-ms", "30"])
+        .stdout(Stdio::piped())
+        .spawn()?;
+    let mut line = String::new();
+    BufReader::new(server.stdout.take().context("stdout")?).read_line(&mut line)?;
+    let port = line
+        .trim()
+        .strip_prefix("port ")
+        .context("port line")?
+        .to_owned();
+    let url = format!("http://127.0.0.1:{port}/v1");
+
+    let out = dir.join("run");
+    let run = spawn_run(
+        &[
+            "--llm",
+            "openai",
+            "--llm-url",
+            &url,
+            "--llm-model",
+            "fake",
+            "--few-shot",
+            "3",
+            "--memory",
+            store_s,
+            "--memory-timeout",
+            "0.5",
+            "--env-vehicles",
+            "20",
+            "--seed",
+            "1",
+        ],
+        &out,
+    )?;
+    let result = (|| -> anyhow::Result<()> {
+        poll(Duration::from_secs(120), "a decision with examples", || {
+            decisions(&out).iter().any(is_hit).then_some(())
+        })?;
+        let (run_id, endpoint) = bus_of(&out).context("bus.json")?;
+        let memory = processes_with(&format!("--run {run_id} "))
+            .into_iter()
+            .find(|(_, name)| name == "convoy-memory")
+            .context("the run's memory process")?;
+        nix::sys::signal::kill(
+            nix::unistd::Pid::from_raw(memory.0 as i32),
+            nix::sys::signal::Signal::SIGKILL,
+        )?;
+        poll(Duration::from_secs(60), "a zero-shot decision", || {
+            decisions(&out).iter().any(is_miss).then_some(())
+        })?;
+        // Back, on the same store and bus.
+        Command::new(bin("convoy-memory"))
+            .args(["--run", &run_id, "--connect", &endpoint, "--store", store_s])
+            .arg("--follow-coordinator")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(dir.join("memory-again.log"))?)
+            .spawn()?;
+        Ok(())
+    })();
+    let (code, stdout, stderr) = wait_with_timeout(run, Duration::from_secs(300))?;
+    let _ = server.kill();
+    result?;
+    assert_eq!(code, 0, "{stdout}\n{stderr}");
+
+    let ds = decisions(&out);
+    let first_miss = ds.iter().position(is_miss).context("a miss")?;
+    assert!(ds[..first_miss].iter().any(is_hit), "hits before the crash");
+    assert!(
+        ds[first_miss..].iter().any(is_hit),
+        "the memory is used again after its restart"
+    );
+    for d in ds.iter().filter(|d| is_miss(d)) {
+        assert_eq!(
+            d["prompt"].as_array().map(Vec::len),
+            Some(2),
+            "a zero-shot prompt: system and question"
+        );
+        assert_eq!(d["source"], "model", "the model still decides");
+    }
+    // The logged prompt of a hit shows its examples as user / assistant turns.
+    let hit = ds
+        .iter()
+        .find(|d| {
+            d["memory"]["hit"]["ids"]
+                .as_array()
+                .is_some_and(|a| a.len() == 3)
+        })
+        .context("a decision with three examples")?;
+    let prompt = hit["prompt"].as_array().context("prompt")?;
+    assert_eq!(prompt.len(), 8);
+    let roles: Vec<&str> = prompt.iter().filter_map(|m| m["role"].as_str()).collect();
+    assert_eq!(
+        roles,
+        [
+            "system",
+            "user",
+            "assistant",
+            "user",
+            "assistant",
+            "user",
+            "assistant",
+            "user"
+        ]
+    );
+    assert!(
+        SEEDS.iter().any(
+            |s| prompt[1]["content"].as_str() == Some(&format!("{s}Which action do you take?"))
+        ),
+        "{}",
+        prompt[1]["content"]
+    );
+    assert!(prompt[7]["content"]
+        .as_str()
+        .is_some_and(|c| c.starts_with("The examples above are similar past successes.")));
+
+    let s = summary(&out)?;
+    assert_eq!(s["verdict"], "success", "{s}");
+    assert!(
+        s["child_failures"].as_array().is_some_and(|f| f
+            .iter()
+            .any(|l| l.as_str().is_some_and(|l| l.starts_with("memory exited")))),
+        "the killed memory is reported: {s}"
+    );
+    let (hits, misses) = (s["memory_hits"].as_u64(), s["memory_misses"].as_u64());
+    assert!(hits > Some(0) && misses > Some(0), "{s}");
+    assert_eq!(
+        hits.unwrap_or(0) + misses.unwrap_or(0),
+        ds.iter().filter(|d| is_hit(d) || is_miss(d)).count() as u64
+    );
+    let w = &s["memory_writeback"];
+    assert_eq!(w["policy"], "success");
+    assert!(w["added"].as_u64() > Some(0) && w["error"].is_null(), "{w}");
+
+    // The store holds the seeds and the write-back, and round-trips through JSONL.
+    let (code, stdout, stderr) = memory_cli(&["stats", "--memory", store_s, "--json"])?;
+    assert_eq!(code, 0, "{stderr}");
+    let counts: serde_json::Value = serde_json::from_str(&stdout)?;
+    let avoid = counts["avoid"].as_u64().context("avoid")?;
+    assert_eq!(avoid, 3 + w["added"].as_u64().unwrap_or(0), "{counts}");
+    let export = dir.join("export.jsonl");
+    let (code, _, stderr) = memory_cli(&[
+        "export",
+        "--memory",
+        store_s,
+        "--out",
+        export.to_str().context("path")?,
+    ])?;
+    assert_eq!(code, 0, "{stderr}");
+    let copy = dir.join("copy.redb");
+    let (code, stdout, stderr) = memory_cli(&[
+        "import",
+        export.to_str().context("path")?,
+        "--memory",
+        copy.to_str().context("path")?,
+    ])?;
+    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    assert!(
+        stdout.contains(&format!("{avoid} added")) && stdout.contains("0 embedded again"),
+        "{stdout}"
+    );
+    let again = dir.join("again.jsonl");
+    memory_cli(&[
+        "export",
+        "--memory",
+        copy.to_str().context("path")?,
+        "--out",
+        again.to_str().context("path")?,
+    ])?;
+    assert_eq!(
+        std::fs::read(&export)?,
+        std::fs::read(&again)?,
+        "export → import → export is the identity"
+    );
+    Ok(())
+}
