@@ -108,8 +108,42 @@ struct Mirror {
     ids: Vec<u64>,
     /// `ids.len() × dim` unit vectors, row by row.
     vectors: Vec<f32>,
+    /// The same rows quantised to `i8` (`vector ≈ scale × code`), a quarter of the bytes
+    /// for the first pass of a search.
+    codes: Vec<i8>,
+    scales: Vec<f32>,
     by_description: HashMap<String, usize>,
     next_id: u64,
+}
+
+impl Mirror {
+    fn push(&mut self, id: u64, description: &str, unit: &[f32]) {
+        self.by_description
+            .insert(description.to_owned(), self.ids.len());
+        self.ids.push(id);
+        self.vectors.extend_from_slice(unit);
+        let (scale, codes) = quantise(unit);
+        self.codes.extend(codes);
+        self.scales.push(scale);
+        self.next_id = self.next_id.max(id + 1);
+    }
+
+    fn replace(&mut self, row: usize, unit: &[f32]) {
+        let dim = unit.len();
+        self.vectors[row * dim..(row + 1) * dim].copy_from_slice(unit);
+        let (scale, codes) = quantise(unit);
+        self.codes[row * dim..(row + 1) * dim].copy_from_slice(&codes);
+        self.scales[row] = scale;
+    }
+
+    fn rows(&self, dim: usize) -> Rows<'_> {
+        Rows {
+            dim,
+            vectors: &self.vectors,
+            codes: &self.codes,
+            scales: &self.scales,
+        }
+    }
 }
 
 /// The store.
@@ -244,12 +278,14 @@ impl Store {
                     .map_err(|e| self.db_err(&format!("record {} of {}: {e}", id, pool.name())))?;
                 let unit = unit(&exp.embedding)
                     .ok_or_else(|| self.db_err(&format!("record {id} has a zero embedding")))?;
-                mirror
-                    .by_description
-                    .insert(exp.description.clone(), mirror.ids.len());
-                mirror.ids.push(id);
-                mirror.vectors.extend(unit);
-                mirror.next_id = mirror.next_id.max(id + 1);
+                if unit.len() != self.embedder.dim as usize {
+                    return Err(self.db_err(&format!(
+                        "record {id} has {} values, not the store's {}",
+                        unit.len(),
+                        self.embedder.dim
+                    )));
+                }
+                mirror.push(id, &exp.description, &unit);
             }
             self.mirrors.insert(pool, mirror);
         }
@@ -370,21 +406,14 @@ impl Store {
         }
         tx.commit().map_err(|e| self.db_err(&e))?;
         // Only once it is on disk does the mirror change.
-        let dim = self.embedder.dim as usize;
         for (pool, id, _, i) in writes {
             let exp = &batch[i];
+            // Validated above: a finite, non-zero embedding of the store's dimension.
             let unit = unit(&exp.embedding).unwrap_or_default();
             let mirror = self.mirrors.entry(pool).or_default();
             match mirror.by_description.get(&exp.description).copied() {
-                Some(row) => mirror.vectors[row * dim..(row + 1) * dim].copy_from_slice(&unit),
-                None => {
-                    mirror
-                        .by_description
-                        .insert(exp.description.clone(), mirror.ids.len());
-                    mirror.ids.push(id);
-                    mirror.vectors.extend(unit);
-                    mirror.next_id = mirror.next_id.max(id + 1);
-                }
+                Some(row) => mirror.replace(row, &unit),
+                None => mirror.push(id, &exp.description, &unit),
             }
         }
         Ok(results)
@@ -411,7 +440,7 @@ impl Store {
             return Ok(Vec::new());
         };
         let dim = self.embedder.dim as usize;
-        let scored = top_k(&mirror.vectors, dim, &q, k)?;
+        let scored = top_k(&mirror.rows(dim), &q, k)?;
         let tx = self.db.begin_read().map_err(|e| self.db_err(&e))?;
         let table = tx.open_table(pool.records()).map_err(|e| self.db_err(&e))?;
         scored
@@ -474,64 +503,103 @@ fn by_score(a: &(f32, usize), b: &(f32, usize)) -> std::cmp::Ordering {
     b.0.total_cmp(&a.0).then(a.1.cmp(&b.1))
 }
 
-/// The best `k` rows of `vectors` (`dim` values each) by dot product with the unit
-/// query `q`, best first, as (score, row). Large pools are scanned in parallel, one
-/// contiguous part per core; the result is the same either way.
-fn top_k(
-    vectors: &[f32],
+/// A pool's rows as a search reads them.
+struct Rows<'a> {
     dim: usize,
-    q: &[f32],
-    k: usize,
-) -> Result<Vec<(f32, usize)>, StoreError> {
-    let rows = vectors.len() / dim;
-    let k = k.min(rows);
+    vectors: &'a [f32],
+    codes: &'a [i8],
+    scales: &'a [f32],
+}
+
+/// Each row as `scale × code` with `code` in −127..=127: the error of a value is at most
+/// `scale / 2`.
+fn quantise(v: &[f32]) -> (f32, Vec<i8>) {
+    let max = v.iter().fold(0f32, |m, x| m.max(x.abs()));
+    let scale = if max > 0.0 { max / 127.0 } else { 1.0 };
+    let codes = v
+        .iter()
+        .map(|x| (x / scale).round().clamp(-127.0, 127.0) as i8)
+        .collect();
+    (scale, codes)
+}
+
+/// The best `k` rows by dot product with the unit query `q`, best first, as (score,
+/// row): exactly what one pass of f32 dot products would give, ties to the older row.
+///
+/// Two passes, so that a search reads a quarter of the bytes: the `i8` codes give every
+/// row an approximate score and a bound on its error (`‖q‖₁ · scale / 2`, plus a margin
+/// for rounding); the k-th best lower bound is a threshold no row of the true top-k is
+/// under; only the rows whose upper bound reaches it are scored again in f32. Large
+/// pools are scanned in parallel, one contiguous part per core.
+fn top_k(rows: &Rows<'_>, q: &[f32], k: usize) -> Result<Vec<(f32, usize)>, StoreError> {
+    let n = rows.scales.len();
+    let k = k.min(n);
     if k == 0 {
         return Ok(Vec::new());
     }
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let parts = (rows / ROWS_PER_THREAD).clamp(1, cores.min(8));
-    if parts == 1 {
-        return Ok(scan(vectors, dim, q, k, 0));
-    }
-    let per = rows.div_ceil(parts);
-    let mut best: Vec<(f32, usize)> = std::thread::scope(|scope| {
-        let handles: Vec<_> = (0..parts)
-            .map(|p| {
-                let lo = (p * per).min(rows);
-                let hi = ((p + 1) * per).min(rows);
-                let part = &vectors[lo * dim..hi * dim];
-                scope.spawn(move || scan(part, dim, q, k, lo))
-            })
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| h.join())
-            .collect::<Result<Vec<_>, _>>()
-    })
-    .map_err(|_| StoreError::Invalid("a search thread failed".into()))?
-    .into_iter()
-    .flatten()
-    .collect();
+    let q1: f32 = q.iter().map(|x| x.abs()).sum();
+    let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
+    let parts = (n / ROWS_PER_THREAD).clamp(1, cores.min(8));
+    let per = n.div_ceil(parts);
+    let approx: Vec<f32> = if parts == 1 {
+        approximate(rows, q, 0, n)
+    } else {
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = (0..parts)
+                .map(|p| {
+                    let (lo, hi) = ((p * per).min(n), ((p + 1) * per).min(n));
+                    scope.spawn(move || approximate(rows, q, lo, hi))
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| h.join())
+                .collect::<Result<Vec<_>, _>>()
+        })
+        .map_err(|_| StoreError::Invalid("a search thread failed".into()))?
+        .concat()
+    };
+    // Error bound of row r: quantisation, and f32 rounding in both passes.
+    let bound = |r: usize| q1 * rows.scales[r] * 0.5 + 1e-4;
+    let mut lower: Vec<f32> = (0..n).map(|r| approx[r] - bound(r)).collect();
+    let (_, kth, _) = lower.select_nth_unstable_by(k - 1, |a, b| b.total_cmp(a));
+    let threshold = *kth;
+    let dim = rows.dim;
+    let mut best: Vec<(f32, usize)> = (0..n)
+        .filter(|&r| approx[r] + bound(r) >= threshold)
+        .map(|r| (dot(&rows.vectors[r * dim..(r + 1) * dim], q), r))
+        .collect();
     best.sort_by(by_score);
     best.truncate(k);
     Ok(best)
 }
 
-/// One sequential pass keeping the best `k` (a sorted list: k is small).
-fn scan(vectors: &[f32], dim: usize, q: &[f32], k: usize, first_row: usize) -> Vec<(f32, usize)> {
-    let mut best: Vec<(f32, usize)> = Vec::with_capacity(k + 1);
-    for (i, v) in vectors.chunks_exact(dim).enumerate() {
-        let score = dot(v, q);
-        // Strictly better than the worst kept: an equal score keeps the older row.
-        if best.len() == k && best[k - 1].0.total_cmp(&score).is_ge() {
-            continue;
+/// Approximate scores of rows `lo..hi` from their codes.
+fn approximate(rows: &Rows<'_>, q: &[f32], lo: usize, hi: usize) -> Vec<f32> {
+    let dim = rows.dim;
+    rows.codes[lo * dim..hi * dim]
+        .chunks_exact(dim)
+        .zip(&rows.scales[lo..hi])
+        .map(|(c, s)| s * dot_i8(c, q))
+        .collect()
+}
+
+/// `Σ c_i q_i` in eight lanes.
+fn dot_i8(c: &[i8], q: &[f32]) -> f32 {
+    let mut acc = [0f32; 8];
+    let (cc, cq) = (c.chunks_exact(8), q.chunks_exact(8));
+    let tail: f32 = cc
+        .remainder()
+        .iter()
+        .zip(cq.remainder())
+        .map(|(x, y)| f32::from(*x) * y)
+        .sum();
+    for (x, y) in cc.zip(cq) {
+        for ((s, x), y) in acc.iter_mut().zip(x).zip(y) {
+            *s += f32::from(*x) * y;
         }
-        let row = first_row + i;
-        let at = best.partition_point(|b| by_score(b, &(score, row)).is_lt());
-        best.insert(at, (score, row));
-        best.truncate(k);
     }
-    best
+    acc.iter().sum::<f32>() + tail
 }
 
 /// The dot product, in eight lanes so that the compiler vectorises it (a plain
@@ -717,7 +785,7 @@ mod tests {
     }
 
     #[test]
-    fn parallel_top_k_is_the_exact_top_k_with_ties_to_the_older() {
+    fn the_two_pass_parallel_top_k_is_the_exact_top_k_with_ties_to_the_older() {
         // 9,000 rows of dimension 4, with many exact duplicates (ties).
         let dim = 4;
         let mut x = 0x9E37_79B9_u32;
@@ -731,9 +799,13 @@ mod tests {
                 .collect();
             vectors.extend(unit(&v).unwrap_or_else(|| vec![0.5; dim]));
         }
+        let mut mirror = Mirror::default();
+        for (i, v) in vectors.chunks_exact(dim).enumerate() {
+            mirror.push(i as u64, &i.to_string(), v);
+        }
         let q = unit(&[1.0, -2.0, 0.5, 3.0]).unwrap();
-        for k in [1, 3, 32] {
-            let got = top_k(&vectors, dim, &q, k).unwrap();
+        for k in [1, 3, 32, 9000] {
+            let got = top_k(&mirror.rows(dim), &q, k).unwrap();
             let mut all: Vec<(f32, usize)> = vectors
                 .chunks_exact(dim)
                 .map(|v| dot(v, &q))
@@ -744,7 +816,36 @@ mod tests {
             all.truncate(k);
             assert_eq!(got, all, "k = {k}");
         }
-        assert!(top_k(&vectors, dim, &q, 0).unwrap().is_empty());
+        assert!(top_k(&mirror.rows(dim), &q, 0).unwrap().is_empty());
+        // Realistic dimensions: random unit rows, against a plain f32 scan.
+        let dim = 64;
+        let mut mirror = Mirror::default();
+        let mut rows = Vec::new();
+        for i in 0..5000 {
+            let v: Vec<f32> = (0..dim)
+                .map(|_| {
+                    x ^= x << 13;
+                    x ^= x >> 17;
+                    x ^= x << 5;
+                    (x % 2001) as f32 / 1000.0 - 1.0
+                })
+                .collect();
+            let u = unit(&v).unwrap();
+            mirror.push(i, &i.to_string(), &u);
+            rows.push(u);
+        }
+        let q = unit(&rows[17].iter().map(|v| v + 0.01).collect::<Vec<_>>()).unwrap();
+        let got = top_k(&mirror.rows(dim), &q, 5).unwrap();
+        let mut all: Vec<(f32, usize)> = rows
+            .iter()
+            .map(|r| dot(r, &q))
+            .enumerate()
+            .map(|(i, s)| (s, i))
+            .collect();
+        all.sort_by(by_score);
+        all.truncate(5);
+        assert_eq!(got, all);
+        assert_eq!(got[0].1, 17);
     }
 
     #[test]
