@@ -35,6 +35,7 @@ impl ExampleSource for MemoryExamples {
             description: description.to_owned(),
             k: self.k,
             embedding: None,
+            wait_ms: 0,
         };
         let got = self.client.retrieve(&request).map_err(|e| e.reason())?;
         let mut examples: Vec<Example> = got

@@ -230,15 +230,22 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
             failures.push(format!("{name} exited ({status}): {last}"));
         }
     }
+    let interrupted = shutdown.is_triggered();
     let writeback = match (&opts.memory, &memory_client) {
-        (Some(plan), Some(client)) => Some(write_back(
+        (Some(plan), Some(client)) if !interrupted => Some(write_back(
             plan,
             client,
             recorder.take_candidates(),
             &verdict,
             run.as_str(),
             opts.episode,
+            &opts.out,
         )),
+        (Some(plan), Some(_)) => Some(WritebackSummary {
+            policy: plan.writeback.as_str().to_owned(),
+            error: Some("interrupted: nothing written back".to_owned()),
+            ..WritebackSummary::default()
+        }),
         _ => None,
     };
     for (name, status, last) in memory_fleet.reap() {
@@ -319,7 +326,9 @@ fn start_memory(
     }
 }
 
-/// Applies the write-back policy to the episode's decisions.
+/// Applies the write-back policy to the episode's decisions. The chosen experiences
+/// are first written to `writeback.jsonl` in the results folder, so that a memory that
+/// is away (or refuses) loses nothing: `convoy memory import` takes that file.
 fn write_back(
     plan: &MemoryPlan,
     client: &MemoryClient,
@@ -327,6 +336,7 @@ fn write_back(
     verdict: &Verdict,
     run: &str,
     episode: u32,
+    dir: &std::path::Path,
 ) -> WritebackSummary {
     let chosen = memory::select(
         candidates,
@@ -344,19 +354,25 @@ fn write_back(
     if chosen.is_empty() {
         return summary;
     }
-    match memory::write_back(client, chosen) {
-        Ok(r) => {
-            summary.added = u64::from(r.added);
-            summary.replaced = u64::from(r.replaced);
-            summary.rejected = r.rejected.len() as u64;
-            for (i, why) in r.rejected.iter().take(5) {
-                tracing::warn!(index = i, %why, "the memory refused an experience");
-            }
-        }
-        Err(e) => {
-            tracing::error!(error = %e, "write-back failed");
-            summary.error = Some(e.to_string());
-        }
+    let file = dir.join("writeback.jsonl");
+    let lines: String = chosen
+        .iter()
+        .filter_map(|e| serde_json::to_string(e).ok())
+        .map(|l| l + "\n")
+        .collect();
+    if let Err(e) = std::fs::write(&file, lines) {
+        tracing::warn!(file = %file.display(), error = %e, "cannot keep the write-back's experiences");
+    }
+    let (r, error) = memory::write_back(client, chosen);
+    summary.added = u64::from(r.added);
+    summary.replaced = u64::from(r.replaced);
+    summary.rejected = r.rejected.len() as u64;
+    for (i, why) in r.rejected.iter().take(5) {
+        tracing::warn!(index = i, %why, "the memory refused an experience");
+    }
+    if let Some(e) = error {
+        tracing::error!(error = %e, file = %file.display(), "write-back failed: the experiences are in the file");
+        summary.error = Some(format!("{e} (the experiences are in {})", file.display()));
     }
     summary
 }

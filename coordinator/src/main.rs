@@ -501,10 +501,12 @@ fn run(args: RunArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
             // Refuse bad flags here, once, rather than in every agent.
             let cfg = reasoning.openai_config()?;
             // A decision is at most two calls (the answer and one checker re-prompt).
-            let worst = 2.0 * cfg.worst_case().as_secs_f64();
+            // Plus the wait for the memory's examples.
+            let memory = reasoning.memory()?.map_or(0.0, |m| m.timeout.as_secs_f64());
+            let worst = 2.0 * cfg.worst_case().as_secs_f64() + memory;
             if worst >= args.decision_deadline {
                 anyhow::bail!(
-                    "--llm-timeout {} s with --llm-retries {} can take {worst:.1} s per decision, over --decision-deadline {} s: lower the timeout or the retries, or raise the deadline",
+                    "--llm-timeout {} s with --llm-retries {} (and --memory-timeout {memory} s) can take {worst:.1} s per decision, over --decision-deadline {} s: lower the timeout or the retries, or raise the deadline",
                     reasoning.llm_timeout,
                     reasoning.llm_retries,
                     args.decision_deadline
@@ -571,7 +573,7 @@ fn run(args: RunArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
     }
     if reasoning.memory()?.is_some() {
         println!(
-            "memory: {} decisions with examples, {} zero-shot (memory away)",
+            "memory: {} decisions answered by the memory, {} zero-shot (memory away)",
             s.memory_hits, s.memory_misses
         );
     }

@@ -5,8 +5,9 @@
 //! Write-back is a policy, never a prompt: `success` (the default) adds an episode's
 //! decisions when it ended in success, `always` whatever the verdict, `never` keeps
 //! the memory as it was (a study's fixed memory). Every `--memory-every`-th eligible
-//! decision is added (5, as in the paper); eligible are the decisions that answered
-//! (not `skipped`) with a scene and a response that names the applied action.
+//! decision is added (5, as in the paper); eligible are the decisions the backend
+//! answered itself (not `skipped`, not a `fallback` to the rules) with a scene and a
+//! response that names the applied action.
 
 use anyhow::{Context, Result};
 use convoy_agent::reasoning::{answer, prompt, scene};
@@ -114,7 +115,9 @@ pub struct Candidate {
 impl Candidate {
     /// The decision as an experience candidate, if it is eligible.
     pub fn of(d: &DecisionRecord) -> Option<Self> {
-        if d.source == DecisionSource::Skipped {
+        // Skipped decisions asked nobody; a fallback's text is the rules', not the
+        // backend's answer.
+        if matches!(d.source, DecisionSource::Skipped | DecisionSource::Fallback) {
             return None;
         }
         let desc = d.scene.as_ref()?;
@@ -188,31 +191,45 @@ pub fn select(
         .collect()
 }
 
-/// Adds `experiences` through the run's memory service, in batches; the summed reply.
+/// Adds `experiences` through the run's memory service, in batches: the summed reply of
+/// the batches that were acknowledged, and the error that stopped the rest, if any.
 pub fn write_back(
     client: &MemoryClient,
     experiences: Vec<NewExperience>,
-) -> Result<AddReply, ClientError> {
+) -> (AddReply, Option<ClientError>) {
     let mut total = AddReply {
         added: 0,
         replaced: 0,
         rejected: Vec::new(),
     };
-    for chunk in experiences.chunks(256) {
-        // Embedding takes ~10 ms a description here: give a batch ample time.
-        let timeout = Duration::from_secs(30) + Duration::from_millis(200) * chunk.len() as u32;
-        let r = client.add(
+    for (n, chunk) in experiences.chunks(WRITEBACK_BATCH).enumerate() {
+        // Embedding takes ~0.1 s a description with minilm here, a remote embedder
+        // up to its own timeout per request: give a batch ample time.
+        let timeout = Duration::from_secs(60) + Duration::from_secs(2) * chunk.len() as u32;
+        match client.add(
             &AddRequest {
                 experiences: chunk.to_vec(),
             },
             timeout,
-        )?;
-        total.added += r.added;
-        total.replaced += r.replaced;
-        total.rejected.extend(r.rejected);
+        ) {
+            Ok(r) => {
+                total.added += r.added;
+                total.replaced += r.replaced;
+                let base = u32::try_from(n * WRITEBACK_BATCH).unwrap_or(u32::MAX);
+                total.rejected.extend(
+                    r.rejected
+                        .into_iter()
+                        .map(|(i, why)| (base.saturating_add(i), why)),
+                );
+            }
+            Err(e) => return (total, Some(e)),
+        }
     }
-    Ok(total)
+    (total, None)
 }
+
+/// Experiences per add request of a write-back.
+const WRITEBACK_BATCH: usize = 64;
 
 /// Opens the store at `path` with the embedder it was built with (for stats and export:
 /// no embedder is loaded). A store in use by a running service is refused clearly.
@@ -322,11 +339,13 @@ mod tests {
             format!("{}Which action do you take?", c.description)
         );
         assert!(c.description.starts_with("Road: 3 lanes"));
-        let skipped = DecisionRecord {
-            source: DecisionSource::Skipped,
-            ..record.clone()
-        };
-        assert!(Candidate::of(&skipped).is_none());
+        for source in [DecisionSource::Skipped, DecisionSource::Fallback] {
+            let other = DecisionRecord {
+                source,
+                ..record.clone()
+            };
+            assert!(Candidate::of(&other).is_none(), "{source:?}");
+        }
         // The model said LEFT, the decoder applied IDLE: not an example of either.
         let decoded = DecisionRecord {
             action: Action::Idle,

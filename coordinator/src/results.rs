@@ -52,7 +52,7 @@ pub struct Summary {
     pub llm_calls: u64,
     /// Decision latency over the decisions that were not skipped, ms.
     pub decision_latency_ms: LatencySummary,
-    /// Model decisions that got the memory's examples (possibly none from an empty pool).
+    /// Model decisions the memory answered (with its examples; none from an empty pool).
     pub memory_hits: u64,
     /// Model decisions that went zero-shot because the memory was down, slow or failed.
     pub memory_misses: u64,
@@ -77,7 +77,8 @@ pub struct WritebackSummary {
     /// Offered experiences that updated one with the same description.
     pub replaced: u64,
     pub rejected: u64,
-    /// Why the write-back failed, if it did (nothing offered was acknowledged).
+    /// Why the write-back failed, if it did: `added`, `replaced` and `rejected` count
+    /// what was acknowledged before; all that was offered is in `writeback.jsonl`.
     pub error: Option<String>,
 }
 

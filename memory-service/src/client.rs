@@ -63,9 +63,14 @@ impl MemoryClient {
         self.timeout
     }
 
-    /// The `k` nearest experiences of the request's task.
+    /// The `k` nearest experiences of the request's task. The request's `wait_ms` is
+    /// set to this client's timeout.
     pub fn retrieve(&self, r: &RetrieveRequest) -> Result<Retrieved, ClientError> {
-        self.query(keys::memory_retrieve(&self.run), encode(r), self.timeout)
+        let r = RetrieveRequest {
+            wait_ms: u32::try_from(self.timeout.as_millis()).unwrap_or(u32::MAX),
+            ..r.clone()
+        };
+        self.query(keys::memory_retrieve(&self.run), encode(&r), self.timeout)
     }
 
     /// Adds a batch; answered once it is on disk. Bounded by `timeout` (embedding a

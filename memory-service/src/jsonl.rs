@@ -99,13 +99,11 @@ pub fn import(
             report
                 .bad
                 .push((line_no, format!("a line over {MAX_LINE} bytes")));
-            // Skip the rest of the line.
-            let mut rest = Vec::new();
-            input.read_until(b'\n', &mut rest)?;
+            skip_line(input)?;
             continue;
         }
         let text = match std::str::from_utf8(&buf) {
-            Ok(t) => t.trim(),
+            Ok(t) => t.trim_start_matches('\u{feff}').trim(),
             Err(_) => {
                 report.bad.push((line_no, "not UTF-8".into()));
                 continue;
@@ -114,19 +112,34 @@ pub fn import(
         if text.is_empty() {
             continue;
         }
-        if line_no == 1 {
-            if let Ok(h) = serde_json::from_str::<Header>(text) {
-                let info = store.embedder();
-                foreign = h.convoy_memory.embedder != info.name || h.convoy_memory.dim != info.dim;
-                if foreign {
-                    tracing::info!(
-                        file = %h.convoy_memory.embedder,
-                        store = %info.name,
-                        "the file's embeddings are another embedder's: embedding again"
-                    );
+        // A header (first, or starting a concatenated export) says whose embeddings
+        // the lines after it carry.
+        if text.starts_with("{\"convoy_memory\"") {
+            match serde_json::from_str::<Header>(text) {
+                Ok(h) => {
+                    let info = store.embedder();
+                    foreign =
+                        h.convoy_memory.embedder != info.name || h.convoy_memory.dim != info.dim;
+                    if foreign {
+                        tracing::info!(
+                            file = %h.convoy_memory.embedder,
+                            store = %info.name,
+                            "the file's embeddings are another embedder's: embedding again"
+                        );
+                    }
+                    if h.convoy_memory.schema != SCHEMA_VERSION {
+                        tracing::warn!(
+                            file = h.convoy_memory.schema,
+                            this = SCHEMA_VERSION,
+                            "the file was exported by another schema version: every line is checked"
+                        );
+                    }
                 }
-                continue;
+                Err(e) => report
+                    .bad
+                    .push((line_no, format!("a malformed header: {e}"))),
             }
+            continue;
         }
         let exp: Experience = match serde_json::from_str(text) {
             Ok(e) => e,
@@ -149,6 +162,26 @@ pub fn import(
     }
     flush(store, embedder, &mut pending, &mut report)?;
     Ok(report)
+}
+
+/// Reads and drops the rest of a line, a buffer at a time.
+fn skip_line(input: &mut dyn BufRead) -> std::io::Result<()> {
+    loop {
+        let (done, used) = {
+            let available = input.fill_buf()?;
+            if available.is_empty() {
+                return Ok(());
+            }
+            match available.iter().position(|b| *b == b'\n') {
+                Some(i) => (true, i + 1),
+                None => (false, available.len()),
+            }
+        };
+        input.consume(used);
+        if done {
+            return Ok(());
+        }
+    }
 }
 
 fn flush(
@@ -337,6 +370,24 @@ mod tests {
         let r = import(&mut s, Some(&mut Letters), &mut input.as_bytes()).unwrap();
         assert_eq!((r.added, r.replaced, r.embedded), (1, 1, 1));
         assert_eq!(s.count(Pool::Join), 1);
+    }
+
+    #[test]
+    fn an_overlong_line_is_skipped_without_buffering_it_and_a_bom_is_ignored() {
+        let mut s = Store::open(&temp("long"), &info()).unwrap();
+        let good = serde_json::to_string(&exp(TaskKind::Avoid, "good", [1.0, 2.0, 3.0])).unwrap();
+        let header = "\u{feff}{\"convoy_memory\":{\"schema\":1,\"embedder\":\"test\",\"dim\":3}}";
+        let long = "x".repeat(3 * MAX_LINE);
+        let input = format!("{header}\n{long}\n{good}\n");
+        let r = import(
+            &mut s,
+            None,
+            &mut std::io::BufReader::with_capacity(4096, input.as_bytes()),
+        )
+        .unwrap();
+        assert_eq!(r.added, 1, "{:?}", r.bad);
+        assert_eq!(r.bad.len(), 1);
+        assert_eq!(r.bad[0].0, 2);
     }
 
     #[test]

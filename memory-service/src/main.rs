@@ -1,6 +1,6 @@
-//! `convoy-memory`: the shared memory service of one run (or of a long-lived fleet).
-//! Normally started by `convoy run`; run it yourself to share one memory between runs
-//! you start with `--memory-connect`.
+//! `convoy-memory`: the shared memory service of one run. Normally started by `convoy
+//! run`; start it yourself (same `--run` and `--connect` as the run's other processes)
+//! for a fleet you launch by hand or in containers.
 
 use anyhow::Context;
 use clap::Parser;

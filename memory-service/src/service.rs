@@ -26,8 +26,10 @@ pub struct ServiceStats {
     pub added: u64,
     pub replaced: u64,
     pub rejected: u64,
-    /// Queries refused with an error answer (malformed, invalid, failed).
+    /// Queries refused with an error answer (malformed, invalid, failed, expired).
     pub errors: u64,
+    /// Retrievals still queued when their asker had stopped waiting.
+    pub expired: u64,
 }
 
 /// Why the service stopped with an error.
@@ -45,7 +47,8 @@ pub enum Exit {
 }
 
 enum Event {
-    Retrieve(Query),
+    /// A retrieval and when it was queued.
+    Retrieve(Query, Instant),
     Add(Query),
     Count(Query),
     CoordinatorGone,
@@ -79,7 +82,7 @@ pub fn serve(
                 .declare_queryable(key)
                 .callback(move |q| {
                     let _ = tx.send(match kind {
-                        0 => Event::Retrieve(q),
+                        0 => Event::Retrieve(q, Instant::now()),
                         1 => Event::Add(q),
                         _ => Event::Count(q),
                     });
@@ -132,9 +135,19 @@ pub fn serve(
         };
         match event {
             Event::CoordinatorGone => break Exit::CoordinatorGone,
-            Event::Retrieve(q) => {
-                let reply = decode_query::<RetrieveRequest>(&q, &malformed)
-                    .and_then(|r| retrieve(&store, embedder.as_mut(), &r));
+            Event::Retrieve(q, queued) => {
+                let reply = decode_query::<RetrieveRequest>(&q, &malformed).and_then(|r| {
+                    let waited = queued.elapsed();
+                    if r.wait_ms > 0 && waited > Duration::from_millis(u64::from(r.wait_ms)) {
+                        stats.expired += 1;
+                        return Err(format!(
+                            "expired: queued {} ms, the asker waits {} ms",
+                            waited.as_millis(),
+                            r.wait_ms
+                        ));
+                    }
+                    retrieve(&store, embedder.as_mut(), &r)
+                });
                 if reply.is_ok() {
                     stats.retrieved += 1;
                 }
@@ -251,40 +264,58 @@ pub fn add(store: &mut Store, embedder: &mut dyn Embedder, r: AddRequest) -> Mem
             r.experiences.len()
         ));
     }
-    let texts: Vec<&str> = r
-        .experiences
-        .iter()
-        .map(|e| e.description.as_str())
-        .collect();
-    let vectors = embedder.embed(&texts).map_err(|e| e.to_string())?;
-    if vectors.len() != texts.len() {
-        return Err(format!(
-            "the embedder gave {} vectors for {} descriptions",
-            vectors.len(),
-            texts.len()
-        ));
-    }
-    let batch: Vec<_> = r
-        .experiences
-        .into_iter()
-        .zip(vectors)
-        .map(|(e, v)| e.with_embedding(v))
-        .collect();
-    let results = store.add_many(&batch).map_err(|e| e.to_string())?;
     let mut reply = AddReply {
         added: 0,
         replaced: 0,
         rejected: Vec::new(),
     };
-    for (i, r) in results.into_iter().enumerate() {
+    let index = |i: usize| u32::try_from(i).unwrap_or(u32::MAX);
+    // Everything but the embedding is checked first, so that only valid texts reach
+    // the embedder (a remote one may refuse a whole request over one bad text).
+    let probe = vec![1.0; store.embedder().dim as usize];
+    let mut valid = Vec::with_capacity(r.experiences.len());
+    for (i, e) in r.experiences.into_iter().enumerate() {
+        let check = e.clone().with_embedding(probe.clone());
+        match store.validate(&check) {
+            Ok(_) => valid.push((i, e)),
+            Err(why) => reply.rejected.push((index(i), why.to_string())),
+        }
+    }
+    let texts: Vec<&str> = valid.iter().map(|(_, e)| e.description.as_str()).collect();
+    let vectors: Vec<Result<Vec<f32>, String>> = match embedder.embed(&texts) {
+        Ok(vs) if vs.len() == texts.len() => vs.into_iter().map(Ok).collect(),
+        // One text at a time, so that one the embedder refuses costs only itself.
+        _ => texts
+            .iter()
+            .map(|t| {
+                embedder
+                    .embed(&[t])
+                    .map_err(|e| e.to_string())?
+                    .pop()
+                    .ok_or_else(|| "the embedder gave no vector".to_owned())
+            })
+            .collect(),
+    };
+    let mut batch = Vec::with_capacity(valid.len());
+    let mut at = Vec::with_capacity(valid.len());
+    for ((i, e), v) in valid.into_iter().zip(vectors) {
+        match v {
+            Ok(v) => {
+                batch.push(e.with_embedding(v));
+                at.push(i);
+            }
+            Err(why) => reply.rejected.push((index(i), why)),
+        }
+    }
+    let results = store.add_many(&batch).map_err(|e| e.to_string())?;
+    for (i, r) in at.into_iter().zip(results) {
         match r {
             Ok(a) if a.replaced => reply.replaced += 1,
             Ok(_) => reply.added += 1,
-            Err(e) => reply
-                .rejected
-                .push((u32::try_from(i).unwrap_or(u32::MAX), e.to_string())),
+            Err(e) => reply.rejected.push((index(i), e.to_string())),
         }
     }
+    reply.rejected.sort_by_key(|r| r.0);
     Ok(reply)
 }
 

@@ -8,7 +8,7 @@
 //! is refused with a clear error. An experience whose description is already in its
 //! pool replaces that one instead of adding a duplicate.
 
-use convoy_proto::{Experience, TaskKind};
+use convoy_proto::{Experience, Outcome, TaskKind};
 use redb::{Database, ReadableTable, TableDefinition};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -112,12 +112,14 @@ struct Mirror {
     /// for the first pass of a search.
     codes: Vec<i8>,
     scales: Vec<f32>,
+    /// Whether the row is a success, the only experiences a search returns.
+    success: Vec<bool>,
     by_description: HashMap<String, usize>,
     next_id: u64,
 }
 
 impl Mirror {
-    fn push(&mut self, id: u64, description: &str, unit: &[f32]) {
+    fn push(&mut self, id: u64, description: &str, unit: &[f32], success: bool) {
         self.by_description
             .insert(description.to_owned(), self.ids.len());
         self.ids.push(id);
@@ -125,15 +127,17 @@ impl Mirror {
         let (scale, codes) = quantise(unit);
         self.codes.extend(codes);
         self.scales.push(scale);
+        self.success.push(success);
         self.next_id = self.next_id.max(id + 1);
     }
 
-    fn replace(&mut self, row: usize, unit: &[f32]) {
+    fn replace(&mut self, row: usize, unit: &[f32], success: bool) {
         let dim = unit.len();
         self.vectors[row * dim..(row + 1) * dim].copy_from_slice(unit);
         let (scale, codes) = quantise(unit);
         self.codes[row * dim..(row + 1) * dim].copy_from_slice(&codes);
         self.scales[row] = scale;
+        self.success[row] = success;
     }
 
     fn rows(&self, dim: usize) -> Rows<'_> {
@@ -142,6 +146,7 @@ impl Mirror {
             vectors: &self.vectors,
             codes: &self.codes,
             scales: &self.scales,
+            success: &self.success,
         }
     }
 }
@@ -285,7 +290,7 @@ impl Store {
                         self.embedder.dim
                     )));
                 }
-                mirror.push(id, &exp.description, &unit);
+                mirror.push(id, &exp.description, &unit, exp.outcome == Outcome::Success);
             }
             self.mirrors.insert(pool, mirror);
         }
@@ -411,9 +416,10 @@ impl Store {
             // Validated above: a finite, non-zero embedding of the store's dimension.
             let unit = unit(&exp.embedding).unwrap_or_default();
             let mirror = self.mirrors.entry(pool).or_default();
+            let success = exp.outcome == Outcome::Success;
             match mirror.by_description.get(&exp.description).copied() {
-                Some(row) => mirror.replace(row, &unit),
-                None => mirror.push(id, &exp.description, &unit),
+                Some(row) => mirror.replace(row, &unit, success),
+                None => mirror.push(id, &exp.description, &unit, success),
             }
         }
         Ok(results)
@@ -424,8 +430,10 @@ impl Store {
         self.mirrors.get(&pool).map_or(0, |m| m.ids.len())
     }
 
-    /// The `k` experiences of `pool` most similar to `query` (cosine), best first; ties
-    /// go to the older experience.
+    /// The `k` successful experiences of `pool` most similar to `query` (cosine), best
+    /// first; ties go to the older experience. Experiences of episodes that failed
+    /// (`--memory-writeback always`, imports) are kept and exported, never retrieved:
+    /// the prompt calls its examples past successes.
     pub fn search(&self, pool: Pool, query: &[f32], k: usize) -> Result<Vec<Hit>, StoreError> {
         if query.len() != self.embedder.dim as usize {
             return Err(StoreError::Invalid(format!(
@@ -509,6 +517,7 @@ struct Rows<'a> {
     vectors: &'a [f32],
     codes: &'a [i8],
     scales: &'a [f32],
+    success: &'a [bool],
 }
 
 /// Each row as `scale × code` with `code` in −127..=127: the error of a value is at most
@@ -533,7 +542,7 @@ fn quantise(v: &[f32]) -> (f32, Vec<i8>) {
 /// pools are scanned in parallel, one contiguous part per core.
 fn top_k(rows: &Rows<'_>, q: &[f32], k: usize) -> Result<Vec<(f32, usize)>, StoreError> {
     let n = rows.scales.len();
-    let k = k.min(n);
+    let k = k.min(rows.success.iter().filter(|s| **s).count());
     if k == 0 {
         return Ok(Vec::new());
     }
@@ -561,12 +570,20 @@ fn top_k(rows: &Rows<'_>, q: &[f32], k: usize) -> Result<Vec<(f32, usize)>, Stor
     };
     // Error bound of row r: quantisation, and f32 rounding in both passes.
     let bound = |r: usize| q1 * rows.scales[r] * 0.5 + 1e-4;
-    let mut lower: Vec<f32> = (0..n).map(|r| approx[r] - bound(r)).collect();
+    let mut lower: Vec<f32> = (0..n)
+        .map(|r| {
+            if rows.success[r] {
+                approx[r] - bound(r)
+            } else {
+                f32::NEG_INFINITY
+            }
+        })
+        .collect();
     let (_, kth, _) = lower.select_nth_unstable_by(k - 1, |a, b| b.total_cmp(a));
     let threshold = *kth;
     let dim = rows.dim;
     let mut best: Vec<(f32, usize)> = (0..n)
-        .filter(|&r| approx[r] + bound(r) >= threshold)
+        .filter(|&r| rows.success[r] && approx[r] + bound(r) >= threshold)
         .map(|r| (dot(&rows.vectors[r * dim..(r + 1) * dim], q), r))
         .collect();
     best.sort_by(by_score);
@@ -683,13 +700,21 @@ mod tests {
             .collect();
         assert_eq!(names, ["a", "c"]);
         assert!(hits[0].score > hits[1].score && hits[0].score <= 1.0);
+        let mut failed = exp(TaskKind::Avoid, "crashed", [0.9, 0.1, 0.0]);
+        failed.outcome = Outcome::Collision;
+        s.add(&failed).unwrap();
+        let again = s.search(Pool::Avoid, &[0.9, 0.1, 0.0], 4).unwrap();
+        assert!(
+            again.iter().all(|h| h.experience.description != "crashed") && again.len() == 3,
+            "a failure is never an example"
+        );
         let join = s.search(Pool::Join, &[0.0, 1.0, 0.0], 3).unwrap();
         assert_eq!(join.len(), 1, "only the join pool");
         assert!(s
             .search(Pool::Escort, &[1.0, 0.0, 0.0], 3)
             .unwrap()
             .is_empty());
-        assert_eq!((s.count(Pool::Avoid), s.count(Pool::Join)), (3, 1));
+        assert_eq!((s.count(Pool::Avoid), s.count(Pool::Join)), (4, 1));
     }
 
     #[test]
@@ -801,7 +826,7 @@ mod tests {
         }
         let mut mirror = Mirror::default();
         for (i, v) in vectors.chunks_exact(dim).enumerate() {
-            mirror.push(i as u64, &i.to_string(), v);
+            mirror.push(i as u64, &i.to_string(), v, true);
         }
         let q = unit(&[1.0, -2.0, 0.5, 3.0]).unwrap();
         for k in [1, 3, 32, 9000] {
@@ -831,7 +856,7 @@ mod tests {
                 })
                 .collect();
             let u = unit(&v).unwrap();
-            mirror.push(i, &i.to_string(), &u);
+            mirror.push(i, &i.to_string(), &u, i % 10 != 3);
             rows.push(u);
         }
         let q = unit(&rows[17].iter().map(|v| v + 0.01).collect::<Vec<_>>()).unwrap();

@@ -120,6 +120,7 @@ fn retrieve(client: &MemoryClient, task: TaskKind, text: &str, k: u32) -> Retrie
             description: text.to_owned(),
             k,
             embedding: None,
+            wait_ms: 0,
         })
         .unwrap()
 }
@@ -300,6 +301,7 @@ fn malformed_and_invalid_queries_get_errors_and_the_service_goes_on() {
         description: "a scene".into(),
         k: 3,
         embedding: None,
+        wait_ms: 0,
     };
     assert!(bad(RetrieveRequest {
         task: TaskKind::Left,

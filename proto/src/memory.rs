@@ -86,6 +86,10 @@ pub struct RetrieveRequest {
     /// The description's embedding, when the asker has one from the store's embedder:
     /// the service then searches with it and does not embed (benchmarks, tools).
     pub embedding: Option<Vec<f32>>,
+    /// How long the asker waits, ms (0: no limit). A query still queued past it is
+    /// refused unanswered, so that a backlog of abandoned queries never delays the
+    /// next ones.
+    pub wait_ms: u32,
 }
 
 /// One retrieved experience, as a few-shot pair.
@@ -174,6 +178,7 @@ mod tests {
             description: "scene".into(),
             k: 3,
             embedding: Some(vec![0.5, -0.5]),
+            wait_ms: 2000,
         };
         assert_eq!(decode::<RetrieveRequest>(&encode(&r)), Ok(r));
         let reply: MemoryReply<AddReply> = Ok(AddReply {

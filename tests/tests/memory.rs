@@ -81,7 +81,7 @@ fn few_shot_from_the_memory_survives_its_crash_and_is_written_back() -> anyhow::
 
     // A well-behaved model, slow enough that the run outlives a memory restart.
     let mut server = Command::new(bin("convoy-fake-llm"))
-        .args(["--good", "--delay-ms", "30"])
+        .args(["--good", "--delay-ms", "40"])
         .stdout(Stdio::piped())
         .spawn()?;
     let mut line = String::new();
@@ -115,6 +115,7 @@ fn few_shot_from_the_memory_survives_its_crash_and_is_written_back() -> anyhow::
         ],
         &out,
     )?;
+    let mut restarted: Option<std::process::Child> = None;
     let result = (|| -> anyhow::Result<()> {
         poll(Duration::from_secs(120), "a decision with examples", || {
             decisions(&out).iter().any(is_hit).then_some(())
@@ -132,18 +133,34 @@ fn few_shot_from_the_memory_survives_its_crash_and_is_written_back() -> anyhow::
             decisions(&out).iter().any(is_miss).then_some(())
         })?;
         // Back, on the same store and bus.
-        Command::new(bin("convoy-memory"))
-            .args(["--run", &run_id, "--connect", &endpoint, "--store", store_s])
-            .arg("--follow-coordinator")
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(std::fs::File::create(dir.join("memory-again.log"))?)
-            .spawn()?;
+        restarted = Some(
+            Command::new(bin("convoy-memory"))
+                .args(["--run", &run_id, "--connect", &endpoint, "--store", store_s])
+                .arg("--follow-coordinator")
+                .stdin(Stdio::null())
+                .stdout(Stdio::null())
+                .stderr(std::fs::File::create(dir.join("memory-again.log"))?)
+                .spawn()?,
+        );
         Ok(())
     })();
-    let (code, stdout, stderr) = wait_with_timeout(run, Duration::from_secs(300))?;
+    let ended = wait_with_timeout(run, Duration::from_secs(300));
     let _ = server.kill();
+    // The restarted service follows the coordinator: it exits, releasing the store.
+    if let Some(mut m) = restarted {
+        let gone = poll(
+            Duration::from_secs(20),
+            "the restarted memory to exit",
+            || m.try_wait().ok().flatten(),
+        );
+        if gone.is_err() {
+            let _ = m.kill();
+            let _ = m.wait();
+        }
+        gone?;
+    }
     result?;
+    let (code, stdout, stderr) = ended?;
     assert_eq!(code, 0, "{stdout}\n{stderr}");
 
     let ds = decisions(&out);
@@ -214,6 +231,12 @@ fn few_shot_from_the_memory_survives_its_crash_and_is_written_back() -> anyhow::
     let w = &s["memory_writeback"];
     assert_eq!(w["policy"], "success");
     assert!(w["added"].as_u64() > Some(0) && w["error"].is_null(), "{w}");
+    let kept = std::fs::read_to_string(out.join("writeback.jsonl"))?;
+    assert_eq!(
+        Some(kept.lines().count() as u64),
+        w["offered"].as_u64(),
+        "every offered experience is kept in the results"
+    );
 
     // The store holds the seeds and the write-back, and round-trips through JSONL.
     let (code, stdout, stderr) = memory_cli(&["stats", "--memory", store_s, "--json"])?;

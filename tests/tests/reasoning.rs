@@ -164,6 +164,8 @@ fn the_local_model_decides_in_a_real_run_and_its_scores_are_logged() -> anyhow::
         &[
             "--memory",
             memory.to_str().context("path")?,
+            "--memory-timeout",
+            "30",
             "--env-vehicles",
             "20",
             "--seed",

@@ -85,7 +85,8 @@ impl SkipPolicy {
 
 /// Where few-shot examples come from (the shared memory); none means zero-shot.
 pub trait ExampleSource {
-    /// The examples for a scene of `task` described by `description`, best first; or why
+    /// The examples for a scene of `task` described by `description`, in the order the
+    /// prompt shows them; or why
     /// there are none this time (the memory is down, slow or failed), and the decision
     /// goes zero-shot. Bounded in time.
     fn examples(&mut self, task: TaskKind, description: &str) -> Result<Vec<Example>, String>;

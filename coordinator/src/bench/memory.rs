@@ -349,5 +349,6 @@ fn request(text: &str, embedding: Option<Vec<f32>>, k: u32) -> RetrieveRequest {
         description: text.to_owned(),
         k,
         embedding,
+        wait_ms: 0,
     }
 }
