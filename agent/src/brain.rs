@@ -8,7 +8,9 @@ use crate::params::Params;
 use crate::peers::Peer;
 use crate::planner::{Plan, Planner};
 use crate::policy::{decides, exposed, Backend, Decision, Scene};
-use convoy_proto::{Action, Lane, NeighbourIds, Perception, TaskKind, VehicleId, VehicleState};
+use convoy_proto::{
+    Action, Assignment, Lane, NeighbourIds, Perception, TaskKind, VehicleId, VehicleState,
+};
 
 /// What beacon(k) carries besides the SUMO state: the targets, task and link as they
 /// stood after step k − 1.
@@ -42,7 +44,7 @@ pub struct StepOutput {
 pub struct Brain {
     id: VehicleId,
     params: Params,
-    task: TaskKind,
+    assignment: Assignment,
     planner: Option<Planner>,
     /// The episode of the last step; a step of another one starts afresh.
     episode: Option<u32>,
@@ -55,7 +57,7 @@ impl Brain {
         Self {
             id,
             params,
-            task: TaskKind::Avoid,
+            assignment: Assignment::AVOID,
             planner: None,
             episode: None,
             linked: false,
@@ -71,26 +73,30 @@ impl Brain {
         &self.params
     }
 
-    /// A new episode: the planner starts from `ego` (its lane, the desired speed).
+    /// A new episode: the planner starts from `ego` (its lane, the desired speed), the
+    /// task is avoid until an assignment says otherwise.
     pub fn reset(&mut self, ego: &VehicleState) {
-        let mut planner = Planner::new(ego, &self.params);
-        planner.set_task(self.task);
-        self.planner = Some(planner);
+        self.assignment = Assignment::AVOID;
+        self.planner = Some(Planner::new(ego, &self.params));
         self.episode = None;
         self.linked = false;
         self.neighbours = Neighbours::default();
     }
 
     pub fn task(&self) -> TaskKind {
-        self.task
+        self.assignment.task
     }
 
-    /// Assigns a task; it holds from the next step on.
-    pub fn set_task(&mut self, task: TaskKind) {
-        self.task = task;
+    pub fn assignment(&self) -> &Assignment {
+        &self.assignment
+    }
+
+    /// Assigns a task; it holds from the step about to be taken (its beacon included).
+    pub fn assign(&mut self, assignment: Assignment) {
         if let Some(pl) = &mut self.planner {
-            pl.set_task(task);
+            pl.set_task(assignment.task);
         }
+        self.assignment = assignment;
     }
 
     pub fn planner(&self) -> Option<&Planner> {
@@ -114,7 +120,7 @@ impl Brain {
         BeaconState {
             target_lane,
             target_speed,
-            task: self.task,
+            task: self.assignment.task,
             linked: self.linked,
         }
     }
@@ -138,9 +144,14 @@ impl Brain {
             self.reset(&perception.ego);
         }
         self.episode = Some(perception.episode);
+        if let Some(a) = &perception.assignment {
+            if *a != self.assignment {
+                self.assign(a.clone());
+            }
+        }
         let p = &self.params;
         let ego = &perception.ego;
-        let task = self.task;
+        let task = self.assignment.task;
         let planner = self.planner.get_or_insert_with(|| Planner::new(ego, p));
         planner.set_task(task);
         planner.sync_lane(ego);
@@ -171,7 +182,7 @@ impl Brain {
                 env: &perception.env,
                 neighbours: &nb,
                 peers,
-                task,
+                assignment: &self.assignment,
                 params: p,
             };
             let mut d = backend.decide(&scene);
@@ -247,6 +258,7 @@ mod tests {
             ego,
             env,
             roster: Vec::new(),
+            assignment: None,
         }
     }
 

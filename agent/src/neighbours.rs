@@ -110,6 +110,9 @@ impl Neighbours {
             .fold(f64::INFINITY, f64::min);
 
         let mut nb = Neighbours::default();
+        if ego.task == TaskKind::Left {
+            return nb;
+        }
         for peer in peers {
             if peer.id == ego.id || peer.task == TaskKind::Left {
                 continue;

@@ -293,6 +293,11 @@ impl Agent {
             // perception), so it is not cleared here.
             self.last_roster.clear();
         }
+        // A new task holds from this step on, its beacon included.
+        if let Some(a) = &p.assignment {
+            info!(vehicle = %self.cfg.id, step = p.step, task = a.task.as_str(), "task assigned");
+            self.brain.assign(a.clone());
+        }
         let beacon_step = p
             .step
             .is_multiple_of(u64::from(p.timing.beacon_every.max(1)));

@@ -117,7 +117,13 @@ impl Planner {
                 self.target_speed = bound(blended, p.min_speed, p.max_speed);
             }
         }
-        let raw = graph_term(ego.x, nb, p);
+        // A leaving CAV with no convoy vehicle ahead or behind in its lane drives on its
+        // own (the others skip it then too); one that has left has no neighbours.
+        let raw = if self.task == TaskKind::Leave && !nb.linked() {
+            0.0
+        } else {
+            graph_term(ego.x, nb, p)
+        };
         let limited = bound(raw, self.g - p.g_fall * p.dt, self.g + p.g_rise * p.dt);
         self.g = bound(limited, p.g_min(), p.g_max);
 

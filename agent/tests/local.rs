@@ -10,7 +10,7 @@ use convoy_agent::policy::{Backend, Scene};
 use convoy_agent::reasoning::local::{LocalConfig, LocalMode, LocalModel};
 use convoy_agent::reasoning::model::{ModelBackend, SkipPolicy};
 use convoy_agent::reasoning::prompt::Mission;
-use convoy_proto::{DecisionSource, RoadInfo, TaskKind, VehicleId, VehicleState};
+use convoy_proto::{Assignment, DecisionSource, RoadInfo, VehicleId, VehicleState};
 
 fn vehicle(id: &str, x: f64, lane: u8, speed: f64) -> VehicleState {
     VehicleState {
@@ -60,7 +60,7 @@ fn decide(mode: LocalMode) -> convoy_agent::policy::Decision {
         env: &env,
         neighbours: &nb,
         peers: &[],
-        task: TaskKind::Avoid,
+        assignment: &Assignment::AVOID,
         params: &p,
     };
     backend.decide(&scene)

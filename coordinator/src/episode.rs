@@ -10,6 +10,7 @@ use anyhow::{Context, Result};
 use convoy_memory::MemoryClient;
 use convoy_node::{bus, BusConfig, Inbox, Malformed, Shutdown};
 use convoy_proto::{decode, encode, keys, Control, RunId, StepReport, Verdict};
+use convoy_sumo_bridge::tasks::task_vehicle;
 use convoy_sumo_bridge::{locate::SumoBinaries, scenario::Scenario, traci};
 use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
@@ -20,7 +21,6 @@ use zenoh::Wait;
 #[derive(Debug, Clone)]
 pub struct EpisodeOptions {
     pub scenario: Scenario,
-    pub task: String,
     pub backend: String,
     /// The reasoning flags every agent gets (`ReasoningArgs::to_args`).
     pub agent_args: Vec<String>,
@@ -47,6 +47,8 @@ pub struct EpisodeOutcome {
     pub summary: Summary,
     pub verdict: Verdict,
     pub dir: PathBuf,
+    /// The plots written (none if drawing failed: a warning says why).
+    pub plots: Vec<PathBuf>,
 }
 
 /// Runs one episode to its verdict.
@@ -253,7 +255,8 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
     }
     memory_fleet.terminate(Duration::from_secs(3));
     let meta = RunMeta {
-        task: opts.task.clone(),
+        task: sc.task.kind.as_str().to_owned(),
+        task_vehicle: task_vehicle(sc, sc.run.seed).map(|v| v.to_string()),
         seed: sc.run.seed,
         env_vehicles: sc.traffic.env_vehicles,
         cavs: sc.convoy.cavs,
@@ -272,11 +275,34 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
         writeback,
     )?;
     let _ = session.close().wait();
+    // The plots are a view of steps.csv: a failure is reported, the results stand.
+    let plots = match crate::plots::run_plots(&opts.out, &plot_info(sc, &summary)) {
+        Ok(files) => files,
+        Err(e) => {
+            tracing::warn!(error = %format!("{e:#}"), "cannot draw the plots");
+            Vec::new()
+        }
+    };
     Ok(EpisodeOutcome {
         summary,
         verdict,
         dir: opts.out.clone(),
+        plots,
     })
+}
+
+/// What the plots of a run say about it.
+pub fn plot_info(sc: &Scenario, s: &Summary) -> crate::plots::RunInfo {
+    crate::plots::RunInfo {
+        title: format!(
+            "{}, seed {}, {} env. vehicles, {}",
+            s.task, s.seed, s.env_vehicles, s.backend
+        ),
+        dt: sc.run.dt,
+        lanes: sc.road.lanes,
+        task_vehicle: s.task_vehicle.clone(),
+        completion_step: s.completion_step,
+    }
 }
 
 /// Starts the run's memory service and waits until it answers.

@@ -8,12 +8,16 @@
 //! - [`fleet`]: child processes, their logs, their orderly shutdown.
 //! - [`results`]: `steps.csv`, `decisions.jsonl`, `summary.json`.
 //! - [`memory`]: the run's memory service, the write-back policy, `convoy memory`.
+//! - [`plots`]: the plots of a run and of an evaluation (PNG and SVG).
+//! - [`eval`]: `convoy eval`: many episodes in parallel, the table, the distributions.
 //! - [`bench`]: `convoy bench loop`.
 
 pub mod bench;
 pub mod episode;
+pub mod eval;
 pub mod fleet;
 pub mod memory;
+pub mod plots;
 pub mod results;
 
 use convoy_proto::RunId;

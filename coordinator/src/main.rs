@@ -8,7 +8,7 @@ use convoy_coordinator::memory::{MemoryArgs, MemoryPlan};
 use convoy_coordinator::{bench, episode, memory, new_run_id};
 use convoy_node::Shutdown;
 use convoy_proto::Verdict;
-use convoy_sumo_bridge::scenario::Scenario;
+use convoy_sumo_bridge::scenario::{Scenario, TaskName};
 use std::path::PathBuf;
 
 /// Dynamic multi-lane convoy control with language models, over SUMO and Zenoh.
@@ -23,6 +23,13 @@ struct Cli {
 enum Cmd {
     /// Run one episode and write its results.
     Run(Box<RunArgs>),
+    /// Run many episodes (tasks × densities × seeds) in parallel and tabulate them.
+    Eval(Box<EvalArgs>),
+    /// Draw a run's plots again from its results folder.
+    Plot {
+        /// The results folder of a `convoy run`.
+        dir: PathBuf,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -69,7 +76,7 @@ enum MemoryCmd {
         /// Episodes per task (seeds 1..N).
         #[arg(long, default_value_t = 3)]
         episodes: u32,
-        /// Environment vehicles of the avoid episodes.
+        /// Environment vehicles of the avoid episodes (join, leave and escort run without).
         #[arg(long, default_value_t = 20)]
         env_vehicles: u32,
         /// Do nothing when the memory already holds experiences.
@@ -136,10 +143,27 @@ enum BenchCmd {
     },
 }
 
-#[derive(Debug, Clone, Copy, ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 enum Task {
     /// Avoid obstacles among environment vehicles.
     Avoid,
+    /// veh1 starts behind the convoy in another lane and joins it.
+    Join,
+    /// One CAV leaves the convoy's communication range.
+    Leave,
+    /// The convoy takes the escort formation around veh4.
+    Escort,
+}
+
+impl Task {
+    fn name(self) -> TaskName {
+        match self {
+            Task::Avoid => TaskName::Avoid,
+            Task::Join => TaskName::Join,
+            Task::Leave => TaskName::Leave,
+            Task::Escort => TaskName::Escort,
+        }
+    }
 }
 
 #[derive(Debug, Args)]
@@ -147,9 +171,15 @@ struct RunArgs {
     /// Scenario file (TOML); flags below override it.
     #[arg(long)]
     scenario: Option<PathBuf>,
-    #[arg(long, value_enum, default_value = "avoid")]
-    task: Task,
-    /// Number of environment vehicles.
+    /// The task (default: the scenario's, else avoid).
+    #[arg(long, value_enum)]
+    task: Option<Task>,
+    /// join: the joining CAV (default veh1); leave: the leaving CAV (default drawn from
+    /// the seed).
+    #[arg(long)]
+    task_vehicle: Option<convoy_proto::VehicleId>,
+    /// Number of environment vehicles (default 20 for avoid; join, leave and escort run
+    /// without, as in the paper).
     #[arg(long)]
     env_vehicles: Option<u32>,
     #[arg(long)]
@@ -191,6 +221,38 @@ struct RunArgs {
     quiet: bool,
 }
 
+#[derive(Debug, Args)]
+struct EvalArgs {
+    /// Tasks: avoid, join, leave, escort, a comma-separated list, or all.
+    #[arg(long, default_value = "avoid")]
+    task: String,
+    /// Environment vehicles, one evaluation row per value per task.
+    #[arg(long, value_delimiter = ',', default_value = "20,30,40")]
+    env_vehicles: Vec<u32>,
+    /// Seeds: `1-50`, `1,3,7`, `1-10,20-25`.
+    #[arg(long, default_value = "1-50")]
+    seeds: String,
+    #[command(flatten)]
+    reasoning: ReasoningArgs,
+    /// Episodes at once (default: the number of cores).
+    #[arg(long)]
+    jobs: Option<usize>,
+    /// The memory every episode starts from (each parallel slot gets its own copy, and
+    /// nothing is written back); default: $CONVOY_CACHE/memory.redb for model backends.
+    #[arg(long, env = "CONVOY_MEMORY")]
+    memory: Option<PathBuf>,
+    /// Results folder (default: results/eval-<time>). Episodes that already have a
+    /// summary there are not run again.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// No progress bar.
+    #[arg(long, short)]
+    quiet: bool,
+    /// More flags for every `convoy run` (after `--`), e.g. `-- --shield off`.
+    #[arg(last = true)]
+    run_args: Vec<String>,
+}
+
 fn main() -> std::process::ExitCode {
     convoy_node::telemetry::init("convoy");
     match real_main() {
@@ -207,6 +269,24 @@ fn real_main() -> Result<std::process::ExitCode> {
     let shutdown = Shutdown::on_signals().context("cannot install signal handlers")?;
     match cli.command {
         Cmd::Run(args) => run(*args, &shutdown),
+        Cmd::Eval(args) => eval_cmd(*args, &shutdown),
+        Cmd::Plot { dir } => {
+            let summary: convoy_coordinator::results::Summary = serde_json::from_str(
+                &std::fs::read_to_string(dir.join("summary.json")).with_context(|| {
+                    format!("cannot read {}", dir.join("summary.json").display())
+                })?,
+            )
+            .with_context(|| format!("malformed {}", dir.join("summary.json").display()))?;
+            let sc = Scenario::from_file(&dir.join("scenario.toml"))?;
+            let files =
+                convoy_coordinator::plots::run_plots(&dir, &episode::plot_info(&sc, &summary))?;
+            println!(
+                "plots: {} files in {}",
+                files.len(),
+                dir.join("plots").display()
+            );
+            Ok(std::process::ExitCode::SUCCESS)
+        }
         Cmd::Bench {
             which: BenchCmd::Loop { json, out, sumo },
         } => {
@@ -414,18 +494,23 @@ fn memory_cmd(which: MemoryCmd, shutdown: &Shutdown) -> Result<std::process::Exi
                 ..MemoryPlan::of(&margs, true).context("no memory plan")?
             };
             let mut added = 0;
-            for task in ["avoid"] {
+            for task in TaskName::ALL {
                 for seed in 1..=episodes {
                     if shutdown.is_triggered() {
                         anyhow::bail!("interrupted");
                     }
                     let mut sc = Scenario::default();
-                    sc.traffic.env_vehicles = env_vehicles;
+                    sc.task.kind = task;
+                    sc.traffic.env_vehicles = if task == TaskName::Avoid {
+                        env_vehicles
+                    } else {
+                        0
+                    };
                     sc.run.seed = u64::from(seed);
                     sc.validate()?;
+                    let task = task.as_str();
                     let opts = episode::EpisodeOptions {
                         scenario: sc,
-                        task: task.to_owned(),
                         backend: "rules".to_owned(),
                         agent_args: vec!["--llm".to_owned(), "rules".to_owned()],
                         out: out.join(format!("{task}-s{seed}")),
@@ -458,13 +543,86 @@ fn memory_cmd(which: MemoryCmd, shutdown: &Shutdown) -> Result<std::process::Exi
     Ok(std::process::ExitCode::SUCCESS)
 }
 
+fn eval_cmd(args: EvalArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
+    let tasks = convoy_coordinator::eval::parse_tasks(&args.task)?;
+    let seeds = convoy_coordinator::eval::parse_seeds(&args.seeds)?;
+    anyhow::ensure!(
+        !args.env_vehicles.is_empty(),
+        "--env-vehicles names no density"
+    );
+    let reasoning = args.reasoning;
+    if reasoning.llm == Llm::Local {
+        check_model_file(&reasoning.model_path(), true)?;
+    }
+    let uses_memory = reasoning.memory()?.is_some();
+    let memory = if uses_memory {
+        let m = args.memory.unwrap_or_else(convoy_node::paths::memory_store);
+        if !m.is_file() {
+            eprintln!(
+                "warning: no memory at {}: the episodes run without examples (convoy memory seed fills it)",
+                m.display()
+            );
+        }
+        Some(m)
+    } else {
+        None
+    };
+    let out = args.out.unwrap_or_else(|| {
+        let secs = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_secs())
+            .unwrap_or(0);
+        PathBuf::from("results").join(format!("eval-{secs}"))
+    });
+    let mut run_args = reasoning.to_args();
+    run_args.extend(args.run_args);
+    let opts = convoy_coordinator::eval::EvalOptions {
+        tasks,
+        densities: args.env_vehicles,
+        seeds,
+        jobs: args
+            .jobs
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get())),
+        out: std::path::absolute(&out)?,
+        backend: reasoning.llm.as_str().to_owned(),
+        run_args,
+        exe: std::env::current_exe().context("cannot find the running executable")?,
+        memory,
+        progress: !args.quiet,
+    };
+    let report = convoy_coordinator::eval::eval(&opts, shutdown)?;
+    print!("{}", convoy_coordinator::eval::markdown(&report));
+    println!("results: {}", opts.out.display());
+    println!(
+        "  table: {} and {}",
+        opts.out.join("eval.md").display(),
+        opts.out.join("eval.json").display()
+    );
+    println!("  plots: {}", opts.out.join("plots").display());
+    if shutdown.is_triggered() {
+        eprintln!("interrupted: run the same command again to finish the evaluation");
+        return Ok(std::process::ExitCode::from(130));
+    }
+    Ok(std::process::ExitCode::SUCCESS)
+}
+
 fn run(args: RunArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
     let mut sc = match &args.scenario {
         Some(path) => Scenario::from_file(path)?,
         None => Scenario::default(),
     };
-    if let Some(n) = args.env_vehicles {
-        sc.traffic.env_vehicles = n;
+    if let Some(t) = args.task {
+        sc.task.kind = t.name();
+    }
+    if let Some(v) = &args.task_vehicle {
+        sc.task.vehicle = Some(v.clone());
+    }
+    match args.env_vehicles {
+        Some(n) => sc.traffic.env_vehicles = n,
+        None if args.scenario.is_none() && sc.task.kind != TaskName::Avoid => {
+            sc.traffic.env_vehicles = 0;
+        }
+        None => {}
     }
     if let Some(s) = args.seed {
         sc.run.seed = s;
@@ -476,9 +634,7 @@ fn run(args: RunArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
         sc.run.max_steps = m;
     }
     sc.validate()?;
-    let task = match args.task {
-        Task::Avoid => "avoid",
-    };
+    let task = sc.task.kind.as_str();
     let mut reasoning = args.reasoning.clone();
     match reasoning.llm {
         Llm::Local => {
@@ -525,7 +681,6 @@ fn run(args: RunArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
     });
     let opts = episode::EpisodeOptions {
         scenario: sc,
-        task: task.to_owned(),
         backend: backend.to_owned(),
         agent_args: reasoning.to_args(),
         out,
@@ -586,7 +741,16 @@ fn run(args: RunArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
             ),
         }
     }
+    if let Some(c) = s.completion_step {
+        println!(
+            "{task} criterion held at step {c} ({:.2} s)",
+            c as f64 * 0.025
+        );
+    }
     println!("results: {}", outcome.dir.display());
+    if !outcome.plots.is_empty() {
+        println!("plots: {}", outcome.dir.join("plots").display());
+    }
     // A collision or a timeout is a result, not a failure of the program.
     Ok(match outcome.verdict {
         Verdict::Aborted { .. } => std::process::ExitCode::from(2),

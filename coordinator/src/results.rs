@@ -12,19 +12,22 @@ use std::path::{Path, PathBuf};
 
 /// The header of `steps.csv`.
 pub const STEPS_HEADER: &str =
-    "step,vehicle,x,y,lane,speed,planned_speed,target_lane,target_speed,position_error";
+    "step,vehicle,x,y,lane,speed,planned_speed,target_lane,target_speed,position_error,task";
 
 /// A collision as `summary.json` gives it.
-#[derive(Debug, Clone, Serialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize, PartialEq)]
 pub struct CollisionSummary {
     pub step: u64,
     pub vehicles: Vec<String>,
 }
 
 /// `summary.json`.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
 pub struct Summary {
     pub task: String,
+    /// The CAV the task is about (join: the joining one, leave: the leaving one,
+    /// escort: the protected one); `null` for avoid.
+    pub task_vehicle: Option<String>,
     pub seed: u64,
     pub env_vehicles: u32,
     pub cavs: u32,
@@ -39,6 +42,9 @@ pub struct Summary {
     pub collision: Option<CollisionSummary>,
     pub degraded: bool,
     pub steps: u64,
+    /// join, leave, escort: the first step at which the success criterion held (the
+    /// episode ends there); `null` otherwise.
+    pub completion_step: Option<u64>,
     pub sim_time_s: f64,
     pub wall_time_s: f64,
     pub mean_speed_mps: f64,
@@ -67,7 +73,7 @@ pub struct Summary {
 }
 
 /// The write-back of an episode.
-#[derive(Debug, Clone, Default, Serialize, PartialEq, Eq)]
+#[derive(Debug, Clone, Default, Serialize, serde::Deserialize, PartialEq, Eq)]
 pub struct WritebackSummary {
     /// `success`, `never` or `always`.
     pub policy: String,
@@ -83,7 +89,7 @@ pub struct WritebackSummary {
 }
 
 /// p50, p95 and max of a set of latencies, ms (zeros for none).
-#[derive(Debug, Clone, Copy, Default, Serialize)]
+#[derive(Debug, Clone, Copy, Default, Serialize, serde::Deserialize)]
 pub struct LatencySummary {
     pub p50: f64,
     pub p95: f64,
@@ -111,6 +117,7 @@ impl LatencySummary {
 #[derive(Debug, Clone)]
 pub struct RunMeta {
     pub task: String,
+    pub task_vehicle: Option<String>,
     pub seed: u64,
     pub env_vehicles: u32,
     pub cavs: u32,
@@ -129,6 +136,7 @@ pub struct Recorder {
     speed_sum: f64,
     error_sum: f64,
     steps_seen: u64,
+    last_step: Option<u64>,
     decision_count: u64,
     sources: BTreeMap<String, u64>,
     llm_calls: u64,
@@ -161,6 +169,7 @@ impl Recorder {
             speed_sum: 0.0,
             error_sum: 0.0,
             steps_seen: 0,
+            last_step: None,
             decision_count: 0,
             sources: BTreeMap::new(),
             llm_calls: 0,
@@ -205,10 +214,11 @@ impl Recorder {
             return Ok(());
         }
         self.steps_seen += 1;
+        self.last_step = Some(r.step);
         for row in &r.rows {
             writeln!(
                 self.steps,
-                "{},{},{:.4},{:.4},{},{:.4},{:.4},{},{:.4},{:.4}",
+                "{},{},{:.4},{:.4},{},{:.4},{:.4},{},{:.4},{:.4},{}",
                 r.step,
                 row.vehicle,
                 row.x,
@@ -218,7 +228,8 @@ impl Recorder {
                 row.planned_speed,
                 row.target_lane,
                 row.target_speed,
-                row.position_error
+                row.position_error,
+                row.task.as_str()
             )?;
             self.rows += 1;
             self.speed_sum += row.speed;
@@ -323,6 +334,7 @@ impl Recorder {
         let missed: u64 = self.missed.values().sum();
         let summary = Summary {
             task: meta.task.clone(),
+            task_vehicle: meta.task_vehicle.clone(),
             seed: meta.seed,
             env_vehicles: meta.env_vehicles,
             cavs: meta.cavs,
@@ -335,6 +347,9 @@ impl Recorder {
             collision,
             degraded: missed > 0 || self.beacons_missed > 0,
             steps: self.steps_seen,
+            completion_step: self
+                .last_step
+                .filter(|_| meta.task != "avoid" && matches!(verdict, Verdict::Success)),
             sim_time_s: round(self.steps_seen as f64 * dt, 3),
             wall_time_s: round(wall_time_s, 3),
             mean_speed_mps: round(self.mean_speed(), 4),

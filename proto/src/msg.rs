@@ -65,6 +65,19 @@ pub enum TaskKind {
 }
 
 impl TaskKind {
+    pub const ALL: [TaskKind; 5] = [
+        TaskKind::Avoid,
+        TaskKind::Join,
+        TaskKind::Leave,
+        TaskKind::Left,
+        TaskKind::Escort,
+    ];
+
+    /// The task named `name` (`avoid`, `join`, `leave`, `left`, `escort`).
+    pub fn parse(name: &str) -> Option<TaskKind> {
+        Self::ALL.into_iter().find(|t| t.as_str() == name)
+    }
+
     pub fn as_str(self) -> &'static str {
         match self {
             TaskKind::Avoid => "avoid",
@@ -72,6 +85,34 @@ impl TaskKind {
             TaskKind::Leave => "leave",
             TaskKind::Left => "left",
             TaskKind::Escort => "escort",
+        }
+    }
+}
+
+/// A task given to one CAV. It takes effect at the step of the perception that carries
+/// it and holds until the next one.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Assignment {
+    pub task: TaskKind,
+    /// The lane the CAV should end in (join, escort).
+    pub desired_lane: Option<Lane>,
+    /// The vehicle the escort protects.
+    pub protected: Option<VehicleId>,
+    /// The CAV's escort slot relative to the protected vehicle, in words.
+    pub slot: Option<String>,
+}
+
+impl Assignment {
+    /// The default task: avoid obstacles, nothing more to say.
+    pub const AVOID: Assignment = Assignment::plain(TaskKind::Avoid);
+
+    /// `task` with no lane, slot or protected vehicle.
+    pub const fn plain(task: TaskKind) -> Self {
+        Self {
+            task,
+            desired_lane: None,
+            protected: None,
+            slot: None,
         }
     }
 }
@@ -101,6 +142,8 @@ pub struct Perception {
     pub env: Vec<VehicleState>,
     /// The CAVs whose beacon(step) this CAV will receive (empty on non-beacon steps).
     pub roster: Vec<VehicleId>,
+    /// A new task for this CAV, in effect from this step on.
+    pub assignment: Option<Assignment>,
 }
 
 /// agent → agents (V2V), on beacon steps.
@@ -243,12 +286,15 @@ pub struct StepRow {
     pub position_error: f64,
     /// The command missed its deadline; the bridge moved the vehicle along its lane.
     pub missed: bool,
+    /// The CAV's task in this step (as the bridge assigned it).
+    pub task: TaskKind,
 }
 
 /// How a run ended.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum Verdict {
-    /// The task's criterion held (avoid: the leading CAV reached the goal).
+    /// The task's criterion held (avoid: the leading CAV reached the goal; join, leave,
+    /// escort: the criterion held in the step of the report).
     Success,
     /// Bounding boxes overlapped after applying `step`'s commands.
     Collision { step: u64, vehicles: Vec<VehicleId> },

@@ -11,6 +11,7 @@
 //! - [`world`]: the vehicles SUMO reports, and what each CAV perceives.
 //! - [`channel`]: the radio channel: which V2V links exist at a step.
 //! - [`referee`]: the box collision test.
+//! - [`tasks`]: the episode's assignments by step, and the tasks' success criteria.
 //! - [`bus`]: the bridge's Zenoh adapter.
 //! - [`lockstep`]: the step loop.
 //! - [`rng`]: a small seeded generator.
@@ -22,6 +23,7 @@ pub mod lockstep;
 pub mod referee;
 pub mod rng;
 pub mod scenario;
+pub mod tasks;
 pub mod traci;
 pub mod world;
 

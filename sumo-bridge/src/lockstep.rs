@@ -8,13 +8,14 @@ use crate::bus::{BridgeBus, Event};
 use crate::channel::RadioChannel;
 use crate::locate::SumoBinaries;
 use crate::referee;
-use crate::scenario::Scenario;
+use crate::scenario::{Scenario, TaskName};
+use crate::tasks::{task_of, Answer, Assigned, TaskPlan};
 use crate::traci::{self, constants, Client, MoveToXY, SumoProcess};
 use crate::world::{World, VEHICLE_VARS};
 use convoy_node::{BusConfig, BusError, Shutdown};
 use convoy_proto::{
-    AgentHealth, Command, Control, Perception, Ready, RunId, StepReport, StepRow, VehicleId,
-    VehicleState, Verdict,
+    AgentHealth, Assignment, Command, Control, Perception, Ready, RunId, StepReport, StepRow,
+    TaskKind, VehicleId, VehicleState, Verdict,
 };
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
@@ -138,7 +139,7 @@ impl Bridge {
                 )?;
                 client.load(&["-c".to_owned(), files.config.display().to_string()])?;
             }
-            let verdict = match self.episode(&mut client, episode as u32) {
+            let verdict = match self.episode(&mut client, episode as u32, seed) {
                 Ok(v) => v,
                 Err(BridgeError::Traci(e)) => {
                     let tail = sumo.stderr_tail(5);
@@ -344,8 +345,21 @@ impl Bridge {
         Ok(())
     }
 
-    fn episode(&mut self, client: &mut Client, episode: u32) -> Result<Verdict, BridgeError> {
+    fn episode(
+        &mut self,
+        client: &mut Client,
+        episode: u32,
+        seed: u64,
+    ) -> Result<Verdict, BridgeError> {
         let sc = self.cfg.scenario.clone();
+        let plan = TaskPlan::of(&sc, seed);
+        if let Some(v) = &plan.vehicle {
+            info!(episode, task = plan.kind.as_str(), vehicle = %v, "task vehicle");
+        }
+        let mut assigned = Assigned::new();
+        // Assignments the referee makes (a CAV that has left), for the next step.
+        let mut referee_assigns: Vec<(VehicleId, Assignment)> = Vec::new();
+        let mut answers: BTreeMap<VehicleId, Answer> = BTreeMap::new();
         let cavs = sc.convoy.ids();
         let road = sc.road.info();
         let timing = sc.timing();
@@ -390,6 +404,16 @@ impl Bridge {
                 .map(|v| (v.id.clone(), v.x))
                 .collect();
             let mut rosters = channel.rosters(step, &live_positions);
+            let mut new_tasks: BTreeMap<VehicleId, Assignment> = plan
+                .due(step)
+                .iter()
+                .cloned()
+                .chain(referee_assigns.drain(..))
+                .collect();
+            for (id, a) in &new_tasks {
+                info!(step, vehicle = %id, task = a.task.as_str(), "task assigned");
+                assigned.insert(id.clone(), a.clone());
+            }
             for ego in &on_road {
                 if !self.live.contains(&ego.id) {
                     continue;
@@ -403,6 +427,7 @@ impl Bridge {
                     env: world.perceived(ego, sc.run.perception_range, sc.run.perception_max),
                     roster: rosters.remove(&ego.id).unwrap_or_default(),
                     ego: ego.clone(),
+                    assignment: new_tasks.remove(&ego.id),
                 };
                 self.bus.send_perception(&perception)?;
             }
@@ -436,6 +461,7 @@ impl Bridge {
             // 3. Apply: the command, or move the CAV along its lane at its last speed.
             moves.clear();
             rows.clear();
+            answers.clear();
             let mut decisions = Vec::new();
             for ego in &on_road {
                 let Some(mem) = memory.get_mut(&ego.id) else {
@@ -448,7 +474,14 @@ impl Bridge {
                         }
                         mem.health = c.health;
                         let mv = move_to(ego, c.lane, c.x, c.y, c.heading);
-                        let row = row_of(ego, &c, false);
+                        let row = row_of(ego, &c, false, task_of(&assigned, &ego.id));
+                        answers.insert(
+                            ego.id.clone(),
+                            Answer {
+                                neighbours: c.neighbours.clone(),
+                                target_lane: c.target_lane,
+                            },
+                        );
                         mem.last = Some(c);
                         (mv, row)
                     }
@@ -457,7 +490,7 @@ impl Bridge {
                         let mv = move_to(ego, ego.lane, ego.x + speed * timing.dt, ego.y, 0.0);
                         let row = match &mem.last {
                             Some(c) => {
-                                let mut row = row_of(ego, c, true);
+                                let mut row = row_of(ego, c, true, task_of(&assigned, &ego.id));
                                 row.planned_speed = speed;
                                 row
                             }
@@ -472,6 +505,7 @@ impl Bridge {
                                 target_speed: speed,
                                 position_error: 0.0,
                                 missed: true,
+                                task: task_of(&assigned, &ego.id),
                             },
                         };
                         (mv, row)
@@ -485,13 +519,40 @@ impl Bridge {
             self.absorb(client, &mut world, results)?;
             // 5. Judge.
             let hit = referee::collisions(world.cavs.values(), world.env.values());
+            // The convoy's lead: CAVs that have left are not the convoy.
+            let lead_x = world
+                .cavs
+                .values()
+                .filter(|v| task_of(&assigned, &v.id) != TaskKind::Left)
+                .map(|v| v.x)
+                .reduce(f64::max);
+            let done = plan.holds(&world.cavs, &answers, &assigned);
+            // A CAV told to leave that is out of range has left: nobody's neighbour.
+            for (id, a) in &assigned {
+                if a.task == TaskKind::Leave && plan.has_left(id, &world.cavs, &assigned) {
+                    info!(step, vehicle = %id, "out of range of the convoy: left");
+                    referee_assigns.push((id.clone(), Assignment::plain(TaskKind::Left)));
+                }
+            }
             let verdict = if !hit.is_empty() {
                 Some(Verdict::Collision {
                     step,
                     vehicles: hit,
                 })
-            } else if world.lead_x().is_some_and(|x| x >= sc.run.goal_x) {
+            } else if done {
                 Some(Verdict::Success)
+            } else if lead_x.is_some_and(|x| x >= sc.run.goal_x) {
+                Some(if plan.kind == TaskName::Avoid {
+                    Verdict::Success
+                } else {
+                    Verdict::Timeout {
+                        reason: format!(
+                            "the convoy reached {} m before the {} criterion held",
+                            sc.run.goal_x,
+                            plan.kind.as_str()
+                        ),
+                    }
+                })
             } else if world.cavs.is_empty() {
                 Some(Verdict::Timeout {
                     reason: "every CAV left the road before the goal".to_owned(),
@@ -542,7 +603,7 @@ fn move_to(ego: &VehicleState, lane: u8, x: f64, y: f64, heading: f64) -> MoveTo
     }
 }
 
-fn row_of(ego: &VehicleState, c: &Command, missed: bool) -> StepRow {
+fn row_of(ego: &VehicleState, c: &Command, missed: bool, task: TaskKind) -> StepRow {
     StepRow {
         vehicle: ego.id.clone(),
         x: ego.x,
@@ -554,5 +615,6 @@ fn row_of(ego: &VehicleState, c: &Command, missed: bool) -> StepRow {
         target_speed: c.target_speed,
         position_error: c.position_error,
         missed,
+        task,
     }
 }

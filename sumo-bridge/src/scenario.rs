@@ -5,7 +5,7 @@
 //! SUMO.
 
 use crate::rng::SplitMix64;
-use convoy_proto::{Lane, RoadInfo, StepTiming, VehicleId};
+use convoy_proto::{Lane, RoadInfo, StepTiming, TaskKind, VehicleId};
 use serde::{Deserialize, Serialize};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -207,6 +207,99 @@ impl Default for RunSettings {
     }
 }
 
+/// The tasks a scenario file names (a CAV that has left is a state, not a task to give).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum TaskName {
+    #[default]
+    Avoid,
+    Join,
+    Leave,
+    Escort,
+}
+
+impl TaskName {
+    pub const ALL: [TaskName; 4] = [
+        TaskName::Avoid,
+        TaskName::Join,
+        TaskName::Leave,
+        TaskName::Escort,
+    ];
+
+    pub fn kind(self) -> TaskKind {
+        match self {
+            TaskName::Avoid => TaskKind::Avoid,
+            TaskName::Join => TaskKind::Join,
+            TaskName::Leave => TaskKind::Leave,
+            TaskName::Escort => TaskKind::Escort,
+        }
+    }
+
+    pub fn as_str(self) -> &'static str {
+        self.kind().as_str()
+    }
+
+    pub fn parse(name: &str) -> Option<TaskName> {
+        Self::ALL.into_iter().find(|t| t.as_str() == name)
+    }
+}
+
+/// An assignment a scenario schedules: `vehicle` takes `task` at `at_s`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scheduled {
+    pub vehicle: VehicleId,
+    pub task: TaskName,
+    /// Simulated time from step 0, s (the step that starts at or after it).
+    #[serde(default)]
+    pub at_s: f64,
+}
+
+/// The episode's task (SPEC §4): what is assigned, to whom, when, and how success is
+/// judged.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TaskSettings {
+    /// The task whose criterion ends the episode.
+    pub kind: TaskName,
+    /// join: the joining CAV (default `veh1`); leave: the leaving CAV (default drawn from
+    /// the seed).
+    pub vehicle: Option<VehicleId>,
+    /// When the task is assigned, s from step 0.
+    pub at_s: f64,
+    /// escort: the protected vehicle.
+    pub protected: VehicleId,
+    /// escort: every CAV's desired lane, `veh1` first.
+    pub escort_lanes: Vec<Lane>,
+    /// join: the joining CAV starts at `convoy.rear_x` in this lane ...
+    pub join_lane: Lane,
+    /// ... and the rest of the convoy this far ahead of it, m.
+    pub join_gap: f64,
+    /// join, escort: every position error must be below this, m.
+    pub position_tolerance: f64,
+    /// D_safe of the position error, m (the agents' default).
+    pub d_safe: f64,
+    /// More assignments, e.g. `{ vehicle = "veh5", task = "leave", at_s = 8.0 }`.
+    pub schedule: Vec<Scheduled>,
+}
+
+impl Default for TaskSettings {
+    fn default() -> Self {
+        Self {
+            kind: TaskName::Avoid,
+            vehicle: None,
+            at_s: 0.0,
+            protected: VehicleId::cav(4),
+            escort_lanes: vec![1, 0, 2, 1, 2, 0, 1, 1],
+            join_lane: 2,
+            join_gap: 40.0,
+            position_tolerance: 0.01,
+            d_safe: 10.0,
+            schedule: Vec::new(),
+        }
+    }
+}
+
 /// A whole scenario. Every section and field is optional in the file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields, default)]
@@ -215,6 +308,7 @@ pub struct Scenario {
     pub convoy: Convoy,
     pub traffic: Traffic,
     pub run: RunSettings,
+    pub task: TaskSettings,
 }
 
 /// An environment vehicle at insertion.
@@ -327,7 +421,116 @@ impl Scenario {
         if s.max_steps == 0 || s.goal_x <= c.rear_x || s.goal_x > r.length {
             return bad("run.goal_x must lie beyond the convoy on the road; max_steps ≥ 1".into());
         }
+        self.validate_task()
+    }
+
+    fn validate_task(&self) -> Result<()> {
+        let bad = |m: String| Err(ScenarioError::Invalid(m));
+        let t = &self.task;
+        let c = &self.convoy;
+        let ids = c.ids();
+        let known = |v: &VehicleId| ids.contains(v);
+        if !(t.at_s >= 0.0 && t.at_s.is_finite()) {
+            return bad(format!("task.at_s = {}: use a time ≥ 0 s", t.at_s));
+        }
+        if let Some(v) = t.vehicle.as_ref().filter(|v| !known(v)) {
+            return bad(format!(
+                "task.vehicle {v} is not a CAV of this convoy (veh1 … veh{})",
+                c.cavs
+            ));
+        }
+        if t.kind == TaskName::Escort {
+            if !known(&t.protected) {
+                return bad(format!(
+                    "task.protected {} is not a CAV of this convoy",
+                    t.protected
+                ));
+            }
+            if t.escort_lanes.len() != c.cavs as usize {
+                return bad(format!(
+                    "task.escort_lanes names {} lanes for {} CAVs: give one desired lane per CAV",
+                    t.escort_lanes.len(),
+                    c.cavs
+                ));
+            }
+            if let Some(l) = t.escort_lanes.iter().find(|&&l| l >= self.road.lanes) {
+                return bad(format!(
+                    "task.escort_lanes: lane {l} is not a lane of a {}-lane road",
+                    self.road.lanes
+                ));
+            }
+        }
+        if t.kind == TaskName::Join {
+            if t.join_lane >= self.road.lanes {
+                return bad(format!(
+                    "task.join_lane {} is not a lane of the road",
+                    t.join_lane
+                ));
+            }
+            if !(t.join_gap >= 2.0 * c.length && t.join_gap.is_finite()) {
+                return bad(format!(
+                    "task.join_gap = {} m: use at least two vehicle lengths",
+                    t.join_gap
+                ));
+            }
+            let front = self.slots().iter().map(|s| s.x).fold(0.0, f64::max);
+            if front >= self.road.first_edge {
+                return bad(format!(
+                    "the joining convoy reaches {front} m: it must fit on the first edge"
+                ));
+            }
+        }
+        let positive = |x: f64| x > 0.0 && x.is_finite();
+        if !positive(t.position_tolerance) || !positive(t.d_safe) {
+            return bad("task.position_tolerance and task.d_safe must be positive".into());
+        }
+        for s in &t.schedule {
+            if !known(&s.vehicle) {
+                return bad(format!(
+                    "task.schedule: {} is not a CAV of this convoy",
+                    s.vehicle
+                ));
+            }
+            if !(s.at_s >= 0.0 && s.at_s.is_finite()) {
+                return bad(format!(
+                    "task.schedule: at_s = {} for {}: use a time ≥ 0 s",
+                    s.at_s, s.vehicle
+                ));
+            }
+            if s.task == TaskName::Escort && t.escort_lanes.len() != c.cavs as usize {
+                return bad("task.schedule: escort needs task.escort_lanes for every CAV".into());
+            }
+        }
         Ok(())
+    }
+
+    /// Departure slots: the interlaced formation; for join, the joining CAV at
+    /// `convoy.rear_x` in `task.join_lane` and the others `task.join_gap` ahead.
+    pub fn slots(&self) -> Vec<Slot> {
+        let mut slots = self.convoy.slots();
+        if self.task.kind != TaskName::Join {
+            return slots;
+        }
+        let joiner = self.task.vehicle.clone().unwrap_or(VehicleId::cav(1));
+        let rest_rear = slots
+            .iter()
+            .filter(|s| s.id != joiner)
+            .map(|s| s.x)
+            .fold(f64::INFINITY, f64::min);
+        let shift = if rest_rear.is_finite() {
+            self.convoy.rear_x + self.task.join_gap - rest_rear
+        } else {
+            0.0
+        };
+        for s in &mut slots {
+            if s.id == joiner {
+                s.x = self.convoy.rear_x;
+                s.lane = self.task.join_lane;
+            } else {
+                s.x += shift;
+            }
+        }
+        slots
     }
 
     pub fn timing(&self) -> StepTiming {
@@ -343,8 +546,7 @@ impl Scenario {
     pub fn env_vehicles(&self, seed: u64) -> Result<Vec<EnvVehicle>> {
         let t = &self.traffic;
         let mut rng = SplitMix64::new(seed ^ 0x0C0A_0E5E_ED00_0001);
-        let mut taken: Vec<(Lane, f64)> =
-            self.convoy.slots().iter().map(|s| (s.lane, s.x)).collect();
+        let mut taken: Vec<(Lane, f64)> = self.slots().iter().map(|s| (s.lane, s.x)).collect();
         let length = 4.0;
         let mut out = Vec::with_capacity(t.env_vehicles as usize);
         for i in 0..t.env_vehicles {
@@ -488,7 +690,7 @@ impl Scenario {
             );
         }
         let _ = writeln!(xml, "  <route id=\"road\" edges=\"e0 e1\"/>");
-        for s in c.slots() {
+        for s in self.slots() {
             let _ = writeln!(
                 xml,
                 "  <vehicle id=\"{}\" type=\"cav\" route=\"road\" depart=\"0\" departPos=\"{}\" departLane=\"{}\" departSpeed=\"{}\"/>",

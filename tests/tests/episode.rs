@@ -30,13 +30,13 @@ fn check_results(out: &std::path::Path) -> anyhow::Result<serde_json::Value> {
     let mut lines = csv.lines();
     assert_eq!(
         lines.next(),
-        Some("step,vehicle,x,y,lane,speed,planned_speed,target_lane,target_speed,position_error")
+        Some("step,vehicle,x,y,lane,speed,planned_speed,target_lane,target_speed,position_error,task")
     );
     let mut last: Option<(u64, u32)> = None;
     let mut rows = 0;
     for line in lines {
         let f: Vec<&str> = line.split(',').collect();
-        assert_eq!(f.len(), 10, "{line}");
+        assert_eq!(f.len(), 11, "{line}");
         let key = (
             f[0].parse::<u64>()?,
             f[1].trim_start_matches("veh").parse::<u32>()?,
@@ -44,9 +44,13 @@ fn check_results(out: &std::path::Path) -> anyhow::Result<serde_json::Value> {
         if let Some(prev) = last {
             assert!(key > prev, "rows out of order: {prev:?} then {key:?}");
         }
-        for v in &f[2..] {
+        for v in &f[2..10] {
             v.parse::<f64>()?;
         }
+        assert!(
+            ["avoid", "join", "leave", "left", "escort"].contains(&f[10]),
+            "task: {line}"
+        );
         assert_eq!(
             f[2].split('.').nth(1).map(str::len),
             Some(4),

@@ -16,8 +16,8 @@ use crate::neighbours::Neighbours;
 use crate::params::Params;
 use crate::peers::Peer;
 use convoy_proto::{
-    Action, ChatMessage, DecisionSource, Lane, MemoryLookup, RoadInfo, SceneDescription, TaskKind,
-    VehicleState,
+    Action, Assignment, ChatMessage, DecisionSource, Lane, MemoryLookup, RoadInfo,
+    SceneDescription, TaskKind, VehicleState,
 };
 
 /// Everything a backend may look at when it decides.
@@ -40,8 +40,15 @@ pub struct Scene<'a> {
     pub neighbours: &'a Neighbours,
     /// Every CAV heard this step (neighbours or not).
     pub peers: &'a [Peer],
-    pub task: TaskKind,
+    /// The ego's task, and what it says beyond its kind (desired lane, slot).
+    pub assignment: &'a Assignment,
     pub params: &'a Params,
+}
+
+impl Scene<'_> {
+    pub fn task(&self) -> TaskKind {
+        self.assignment.task
+    }
 }
 
 /// A backend's answer: the action and the text that led to it, formatted as a model's

@@ -1,6 +1,17 @@
-//! The `rules` backend: the avoid task's driving intentions (REFERENCE, Prompts) applied
-//! as rules that check gaps and closing speeds themselves, writing their reasoning in the
+//! The `rules` backend: each task's driving intentions (REFERENCE, Prompts) applied as
+//! rules that check gaps and closing speeds themselves, writing their reasoning in the
 //! answer format a model would use.
+//!
+//! - avoid (and a CAV that has left): keep the convoy's lane behind a convoy front,
+//!   otherwise keep the desired speed, follow, overtake or slow down by the gaps.
+//! - join, escort: get to the desired lane, one lane at a time, when the environment
+//!   traffic leaves room (convoy vehicles alongside are the planner's business: it holds
+//!   the change and the graph makes room); then hold the desired speed and let the graph
+//!   place the CAV in its slot.
+//! - leave: get to a lane without convoy vehicles, then speed up or slow down, whichever
+//!   gets out of communication range of every convoy vehicle sooner.
+//!
+//! Danger from environment traffic ahead always comes first, whatever the task.
 
 use super::gaps::*;
 use super::{Backend, Decision, Scene};
@@ -163,7 +174,7 @@ impl Rules {
                 .peers
                 .iter()
                 .filter(|p| p.id != s.ego.id && p.task != TaskKind::Left);
-            let coordinated = matches!(s.task, TaskKind::Avoid | TaskKind::Escort);
+            let coordinated = matches!(s.task(), TaskKind::Avoid | TaskKind::Escort);
             let front_cav = cavs
                 .clone()
                 .filter(|p| p.target_lane == lane && p.x >= s.ego.x)
@@ -251,6 +262,172 @@ impl Backend for Rules {
     }
 
     fn decide(&mut self, s: &Scene<'_>) -> Decision {
+        match s.task() {
+            TaskKind::Join | TaskKind::Escort => self.reach_lane(s),
+            TaskKind::Leave => self.leave(s),
+            TaskKind::Avoid | TaskKind::Left => self.avoid(s),
+        }
+    }
+}
+
+impl Rules {
+    /// Whether environment traffic ahead in the ego's lane (or the lane it is changing
+    /// to) calls for the avoid rules.
+    fn env_danger(&self, s: &Scene<'_>) -> bool {
+        let mut lanes = vec![s.lane];
+        if s.changing_lanes {
+            lanes.push(s.target_lane);
+        }
+        lanes.iter().any(|&l| {
+            let lead = nearest_ahead(s.ego, s.speed, l, s.road, s.env);
+            matches!(self.margins.assess(lead.as_ref()), Ahead::Danger { .. })
+        })
+    }
+
+    /// Whether the environment traffic leaves room to change into `lane` now: gaps of
+    /// `min_gap` ahead and behind, no danger ahead, room for the closing speed behind.
+    /// Convoy vehicles do not count: the planner holds the change while one is
+    /// alongside, and the graph spaces them.
+    fn room_in(&self, s: &Scene<'_>, lane: Lane) -> bool {
+        let m = &self.margins;
+        let ahead = nearest_ahead(s.ego, s.speed, lane, s.road, s.env);
+        let behind = nearest_behind(s.ego, s.speed, lane, s.road, s.env);
+        ahead.is_none_or(|a| a.gap >= m.min_gap)
+            && !matches!(m.assess(ahead.as_ref()), Ahead::Danger { .. })
+            && m.behind_ok(behind.as_ref())
+    }
+
+    /// The action that moves one lane towards `lane`, and the lane it moves into.
+    fn towards(s: &Scene<'_>, lane: Lane) -> Option<(Lane, Action)> {
+        match lane.cmp(&s.lane) {
+            std::cmp::Ordering::Greater => Some((s.lane + 1, Action::Left)),
+            std::cmp::Ordering::Less => Some((s.lane - 1, Action::Right)),
+            std::cmp::Ordering::Equal => None,
+        }
+    }
+
+    /// Join and escort: to the desired lane, then the desired speed.
+    fn reach_lane(&self, s: &Scene<'_>) -> Decision {
+        let Some(desired) = s.assignment.desired_lane.filter(|l| *l < s.road.lanes) else {
+            return self.avoid(s);
+        };
+        if self.env_danger(s) {
+            return self.avoid(s);
+        }
+        let mut why = format!(
+            "My task is to {}; my desired lane is {desired} and I am in lane {}",
+            s.task().as_str(),
+            s.lane
+        );
+        if s.changing_lanes {
+            let _ = write!(why, ", changing to lane {}", s.target_lane);
+        }
+        why.push('.');
+        if !s.changing_lanes {
+            if let Some((lane, action)) = Self::towards(s, desired) {
+                if self.room_in(s, lane) {
+                    let _ = write!(
+                        why,
+                        " Traffic leaves room in lane {lane}, so I change to it; the convoy makes room for me."
+                    );
+                    return Decision::answer(action, &why);
+                }
+                let _ = write!(why, " Lane {lane} has no room yet, so I wait.");
+            }
+        }
+        let _ = write!(why, " The formation spaces me.");
+        let action = possible(self.speed_keeping(s, &mut why), s);
+        Decision::answer(action, &why)
+    }
+
+    /// Leave: a lane without convoy vehicles, then away from the convoy.
+    fn leave(&self, s: &Scene<'_>) -> Decision {
+        let m = &self.margins;
+        let range = s.params.comm_range;
+        let convoy: Vec<&Peer> = s
+            .peers
+            .iter()
+            .filter(|p| p.id != s.ego.id && p.task != TaskKind::Left)
+            .filter(|p| (p.x - s.ego.x).abs() <= range)
+            .collect();
+        if self.env_danger(s) {
+            return self.avoid(s);
+        }
+        let mut why = format!(
+            "I must leave the convoy: {} convoy vehicles are within {range:.0} m of me.",
+            convoy.len()
+        );
+        if convoy.is_empty() {
+            let action = possible(self.speed_keeping(s, &mut why), s);
+            return Decision::answer(action, &why);
+        }
+        let count = |l: Lane| {
+            convoy
+                .iter()
+                .filter(|p| p.lane == l || p.target_lane == l)
+                .count()
+        };
+        let here = if s.changing_lanes {
+            s.target_lane
+        } else {
+            s.lane
+        };
+        if count(here) > 0 {
+            // The nearest lane with the fewest convoy vehicles (ties: the left one).
+            let goal = (0..s.road.lanes)
+                .filter(|&l| l != here)
+                .min_by_key(|&l| (count(l), l.abs_diff(here), std::cmp::Reverse(l)));
+            let step = goal
+                .filter(|_| !s.changing_lanes)
+                .and_then(|g| Self::towards(s, g));
+            match step {
+                Some((lane, action)) if self.room_in(s, lane) => {
+                    let _ = write!(
+                        why,
+                        " Convoy vehicles share my lane, so I move towards lane {} (now lane {lane}).",
+                        goal.unwrap_or(lane)
+                    );
+                    return Decision::answer(action, &why);
+                }
+                _ => {
+                    let _ = write!(why, " Convoy vehicles share my lane; I wait for room.");
+                    return Decision::answer(Action::Idle, &why);
+                }
+            }
+        }
+        // Alone in the lane: ahead of the front CAV or behind the rear one, whichever
+        // is sooner.
+        let front = convoy.iter().map(|p| p.x).fold(f64::MIN, f64::max);
+        let rear = convoy.iter().map(|p| p.x).fold(f64::MAX, f64::min);
+        let desired = s.params.desired_speed;
+        let t_ahead = (front + range - s.ego.x).max(0.0) / (m.max_speed - desired).max(0.5);
+        let t_behind = (s.ego.x - rear + range).max(0.0) / (desired - m.min_speed).max(0.5);
+        let action = if t_ahead <= t_behind {
+            let _ = write!(
+                why,
+                " No convoy vehicle is in my lane; I speed up to get {range:.0} m ahead of the front one."
+            );
+            if s.target_speed < m.max_speed {
+                Action::Accelerate
+            } else {
+                Action::Idle
+            }
+        } else {
+            let _ = write!(
+                why,
+                " No convoy vehicle is in my lane; I slow down to fall {range:.0} m behind the rear one."
+            );
+            if s.target_speed > m.min_speed {
+                Action::Decelerate
+            } else {
+                Action::Idle
+            }
+        };
+        Decision::answer(possible(action, s), &why)
+    }
+
+    /// Avoid obstacles (REFERENCE's avoid intentions).
+    fn avoid(&self, s: &Scene<'_>) -> Decision {
         let m = &self.margins;
         let staying = |f: &&Peer| f.target_lane == s.target_lane;
         if let Some(front) = s
@@ -420,7 +597,7 @@ mod tests {
     use crate::neighbours::Neighbours;
     use crate::params::Params;
     use crate::peers::fixtures::{peer, road, vehicle};
-    use convoy_proto::RoadInfo;
+    use convoy_proto::{Assignment, RoadInfo};
 
     /// The ego `veh5` in lane 1 at x = 100, driving and targeting `speed`.
     struct Setup {
@@ -433,6 +610,7 @@ mod tests {
         peers: Vec<Peer>,
         road: RoadInfo,
         params: Params,
+        assignment: Assignment,
     }
 
     impl Setup {
@@ -447,6 +625,7 @@ mod tests {
                 peers: Vec::new(),
                 road: road(),
                 params: Params::default(),
+                assignment: Assignment::AVOID,
             }
         }
 
@@ -463,7 +642,7 @@ mod tests {
                 env: &self.env,
                 neighbours: &self.nb,
                 peers: &self.peers,
-                task: TaskKind::Avoid,
+                assignment: &self.assignment,
                 params: &self.params,
             };
             let d = Rules::new().decide(&scene);
@@ -590,5 +769,69 @@ mod tests {
         s.params.desired_speed = 32.0;
         s.target_speed = 30.0;
         assert_eq!(s.decide().action, Action::Idle);
+    }
+
+    fn task(task: TaskKind, desired_lane: Option<Lane>) -> Assignment {
+        Assignment {
+            desired_lane,
+            ..Assignment::plain(task)
+        }
+    }
+
+    #[test]
+    fn join_and_escort_head_for_the_desired_lane_when_traffic_leaves_room() {
+        let mut s = Setup::new(25.0, vec![]);
+        s.assignment = task(TaskKind::Join, Some(0));
+        // A convoy vehicle alongside does not stop it: the planner holds the change.
+        s.peers.push(peer(3, 103.0, 0));
+        assert_eq!(s.decide().action, Action::Right);
+        s.assignment = task(TaskKind::Escort, Some(2));
+        assert_eq!(s.decide().action, Action::Left);
+        // Environment traffic alongside in that lane does.
+        s.env.push(vehicle("env1", 98.0, 2, 25.0));
+        let d = s.decide();
+        assert_eq!(d.action, Action::Idle, "{}", d.reasoning);
+        // In the desired lane, it keeps the desired speed.
+        s.env.clear();
+        s.assignment = task(TaskKind::Escort, Some(1));
+        s.target_speed = 23.0;
+        assert_eq!(s.decide().action, Action::Accelerate);
+        // A slow vehicle close ahead comes first.
+        s.target_speed = 25.0;
+        s.assignment = task(TaskKind::Escort, Some(2));
+        s.env.push(vehicle("slow", 118.0, 1, 15.0));
+        s.env.push(vehicle("left", 100.0, 2, 25.0));
+        s.env.push(vehicle("right", 101.0, 0, 25.0));
+        assert_eq!(s.decide().action, Action::Decelerate);
+    }
+
+    #[test]
+    fn a_leaving_cav_finds_a_lane_of_its_own_then_gets_away() {
+        let mut s = Setup::new(25.0, vec![]);
+        s.assignment = task(TaskKind::Leave, None);
+        s.peers = vec![
+            peer(3, 90.0, 1),
+            peer(7, 110.0, 1),
+            peer(4, 95.0, 0),
+            peer(6, 105.0, 0),
+        ];
+        assert_eq!(
+            s.decide().action,
+            Action::Left,
+            "lane 2 has no convoy vehicle"
+        );
+        // In lane 2, with the convoy mostly ahead: slowing down is sooner.
+        s.ego = vehicle("veh5", 95.0, 2, 25.0);
+        s.target_lane = 2;
+        assert_eq!(s.decide().action, Action::Decelerate);
+        // At the front of the convoy: speeding up is.
+        s.ego = vehicle("veh5", 112.0, 2, 25.0);
+        s.peers = vec![peer(3, 60.0, 1), peer(7, 100.0, 1), peer(4, 70.0, 0)];
+        assert_eq!(s.decide().action, Action::Accelerate);
+        // From lane 0, through lane 1 (the convoy makes room there).
+        s.ego = vehicle("veh5", 100.0, 0, 25.0);
+        s.target_lane = 0;
+        s.peers = vec![peer(3, 90.0, 1), peer(4, 90.0, 0), peer(6, 110.0, 0)];
+        assert_eq!(s.decide().action, Action::Left);
     }
 }

@@ -7,6 +7,8 @@ use super::answer;
 use super::prompt::{self, Example, Mission};
 use super::scene::{self, Fingerprint};
 use crate::policy::{Backend, Decision, Rules, Scene, Trace};
+#[cfg(test)]
+use convoy_proto::Assignment;
 use convoy_proto::{Action, ChatMessage, DecisionSource, MemoryLookup, TaskKind};
 use std::time::Duration;
 
@@ -206,10 +208,14 @@ impl<M: ChatModel> Backend for ModelBackend<M> {
         }
         let text = scene::text(&desc);
         let mission = Mission {
-            task: s.task,
+            task: s.task(),
+            desired_lane: s.assignment.desired_lane,
+            slot: s.assignment.slot.clone(),
+            protected: s.assignment.protected.clone(),
+            comm_range: s.params.comm_range,
             ..self.mission.clone()
         };
-        let examples = match self.examples.as_mut().map(|e| e.examples(s.task, &text)) {
+        let examples = match self.examples.as_mut().map(|e| e.examples(s.task(), &text)) {
             None => Vec::new(),
             Some(Ok(examples)) => {
                 trace.memory = MemoryLookup::Hit {
@@ -353,7 +359,7 @@ mod tests {
             env: &env,
             neighbours: &nb,
             peers: &[],
-            task: TaskKind::Avoid,
+            assignment: &Assignment::AVOID,
             params: &p,
         };
         backend.decide(&s)

@@ -25,7 +25,7 @@ pub fn describe(s: &Scene<'_>) -> SceneDescription {
         speed: round(g.vehicle.speed, 2),
         accel: round(g.vehicle.accel, 2),
     };
-    let traffic = if s.task == TaskKind::Avoid || !s.env.is_empty() {
+    let traffic = if s.task() == TaskKind::Avoid || !s.env.is_empty() {
         (0..s.road.lanes)
             .map(|lane| LaneTraffic {
                 lane,
@@ -49,7 +49,7 @@ pub fn describe(s: &Scene<'_>) -> SceneDescription {
         })
         .collect();
     SceneDescription {
-        task: s.task,
+        task: s.task(),
         lanes: s.road.lanes,
         ego: EgoDescription {
             id: ego.id.clone(),
@@ -194,6 +194,7 @@ mod tests {
         let ego = vehicle("veh3", 120.0, 1, 24.8);
         let p = Params::default();
         let r = road();
+        let assignment = convoy_proto::Assignment::plain(task);
         let s = Scene {
             step: 40,
             ego: &ego,
@@ -206,7 +207,7 @@ mod tests {
             env,
             neighbours: nb,
             peers: &[],
-            task,
+            assignment: &assignment,
             params: &p,
         };
         let d = describe(&s);

@@ -49,7 +49,6 @@ pub fn loop_bench(out: &Path, sumo: Option<PathBuf>, shutdown: &Shutdown) -> Res
         sc.run.beacon_every = beacon_every;
         let opts = EpisodeOptions {
             scenario: sc,
-            task: "avoid".to_owned(),
             backend: "rules".to_owned(),
             agent_args: vec!["--llm".to_owned(), "rules".to_owned()],
             out: out.join(format!("closed-loop-beacon{beacon_every}")),

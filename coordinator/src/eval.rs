@@ -1,0 +1,720 @@
+//! `convoy eval`: many episodes (tasks × densities × seeds), each a `convoy run` child
+//! process with its own Zenoh port and SUMO, run in parallel up to `--jobs`, with a
+//! progress bar and an ETA. An episode that crashes is reported and counted; the
+//! evaluation goes on. Every finished episode is appended to `episodes.jsonl` at once,
+//! and an episode whose `summary.json` is already there is not run again, so an
+//! interrupted evaluation resumes where it stopped. At the end: `eval.json`, `eval.md`
+//! and the speed distributions per density (the paper's Fig. 4).
+
+use crate::plots;
+use crate::results::Summary;
+use anyhow::{Context, Result};
+use convoy_node::Shutdown;
+use convoy_sumo_bridge::scenario::TaskName;
+use serde::Serialize;
+use std::collections::VecDeque;
+use std::io::{IsTerminal, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::{mpsc, Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// What to evaluate.
+#[derive(Debug, Clone)]
+pub struct EvalOptions {
+    pub tasks: Vec<TaskName>,
+    pub densities: Vec<u32>,
+    pub seeds: Vec<u64>,
+    /// Episodes at once.
+    pub jobs: usize,
+    pub out: PathBuf,
+    /// The backend's name, for the tables.
+    pub backend: String,
+    /// Flags every `convoy run` gets besides task, density, seed and folder.
+    pub run_args: Vec<String>,
+    /// The `convoy` binary to run episodes with.
+    pub exe: PathBuf,
+    /// A memory store each parallel slot gets its own copy of (fixed for the whole
+    /// evaluation: `--memory-writeback never`); `None`: the runs' own setting.
+    pub memory: Option<PathBuf>,
+    pub progress: bool,
+}
+
+/// One episode of the evaluation.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Episode {
+    pub task: TaskName,
+    pub env_vehicles: u32,
+    pub seed: u64,
+}
+
+impl Episode {
+    pub fn dir(&self, out: &Path) -> PathBuf {
+        out.join(self.task.as_str())
+            .join(format!("env{}", self.env_vehicles))
+            .join(format!("s{}", self.seed))
+    }
+}
+
+/// How one episode ended.
+#[derive(Debug, Clone, Serialize)]
+pub struct EpisodeResult {
+    pub task: String,
+    pub env_vehicles: u32,
+    pub seed: u64,
+    /// `success`, `collision`, `timeout`, or `crashed` (no verdict: the run failed or
+    /// aborted).
+    pub outcome: String,
+    pub detail: Option<String>,
+    pub mean_speed_mps: Option<f64>,
+    pub mean_position_error_m: Option<f64>,
+    pub completion_step: Option<u64>,
+    pub steps: u64,
+    pub fallbacks: u64,
+    pub missed_commands: u64,
+    pub wall_time_s: f64,
+    /// Taken from an earlier run of the evaluation.
+    pub resumed: bool,
+}
+
+/// One row of `eval.json`: a task at a density.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct Row {
+    pub task: String,
+    pub env_vehicles: u32,
+    pub episodes: u32,
+    pub success_rate: f64,
+    pub successes: u32,
+    pub collisions: u32,
+    pub timeouts: u32,
+    pub crashed: u32,
+    /// Over the episodes that did not crash.
+    pub mean_speed_mps: Option<f64>,
+    pub mean_position_error_m: Option<f64>,
+    /// Over the successful join, leave and escort episodes.
+    pub mean_completion_steps: Option<f64>,
+    pub max_completion_steps: Option<u64>,
+    pub fallbacks: u64,
+    pub missed_commands: u64,
+}
+
+/// `eval.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalReport {
+    pub backend: String,
+    pub seeds: Vec<u64>,
+    pub rows: Vec<Row>,
+    pub crashed: Vec<EpisodeResult>,
+    pub wall_time_s: f64,
+    pub plots: Vec<PathBuf>,
+}
+
+/// Parses `1-50`, `1,3,7`, `1-10,20-25`.
+pub fn parse_seeds(text: &str) -> Result<Vec<u64>> {
+    let mut out = Vec::new();
+    for part in text.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+        match part.split_once('-') {
+            Some((a, b)) => {
+                let a: u64 = a
+                    .trim()
+                    .parse()
+                    .with_context(|| format!("bad seed {a:?} in {text:?}"))?;
+                let b: u64 = b
+                    .trim()
+                    .parse()
+                    .with_context(|| format!("bad seed {b:?} in {text:?}"))?;
+                anyhow::ensure!(a <= b, "seed range {part} runs backwards");
+                anyhow::ensure!(b - a < 1_000_000, "seed range {part} is too long");
+                out.extend(a..=b);
+            }
+            None => out.push(part.parse().with_context(|| format!("bad seed {part:?}"))?),
+        }
+    }
+    anyhow::ensure!(!out.is_empty(), "no seeds in {text:?}");
+    out.sort_unstable();
+    out.dedup();
+    Ok(out)
+}
+
+/// Reads the verdict of an episode folder, if the run wrote one.
+fn read_summary(dir: &Path) -> Option<Summary> {
+    let text = std::fs::read_to_string(dir.join("summary.json")).ok()?;
+    serde_json::from_str(&text).ok()
+}
+
+fn last_line(path: &Path) -> String {
+    std::fs::read_to_string(path)
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .rev()
+                .find(|l| !l.trim().is_empty())
+                .map(str::to_owned)
+        })
+        .unwrap_or_default()
+}
+
+fn result_of(
+    e: &Episode,
+    summary: Option<Summary>,
+    failure: Option<String>,
+    resumed: bool,
+) -> EpisodeResult {
+    let base = EpisodeResult {
+        task: e.task.as_str().to_owned(),
+        env_vehicles: e.env_vehicles,
+        seed: e.seed,
+        outcome: "crashed".to_owned(),
+        detail: failure,
+        mean_speed_mps: None,
+        mean_position_error_m: None,
+        completion_step: None,
+        steps: 0,
+        fallbacks: 0,
+        missed_commands: 0,
+        wall_time_s: 0.0,
+        resumed,
+    };
+    match summary {
+        Some(s) if s.verdict != "aborted" => EpisodeResult {
+            outcome: s.verdict.clone(),
+            detail: s.verdict_detail.clone(),
+            mean_speed_mps: Some(s.mean_speed_mps),
+            mean_position_error_m: Some(s.mean_position_error_m),
+            completion_step: s.completion_step,
+            steps: s.steps,
+            fallbacks: s.fallbacks,
+            missed_commands: s.missed_commands,
+            wall_time_s: s.wall_time_s,
+            ..base
+        },
+        Some(s) => EpisodeResult {
+            detail: Some(format!("aborted: {}", s.verdict_detail.unwrap_or_default())),
+            wall_time_s: s.wall_time_s,
+            ..base
+        },
+        None => base,
+    }
+}
+
+/// Runs one episode as a child `convoy run`.
+fn run_one(
+    o: &EvalOptions,
+    e: &Episode,
+    memory: Option<&Path>,
+    shutdown: &Shutdown,
+) -> EpisodeResult {
+    let dir = e.dir(&o.out);
+    if let Err(err) = std::fs::create_dir_all(&dir) {
+        return result_of(
+            e,
+            None,
+            Some(format!("cannot create {}: {err}", dir.display())),
+            false,
+        );
+    }
+    // A summary left by an interrupted attempt would be taken for this one.
+    let _ = std::fs::remove_file(dir.join("summary.json"));
+    let log = dir.join("run.log");
+    let file = match std::fs::File::create(&log) {
+        Ok(f) => f,
+        Err(err) => {
+            return result_of(
+                e,
+                None,
+                Some(format!("cannot create {}: {err}", log.display())),
+                false,
+            )
+        }
+    };
+    let mut cmd = Command::new(&o.exe);
+    cmd.arg("run")
+        .args(["--task", e.task.as_str()])
+        .args(["--env-vehicles", &e.env_vehicles.to_string()])
+        .args(["--seed", &e.seed.to_string()])
+        .arg("--out")
+        .arg(&dir)
+        .arg("--quiet")
+        .args(&o.run_args);
+    if let Some(m) = memory {
+        cmd.arg("--memory")
+            .arg(m)
+            .args(["--memory-writeback", "never"]);
+    }
+    let stderr = file.try_clone();
+    cmd.stdin(Stdio::null()).stdout(file);
+    if let Ok(f) = stderr {
+        cmd.stderr(f);
+    }
+    let status = match cmd.spawn() {
+        Ok(mut child) => loop {
+            match child.try_wait() {
+                Ok(Some(s)) => break Ok(s),
+                Ok(None) if shutdown.is_triggered() => {
+                    // The child got the same signal (same process group); give it time
+                    // to shut its fleet down.
+                    let deadline = Instant::now() + Duration::from_secs(15);
+                    while Instant::now() < deadline {
+                        if let Ok(Some(s)) = child.try_wait() {
+                            return result_of(e, None, Some(format!("interrupted ({s})")), false);
+                        }
+                        std::thread::sleep(Duration::from_millis(100));
+                    }
+                    let _ = child.kill();
+                    let _ = child.wait();
+                    return result_of(e, None, Some("interrupted".to_owned()), false);
+                }
+                Ok(None) => std::thread::sleep(Duration::from_millis(100)),
+                Err(err) => break Err(err),
+            }
+        },
+        Err(err) => Err(err),
+    };
+    let summary = read_summary(&dir);
+    let failure = match &status {
+        Err(err) => Some(format!("cannot run {}: {err}", o.exe.display())),
+        Ok(s) if summary.is_none() => Some(format!("{s}: {}", last_line(&log))),
+        Ok(_) => None,
+    };
+    result_of(e, summary, failure, false)
+}
+
+fn mean(xs: impl Iterator<Item = f64>) -> Option<f64> {
+    let (s, n) = xs.fold((0.0, 0u32), |(s, n), x| (s + x, n + 1));
+    (n > 0).then(|| s / f64::from(n))
+}
+
+fn round(x: f64, d: i32) -> f64 {
+    let f = 10f64.powi(d);
+    (x * f).round() / f
+}
+
+/// The rows of the table: one per task and density, in the order given.
+pub fn rows(tasks: &[TaskName], densities: &[u32], results: &[EpisodeResult]) -> Vec<Row> {
+    let mut out = Vec::new();
+    for t in tasks {
+        for &n in densities {
+            let mine: Vec<&EpisodeResult> = results
+                .iter()
+                .filter(|r| r.task == t.as_str() && r.env_vehicles == n)
+                .collect();
+            let count = |o: &str| mine.iter().filter(|r| r.outcome == o).count() as u32;
+            let episodes = mine.len() as u32;
+            let successes = count("success");
+            let completions: Vec<u64> = mine
+                .iter()
+                .filter(|r| r.outcome == "success")
+                .filter_map(|r| r.completion_step)
+                .collect();
+            out.push(Row {
+                task: t.as_str().to_owned(),
+                env_vehicles: n,
+                episodes,
+                success_rate: if episodes == 0 {
+                    0.0
+                } else {
+                    round(f64::from(successes) / f64::from(episodes), 4)
+                },
+                successes,
+                collisions: count("collision"),
+                timeouts: count("timeout"),
+                crashed: count("crashed"),
+                mean_speed_mps: mean(mine.iter().filter_map(|r| r.mean_speed_mps))
+                    .map(|x| round(x, 3)),
+                mean_position_error_m: mean(mine.iter().filter_map(|r| r.mean_position_error_m))
+                    .map(|x| round(x, 3)),
+                mean_completion_steps: mean(completions.iter().map(|&c| c as f64))
+                    .map(|x| round(x, 1)),
+                max_completion_steps: completions.iter().copied().max(),
+                fallbacks: mine.iter().map(|r| r.fallbacks).sum(),
+                missed_commands: mine.iter().map(|r| r.missed_commands).sum(),
+            });
+        }
+    }
+    out
+}
+
+/// `eval.md`: the table, then the crashed episodes.
+pub fn markdown(r: &EvalReport) -> String {
+    let opt = |x: Option<f64>, d: usize| x.map_or("–".to_owned(), |x| format!("{x:.d$}"));
+    let seeds = match (r.seeds.first(), r.seeds.last()) {
+        (Some(a), Some(b)) if r.seeds.len() as u64 == b - a + 1 => format!("{a}-{b}"),
+        _ => format!("{} seeds", r.seeds.len()),
+    };
+    let mut s = format!(
+        "# convoy eval: {}, seeds {seeds}\n\n| task | env. vehicles | episodes | success | collisions | timeouts | crashed | mean speed (m/s) | mean position error (m) | mean completion steps | max completion steps | fallbacks | missed commands |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        r.backend
+    );
+    for row in &r.rows {
+        s.push_str(&format!(
+            "| {} | {} | {} | {:.1} % | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            row.task,
+            row.env_vehicles,
+            row.episodes,
+            row.success_rate * 100.0,
+            row.collisions,
+            row.timeouts,
+            row.crashed,
+            opt(row.mean_speed_mps, 2),
+            opt(row.mean_position_error_m, 3),
+            opt(row.mean_completion_steps, 1),
+            row.max_completion_steps
+                .map_or("–".to_owned(), |m| m.to_string()),
+            row.fallbacks,
+            row.missed_commands
+        ));
+    }
+    if !r.crashed.is_empty() {
+        s.push_str("\n## Crashed episodes\n\n");
+        for c in &r.crashed {
+            s.push_str(&format!(
+                "- {} at {} env. vehicles, seed {}: {}\n",
+                c.task,
+                c.env_vehicles,
+                c.seed,
+                c.detail.as_deref().unwrap_or("no detail")
+            ));
+        }
+    }
+    s.push_str(&format!("\nWall time {:.0} s.\n", r.wall_time_s));
+    s
+}
+
+/// The progress bar on standard error.
+struct Bar {
+    enabled: bool,
+    tty: bool,
+    total: usize,
+    started: Instant,
+    last: Instant,
+}
+
+impl Bar {
+    fn draw(&mut self, done: usize, fresh: usize, failed: usize, force: bool) {
+        let every = if self.tty { 500 } else { 30_000 };
+        if !self.enabled || (!force && self.last.elapsed() < Duration::from_millis(every)) {
+            return;
+        }
+        self.last = Instant::now();
+        let elapsed = self.started.elapsed().as_secs_f64();
+        let left = self.total - done;
+        let eta = if fresh > 0 {
+            fmt_secs(elapsed / fresh as f64 * left as f64)
+        } else {
+            "?".to_owned()
+        };
+        let width = 30;
+        let filled = (done * width).checked_div(self.total).unwrap_or(width);
+        let line = format!(
+            "[{}{}] {done}/{} episodes, {failed} not successful  elapsed {}  ETA {eta}",
+            "#".repeat(filled),
+            ".".repeat(width - filled),
+            self.total,
+            fmt_secs(elapsed)
+        );
+        let mut err = std::io::stderr();
+        if self.tty {
+            let _ = write!(err, "\r\x1b[2K{line}");
+        } else {
+            let _ = writeln!(err, "{line}");
+        }
+        let _ = err.flush();
+    }
+
+    fn say(&self, text: &str) {
+        let mut err = std::io::stderr();
+        if self.tty && self.enabled {
+            let _ = write!(err, "\r\x1b[2K");
+        }
+        let _ = writeln!(err, "{text}");
+    }
+}
+
+fn fmt_secs(s: f64) -> String {
+    let s = s.max(0.0).round() as u64;
+    if s >= 3600 {
+        format!("{}h{:02}m", s / 3600, s / 60 % 60)
+    } else {
+        format!("{}:{:02}", s / 60, s % 60)
+    }
+}
+
+/// Runs the evaluation to the end (or an interrupt) and writes its files.
+pub fn eval(o: &EvalOptions, shutdown: &Shutdown) -> Result<EvalReport> {
+    let started = Instant::now();
+    std::fs::create_dir_all(&o.out)
+        .with_context(|| format!("cannot create {}", o.out.display()))?;
+    let mut all = Vec::new();
+    for &task in &o.tasks {
+        for &env_vehicles in &o.densities {
+            for &seed in &o.seeds {
+                all.push(Episode {
+                    task,
+                    env_vehicles,
+                    seed,
+                });
+            }
+        }
+    }
+    let mut results: Vec<EpisodeResult> = Vec::new();
+    let mut queue = VecDeque::new();
+    for e in &all {
+        match read_summary(&e.dir(&o.out)) {
+            Some(s) if s.verdict != "aborted" => results.push(result_of(e, Some(s), None, true)),
+            _ => queue.push_back(e.clone()),
+        }
+    }
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(o.out.join("episodes.jsonl"))
+        .with_context(|| format!("cannot open {}", o.out.join("episodes.jsonl").display()))?;
+    let jobs = o.jobs.max(1).min(queue.len().max(1));
+    let mut bar = Bar {
+        enabled: o.progress,
+        tty: std::io::stderr().is_terminal(),
+        total: all.len(),
+        started,
+        last: Instant::now() - Duration::from_secs(60),
+    };
+    if !results.is_empty() {
+        bar.say(&format!(
+            "{} of {} episodes already have results in {}: not run again",
+            results.len(),
+            all.len(),
+            o.out.display()
+        ));
+    }
+    // Each slot's own copy of the memory (a store serves one process at a time).
+    let mut memories: Vec<Option<PathBuf>> = Vec::new();
+    for slot in 0..jobs {
+        memories.push(match &o.memory {
+            Some(src) if src.is_file() => {
+                let dst = o.out.join("memory").join(format!("slot{slot}.redb"));
+                if let Some(d) = dst.parent() {
+                    std::fs::create_dir_all(d)?;
+                }
+                std::fs::copy(src, &dst).with_context(|| {
+                    format!(
+                        "cannot copy the memory {} to {}",
+                        src.display(),
+                        dst.display()
+                    )
+                })?;
+                Some(dst)
+            }
+            _ => None,
+        });
+    }
+    let queue = Arc::new(Mutex::new(queue));
+    let (tx, rx) = mpsc::channel::<EpisodeResult>();
+    let mut workers = Vec::new();
+    for memory in memories {
+        let (queue, tx, o, shutdown) = (queue.clone(), tx.clone(), o.clone(), shutdown.clone());
+        workers.push(std::thread::spawn(move || loop {
+            if shutdown.is_triggered() {
+                return;
+            }
+            let next = queue.lock().ok().and_then(|mut q| q.pop_front());
+            let Some(e) = next else {
+                return;
+            };
+            let r = run_one(&o, &e, memory.as_deref(), &shutdown);
+            if tx.send(r).is_err() {
+                return;
+            }
+        }));
+    }
+    drop(tx);
+    let mut fresh = 0;
+    let not_ok = |rs: &[EpisodeResult]| rs.iter().filter(|r| r.outcome != "success").count();
+    bar.draw(results.len(), fresh, not_ok(&results), true);
+    loop {
+        match rx.recv_timeout(Duration::from_millis(500)) {
+            Ok(r) => {
+                fresh += 1;
+                if let Ok(line) = serde_json::to_string(&r) {
+                    let _ = writeln!(log, "{line}");
+                    let _ = log.flush();
+                }
+                if r.outcome == "crashed" {
+                    bar.say(&format!(
+                        "episode {} at {} env. vehicles, seed {} crashed: {}",
+                        r.task,
+                        r.env_vehicles,
+                        r.seed,
+                        r.detail.as_deref().unwrap_or("")
+                    ));
+                }
+                results.push(r);
+                bar.draw(results.len(), fresh, not_ok(&results), true);
+            }
+            Err(mpsc::RecvTimeoutError::Timeout) => {
+                bar.draw(results.len(), fresh, not_ok(&results), false)
+            }
+            Err(mpsc::RecvTimeoutError::Disconnected) => break,
+        }
+    }
+    for w in workers {
+        let _ = w.join();
+    }
+    if bar.enabled && bar.tty {
+        eprintln!();
+    }
+    results.sort_by(|a, b| {
+        (a.task.as_str(), a.env_vehicles, a.seed).cmp(&(b.task.as_str(), b.env_vehicles, b.seed))
+    });
+    let mut report = EvalReport {
+        backend: o.backend.clone(),
+        seeds: o.seeds.clone(),
+        rows: rows(&o.tasks, &o.densities, &results),
+        crashed: results
+            .iter()
+            .filter(|r| r.outcome == "crashed")
+            .cloned()
+            .collect(),
+        wall_time_s: round(started.elapsed().as_secs_f64(), 1),
+        plots: Vec::new(),
+    };
+    let plot_dir = o.out.join("plots");
+    std::fs::create_dir_all(&plot_dir)?;
+    for t in &o.tasks {
+        let groups: Vec<(String, Vec<f64>)> = o
+            .densities
+            .iter()
+            .map(|&n| {
+                let speeds = results
+                    .iter()
+                    .filter(|r| r.task == t.as_str() && r.env_vehicles == n)
+                    .filter_map(|r| r.mean_speed_mps)
+                    .collect();
+                (format!("{n} env. vehicles"), speeds)
+            })
+            .collect();
+        match plots::histogram(
+            &format!(
+                "Mean convoy speed per episode: {}, {}",
+                t.as_str(),
+                o.backend
+            ),
+            "mean convoy speed of an episode (m/s)",
+            &groups,
+            0.25,
+            &plot_dir.join(format!("speed_{}", t.as_str())),
+        ) {
+            Ok(files) => report.plots.extend(files),
+            Err(e) => bar.say(&format!(
+                "warning: cannot draw the speed plot of {}: {e:#}",
+                t.as_str()
+            )),
+        }
+    }
+    let json = serde_json::to_string_pretty(&report)? + "\n";
+    std::fs::write(o.out.join("eval.json"), json)
+        .with_context(|| format!("cannot write {}", o.out.join("eval.json").display()))?;
+    std::fs::write(o.out.join("eval.md"), markdown(&report))
+        .with_context(|| format!("cannot write {}", o.out.join("eval.md").display()))?;
+    Ok(report)
+}
+
+/// The tasks `--task` names: one, a list, or `all`.
+pub fn parse_tasks(text: &str) -> Result<Vec<TaskName>> {
+    if text == "all" {
+        return Ok(TaskName::ALL.to_vec());
+    }
+    let mut out = Vec::new();
+    for name in text.split(',').map(str::trim) {
+        let t = TaskName::parse(name).with_context(|| {
+            format!("unknown task {name:?}: use avoid, join, leave, escort or all")
+        })?;
+        if !out.contains(&t) {
+            out.push(t);
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn seeds_and_tasks_parse() {
+        assert_eq!(parse_seeds("1-5").unwrap(), vec![1, 2, 3, 4, 5]);
+        assert_eq!(parse_seeds("3, 1,2-3").unwrap(), vec![1, 2, 3]);
+        assert!(parse_seeds("5-1").is_err());
+        assert!(parse_seeds("x").is_err());
+        assert!(parse_seeds("").is_err());
+        assert_eq!(parse_tasks("all").unwrap().len(), 4);
+        assert_eq!(
+            parse_tasks("join,leave,join").unwrap(),
+            vec![TaskName::Join, TaskName::Leave]
+        );
+        assert!(parse_tasks("fly").is_err());
+    }
+
+    fn result(
+        task: &str,
+        n: u32,
+        outcome: &str,
+        speed: Option<f64>,
+        done: Option<u64>,
+    ) -> EpisodeResult {
+        EpisodeResult {
+            task: task.to_owned(),
+            env_vehicles: n,
+            seed: 1,
+            outcome: outcome.to_owned(),
+            detail: None,
+            mean_speed_mps: speed,
+            mean_position_error_m: speed.map(|_| 0.5),
+            completion_step: done,
+            steps: 100,
+            fallbacks: 1,
+            missed_commands: 0,
+            wall_time_s: 1.0,
+            resumed: false,
+        }
+    }
+
+    #[test]
+    fn rows_count_crashes_as_failures() {
+        let rs = vec![
+            result("join", 0, "success", Some(25.0), Some(300)),
+            result("join", 0, "success", Some(24.0), Some(500)),
+            result("join", 0, "crashed", None, None),
+            result("join", 0, "timeout", Some(23.0), None),
+            result("join", 20, "collision", Some(20.0), None),
+        ];
+        let rows = rows(&[TaskName::Join], &[0, 20, 30], &rs);
+        assert_eq!(rows.len(), 3);
+        let r = &rows[0];
+        assert_eq!(
+            (r.episodes, r.successes, r.crashed, r.timeouts),
+            (4, 2, 1, 1)
+        );
+        assert_eq!(r.success_rate, 0.5);
+        assert_eq!(r.mean_speed_mps, Some(24.0));
+        assert_eq!(r.mean_completion_steps, Some(400.0));
+        assert_eq!(r.max_completion_steps, Some(500));
+        assert_eq!(r.fallbacks, 4);
+        assert_eq!(rows[1].collisions, 1);
+        assert_eq!((rows[2].episodes, rows[2].mean_speed_mps), (0, None));
+        let md = markdown(&EvalReport {
+            backend: "rules".to_owned(),
+            seeds: vec![1, 2, 3],
+            rows,
+            crashed: vec![result("join", 0, "crashed", None, None)],
+            wall_time_s: 3.0,
+            plots: Vec::new(),
+        });
+        assert!(md.contains("seeds 1-3"), "{md}");
+        assert!(
+            md.contains(
+                "| join | 0 | 4 | 50.0 % | 0 | 1 | 1 | 24.00 | 0.500 | 400.0 | 500 | 4 | 0 |"
+            ),
+            "{md}"
+        );
+        assert!(md.contains("## Crashed episodes"));
+    }
+}
