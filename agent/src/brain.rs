@@ -12,8 +12,8 @@ use convoy_proto::{
     Action, Assignment, Lane, NeighbourIds, Perception, TaskKind, VehicleId, VehicleState,
 };
 
-/// What beacon(k) carries besides the SUMO state: the targets, task and link as they
-/// stood after step k − 1.
+/// What beacon(k) carries besides the SUMO state: the targets and link as they stood
+/// after step k − 1, and the task of step k (an assignment takes effect at once).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BeaconState {
     pub target_lane: Lane,
@@ -135,9 +135,17 @@ impl Brain {
         backend: &mut dyn Backend,
         all_decide: bool,
     ) -> StepOutput {
-        let dt = perception.timing.dt;
-        if dt.is_finite() && dt > 0.0 {
-            self.params.dt = dt;
+        // The episode's shared parameters (the bridge's channel and referee use them).
+        let t = &perception.timing;
+        let positive = |x: f64| x.is_finite() && x > 0.0;
+        if positive(t.dt) {
+            self.params.dt = t.dt;
+        }
+        if positive(t.comm_range) {
+            self.params.comm_range = t.comm_range;
+        }
+        if positive(t.d_safe) {
+            self.params.d_safe = t.d_safe;
         }
         let new_episode = self.episode.is_some_and(|e| e != perception.episode);
         if self.planner.is_none() || new_episode {
@@ -253,6 +261,8 @@ mod tests {
                 dt: 0.025,
                 decision_every: 10,
                 beacon_every: 1,
+                comm_range: 60.0,
+                d_safe: 10.0,
             },
             road: road(),
             ego,

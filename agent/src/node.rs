@@ -293,8 +293,13 @@ impl Agent {
             // perception), so it is not cleared here.
             self.last_roster.clear();
         }
-        // A new task holds from this step on, its beacon included.
-        if let Some(a) = &p.assignment {
+        // A new task holds from this step on, its beacon included (every perception
+        // carries the present one).
+        if let Some(a) = p
+            .assignment
+            .as_ref()
+            .filter(|a| *a != self.brain.assignment())
+        {
             info!(vehicle = %self.cfg.id, step = p.step, task = a.task.as_str(), "task assigned");
             self.brain.assign(a.clone());
         }

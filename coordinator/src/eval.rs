@@ -6,8 +6,9 @@
 //! interrupted evaluation resumes where it stopped. At the end: `eval.json`, `eval.md`
 //! and the speed distributions per density (the paper's Fig. 4).
 
+use crate::fleet::last_error;
 use crate::plots;
-use crate::results::Summary;
+use crate::results::{round, Summary};
 use anyhow::{Context, Result};
 use convoy_node::Shutdown;
 use convoy_sumo_bridge::scenario::TaskName;
@@ -49,6 +50,11 @@ pub struct Episode {
 }
 
 impl Episode {
+    /// Whether `s` is this episode's summary.
+    fn is(&self, s: &Summary) -> bool {
+        s.task == self.task.as_str() && s.env_vehicles == self.env_vehicles && s.seed == self.seed
+    }
+
     pub fn dir(&self, out: &Path) -> PathBuf {
         out.join(self.task.as_str())
             .join(format!("env{}", self.env_vehicles))
@@ -101,12 +107,39 @@ pub struct Row {
 /// `eval.json`.
 #[derive(Debug, Clone, Serialize)]
 pub struct EvalReport {
+    /// Every episode has a result (false after an interrupt: the same command
+    /// finishes it).
+    pub complete: bool,
     pub backend: String,
     pub seeds: Vec<u64>,
     pub rows: Vec<Row>,
     pub crashed: Vec<EpisodeResult>,
     pub wall_time_s: f64,
     pub plots: Vec<PathBuf>,
+}
+
+/// What the episodes of a folder were run with: `DIR/eval-manifest.json`. Resuming
+/// with another backend or other flags would mix results, so it is refused.
+fn check_manifest(o: &EvalOptions) -> Result<()> {
+    let path = o.out.join("eval-manifest.json");
+    let mine = serde_json::json!({ "backend": o.backend, "run_args": o.run_args });
+    match std::fs::read_to_string(&path) {
+        Ok(text) => {
+            let theirs: serde_json::Value = serde_json::from_str(&text)
+                .with_context(|| format!("malformed {}", path.display()))?;
+            anyhow::ensure!(
+                theirs == mine,
+                "{} holds episodes run with other settings ({theirs}; now {mine}): use another --out",
+                o.out.display()
+            );
+            Ok(())
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            std::fs::write(&path, mine.to_string() + "\n")
+                .with_context(|| format!("cannot write {}", path.display()))
+        }
+        Err(e) => Err(e).with_context(|| format!("cannot read {}", path.display())),
+    }
 }
 
 /// Parses `1-50`, `1,3,7`, `1-10,20-25`.
@@ -140,18 +173,6 @@ pub fn parse_seeds(text: &str) -> Result<Vec<u64>> {
 fn read_summary(dir: &Path) -> Option<Summary> {
     let text = std::fs::read_to_string(dir.join("summary.json")).ok()?;
     serde_json::from_str(&text).ok()
-}
-
-fn last_line(path: &Path) -> String {
-    std::fs::read_to_string(path)
-        .ok()
-        .and_then(|t| {
-            t.lines()
-                .rev()
-                .find(|l| !l.trim().is_empty())
-                .map(str::to_owned)
-        })
-        .unwrap_or_default()
 }
 
 fn result_of(
@@ -194,6 +215,14 @@ fn result_of(
             ..base
         },
         None => base,
+    }
+}
+
+/// An episode stopped by an interrupt: not a result (it is run again next time).
+fn interrupted(e: &Episode) -> EpisodeResult {
+    EpisodeResult {
+        outcome: "interrupted".to_owned(),
+        ..result_of(e, None, Some("interrupted".to_owned()), false)
     }
 }
 
@@ -251,18 +280,21 @@ fn run_one(
             match child.try_wait() {
                 Ok(Some(s)) => break Ok(s),
                 Ok(None) if shutdown.is_triggered() => {
-                    // The child got the same signal (same process group); give it time
-                    // to shut its fleet down.
-                    let deadline = Instant::now() + Duration::from_secs(15);
+                    // Tell the child itself (a terminal's Ctrl-C reached it already, a
+                    // `kill` of ours did not) and give it time to stop its fleet: a
+                    // SIGKILL would leave the fleet's process groups behind.
+                    let pid = nix::unistd::Pid::from_raw(child.id() as i32);
+                    let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
+                    let deadline = Instant::now() + Duration::from_secs(30);
                     while Instant::now() < deadline {
-                        if let Ok(Some(s)) = child.try_wait() {
-                            return result_of(e, None, Some(format!("interrupted ({s})")), false);
+                        if let Ok(Some(_)) = child.try_wait() {
+                            return interrupted(e);
                         }
                         std::thread::sleep(Duration::from_millis(100));
                     }
                     let _ = child.kill();
                     let _ = child.wait();
-                    return result_of(e, None, Some("interrupted".to_owned()), false);
+                    return interrupted(e);
                 }
                 Ok(None) => std::thread::sleep(Duration::from_millis(100)),
                 Err(err) => break Err(err),
@@ -273,7 +305,7 @@ fn run_one(
     let summary = read_summary(&dir);
     let failure = match &status {
         Err(err) => Some(format!("cannot run {}: {err}", o.exe.display())),
-        Ok(s) if summary.is_none() => Some(format!("{s}: {}", last_line(&log))),
+        Ok(s) if summary.is_none() => Some(format!("{s}: {}", last_error(&log))),
         Ok(_) => None,
     };
     result_of(e, summary, failure, false)
@@ -282,11 +314,6 @@ fn run_one(
 fn mean(xs: impl Iterator<Item = f64>) -> Option<f64> {
     let (s, n) = xs.fold((0.0, 0u32), |(s, n), x| (s + x, n + 1));
     (n > 0).then(|| s / f64::from(n))
-}
-
-fn round(x: f64, d: i32) -> f64 {
-    let f = 10f64.powi(d);
-    (x * f).round() / f
 }
 
 /// The rows of the table: one per task and density, in the order given.
@@ -338,7 +365,9 @@ pub fn rows(tasks: &[TaskName], densities: &[u32], results: &[EpisodeResult]) ->
 pub fn markdown(r: &EvalReport) -> String {
     let opt = |x: Option<f64>, d: usize| x.map_or("–".to_owned(), |x| format!("{x:.d$}"));
     let seeds = match (r.seeds.first(), r.seeds.last()) {
-        (Some(a), Some(b)) if r.seeds.len() as u64 == b - a + 1 => format!("{a}-{b}"),
+        (Some(a), Some(b)) if Some(r.seeds.len() as u64) == (b - a).checked_add(1) => {
+            format!("{a}-{b}")
+        }
         _ => format!("{} seeds", r.seeds.len()),
     };
     let mut s = format!(
@@ -375,6 +404,9 @@ pub fn markdown(r: &EvalReport) -> String {
                 c.detail.as_deref().unwrap_or("no detail")
             ));
         }
+    }
+    if !r.complete {
+        s.push_str("\n**Incomplete**: interrupted before every episode ran; run the same command again to finish.\n");
     }
     s.push_str(&format!("\nWall time {:.0} s.\n", r.wall_time_s));
     s
@@ -444,9 +476,13 @@ pub fn eval(o: &EvalOptions, shutdown: &Shutdown) -> Result<EvalReport> {
     let started = Instant::now();
     std::fs::create_dir_all(&o.out)
         .with_context(|| format!("cannot create {}", o.out.display()))?;
+    check_manifest(o)?;
+    let mut densities = o.densities.clone();
+    let mut seen = std::collections::BTreeSet::new();
+    densities.retain(|n| seen.insert(*n));
     let mut all = Vec::new();
     for &task in &o.tasks {
-        for &env_vehicles in &o.densities {
+        for &env_vehicles in &densities {
             for &seed in &o.seeds {
                 all.push(Episode {
                     task,
@@ -460,7 +496,9 @@ pub fn eval(o: &EvalOptions, shutdown: &Shutdown) -> Result<EvalReport> {
     let mut queue = VecDeque::new();
     for e in &all {
         match read_summary(&e.dir(&o.out)) {
-            Some(s) if s.verdict != "aborted" => results.push(result_of(e, Some(s), None, true)),
+            Some(s) if s.verdict != "aborted" && e.is(&s) => {
+                results.push(result_of(e, Some(s), None, true))
+            }
             _ => queue.push_back(e.clone()),
         }
     }
@@ -489,7 +527,12 @@ pub fn eval(o: &EvalOptions, shutdown: &Shutdown) -> Result<EvalReport> {
     let mut memories: Vec<Option<PathBuf>> = Vec::new();
     for slot in 0..jobs {
         memories.push(match &o.memory {
-            Some(src) if src.is_file() => {
+            Some(src) => {
+                anyhow::ensure!(
+                    src.is_file(),
+                    "no memory at {}: fill it with `convoy memory seed`, or evaluate zero-shot with --few-shot 0",
+                    src.display()
+                );
                 let dst = o.out.join("memory").join(format!("slot{slot}.redb"));
                 if let Some(d) = dst.parent() {
                     std::fs::create_dir_all(d)?;
@@ -503,7 +546,7 @@ pub fn eval(o: &EvalOptions, shutdown: &Shutdown) -> Result<EvalReport> {
                 })?;
                 Some(dst)
             }
-            _ => None,
+            None => None,
         });
     }
     let queue = Arc::new(Mutex::new(queue));
@@ -531,6 +574,7 @@ pub fn eval(o: &EvalOptions, shutdown: &Shutdown) -> Result<EvalReport> {
     bar.draw(results.len(), fresh, not_ok(&results), true);
     loop {
         match rx.recv_timeout(Duration::from_millis(500)) {
+            Ok(r) if r.outcome == "interrupted" => {}
             Ok(r) => {
                 fresh += 1;
                 if let Ok(line) = serde_json::to_string(&r) {
@@ -547,7 +591,9 @@ pub fn eval(o: &EvalOptions, shutdown: &Shutdown) -> Result<EvalReport> {
                     ));
                 }
                 results.push(r);
-                bar.draw(results.len(), fresh, not_ok(&results), true);
+                // A terminal sees every episode; a log a line every 30 s.
+                let tty = bar.tty;
+                bar.draw(results.len(), fresh, not_ok(&results), tty);
             }
             Err(mpsc::RecvTimeoutError::Timeout) => {
                 bar.draw(results.len(), fresh, not_ok(&results), false)
@@ -558,6 +604,7 @@ pub fn eval(o: &EvalOptions, shutdown: &Shutdown) -> Result<EvalReport> {
     for w in workers {
         let _ = w.join();
     }
+    bar.draw(results.len(), fresh, not_ok(&results), true);
     if bar.enabled && bar.tty {
         eprintln!();
     }
@@ -565,9 +612,10 @@ pub fn eval(o: &EvalOptions, shutdown: &Shutdown) -> Result<EvalReport> {
         (a.task.as_str(), a.env_vehicles, a.seed).cmp(&(b.task.as_str(), b.env_vehicles, b.seed))
     });
     let mut report = EvalReport {
+        complete: results.len() == all.len(),
         backend: o.backend.clone(),
         seeds: o.seeds.clone(),
-        rows: rows(&o.tasks, &o.densities, &results),
+        rows: rows(&o.tasks, &densities, &results),
         crashed: results
             .iter()
             .filter(|r| r.outcome == "crashed")
@@ -579,8 +627,7 @@ pub fn eval(o: &EvalOptions, shutdown: &Shutdown) -> Result<EvalReport> {
     let plot_dir = o.out.join("plots");
     std::fs::create_dir_all(&plot_dir)?;
     for t in &o.tasks {
-        let groups: Vec<(String, Vec<f64>)> = o
-            .densities
+        let groups: Vec<(String, Vec<f64>)> = densities
             .iter()
             .map(|&n| {
                 let speeds = results
@@ -701,6 +748,7 @@ mod tests {
         assert_eq!(rows[1].collisions, 1);
         assert_eq!((rows[2].episodes, rows[2].mean_speed_mps), (0, None));
         let md = markdown(&EvalReport {
+            complete: true,
             backend: "rules".to_owned(),
             seeds: vec![1, 2, 3],
             rows,

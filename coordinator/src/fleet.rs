@@ -28,21 +28,26 @@ impl Member {
 
     /// The last non-empty line of its log: usually its error.
     pub fn last_error(&self) -> String {
-        let Ok(file) = File::open(&self.log) else {
-            return String::new();
-        };
-        let lines: Vec<String> = BufReader::new(file)
-            .lines()
-            .map_while(|l| l.ok())
-            .filter(|l| !l.trim().is_empty())
-            .collect();
-        let pick = lines
-            .iter()
-            .rev()
-            .find(|l| l.contains("error"))
-            .or(lines.last());
-        pick.cloned().unwrap_or_default()
+        last_error(&self.log)
     }
+}
+
+/// The last line of a log that mentions an error, else its last non-empty line.
+pub fn last_error(log: &Path) -> String {
+    let Ok(file) = File::open(log) else {
+        return String::new();
+    };
+    let lines: Vec<String> = BufReader::new(file)
+        .lines()
+        .map_while(|l| l.ok())
+        .filter(|l| !l.trim().is_empty())
+        .collect();
+    let pick = lines
+        .iter()
+        .rev()
+        .find(|l| l.contains("error"))
+        .or(lines.last());
+    pick.cloned().unwrap_or_default()
 }
 
 /// Where the binaries live: beside the running `convoy`.

@@ -543,6 +543,15 @@ fn memory_cmd(which: MemoryCmd, shutdown: &Shutdown) -> Result<std::process::Exi
     Ok(std::process::ExitCode::SUCCESS)
 }
 
+/// `results/<name>-<unix time>`.
+fn results_dir(name: &str) -> PathBuf {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    PathBuf::from("results").join(format!("{name}-{secs}"))
+}
+
 fn eval_cmd(args: EvalArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
     let tasks = convoy_coordinator::eval::parse_tasks(&args.task)?;
     let seeds = convoy_coordinator::eval::parse_seeds(&args.seeds)?;
@@ -555,34 +564,45 @@ fn eval_cmd(args: EvalArgs, shutdown: &Shutdown) -> Result<std::process::ExitCod
         check_model_file(&reasoning.model_path(), true)?;
     }
     let uses_memory = reasoning.memory()?.is_some();
-    let memory = if uses_memory {
-        let m = args.memory.unwrap_or_else(convoy_node::paths::memory_store);
-        if !m.is_file() {
-            eprintln!(
-                "warning: no memory at {}: the episodes run without examples (convoy memory seed fills it)",
-                m.display()
-            );
-        }
-        Some(m)
-    } else {
-        None
-    };
-    let out = args.out.unwrap_or_else(|| {
-        let secs = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_secs())
-            .unwrap_or(0);
-        PathBuf::from("results").join(format!("eval-{secs}"))
+    let memory = uses_memory.then(|| {
+        args.memory
+            .clone()
+            .unwrap_or_else(convoy_node::paths::memory_store)
     });
+    // The flags eval sets for every episode itself.
+    let mut own = vec![
+        "--task",
+        "--task-vehicle",
+        "--env-vehicles",
+        "--seed",
+        "--out",
+        "--quiet",
+    ];
+    if uses_memory {
+        own.extend(["--memory", "--memory-writeback"]);
+    }
+    if let Some(f) = args.run_args.iter().find(|a| {
+        own.iter()
+            .any(|o| a.as_str() == *o || a.starts_with(&format!("{o}=")))
+    }) {
+        anyhow::bail!("{f} after `--`: convoy eval sets it for every episode itself");
+    }
+    let out = args.out.unwrap_or_else(|| results_dir("eval"));
     let mut run_args = reasoning.to_args();
     run_args.extend(args.run_args);
     let opts = convoy_coordinator::eval::EvalOptions {
         tasks,
         densities: args.env_vehicles,
         seeds,
-        jobs: args
-            .jobs
-            .unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get())),
+        // A model episode keeps the cores busy by itself (and its deadlines are wall
+        // time); rules episodes are light.
+        jobs: args.jobs.unwrap_or_else(|| {
+            if reasoning.llm == Llm::Rules {
+                std::thread::available_parallelism().map_or(2, |n| n.get())
+            } else {
+                1
+            }
+        }),
         out: std::path::absolute(&out)?,
         backend: reasoning.llm.as_str().to_owned(),
         run_args,
@@ -599,8 +619,11 @@ fn eval_cmd(args: EvalArgs, shutdown: &Shutdown) -> Result<std::process::ExitCod
         opts.out.join("eval.json").display()
     );
     println!("  plots: {}", opts.out.join("plots").display());
-    if shutdown.is_triggered() {
-        eprintln!("interrupted: run the same command again to finish the evaluation");
+    if shutdown.is_triggered() || !report.complete {
+        eprintln!(
+            "interrupted: run it again with --out {} to finish the evaluation",
+            opts.out.display()
+        );
         return Ok(std::process::ExitCode::from(130));
     }
     Ok(std::process::ExitCode::SUCCESS)
@@ -672,13 +695,10 @@ fn run(args: RunArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
         Llm::Rules => {}
     }
     let backend = reasoning.llm.as_str();
-    let out = args.out.unwrap_or_else(|| {
-        let secs = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_secs())
-            .unwrap_or(0);
-        PathBuf::from("results").join(format!("{task}-s{}-{secs}", sc.run.seed))
-    });
+    let dt = sc.run.dt;
+    let out = args
+        .out
+        .unwrap_or_else(|| results_dir(&format!("{task}-s{}", sc.run.seed)));
     let opts = episode::EpisodeOptions {
         scenario: sc,
         backend: backend.to_owned(),
@@ -742,10 +762,7 @@ fn run(args: RunArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
         }
     }
     if let Some(c) = s.completion_step {
-        println!(
-            "{task} criterion held at step {c} ({:.2} s)",
-            c as f64 * 0.025
-        );
+        println!("{task} criterion held at step {c} ({:.2} s)", c as f64 * dt);
     }
     println!("results: {}", outcome.dir.display());
     if !outcome.plots.is_empty() {

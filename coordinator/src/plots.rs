@@ -94,7 +94,11 @@ impl Figure {
     }
 
     fn x_range(&self) -> Range<f64> {
-        let xs = self.lines.iter().flat_map(|l| l.points.iter().map(|p| p.0));
+        let xs = self
+            .lines
+            .iter()
+            .flat_map(|l| l.points.iter().map(|p| p.0))
+            .filter(|x| x.is_finite());
         let (lo, hi) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| {
             (lo.min(x), hi.max(x))
         });
@@ -348,7 +352,7 @@ pub fn run_plots(dir: &Path, info: &RunInfo) -> Result<Vec<PathBuf>> {
             title: format!("Lane of every CAV: {}", info.title),
             x_desc: time.clone(),
             y_desc: "lane (0 = rightmost)".to_owned(),
-            lines: lines(&|t, k| t.lane[k], &|i| {
+            lines: lines(&|t, k| t.lane[k].clamp(-1.0, f64::from(info.lanes)), &|i| {
                 (i as f64 - (n - 1.0) / 2.0) * 0.3 / n
             }),
             marker: marker.clone(),

@@ -65,19 +65,6 @@ pub enum TaskKind {
 }
 
 impl TaskKind {
-    pub const ALL: [TaskKind; 5] = [
-        TaskKind::Avoid,
-        TaskKind::Join,
-        TaskKind::Leave,
-        TaskKind::Left,
-        TaskKind::Escort,
-    ];
-
-    /// The task named `name` (`avoid`, `join`, `leave`, `left`, `escort`).
-    pub fn parse(name: &str) -> Option<TaskKind> {
-        Self::ALL.into_iter().find(|t| t.as_str() == name)
-    }
-
     pub fn as_str(self) -> &'static str {
         match self {
             TaskKind::Avoid => "avoid",
@@ -126,6 +113,10 @@ pub struct StepTiming {
     pub decision_every: u32,
     /// Beacons on steps where `step % beacon_every == 0`.
     pub beacon_every: u32,
+    /// V2V range, m: the channel's, so that neighbours and the leave task agree with it.
+    pub comm_range: f64,
+    /// D_safe, m: the formation gap the referee's position error measures against.
+    pub d_safe: f64,
 }
 
 /// bridge → agent, once per step: the SUMO state at the start of step `step` as this CAV

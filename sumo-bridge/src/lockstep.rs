@@ -404,15 +404,14 @@ impl Bridge {
                 .map(|v| (v.id.clone(), v.x))
                 .collect();
             let mut rosters = channel.rosters(step, &live_positions);
-            let mut new_tasks: BTreeMap<VehicleId, Assignment> = plan
-                .due(step)
-                .iter()
-                .cloned()
-                .chain(referee_assigns.drain(..))
+            // The schedule wins over the referee's `left` at the same step.
+            let new_tasks: BTreeMap<VehicleId, Assignment> = referee_assigns
+                .drain(..)
+                .chain(plan.due(step).iter().cloned())
                 .collect();
-            for (id, a) in &new_tasks {
+            for (id, a) in new_tasks {
                 info!(step, vehicle = %id, task = a.task.as_str(), "task assigned");
-                assigned.insert(id.clone(), a.clone());
+                assigned.insert(id, a);
             }
             for ego in &on_road {
                 if !self.live.contains(&ego.id) {
@@ -427,7 +426,10 @@ impl Bridge {
                     env: world.perceived(ego, sc.run.perception_range, sc.run.perception_max),
                     roster: rosters.remove(&ego.id).unwrap_or_default(),
                     ego: ego.clone(),
-                    assignment: new_tasks.remove(&ego.id),
+                    // Every perception carries the CAV's present task, so that one
+                    // missed (a lost message, an agent that skipped a step, one that
+                    // was away) costs nothing.
+                    assignment: assigned.get(&ego.id).cloned(),
                 };
                 self.bus.send_perception(&perception)?;
             }
@@ -534,14 +536,17 @@ impl Bridge {
                     referee_assigns.push((id.clone(), Assignment::plain(TaskKind::Left)));
                 }
             }
+            // For join, leave and escort the criterion must hold before the convoy
+            // reaches the goal.
+            let at_goal = lead_x.is_some_and(|x| x >= sc.run.goal_x);
             let verdict = if !hit.is_empty() {
                 Some(Verdict::Collision {
                     step,
                     vehicles: hit,
                 })
-            } else if done {
+            } else if done && !at_goal {
                 Some(Verdict::Success)
-            } else if lead_x.is_some_and(|x| x >= sc.run.goal_x) {
+            } else if at_goal {
                 Some(if plan.kind == TaskName::Avoid {
                     Verdict::Success
                 } else {

@@ -300,6 +300,13 @@ impl Default for TaskSettings {
     }
 }
 
+impl TaskSettings {
+    /// The joining CAV: `vehicle`, default `veh1`.
+    pub fn joiner(&self) -> VehicleId {
+        self.vehicle.clone().unwrap_or(VehicleId::cav(1))
+    }
+}
+
 /// A whole scenario. Every section and field is optional in the file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields, default)]
@@ -430,8 +437,17 @@ impl Scenario {
         let c = &self.convoy;
         let ids = c.ids();
         let known = |v: &VehicleId| ids.contains(v);
-        if !(t.at_s >= 0.0 && t.at_s.is_finite()) {
-            return bad(format!("task.at_s = {}: use a time ≥ 0 s", t.at_s));
+        if !(t.at_s >= 0.0 && t.at_s < self.run.max_steps as f64 * self.run.dt) {
+            return bad(format!(
+                "task.at_s = {}: use a time from 0 to the step limit",
+                t.at_s
+            ));
+        }
+        if t.vehicle.is_some() && matches!(t.kind, TaskName::Avoid | TaskName::Escort) {
+            return bad(format!(
+                "task.vehicle names the joining or leaving CAV: {} has none (escort protects task.protected)",
+                t.kind.as_str()
+            ));
         }
         if let Some(v) = t.vehicle.as_ref().filter(|v| !known(v)) {
             return bad(format!(
@@ -439,7 +455,9 @@ impl Scenario {
                 c.cavs
             ));
         }
-        if t.kind == TaskName::Escort {
+        let escort =
+            t.kind == TaskName::Escort || t.schedule.iter().any(|s| s.task == TaskName::Escort);
+        if escort {
             if !known(&t.protected) {
                 return bad(format!(
                     "task.protected {} is not a CAV of this convoy",
@@ -491,14 +509,12 @@ impl Scenario {
                     s.vehicle
                 ));
             }
-            if !(s.at_s >= 0.0 && s.at_s.is_finite()) {
+            let end = self.run.max_steps as f64 * self.run.dt;
+            if !(s.at_s >= 0.0 && s.at_s < end) {
                 return bad(format!(
-                    "task.schedule: at_s = {} for {}: use a time ≥ 0 s",
+                    "task.schedule: at_s = {} for {}: use a time from 0 to the step limit ({end} s)",
                     s.at_s, s.vehicle
                 ));
-            }
-            if s.task == TaskName::Escort && t.escort_lanes.len() != c.cavs as usize {
-                return bad("task.schedule: escort needs task.escort_lanes for every CAV".into());
             }
         }
         Ok(())
@@ -511,7 +527,7 @@ impl Scenario {
         if self.task.kind != TaskName::Join {
             return slots;
         }
-        let joiner = self.task.vehicle.clone().unwrap_or(VehicleId::cav(1));
+        let joiner = self.task.joiner();
         let rest_rear = slots
             .iter()
             .filter(|s| s.id != joiner)
@@ -538,6 +554,8 @@ impl Scenario {
             dt: self.run.dt,
             decision_every: self.run.decision_every,
             beacon_every: self.run.beacon_every,
+            comm_range: self.run.comm_range,
+            d_safe: self.task.d_safe,
         }
     }
 

@@ -58,7 +58,7 @@ pub fn task_vehicle(sc: &Scenario, seed: u64) -> Option<VehicleId> {
     let t = &sc.task;
     match t.kind {
         TaskName::Avoid => None,
-        TaskName::Join => Some(t.vehicle.clone().unwrap_or(VehicleId::cav(1))),
+        TaskName::Join => Some(t.joiner()),
         TaskName::Leave => Some(t.vehicle.clone().unwrap_or_else(|| {
             let mut rng = SplitMix64::new(seed ^ 0x1EA7_E000_0000_0005);
             VehicleId::cav(1 + rng.below(u64::from(sc.convoy.cavs)) as u32)
@@ -204,10 +204,33 @@ impl TaskPlan {
         let Some(vehicle) = &self.vehicle else {
             return false;
         };
+        // Not before the task is given.
+        let given = match self.kind {
+            TaskName::Avoid => false,
+            TaskName::Join => task_of(assigned, vehicle) == TaskKind::Join,
+            TaskName::Leave => {
+                matches!(task_of(assigned, vehicle), TaskKind::Leave | TaskKind::Left)
+            }
+            TaskName::Escort => task_of(assigned, vehicle) == TaskKind::Escort,
+        };
+        if !given {
+            return false;
+        }
+        // The errors are over the neighbours each command names; a CAV with another
+        // member in range that names none is not in formation (an agent cannot pass
+        // by naming nobody).
         let in_formation = |id: &VehicleId| {
-            answers
-                .get(id)
-                .is_some_and(|a| self.position_error(id, &a.neighbours, cavs) < self.tolerance)
+            answers.get(id).is_some_and(|a| {
+                let named = a.neighbours != NeighbourIds::default();
+                let near = cavs.get(id).is_some_and(|me| {
+                    cavs.values().any(|v| {
+                        v.id != *id
+                            && task_of(assigned, &v.id) != TaskKind::Left
+                            && (v.x - me.x).abs() <= self.comm_range
+                    })
+                });
+                (named || !near) && self.position_error(id, &a.neighbours, cavs) < self.tolerance
+            })
         };
         let members = || {
             cavs.keys()
@@ -307,7 +330,10 @@ mod tests {
         ]
         .into_iter()
         .collect();
-        let tasks = Assigned::new();
+        let none = Assigned::new();
+        let tasks: Assigned = [(VehicleId::cav(1), Assignment::plain(TaskKind::Join))]
+            .into_iter()
+            .collect();
         let mut answers: BTreeMap<VehicleId, Answer> = BTreeMap::new();
         let answer = |nb| Answer {
             neighbours: nb,
@@ -316,6 +342,10 @@ mod tests {
         answers.insert(VehicleId::cav(1), answer(ids(Some("veh3"), None)));
         answers.insert(VehicleId::cav(3), answer(ids(Some("veh5"), Some("veh1"))));
         answers.insert(VehicleId::cav(5), answer(ids(None, Some("veh3"))));
+        assert!(
+            !plan.holds(&cavs, &answers, &none),
+            "not before veh1 is told to join"
+        );
         assert!(plan.holds(&cavs, &answers, &tasks));
         // 2 cm out.
         let mut off = cavs.clone();
@@ -325,6 +355,10 @@ mod tests {
         let mut alone = answers.clone();
         alone.insert(VehicleId::cav(1), answer(ids(None, None)));
         assert!(!plan.holds(&cavs, &alone, &tasks));
+        // A CAV that names no neighbour with others in range.
+        let mut nobody = answers.clone();
+        nobody.insert(VehicleId::cav(5), answer(ids(None, None)));
+        assert!(!plan.holds(&cavs, &nobody, &tasks));
         // A CAV without a command this step.
         let mut missing = answers.clone();
         missing.remove(&VehicleId::cav(5));
@@ -343,7 +377,9 @@ mod tests {
         ]
         .into_iter()
         .collect();
-        let mut tasks = Assigned::new();
+        let mut tasks: Assigned = [(VehicleId::cav(4), Assignment::plain(TaskKind::Leave))]
+            .into_iter()
+            .collect();
         let none = BTreeMap::new();
         assert!(plan.has_left(&VehicleId::cav(4), &cavs, &tasks));
         assert!(plan.holds(&cavs, &none, &tasks));

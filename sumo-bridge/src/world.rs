@@ -138,11 +138,6 @@ impl World {
         near.sort_by(|a, b| a.0.total_cmp(&b.0).then_with(|| a.1.id.cmp(&b.1.id)));
         near.into_iter().take(max).map(|(_, v)| v.clone()).collect()
     }
-
-    /// The leading CAV's front bumper x.
-    pub fn lead_x(&self) -> Option<f64> {
-        self.cavs.values().map(|v| v.x).max_by(f64::total_cmp)
-    }
 }
 
 #[cfg(test)]

@@ -202,6 +202,24 @@ fn an_eval_with_a_crashing_episode_finishes_and_counts_it() -> anyhow::Result<()
     );
     let lines = std::fs::read_to_string(eval_dir.join("episodes.jsonl"))?;
     assert_eq!(lines.lines().count(), 3, "{lines}");
+    // Other settings into the same folder would mix results: refused.
+    let refused = convoy()?
+        .args([
+            "eval",
+            "--task",
+            "leave",
+            "--env-vehicles",
+            "0",
+            "--seeds",
+            "1-2",
+        ])
+        .args(["--llm", "rules", "--quiet", "--out"])
+        .arg(&eval_dir)
+        .args(["--", "--shield", "off"])
+        .output()?;
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert_eq!(refused.status.code(), Some(2), "{stderr}");
+    assert!(stderr.contains("other settings"), "{stderr}");
     let _ = std::fs::remove_dir_all(&out);
     Ok(())
 }

@@ -372,11 +372,12 @@ impl Rules {
         } else {
             s.lane
         };
-        if count(here) > 0 {
-            // The nearest lane with the fewest convoy vehicles (ties: the left one).
-            let goal = (0..s.road.lanes)
-                .filter(|&l| l != here)
-                .min_by_key(|&l| (count(l), l.abs_diff(here), std::cmp::Reverse(l)));
+        // The nearest lane with fewer convoy vehicles than ours, the fewest (ties: the
+        // left one); with none, speed alone must do.
+        let goal = (0..s.road.lanes)
+            .filter(|&l| l != here && count(l) < count(here))
+            .min_by_key(|&l| (count(l), l.abs_diff(here), std::cmp::Reverse(l)));
+        if goal.is_some() {
             let step = goal
                 .filter(|_| !s.changing_lanes)
                 .and_then(|g| Self::towards(s, g));
@@ -395,8 +396,7 @@ impl Rules {
                 }
             }
         }
-        // Alone in the lane: ahead of the front CAV or behind the rear one, whichever
-        // is sooner.
+        // Ahead of the front CAV or behind the rear one, whichever is sooner.
         let front = convoy.iter().map(|p| p.x).fold(f64::MIN, f64::max);
         let rear = convoy.iter().map(|p| p.x).fold(f64::MAX, f64::min);
         let desired = s.params.desired_speed;
@@ -405,7 +405,7 @@ impl Rules {
         let action = if t_ahead <= t_behind {
             let _ = write!(
                 why,
-                " No convoy vehicle is in my lane; I speed up to get {range:.0} m ahead of the front one."
+                " I speed up to get {range:.0} m ahead of the front convoy vehicle."
             );
             if s.target_speed < m.max_speed {
                 Action::Accelerate
@@ -415,7 +415,7 @@ impl Rules {
         } else {
             let _ = write!(
                 why,
-                " No convoy vehicle is in my lane; I slow down to fall {range:.0} m behind the rear one."
+                " I slow down to fall {range:.0} m behind the rear convoy vehicle."
             );
             if s.target_speed > m.min_speed {
                 Action::Decelerate
