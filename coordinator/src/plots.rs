@@ -376,18 +376,16 @@ pub fn run_plots(dir: &Path, info: &RunInfo) -> Result<Vec<PathBuf>> {
     Ok(files)
 }
 
-/// A histogram per group as lines over the same bins of width `bin`: e.g. the
-/// per-episode mean convoy speed per density.
-pub fn histogram(
-    title: &str,
-    x_desc: &str,
-    groups: &[(String, Vec<f64>)],
-    bin: f64,
-    stem: &Path,
-) -> Result<Vec<PathBuf>> {
-    let all = groups.iter().flat_map(|g| g.1.iter().copied());
-    let (lo, hi) = all
-        .filter(|v| v.is_finite())
+fn finite(values: &[f64]) -> impl Iterator<Item = f64> + '_ {
+    values.iter().copied().filter(|v| v.is_finite())
+}
+
+/// Bins of width `bin` over every group's finite values: the first bin's left edge
+/// (one empty bin either side) and each group's counts.
+pub fn bin_counts(groups: &[(String, Vec<f64>)], bin: f64) -> (f64, Vec<Vec<u32>>) {
+    let (lo, hi) = groups
+        .iter()
+        .flat_map(|g| finite(&g.1))
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| {
             (lo.min(v), hi.max(v))
         });
@@ -400,38 +398,62 @@ pub fn histogram(
         (0.0, bin)
     };
     let bins = (((hi - lo) / bin).round() as usize).max(1);
+    let counts = groups
+        .iter()
+        .map(|g| {
+            let mut counts = vec![0u32; bins];
+            for v in finite(&g.1) {
+                counts[(((v - lo) / bin).floor() as usize).min(bins - 1)] += 1;
+            }
+            counts
+        })
+        .collect();
+    (lo, counts)
+}
+
+/// A histogram per group as lines over the same bins of width `bin`: e.g. the
+/// per-episode mean convoy speed per density.
+pub fn histogram(
+    title: &str,
+    x_desc: &str,
+    groups: &[(String, Vec<f64>)],
+    bin: f64,
+    stem: &Path,
+) -> Result<Vec<PathBuf>> {
+    let (lo, counts) = bin_counts(groups, bin);
     let lines = groups
         .iter()
+        .zip(&counts)
         .enumerate()
-        .map(|(i, (label, values))| {
-            let mut counts = vec![0u32; bins];
-            for v in values.iter().filter(|v| v.is_finite()) {
-                let b = (((v - lo) / bin).floor() as usize).min(bins - 1);
-                counts[b] += 1;
-            }
+        .map(|(i, ((label, _), counts))| {
             // Steps: each bin is a flat segment.
-            let mut points = Vec::with_capacity(2 * bins);
+            let mut points = Vec::with_capacity(2 * counts.len());
             for (b, c) in counts.iter().enumerate() {
                 let x0 = lo + b as f64 * bin;
                 points.push((x0, f64::from(*c)));
                 points.push((x0 + bin, f64::from(*c)));
             }
             Line {
-                label: format!("{label} ({} episodes)", values.len()),
+                label: format!("{label} ({} episodes)", counts.iter().sum::<u32>()),
                 points,
                 color: Some(i),
                 bold: true,
             }
         })
         .collect();
-    let top = groups.iter().map(|g| g.1.len()).max().unwrap_or(1).max(1) as f64;
+    let top = counts
+        .iter()
+        .map(|c| c.iter().sum::<u32>())
+        .max()
+        .unwrap_or(1)
+        .max(1);
     Figure {
         title: title.to_owned(),
         x_desc: x_desc.to_owned(),
         y_desc: "episodes".to_owned(),
         lines,
         marker: None,
-        y_range: Some(0.0..top * 1.05),
+        y_range: Some(0.0..f64::from(top) * 1.05),
         integer_y: false,
     }
     .render(stem)
@@ -509,9 +531,19 @@ mod tests {
             ("20 vehicles".to_owned(), vec![21.0, 21.1, 22.4]),
             ("40 vehicles".to_owned(), vec![19.0, f64::NAN]),
         ];
+        let (lo, counts) = bin_counts(&groups, 0.5);
+        assert_eq!(lo, 18.5, "one empty bin below the lowest value");
+        // Nine bins from 18.5 to 23.0: 19.0 in the second, 21.0 and 21.1 in the sixth,
+        // 22.4 in the eighth; NaN in none.
+        assert_eq!(counts[0], vec![0, 0, 0, 0, 0, 2, 0, 1, 0]);
+        assert_eq!(counts[1], vec![0, 1, 0, 0, 0, 0, 0, 0, 0]);
         let files = histogram("speeds", "m/s", &groups, 0.5, &dir.join("h")).unwrap();
         let svg = std::fs::read_to_string(&files[1]).unwrap();
         assert!(svg.contains("20 vehicles (3 episodes)"));
+        assert!(
+            svg.contains("40 vehicles (1 episodes)"),
+            "NaN is not an episode"
+        );
         let _ = std::fs::remove_dir_all(&dir);
     }
 }
