@@ -1,6 +1,7 @@
 //! The reasoning flags, shared by `convoy-agent` (which builds its backend from them)
 //! and `convoy run` (which hands them on to every agent it starts).
 
+use crate::params::GraphTerm;
 use crate::policy::{Backend, Rules};
 use crate::reasoning::local::{LocalConfig, LocalMode, LocalModel, MODEL_FILE};
 use crate::reasoning::model::{ModelBackend, SkipPolicy};
@@ -41,6 +42,28 @@ impl Llm {
 pub enum Switch {
     On,
     Off,
+}
+
+/// How the planner's graph term combines its slot errors ([`GraphTerm`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum GraphTermArg {
+    /// The mean over the used slots, as the authors' code (the paper's numbers).
+    Mean,
+    /// The sum, as the paper's equation: settles formations sooner.
+    Sum,
+    /// Ours: the weighted mean error, driven with a speed offset that can be taken back
+    /// without overshoot: settles formations soonest.
+    Shaped,
+}
+
+impl From<GraphTermArg> for GraphTerm {
+    fn from(a: GraphTermArg) -> Self {
+        match a {
+            GraphTermArg::Mean => GraphTerm::Mean,
+            GraphTermArg::Sum => GraphTerm::Sum,
+            GraphTermArg::Shaped => GraphTerm::Shaped,
+        }
+    }
 }
 
 /// How the local model answers.

@@ -2,7 +2,7 @@
 
 use anyhow::Context;
 use clap::Parser;
-use convoy_agent::cli::{ReasoningArgs, Switch};
+use convoy_agent::cli::{GraphTermArg, ReasoningArgs, Switch};
 use convoy_agent::{params::Params, AgentConfig};
 use convoy_node::{BusConfig, Shutdown};
 use convoy_proto::{RunId, VehicleId};
@@ -46,6 +46,10 @@ struct Args {
     /// followers deciding. `off` reproduces the paper's setting.
     #[arg(long, value_enum, default_value = "on")]
     shield: Switch,
+    /// How the graph term combines the neighbour errors: `mean` as the authors' code,
+    /// `sum` as the paper's equation.
+    #[arg(long, value_enum, default_value = "mean")]
+    graph_term: GraphTermArg,
 }
 
 fn main() -> std::process::ExitCode {
@@ -80,6 +84,7 @@ fn real_main() -> anyhow::Result<()> {
         params: Params {
             longitudinal_guard: args.shield == Switch::On,
             guard_followers: args.shield == Switch::On,
+            graph_term: args.graph_term.into(),
             ..Params::default()
         },
         log_prompts: args.reasoning.prompt_logging(),

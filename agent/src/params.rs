@@ -42,6 +42,17 @@ pub struct Params {
     pub g_fall: f64,
     /// Upper bound of G, m/s (REFERENCE); the lower bound is `-desired_speed`.
     pub g_max: f64,
+    /// How G combines the weighted slot errors: the authors' code takes the mean (the
+    /// default, it produced the paper's numbers), the paper's equation the sum; ours
+    /// shapes it ([`GraphTerm::Shaped`]).
+    pub graph_term: GraphTerm,
+    /// [`GraphTerm::Shaped`]: the gain near the formation, times the sum of the used
+    /// slots' weights, 1/s per 1/s of weight (dimensionless).
+    pub shaped_gain: f64,
+    /// [`GraphTerm::Shaped`]: the deceleration, m/s², the speed offset is planned to come
+    /// back to zero with; below `g_fall` and `g_rise`, so the rate limits never make G
+    /// overshoot.
+    pub shaped_brake: f64,
     /// Target-speed step of the accelerate action, m/s per decision (REFERENCE).
     pub accel_step: f64,
     /// Target-speed step of the decelerate action, m/s per decision (REFERENCE).
@@ -98,6 +109,9 @@ impl Default for Params {
             g_rise: 2.0,
             g_fall: 4.0,
             g_max: 5.0,
+            graph_term: GraphTerm::Mean,
+            shaped_gain: 4.0,
+            shaped_brake: 1.5,
             accel_step: 1.0,
             decel_step: 2.0,
             min_speed: 1.0,
@@ -110,6 +124,34 @@ impl Default for Params {
             guard_headway: 0.5,
             guard_brake: 3.0,
             guard_relax: 1.0,
+        }
+    }
+}
+
+/// How the graph term G combines the weighted errors of the used neighbour slots
+/// (REFERENCE, "Where the paper and the code differ").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum GraphTerm {
+    /// The mean over the used slots, as the authors' code does.
+    #[default]
+    Mean,
+    /// The plain sum, as the paper writes it: a CAV with more neighbours is pulled
+    /// harder, so formations with several adjacent-lane links settle sooner.
+    Sum,
+    /// Not in the paper: the weighted mean error ē = Σ w·e / Σ w (in metres), driven at
+    /// G = sign(ē)·min(k·Σw·|ē|, √(2·a·|ē|)) with k = `shaped_gain`, a = `shaped_brake`.
+    /// Far from the formation the speed offset is one the CAV can still take back at
+    /// a m/s² before the error closes, so the rate-limited G does not overshoot; near
+    /// it the gain is k times the sum's. Formations settle in a third of the steps.
+    Shaped,
+}
+
+impl GraphTerm {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            GraphTerm::Mean => "mean",
+            GraphTerm::Sum => "sum",
+            GraphTerm::Shaped => "shaped",
         }
     }
 }

@@ -2,7 +2,7 @@
 //! coordination, and the keep-lane / lane-change lateral rules (REFERENCE, Planner).
 
 use crate::neighbours::{Neighbours, Slot};
-use crate::params::{bound, Params};
+use crate::params::{bound, GraphTerm, Params};
 use crate::peers::Peer;
 use convoy_proto::{Lane, RoadInfo, TaskKind, VehicleState};
 
@@ -253,31 +253,42 @@ pub fn guard_speed(
         .reduce(f64::min)
 }
 
-/// G before rate limiting: the mean over the used slots of front w_f·(Δx − D), back
+/// G before rate limiting, from the used slots' errors: front w_f·(Δx − D), back
 /// w_b·(Δx + D), adjacent fronts w·(Δx − D/2), adjacent backs w·(Δx + D/2), Δx = x_n −
-/// x_ego. Joining or leaving neighbours that are not linked are skipped. 0 with none.
+/// x_ego; their mean, their sum, or shaped ([`GraphTerm`]). Joining or leaving
+/// neighbours that are not linked are skipped. 0 with none.
 pub fn graph_term(ego_x: f64, nb: &Neighbours, p: &Params) -> f64 {
     let d = p.d_safe;
-    let (sum, used) = nb
+    let (sum, weights, used) = nb
         .iter()
         .filter(|(_, n)| n.linked || !matches!(n.task, TaskKind::Join | TaskKind::Leave))
         .map(|(slot, n)| {
             let dx = n.x - ego_x;
             match slot {
-                Slot::Front => p.w_f * (dx - d),
-                Slot::Back => p.w_b * (dx + d),
-                Slot::FrontLeft => p.w_fl * (dx - d / 2.0),
-                Slot::FrontRight => p.w_fr * (dx - d / 2.0),
-                Slot::BackLeft => p.w_bl * (dx + d / 2.0),
-                Slot::BackRight => p.w_br * (dx + d / 2.0),
+                Slot::Front => (p.w_f, dx - d),
+                Slot::Back => (p.w_b, dx + d),
+                Slot::FrontLeft => (p.w_fl, dx - d / 2.0),
+                Slot::FrontRight => (p.w_fr, dx - d / 2.0),
+                Slot::BackLeft => (p.w_bl, dx + d / 2.0),
+                Slot::BackRight => (p.w_br, dx + d / 2.0),
             }
         })
-        .fold((0.0, 0u32), |(s, n), e| (s + e, n + 1));
-    if used == 0 {
-        0.0
-    } else {
-        finite_or(sum / f64::from(used), 0.0)
-    }
+        .fold((0.0, 0.0, 0u32), |(s, ws, n), (w, e)| {
+            (s + w * e, ws + w, n + 1)
+        });
+    let g = match p.graph_term {
+        _ if used == 0 => 0.0,
+        GraphTerm::Mean => sum / f64::from(used),
+        GraphTerm::Sum => sum,
+        GraphTerm::Shaped if weights > 0.0 => {
+            let e = sum / weights;
+            let linear = p.shaped_gain * weights * e.abs();
+            let brakeable = (2.0 * p.shaped_brake.max(0.0) * e.abs()).sqrt();
+            e.signum() * linear.min(brakeable)
+        }
+        GraphTerm::Shaped => 0.0,
+    };
+    finite_or(g, 0.0)
 }
 
 fn finite_or(x: f64, fallback: f64) -> f64 {
@@ -316,6 +327,12 @@ mod tests {
         };
         assert!(close(graph_term(100.0, &nb, &p), 2.5 / 4.0));
         assert_eq!(graph_term(100.0, &Neighbours::default(), &p), 0.0);
+        let summed = Params {
+            graph_term: GraphTerm::Sum,
+            ..p.clone()
+        };
+        assert!(close(graph_term(100.0, &nb, &summed), 2.5));
+        assert_eq!(graph_term(100.0, &Neighbours::default(), &summed), 0.0);
         // A joining neighbour without a same-lane link is skipped.
         let mut joiner = peer(9, 90.0, 2);
         joiner.task = TaskKind::Join;
@@ -325,6 +342,86 @@ mod tests {
             ..nb
         };
         assert!(close(graph_term(100.0, &nb, &p), 3.0 / 3.0));
+    }
+
+    #[test]
+    fn shaped_graph_term_is_linear_near_the_formation_and_brakeable_far_from_it() {
+        let p = Params {
+            graph_term: GraphTerm::Shaped,
+            ..Params::default()
+        };
+        // The slots of the mean test: Σ w·e = 2.5 over Σ w = 4.1, ē = 0.61 m; linear
+        // 4 · 4.1 · ē = 10 m/s, brakeable √(2 · 1.5 · ē) = 1.35 m/s.
+        let nb = Neighbours {
+            front: Some(peer(7, 112.0, 1)),
+            back: Some(peer(3, 91.0, 1)),
+            front_right: Some(peer(6, 103.0, 0)),
+            back_left: Some(peer(9, 90.0, 2)),
+            ..Neighbours::default()
+        };
+        let e: f64 = 2.5 / 4.1;
+        assert!(close(graph_term(100.0, &nb, &p), (3.0 * e).sqrt()));
+        // 1 mm behind its place: the linear branch, 4 · w_f · 0.001.
+        let near = Neighbours {
+            front: Some(peer(7, 110.001, 1)),
+            ..Neighbours::default()
+        };
+        assert!((graph_term(100.0, &near, &p) - 0.008).abs() < 1e-9);
+        // 20 m ahead of the one behind: slow down by √(2 · 1.5 · 10).
+        let far = Neighbours {
+            back: Some(peer(3, 80.0, 1)),
+            ..Neighbours::default()
+        };
+        assert!(close(graph_term(100.0, &far, &p), -(30.0f64).sqrt()));
+        assert_eq!(graph_term(100.0, &Neighbours::default(), &p), 0.0);
+    }
+
+    /// A follower starting `gap` m behind a leader that holds 25 m/s in its lane, moved
+    /// as planned: the closest it gets (m) and the first step after which its spacing
+    /// error stays below 0.01 m.
+    fn follow(law: GraphTerm, gap: f64) -> (f64, Option<usize>) {
+        let p = Params {
+            graph_term: law,
+            ..Params::default()
+        };
+        let (mut ego, mut pl, _) = setup(1);
+        let mut leader = peer(7, ego.x + gap, 1);
+        let (mut closest, mut settled) = (f64::INFINITY, None);
+        for step in 0..2000 {
+            let nb = Neighbours {
+                front: Some(leader.clone()),
+                ..Neighbours::default()
+            };
+            let plan = pl.step(&ego, &road(), &nb, &[], &[], &p);
+            ego.x = plan.x;
+            leader.x += 25.0 * p.dt;
+            let spacing = leader.x - ego.x;
+            closest = closest.min(spacing);
+            if (spacing - p.d_safe).abs() >= 0.01 {
+                settled = None;
+            } else if settled.is_none() {
+                settled = Some(step);
+            }
+        }
+        (closest, settled)
+    }
+
+    #[test]
+    fn the_shaped_law_closes_a_gap_without_overshoot_and_sooner() {
+        // 10 m too far back. The paper's law, rate-limited, overshoots into the 10 m
+        // spacing; the shaped one comes to it from behind and settles first.
+        let (closest_mean, settled_mean) = follow(GraphTerm::Mean, 20.0);
+        let (closest_shaped, settled_shaped) = follow(GraphTerm::Shaped, 20.0);
+        assert!(
+            closest_mean < 9.5,
+            "mean overshoots: closest {closest_mean}"
+        );
+        assert!(
+            closest_shaped > 10.0 - 0.01,
+            "shaped: closest {closest_shaped}"
+        );
+        let (m, s) = (settled_mean.unwrap(), settled_shaped.unwrap());
+        assert!(s < m, "shaped settles at step {s}, mean at {m}");
     }
 
     #[test]

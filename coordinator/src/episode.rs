@@ -7,6 +7,7 @@ use crate::fleet::{self, Fleet};
 use crate::memory::{self, MemoryPlan};
 use crate::results::{Recorder, RunMeta, Summary, WritebackSummary};
 use anyhow::{Context, Result};
+use convoy_agent::params::GraphTerm;
 use convoy_memory::MemoryClient;
 use convoy_node::{bus, BusConfig, Inbox, Malformed, Shutdown};
 use convoy_proto::{decode, encode, keys, Control, RunId, StepReport, Verdict};
@@ -32,6 +33,8 @@ pub struct EpisodeOptions {
     pub all_decide: bool,
     /// The safety additions beyond the paper (`--shield`); off reproduces the paper.
     pub shield: bool,
+    /// How the agents' graph term combines the neighbour errors (`--graph-term`).
+    pub graph_term: GraphTerm,
     pub sumo: Option<PathBuf>,
     /// Show the live progress line.
     pub progress: bool,
@@ -159,6 +162,8 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
             opts.ready_timeout.to_string(),
             "--shield".to_owned(),
             if opts.shield { "on" } else { "off" }.to_owned(),
+            "--graph-term".to_owned(),
+            opts.graph_term.as_str().to_owned(),
         ]);
         if opts.all_decide {
             args.push("--all-decide".to_owned());
@@ -263,6 +268,7 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
         backend: opts.backend.clone(),
         beacon_every: sc.run.beacon_every,
         shield: opts.shield,
+        graph_term: opts.graph_term.as_str().to_owned(),
     };
     recorder.count_malformed(malformed.get());
     let summary = recorder.finish(

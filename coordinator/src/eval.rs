@@ -111,6 +111,8 @@ pub struct EvalReport {
     /// finishes it).
     pub complete: bool,
     pub backend: String,
+    /// The flags every episode's `convoy run` got besides task, density, seed and folder.
+    pub run_args: Vec<String>,
     pub seeds: Vec<u64>,
     pub rows: Vec<Row>,
     pub crashed: Vec<EpisodeResult>,
@@ -371,8 +373,9 @@ pub fn markdown(r: &EvalReport) -> String {
         _ => format!("{} seeds", r.seeds.len()),
     };
     let mut s = format!(
-        "# convoy eval: {}, seeds {seeds}\n\n| task | env. vehicles | episodes | success | collisions | timeouts | crashed | mean speed (m/s) | mean position error (m) | mean completion steps | max completion steps | fallbacks | missed commands |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
-        r.backend
+        "# convoy eval: {}, seeds {seeds}\n\nEvery episode: `convoy run {}`.\n\n| task | env. vehicles | episodes | success | collisions | timeouts | crashed | mean speed (m/s) | mean position error (m) | mean completion steps | max completion steps | fallbacks | missed commands |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        r.backend,
+        r.run_args.join(" ")
     );
     for row in &r.rows {
         s.push_str(&format!(
@@ -614,6 +617,7 @@ pub fn eval(o: &EvalOptions, shutdown: &Shutdown) -> Result<EvalReport> {
     let mut report = EvalReport {
         complete: results.len() == all.len(),
         backend: o.backend.clone(),
+        run_args: o.run_args.clone(),
         seeds: o.seeds.clone(),
         rows: rows(&o.tasks, &densities, &results),
         crashed: results
@@ -750,6 +754,12 @@ mod tests {
         let md = markdown(&EvalReport {
             complete: true,
             backend: "rules".to_owned(),
+            run_args: vec![
+                "--llm".into(),
+                "rules".into(),
+                "--graph-term".into(),
+                "shaped".into(),
+            ],
             seeds: vec![1, 2, 3],
             rows,
             crashed: vec![result("join", 0, "crashed", None, None)],
@@ -757,6 +767,10 @@ mod tests {
             plots: Vec::new(),
         });
         assert!(md.contains("seeds 1-3"), "{md}");
+        assert!(
+            md.contains("Every episode: `convoy run --llm rules --graph-term shaped`."),
+            "{md}"
+        );
         assert!(
             md.contains(
                 "| join | 0 | 4 | 50.0 % | 0 | 1 | 1 | 24.00 | 0.500 | 400.0 | 500 | 4 | 0 |"

@@ -2,7 +2,8 @@
 
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
-use convoy_agent::cli::{Llm, LocalModeArg, ReasoningArgs, Switch};
+use convoy_agent::cli::{GraphTermArg, Llm, LocalModeArg, ReasoningArgs, Switch};
+use convoy_agent::params::GraphTerm;
 use convoy_agent::reasoning::local::check_model_file;
 use convoy_coordinator::memory::{MemoryArgs, MemoryPlan};
 use convoy_coordinator::{bench, episode, memory, new_run_id};
@@ -201,6 +202,11 @@ struct RunArgs {
     /// followers deciding); `off` reproduces the paper's setting.
     #[arg(long, value_enum, default_value = "on")]
     shield: Switch,
+    /// How the planner's graph term combines the neighbour errors: `mean` as the
+    /// authors' code (the paper's numbers), `sum` as the paper's equation (formations
+    /// settle sooner).
+    #[arg(long, value_enum, default_value = "mean")]
+    graph_term: GraphTermArg,
     /// Deadline for commands on ordinary steps, seconds.
     #[arg(long, default_value_t = 2.0)]
     step_deadline: f64,
@@ -520,6 +526,7 @@ fn memory_cmd(which: MemoryCmd, shutdown: &Shutdown) -> Result<std::process::Exi
                         ready_timeout: 60.0,
                         all_decide: false,
                         shield: true,
+                        graph_term: GraphTerm::Mean,
                         sumo: sumo.clone(),
                         progress: false,
                         memory: Some(plan.clone()),
@@ -710,6 +717,7 @@ fn run(args: RunArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
         ready_timeout: args.ready_timeout,
         all_decide: args.all_decide,
         shield: args.shield == Switch::On,
+        graph_term: args.graph_term.into(),
         sumo: args.sumo,
         progress: !args.quiet,
         memory: MemoryPlan::of(&args.memory, reasoning.memory()?.is_some()),

@@ -35,6 +35,10 @@ pub struct Summary {
     pub beacon_every: u32,
     /// The safety additions beyond the paper were on (`--shield`).
     pub shield: bool,
+    /// How the graph term combined the neighbour errors: `mean` (the authors' code) or
+    /// `sum` (the paper's equation); summaries from before the choice existed: `mean`.
+    #[serde(default = "mean")]
+    pub graph_term: String,
     pub success: bool,
     /// `success`, `collision`, `timeout` or `aborted`.
     pub verdict: String,
@@ -70,6 +74,10 @@ pub struct Summary {
     pub beacons_missed: u64,
     pub steps_per_s: f64,
     pub child_failures: Vec<String>,
+}
+
+fn mean() -> String {
+    "mean".to_owned()
 }
 
 /// The write-back of an episode.
@@ -124,6 +132,7 @@ pub struct RunMeta {
     pub backend: String,
     pub beacon_every: u32,
     pub shield: bool,
+    pub graph_term: String,
 }
 
 /// Writes a run's files as its reports arrive.
@@ -341,6 +350,7 @@ impl Recorder {
             backend: meta.backend.clone(),
             beacon_every: meta.beacon_every,
             shield: meta.shield,
+            graph_term: meta.graph_term.clone(),
             success: matches!(verdict, Verdict::Success),
             verdict: name.to_owned(),
             verdict_detail: detail,

@@ -31,9 +31,11 @@ fn plots_exist(out: &Path) {
 }
 
 /// Each task with `rules` on seed 1 ends in success, with its completion step, the
-/// task vehicle in the summary and the plots.
+/// task vehicle in the summary and the plots; with `--graph-term shaped` the escort
+/// formation settles in fewer steps than with the paper's law.
 #[test]
 fn join_leave_and_escort_succeed_with_rules() -> anyhow::Result<()> {
+    let mut escort_done = None;
     for task in ["join", "leave", "escort"] {
         let out = temp_dir(&format!("task-{task}"));
         let child = spawn_run(&["--llm", "rules", "--task", task, "--seed", "1"], &out)?;
@@ -65,9 +67,37 @@ fn join_leave_and_escort_succeed_with_rules() -> anyhow::Result<()> {
             rows.iter().find(|(_, t)| t != task)
         );
         assert!(stdout.contains("criterion held at step"), "{stdout}");
+        assert_eq!(s["graph_term"], "mean", "the paper's law by default: {s}");
         plots_exist(&out);
         let _ = std::fs::remove_dir_all(&out);
+        if task == "escort" {
+            escort_done = Some(done);
+        }
     }
+    let out = temp_dir("task-escort-shaped");
+    let args = [
+        "--llm",
+        "rules",
+        "--task",
+        "escort",
+        "--graph-term",
+        "shaped",
+    ];
+    let (code, stdout, stderr) =
+        wait_with_timeout(spawn_run(&args, &out)?, Duration::from_secs(180))?;
+    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    let s = summary(&out)?;
+    assert_eq!(
+        (&s["verdict"], &s["graph_term"]),
+        (&"success".into(), &"shaped".into()),
+        "{s}"
+    );
+    let (shaped, mean) = (s["completion_step"].as_u64(), escort_done);
+    assert!(
+        shaped.zip(mean).is_some_and(|(a, b)| a < b),
+        "escort settles at step {shaped:?} shaped, {mean:?} with the mean"
+    );
+    let _ = std::fs::remove_dir_all(&out);
     Ok(())
 }
 

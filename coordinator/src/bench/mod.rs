@@ -58,6 +58,7 @@ pub fn loop_bench(out: &Path, sumo: Option<PathBuf>, shutdown: &Shutdown) -> Res
             ready_timeout: 60.0,
             all_decide: false,
             shield: true,
+            graph_term: convoy_agent::params::GraphTerm::Mean,
             sumo: sumo.clone(),
             progress: false,
             memory: None,
