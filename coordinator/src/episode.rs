@@ -6,6 +6,7 @@
 use crate::fleet::{self, Fleet};
 use crate::memory::{self, MemoryPlan};
 use crate::results::{Recorder, RunMeta, Summary, WritebackSummary};
+use crate::status::StatusLine;
 use anyhow::{Context, Result};
 use convoy_agent::params::GraphTerm;
 use convoy_memory::MemoryClient;
@@ -13,7 +14,6 @@ use convoy_node::{bus, BusConfig, Inbox, Malformed, Shutdown};
 use convoy_proto::{decode, encode, keys, Control, RunId, StepReport, Verdict};
 use convoy_sumo_bridge::tasks::task_vehicle;
 use convoy_sumo_bridge::{locate::SumoBinaries, scenario::Scenario, traci};
-use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 use zenoh::Wait;
@@ -411,54 +411,35 @@ fn write_back(
 
 /// The live progress line on standard error.
 struct Progress {
-    enabled: bool,
-    tty: bool,
-    last: Instant,
+    line: StatusLine,
     started: Instant,
 }
 
 impl Progress {
     fn new(enabled: bool) -> Self {
         Self {
-            enabled,
-            tty: std::io::stderr().is_terminal(),
-            last: Instant::now() - Duration::from_secs(10),
+            line: StatusLine::new(enabled, Duration::from_millis(200), Duration::from_secs(5)),
             started: Instant::now(),
         }
     }
 
     fn update(&mut self, r: &StepReport, mean_speed: f64) {
-        let every = if self.tty { 200 } else { 5000 };
-        if !self.enabled || self.last.elapsed() < Duration::from_millis(every) {
+        if !self.line.due() {
             return;
         }
-        self.last = Instant::now();
         let lead = r.rows.iter().map(|row| row.x).fold(f64::NAN, f64::max);
         let rate = (r.step + 1) as f64 / self.started.elapsed().as_secs_f64().max(1e-9);
-        let line = format!(
+        self.line.draw(&format!(
             "step {:>6}  t {:>6.2} s  lead x {:>6.1} m  mean speed {:>5.2} m/s  {:>6.0} steps/s",
             r.step, r.time_s, lead, mean_speed, rate
-        );
-        let mut err = std::io::stderr();
-        if self.tty {
-            let _ = write!(err, "\r\x1b[2K{line}");
-        } else {
-            let _ = writeln!(err, "{line}");
-        }
-        let _ = err.flush();
+        ));
     }
 
     fn message(&mut self, text: &str) {
-        let mut err = std::io::stderr();
-        if self.tty && self.enabled {
-            let _ = write!(err, "\r\x1b[2K");
-        }
-        let _ = writeln!(err, "{text}");
+        self.line.message(text);
     }
 
     fn finish(&mut self) {
-        if self.tty && self.enabled {
-            let _ = writeln!(std::io::stderr());
-        }
+        self.line.finish();
     }
 }

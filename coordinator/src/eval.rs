@@ -9,12 +9,13 @@
 use crate::fleet::last_error;
 use crate::plots;
 use crate::results::{round, Summary};
+use crate::status::StatusLine;
 use anyhow::{Context, Result};
 use convoy_node::Shutdown;
 use convoy_sumo_bridge::scenario::TaskName;
 use serde::Serialize;
 use std::collections::VecDeque;
-use std::io::{IsTerminal, Write};
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::{mpsc, Arc, Mutex};
@@ -417,20 +418,16 @@ pub fn markdown(r: &EvalReport) -> String {
 
 /// The progress bar on standard error.
 struct Bar {
-    enabled: bool,
-    tty: bool,
+    line: StatusLine,
     total: usize,
     started: Instant,
-    last: Instant,
 }
 
 impl Bar {
     fn draw(&mut self, done: usize, fresh: usize, failed: usize, force: bool) {
-        let every = if self.tty { 500 } else { 30_000 };
-        if !self.enabled || (!force && self.last.elapsed() < Duration::from_millis(every)) {
+        if !force && !self.line.due() {
             return;
         }
-        self.last = Instant::now();
         let elapsed = self.started.elapsed().as_secs_f64();
         let left = self.total - done;
         let eta = if fresh > 0 {
@@ -440,28 +437,17 @@ impl Bar {
         };
         let width = 30;
         let filled = (done * width).checked_div(self.total).unwrap_or(width);
-        let line = format!(
+        self.line.draw(&format!(
             "[{}{}] {done}/{} episodes, {failed} not successful  elapsed {}  ETA {eta}",
             "#".repeat(filled),
             ".".repeat(width - filled),
             self.total,
             fmt_secs(elapsed)
-        );
-        let mut err = std::io::stderr();
-        if self.tty {
-            let _ = write!(err, "\r\x1b[2K{line}");
-        } else {
-            let _ = writeln!(err, "{line}");
-        }
-        let _ = err.flush();
+        ));
     }
 
     fn say(&self, text: &str) {
-        let mut err = std::io::stderr();
-        if self.tty && self.enabled {
-            let _ = write!(err, "\r\x1b[2K");
-        }
-        let _ = writeln!(err, "{text}");
+        self.line.message(text);
     }
 }
 
@@ -512,11 +498,13 @@ pub fn eval(o: &EvalOptions, shutdown: &Shutdown) -> Result<EvalReport> {
         .with_context(|| format!("cannot open {}", o.out.join("episodes.jsonl").display()))?;
     let jobs = o.jobs.max(1).min(queue.len().max(1));
     let mut bar = Bar {
-        enabled: o.progress,
-        tty: std::io::stderr().is_terminal(),
+        line: StatusLine::new(
+            o.progress,
+            Duration::from_millis(500),
+            Duration::from_secs(30),
+        ),
         total: all.len(),
         started,
-        last: Instant::now() - Duration::from_secs(60),
     };
     if !results.is_empty() {
         bar.say(&format!(
@@ -595,7 +583,7 @@ pub fn eval(o: &EvalOptions, shutdown: &Shutdown) -> Result<EvalReport> {
                 }
                 results.push(r);
                 // A terminal sees every episode; a log a line every 30 s.
-                let tty = bar.tty;
+                let tty = bar.line.tty();
                 bar.draw(results.len(), fresh, not_ok(&results), tty);
             }
             Err(mpsc::RecvTimeoutError::Timeout) => {
@@ -608,9 +596,7 @@ pub fn eval(o: &EvalOptions, shutdown: &Shutdown) -> Result<EvalReport> {
         let _ = w.join();
     }
     bar.draw(results.len(), fresh, not_ok(&results), true);
-    if bar.enabled && bar.tty {
-        eprintln!();
-    }
+    bar.line.finish();
     results.sort_by(|a, b| {
         (a.task.as_str(), a.env_vehicles, a.seed).cmp(&(b.task.as_str(), b.env_vehicles, b.seed))
     });

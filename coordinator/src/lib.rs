@@ -10,6 +10,7 @@
 //! - [`memory`]: the run's memory service, the write-back policy, `convoy memory`.
 //! - [`plots`]: the plots of a run and of an evaluation (PNG and SVG).
 //! - [`eval`]: `convoy eval`: many episodes in parallel, the table, the distributions.
+//! - [`status`]: the live status line of a run and of an evaluation.
 //! - [`bench`]: `convoy bench loop`.
 
 pub mod bench;
@@ -19,6 +20,7 @@ pub mod fleet;
 pub mod memory;
 pub mod plots;
 pub mod results;
+pub mod status;
 
 use convoy_proto::RunId;
 
