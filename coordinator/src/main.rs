@@ -179,8 +179,8 @@ struct RunArgs {
     /// the seed).
     #[arg(long)]
     task_vehicle: Option<convoy_proto::VehicleId>,
-    /// Number of environment vehicles (default 20 for avoid; join, leave and escort run
-    /// without, as in the paper).
+    /// Number of environment vehicles (default: the scenario's, else 20 for avoid; join,
+    /// leave and escort run without, as in the paper).
     #[arg(long)]
     env_vehicles: Option<u32>,
     #[arg(long)]
@@ -649,7 +649,7 @@ fn run(args: RunArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
     }
     match args.env_vehicles {
         Some(n) => sc.traffic.env_vehicles = n,
-        None if args.scenario.is_none() && sc.task.kind != TaskName::Avoid => {
+        None if !sc.traffic.env_vehicles_given && sc.task.kind != TaskName::Avoid => {
             sc.traffic.env_vehicles = 0;
         }
         None => {}

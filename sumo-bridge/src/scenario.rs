@@ -146,7 +146,13 @@ impl Convoy {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Traffic {
+    /// Default 20; a join, leave or escort scenario that does not give it runs without
+    /// (the paper's set-up; see [`Traffic::env_vehicles_given`]).
     pub env_vehicles: u32,
+    /// Whether `env_vehicles` was given (by the file, or set by the caller): without it,
+    /// `convoy run` takes 0 for join, leave and escort. Not a file field.
+    #[serde(skip)]
+    pub env_vehicles_given: bool,
     /// Max-speed classes and their probabilities: `[[20.0, 0.6], [22.0, 0.3], [25.0, 0.1]]`.
     pub max_speeds: Vec<[f64; 2]>,
     /// Smallest front-to-front distance to any vehicle in the same lane at insertion, m.
@@ -164,6 +170,7 @@ impl Default for Traffic {
     fn default() -> Self {
         Self {
             env_vehicles: 20,
+            env_vehicles_given: false,
             max_speeds: vec![[20.0, 0.6], [22.0, 0.3], [25.0, 0.1]],
             min_clearance: 25.0,
             max_depart_delay: 0.0,
@@ -353,13 +360,19 @@ impl Scenario {
 
     /// Parses TOML text and validates it.
     pub fn from_toml(text: &str) -> Result<Self> {
-        let scenario: Scenario = toml::from_str(text).map_err(|e| ScenarioError::Parse {
+        let mut scenario: Scenario = toml::from_str(text).map_err(|e| ScenarioError::Parse {
             path: PathBuf::from("<text>"),
             message: e.message().to_owned()
                 + &e.span()
                     .map(|s| format!(" (at byte {})", s.start))
                     .unwrap_or_default(),
         })?;
+        // The text parsed as a scenario, so it is a table.
+        scenario.traffic.env_vehicles_given = text
+            .parse::<toml::Table>()
+            .ok()
+            .and_then(|t| t.get("traffic")?.get("env_vehicles").cloned())
+            .is_some();
         scenario.validate()?;
         Ok(scenario)
     }
@@ -789,7 +802,23 @@ mod tests {
     fn round_trips_through_toml() {
         let mut s = Scenario::default();
         s.traffic.env_vehicles = 30;
+        s.traffic.env_vehicles_given = true;
         s.run.seed = 9;
         assert_eq!(Scenario::from_toml(&s.to_toml()).unwrap(), s);
+    }
+
+    #[test]
+    fn a_file_says_whether_it_gives_the_environment_vehicles() {
+        let silent = Scenario::from_toml("[task]\nkind = \"join\"\n").unwrap();
+        assert_eq!(
+            (
+                silent.traffic.env_vehicles,
+                silent.traffic.env_vehicles_given
+            ),
+            (20, false)
+        );
+        let given = Scenario::from_toml("[traffic]\nenv_vehicles = 20\n").unwrap();
+        assert!(given.traffic.env_vehicles_given);
+        assert!(!Scenario::default().traffic.env_vehicles_given);
     }
 }
