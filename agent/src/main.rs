@@ -47,7 +47,7 @@ struct Args {
     #[arg(long, value_enum, default_value = "on")]
     shield: Switch,
     /// How the graph term combines the neighbour errors: `mean` as the authors' code,
-    /// `sum` as the paper's equation.
+    /// `sum` as the paper's equation, `shaped` ours (no overshoot, settles soonest).
     #[arg(long, value_enum, default_value = "mean")]
     graph_term: GraphTermArg,
 }
