@@ -3,7 +3,8 @@
 
 use convoy_node::{bus, BusConfig, BusError, Inbox, Malformed};
 use convoy_proto::{
-    decode, encode, keys, Command, Control, Fleet, Perception, Ready, RunId, V2v, VehicleId,
+    decode, encode, keys, Claim, ClaimReply, Command, Control, Fleet, Perception, Ready, RunId,
+    V2v, VehicleId,
 };
 use std::time::{Duration, Instant};
 use zenoh::{pubsub::Publisher, sample::SampleKind, Session, Wait};
@@ -40,9 +41,78 @@ fn zerr(e: impl std::fmt::Display) -> BusError {
     BusError::Zenoh(e.to_string())
 }
 
+/// Opens the agent's Zenoh session.
+pub fn connect(config: &BusConfig) -> Result<Session, BusError> {
+    config.open()
+}
+
+/// How a claim ended.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ClaimOutcome {
+    Granted(VehicleId),
+    /// Every CAV of the run is held.
+    NoneLeft(Vec<VehicleId>),
+    /// No bridge answered in time.
+    NoBridge,
+}
+
+/// This process as a claimant: its host name (a container's is its id, kept across a
+/// restart in place) and its process id (1 in a container; tells processes on one host
+/// apart).
+pub fn claimant() -> String {
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|h| h.trim().to_owned())
+        .ok()
+        .filter(|h| !h.is_empty())
+        .unwrap_or_else(|| "localhost".to_owned());
+    format!("{host}:{}", std::process::id())
+}
+
+/// Asks the bridge for a free CAV id of the run until it grants one, says none is left,
+/// or `timeout` passes. A `Wait` answer (the id this claimant held is still live) is
+/// asked again.
+pub fn claim(
+    session: &Session,
+    run: &RunId,
+    claimant: &str,
+    timeout: Duration,
+) -> Result<ClaimOutcome, BusError> {
+    let deadline = Instant::now() + timeout;
+    let request = encode(&Claim {
+        claimant: claimant.to_owned(),
+    });
+    let mut said_wait = false;
+    while Instant::now() < deadline {
+        let replies = session
+            .get(keys::claim(run))
+            .payload(request.clone())
+            .timeout(Duration::from_millis(500))
+            .wait()
+            .map_err(zerr)?;
+        while let Ok(reply) = replies.recv() {
+            let Ok(sample) = reply.result() else {
+                continue;
+            };
+            match decode::<ClaimReply>(&sample.payload().to_bytes()) {
+                Ok(ClaimReply::Wait(why)) => {
+                    if !said_wait {
+                        tracing::info!(%why, "claim: waiting");
+                        said_wait = true;
+                    }
+                }
+                Ok(ClaimReply::Granted(id)) => return Ok(ClaimOutcome::Granted(id)),
+                Ok(ClaimReply::NoneLeft { cavs }) => return Ok(ClaimOutcome::NoneLeft(cavs)),
+                Err(e) => tracing::warn!(%e, "malformed claim reply"),
+            }
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    Ok(ClaimOutcome::NoBridge)
+}
+
 impl AgentBus {
-    pub fn open(config: &BusConfig, run: &RunId, id: &VehicleId) -> Result<Self, BusError> {
-        let session = config.open()?;
+    /// Declares vehicle `id`'s subscribers and publishers on `session`.
+    pub fn open(session: Session, run: &RunId, id: &VehicleId) -> Result<Self, BusError> {
         let inbox = Inbox::new();
         let malformed = Malformed::default();
         let mut subs = Vec::new();

@@ -16,8 +16,10 @@
 //! - [`memory`]: few-shot examples from the shared memory, zero-shot when it is away.
 //! - [`bus`]: the agent's Zenoh adapter (the only I/O).
 //! - [`node`]: the step loop gluing bus and brain.
-//! - [`cli`]: the reasoning flags, shared with `convoy run`.
+//! - [`cli`]: the backend built from the reasoning flags (`convoy-config`).
+//! - [`bench`]: `convoy-agent bench-llm`, the local model's decision latency.
 
+pub mod bench;
 pub mod brain;
 pub mod bus;
 pub mod cli;

@@ -1,33 +1,39 @@
-//! `convoy-agent --id vehN`: one CAV. Normally started by `convoy run`.
+//! `convoy-agent --id vehN` (or `--claim`): one CAV. Normally started by `convoy run`
+//! or as a replica of the compose fleet's `agent` service.
 
 use anyhow::Context;
-use clap::Parser;
-use convoy_agent::cli::{GraphTermArg, ReasoningArgs, Switch};
+use clap::{Parser, Subcommand};
+use convoy_agent::bus::{self, ClaimOutcome};
 use convoy_agent::{params::Params, AgentConfig};
-use convoy_node::{BusConfig, Shutdown};
+use convoy_config::{GraphTerm, LocalMode, ReasoningArgs, Switch};
+use convoy_node::{BusArgs, BusConfig, Shutdown};
 use convoy_proto::{RunId, VehicleId};
 use std::path::PathBuf;
 use std::time::Duration;
 
 /// One convoy vehicle over Zenoh.
 #[derive(Debug, Parser)]
-#[command(name = "convoy-agent", version)]
+#[command(
+    name = "convoy-agent",
+    version,
+    args_override_self = true,
+    args_conflicts_with_subcommands = true
+)]
 struct Args {
+    #[command(subcommand)]
+    cmd: Option<Cmd>,
     /// This vehicle's id, as in the scenario (`veh3`).
+    #[arg(long, required_unless_present_any = ["claim"], conflicts_with = "claim")]
+    id: Option<VehicleId>,
+    /// Ask the bridge for a free CAV id of the run instead of `--id` (identical
+    /// replicas of a fleet; a restarted replica gets its predecessor's id back).
     #[arg(long)]
-    id: VehicleId,
+    claim: bool,
     /// Run id: scopes every key expression.
     #[arg(long, env = "CONVOY_RUN")]
-    run: RunId,
-    /// Zenoh endpoints to connect to.
-    #[arg(long, env = "CONVOY_CONNECT", value_delimiter = ',')]
-    connect: Vec<String>,
-    /// Zenoh endpoints to listen on (default: an ephemeral loopback port).
-    #[arg(long, value_delimiter = ',')]
-    listen: Vec<String>,
-    /// Zenoh configuration file (JSON5), handed to Zenoh as is.
-    #[arg(long, env = "CONVOY_ZENOH_CONFIG")]
-    zenoh_config: Option<PathBuf>,
+    run: Option<RunId>,
+    #[command(flatten)]
+    bus: BusArgs,
     #[command(flatten)]
     reasoning: ReasoningArgs,
     /// Publish a beacon every N steps (must match the bridge; default: the bridge's).
@@ -36,7 +42,7 @@ struct Args {
     /// Longest wait for the roster's beacons in a step, seconds.
     #[arg(long, default_value_t = 1.5)]
     beacon_timeout: f64,
-    /// Longest wait for the bridge at start, seconds.
+    /// Longest wait for the bridge at start (its claim and fleet queries), seconds.
     #[arg(long, default_value_t = 60.0)]
     fleet_timeout: f64,
     /// Every CAV decides on decision steps, not only lane leaders.
@@ -49,7 +55,29 @@ struct Args {
     /// How the graph term combines the neighbour errors: `mean` as the authors' code,
     /// `sum` as the paper's equation, `shaped` ours (no overshoot, settles soonest).
     #[arg(long, value_enum, default_value = "mean")]
-    graph_term: GraphTermArg,
+    graph_term: GraphTerm,
+}
+
+#[derive(Debug, Subcommand)]
+enum Cmd {
+    /// Decision latency of the local model on recorded scenes (`convoy bench llm`).
+    BenchLlm {
+        /// Print the figures as JSON.
+        #[arg(long)]
+        json: bool,
+        /// The local model file (default: the setup's).
+        #[arg(long, env = "CONVOY_LOCAL_MODEL")]
+        model: Option<PathBuf>,
+        /// How the model answers.
+        #[arg(long, value_enum, default_value = "score")]
+        local_mode: LocalMode,
+        /// llama.cpp threads.
+        #[arg(long, default_value_t = 1)]
+        llm_threads: u32,
+        /// Passes over the recorded scenes.
+        #[arg(long, default_value_t = 2)]
+        rounds: usize,
+    },
 }
 
 fn main() -> std::process::ExitCode {
@@ -64,34 +92,73 @@ fn main() -> std::process::ExitCode {
 }
 
 fn real_main() -> anyhow::Result<()> {
-    let args = Args::parse();
+    let args: Args = convoy_node::args::parse();
+    if let Some(Cmd::BenchLlm {
+        json,
+        model,
+        local_mode,
+        llm_threads,
+        rounds,
+    }) = args.cmd
+    {
+        let model = model.unwrap_or_else(convoy_config::model::default_model_path);
+        convoy_config::model::check_model_file(&model, true)?;
+        let figures = convoy_agent::bench::llm::llm_bench(&model, local_mode, llm_threads, rounds)?;
+        if json {
+            println!("{}", serde_json::to_string(&figures)?);
+        } else {
+            println!("{}", serde_json::to_string_pretty(&figures)?);
+        }
+        return Ok(());
+    }
     let secs = |name: &str, s: f64| {
         Duration::try_from_secs_f64(s).with_context(|| format!("--{name} {s}: not a duration"))
     };
-    let mut backend = args.reasoning.backend(&args.id)?;
+    let run = args.run.context("--run (or CONVOY_RUN) is required")?;
+    let fleet_timeout = secs("fleet-timeout", args.fleet_timeout)?;
+    let memory = args.reasoning.memory()?;
+    let shutdown = Shutdown::on_signals().context("cannot install signal handlers")?;
+    let session = bus::connect(&BusConfig::from(args.bus))?;
+    let id = match args.id {
+        Some(id) => id,
+        None => {
+            let claimant = bus::claimant();
+            match bus::claim(&session, &run, &claimant, fleet_timeout)? {
+                ClaimOutcome::Granted(id) => {
+                    tracing::info!(vehicle = %id, %claimant, "claimed");
+                    id
+                }
+                ClaimOutcome::NoneLeft(cavs) => anyhow::bail!(
+                    "no CAV id left to claim: run {run}'s CAVs ({}) are all held by other agents",
+                    cavs.iter()
+                        .map(VehicleId::as_str)
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+                ClaimOutcome::NoBridge => anyhow::bail!(
+                    "no bridge of run {run} answered a claim within {fleet_timeout:?}"
+                ),
+            }
+        }
+    };
+    let mut backend = convoy_agent::cli::backend(&args.reasoning, &id)?;
     let config = AgentConfig {
-        id: args.id,
-        run: args.run,
-        bus: BusConfig {
-            listen: args.listen,
-            connect: args.connect,
-            zenoh_config: args.zenoh_config,
-        },
+        id,
+        run,
         beacon_every: args.beacon_every,
         beacon_timeout: secs("beacon-timeout", args.beacon_timeout)?,
-        fleet_timeout: secs("fleet-timeout", args.fleet_timeout)?,
+        fleet_timeout,
         all_decide: args.all_decide,
         params: Params {
             longitudinal_guard: args.shield == Switch::On,
             guard_followers: args.shield == Switch::On,
-            graph_term: args.graph_term.into(),
+            graph_term: args.graph_term,
             ..Params::default()
         },
-        log_prompts: args.reasoning.prompt_logging(),
-        memory: args.reasoning.memory()?,
+        log_prompts: args.reasoning.log_prompts,
+        memory,
     };
-    let shutdown = Shutdown::on_signals().context("cannot install signal handlers")?;
-    let exit = convoy_agent::run(config, backend.as_mut(), shutdown)?;
+    let exit = convoy_agent::run(session, config, backend.as_mut(), shutdown)?;
     tracing::info!(?exit, "agent done");
     Ok(())
 }

@@ -12,7 +12,7 @@
 
 use crate::reasoning::model::ExampleSource;
 use crate::reasoning::prompt::Example;
-use convoy_memory::MemoryClient;
+use convoy_memory_client::MemoryClient;
 use convoy_proto::{RetrieveRequest, TaskKind};
 
 /// An [`ExampleSource`] over a [`MemoryClient`].

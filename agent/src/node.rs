@@ -9,8 +9,8 @@ use crate::memory::MemoryExamples;
 use crate::params::Params;
 use crate::peers::PeerTable;
 use crate::policy::{Backend, Decision, Scene};
-use convoy_memory::MemoryClient;
-use convoy_node::{BusConfig, BusError, Shutdown};
+use convoy_memory_client::MemoryClient;
+use convoy_node::{BusError, Shutdown};
 use convoy_proto::{
     AgentHealth, Beacon, ChatMessage, Command, Control, DecisionRecord, Perception, PromptLog,
     Ready, RunId, V2v, VehicleId,
@@ -24,7 +24,6 @@ use tracing::{info, warn};
 pub struct AgentConfig {
     pub id: VehicleId,
     pub run: RunId,
-    pub bus: BusConfig,
     /// Beacon period in steps; `None` takes the bridge's.
     pub beacon_every: Option<u32>,
     /// Longest wait for the roster's beacons in a step.
@@ -40,33 +39,15 @@ pub struct AgentConfig {
     pub memory: Option<MemorySettings>,
 }
 
-/// How an agent asks the shared memory.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct MemorySettings {
-    /// Examples per decision (k).
-    pub few_shot: u32,
-    /// Longest wait for the memory's answer; past it the decision goes zero-shot.
-    pub timeout: Duration,
-}
+pub use convoy_config::{MemorySettings, PromptLogging};
 
-/// How decision records carry the prompt (`--log-prompts`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum PromptLogging {
-    /// The messages as sent.
-    #[default]
-    Full,
-    /// Their sha256 only.
-    Hash,
-}
-
-impl PromptLogging {
-    pub fn log(self, prompt: Option<Vec<ChatMessage>>) -> Option<PromptLog> {
-        let prompt = prompt?;
-        Some(match self {
-            PromptLogging::Full => PromptLog::Full(prompt),
-            PromptLogging::Hash => PromptLog::Hash(prompt_hash(&prompt)),
-        })
-    }
+/// The prompt as the decision log keeps it under `logging`.
+pub fn log_prompt(logging: PromptLogging, prompt: Option<Vec<ChatMessage>>) -> Option<PromptLog> {
+    let prompt = prompt?;
+    Some(match logging {
+        PromptLogging::Full => PromptLog::Full(prompt),
+        PromptLogging::Hash => PromptLog::Hash(prompt_hash(&prompt)),
+    })
 }
 
 /// sha256 over the messages, each as `role\ncontent\n`, in hex.
@@ -125,13 +106,14 @@ pub enum Exit {
     CoordinatorGone,
 }
 
-/// Runs one agent until shutdown.
+/// Runs one agent on an open session until shutdown.
 pub fn run(
+    session: zenoh::Session,
     cfg: AgentConfig,
     backend: &mut dyn Backend,
     shutdown: Shutdown,
 ) -> Result<Exit, AgentError> {
-    let mut bus = AgentBus::open(&cfg.bus, &cfg.run, &cfg.id)?;
+    let mut bus = AgentBus::open(session, &cfg.run, &cfg.id)?;
     let fleet = bus
         .fleet(cfg.fleet_timeout)?
         .ok_or_else(|| AgentError::NoBridge {
@@ -382,7 +364,7 @@ impl Agent {
                 source: t.source,
                 fallback_reason: t.fallback_reason,
                 response: t.response,
-                prompt: log_prompts.log(t.prompt),
+                prompt: log_prompt(log_prompts, t.prompt),
                 prompt_tokens: t.prompt_tokens,
                 completion_tokens: t.completion_tokens,
                 llm_calls: t.llm_calls,

@@ -128,33 +128,7 @@ impl Default for Params {
     }
 }
 
-/// How the graph term G combines the weighted errors of the used neighbour slots
-/// (REFERENCE, "Where the paper and the code differ").
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum GraphTerm {
-    /// The mean over the used slots, as the authors' code does.
-    #[default]
-    Mean,
-    /// The plain sum, as the paper writes it: a CAV with more neighbours is pulled
-    /// harder, so formations with several adjacent-lane links settle sooner.
-    Sum,
-    /// Not in the paper: the weighted mean error ē = Σ w·e / Σ w (in metres), driven at
-    /// G = sign(ē)·min(k·Σw·|ē|, √(2·a·|ē|)) with k = `shaped_gain`, a = `shaped_brake`.
-    /// Far from the formation the speed offset is one the CAV can still take back at
-    /// a m/s² before the error closes, so the rate-limited G does not overshoot; near
-    /// it the gain is k times the sum's. Formations settle in a third of the steps.
-    Shaped,
-}
-
-impl GraphTerm {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            GraphTerm::Mean => "mean",
-            GraphTerm::Sum => "sum",
-            GraphTerm::Shaped => "shaped",
-        }
-    }
-}
+pub use convoy_config::GraphTerm;
 
 impl Params {
     /// Lower bound of G, m/s: `-desired_speed` (REFERENCE).

@@ -1,22 +1,35 @@
-//! `convoy run`: one episode over a local fleet of processes. The coordinator listens on
-//! a loopback Zenoh endpoint, starts the bridge and one agent per CAV connected to it,
-//! shows a live progress line, records every step report, and ends with a verdict
-//! whatever happens to its children.
+//! `convoy run`: one episode over a fleet of processes, to its verdict. A local fleet
+//! is started here: the coordinator listens on a loopback Zenoh endpoint and starts the
+//! memory (when the run uses it), the bridge and one agent per CAV connected to it. A
+//! deployed fleet (the compose fleet) is started elsewhere: the coordinator connects to
+//! its bus and waits for it. Either way it shows a live progress line, records every
+//! step report, and ends with a verdict whatever happens to the processes.
 
 use crate::fleet::{self, Fleet};
 use crate::memory::{self, MemoryPlan};
 use crate::results::{Recorder, RunMeta, Summary, WritebackSummary};
 use crate::status::StatusLine;
 use anyhow::{Context, Result};
-use convoy_agent::params::GraphTerm;
-use convoy_memory::MemoryClient;
+use convoy_config::GraphTerm;
+use convoy_memory_client::MemoryClient;
 use convoy_node::{bus, BusConfig, Inbox, Malformed, Shutdown};
 use convoy_proto::{decode, encode, keys, Control, RunId, StepReport, Verdict};
 use convoy_sumo_bridge::tasks::task_vehicle;
-use convoy_sumo_bridge::{locate::SumoBinaries, scenario::Scenario, traci};
-use std::path::PathBuf;
+use convoy_sumo_bridge::{locate::SumoBinaries, scenario::Scenario};
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
-use zenoh::Wait;
+use zenoh::{sample::SampleKind, Wait};
+
+/// Where an episode's processes come from.
+#[derive(Debug, Clone)]
+pub enum FleetMode {
+    /// Children of this process, on a loopback endpoint it listens on; every one of
+    /// them (and the coordinator's own session) gets the Zenoh configuration file, if
+    /// one is given, under the endpoints.
+    Local { zenoh_config: Option<PathBuf> },
+    /// Started elsewhere (the compose fleet), on this bus: nothing is started here.
+    Deployed { bus: BusConfig },
+}
 
 /// The options of one episode.
 #[derive(Debug, Clone)]
@@ -40,8 +53,70 @@ pub struct EpisodeOptions {
     pub progress: bool,
     /// The run's shared memory; `None`: no memory service.
     pub memory: Option<MemoryPlan>,
+    /// The agents ask the memory for few-shot examples.
+    pub retrieves: bool,
     /// The episode's number, recorded in the experiences it writes back.
     pub episode: u32,
+    pub fleet: FleetMode,
+}
+
+impl EpisodeOptions {
+    /// A local episode of `scenario` with the default deadlines, no memory and no
+    /// progress line (seeding, benchmarks).
+    pub fn local(scenario: Scenario, backend: &str, agent_args: Vec<String>, out: PathBuf) -> Self {
+        Self {
+            scenario,
+            backend: backend.to_owned(),
+            agent_args,
+            out,
+            run_id: crate::new_run_id(),
+            step_deadline: 2.0,
+            decision_deadline: 120.0,
+            ready_timeout: 60.0,
+            all_decide: false,
+            shield: true,
+            graph_term: GraphTerm::Mean,
+            sumo: None,
+            progress: false,
+            memory: None,
+            retrieves: false,
+            episode: 0,
+            fleet: FleetMode::Local { zenoh_config: None },
+        }
+    }
+
+    /// The bridge's flags besides run, bus, scenario, work folder and SUMO binary: the
+    /// same for a local and a deployed bridge.
+    pub fn bridge_args(&self) -> Vec<String> {
+        vec![
+            "--step-deadline".to_owned(),
+            self.step_deadline.to_string(),
+            "--decision-deadline".to_owned(),
+            self.decision_deadline.to_string(),
+            "--ready-timeout".to_owned(),
+            self.ready_timeout.to_string(),
+        ]
+    }
+
+    /// Every agent's flags besides run, bus and id: the same for a local agent and a
+    /// replica of the compose fleet.
+    pub fn agent_args(&self) -> Vec<String> {
+        let mut args = vec![
+            "--beacon-every".to_owned(),
+            self.scenario.run.beacon_every.to_string(),
+            "--fleet-timeout".to_owned(),
+            self.ready_timeout.to_string(),
+            "--shield".to_owned(),
+            if self.shield { "on" } else { "off" }.to_owned(),
+            "--graph-term".to_owned(),
+            self.graph_term.as_str().to_owned(),
+        ];
+        if self.all_decide {
+            args.push("--all-decide".to_owned());
+        }
+        args.extend(self.agent_args.iter().cloned());
+        args
+    }
 }
 
 /// What an episode produced.
@@ -54,15 +129,114 @@ pub struct EpisodeOutcome {
     pub plots: Vec<PathBuf>,
 }
 
+/// What reaches the coordinator's loop.
+enum Event {
+    Report(Box<StepReport>),
+    /// The bridge's liveliness token appeared (`true`) or went away.
+    Bridge(bool),
+}
+
+/// The coordinator's bus: its session and what it listens to.
+struct CoordinatorBus {
+    session: zenoh::Session,
+    inbox: Inbox<Event>,
+    malformed: Malformed,
+    /// The endpoint a local fleet connects to.
+    endpoint: Option<String>,
+    control: zenoh::pubsub::Publisher<'static>,
+    _token: zenoh::liveliness::LivelinessToken,
+    _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
+}
+
+fn zerr(e: impl std::fmt::Display) -> anyhow::Error {
+    anyhow::anyhow!("zenoh: {e}")
+}
+
+impl CoordinatorBus {
+    /// Opens the session (listening on a free loopback port for a local fleet), declares
+    /// the coordinator's token and the control publisher, and watches the bridge. The
+    /// reports are subscribed to by [`CoordinatorBus::subscribe_reports`]: the bridge
+    /// starts step 0 only once they are.
+    fn open(opts: &EpisodeOptions) -> Result<Self> {
+        let (config, endpoint) = match &opts.fleet {
+            FleetMode::Local { zenoh_config } => {
+                let port = bus::free_port().context("no free port for Zenoh")?;
+                let endpoint = format!("tcp/127.0.0.1:{port}");
+                let config = BusConfig {
+                    mode: Some("peer".to_owned()),
+                    listen: vec![endpoint.clone()],
+                    connect: Vec::new(),
+                    zenoh_config: zenoh_config.clone(),
+                };
+                (config, Some(endpoint))
+            }
+            FleetMode::Deployed { bus } => (bus.clone(), None),
+        };
+        let session = config.open()?;
+        let run = &opts.run_id;
+        let token = session
+            .liveliness()
+            .declare_token(keys::coordinator_alive(run))
+            .wait()
+            .map_err(zerr)?;
+        let inbox: Inbox<Event> = Inbox::new();
+        let tx = inbox.sender();
+        let bridge = session
+            .liveliness()
+            .declare_subscriber(keys::bridge_alive(run))
+            .history(true)
+            .callback(move |s| {
+                let _ = tx.send(Event::Bridge(s.kind() == SampleKind::Put));
+            })
+            .wait()
+            .map_err(zerr)?;
+        let control = bus::step_publisher(&session, keys::control(run))?;
+        Ok(Self {
+            session,
+            inbox,
+            malformed: Malformed::default(),
+            endpoint,
+            control,
+            _token: token,
+            _subscribers: vec![bridge],
+        })
+    }
+
+    fn subscribe_reports(&mut self, run: &RunId) -> Result<()> {
+        let (tx, bad) = (self.inbox.sender(), self.malformed.clone());
+        let reports = self
+            .session
+            .declare_subscriber(keys::report(run))
+            .callback(
+                move |s| match decode::<StepReport>(&s.payload().to_bytes()) {
+                    Ok(r) => {
+                        let _ = tx.send(Event::Report(Box::new(r)));
+                    }
+                    Err(e) => bad.count(s.key_expr().as_str(), &e),
+                },
+            )
+            .wait()
+            .map_err(zerr)?;
+        self._subscribers.push(reports);
+        Ok(())
+    }
+}
+
 /// Runs one episode to its verdict.
 pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<EpisodeOutcome> {
     let started = Instant::now();
-    let sumo = SumoBinaries::locate(opts.sumo.as_deref())?;
-    let sc = &opts.scenario;
     let opts = &EpisodeOptions {
         out: std::path::absolute(&opts.out)
             .with_context(|| format!("bad results folder {}", opts.out.display()))?,
         ..opts.clone()
+    };
+    let sc = &opts.scenario;
+    let local = matches!(opts.fleet, FleetMode::Local { .. });
+    // A local bridge needs SUMO here: refuse before anything starts.
+    let sumo = if local {
+        Some(SumoBinaries::locate(opts.sumo.as_deref())?)
+    } else {
+        None
     };
     std::fs::create_dir_all(&opts.out)
         .with_context(|| format!("cannot create the results folder {}", opts.out.display()))?;
@@ -70,173 +244,59 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
     std::fs::write(&scenario_path, sc.to_toml())
         .with_context(|| format!("cannot write {}", scenario_path.display()))?;
     let mut recorder = Recorder::create(&opts.out)?;
-
-    // The bus: we listen, everyone connects to us.
-    let port = traci::free_port().context("no free port for Zenoh")?;
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let session = BusConfig {
-        listen: vec![endpoint.clone()],
-        ..BusConfig::default()
-    }
-    .open()?;
+    let mut bus = CoordinatorBus::open(opts)?;
     let run = &opts.run_id;
-    let _token = session
-        .liveliness()
-        .declare_token(keys::coordinator_alive(run))
-        .wait()
-        .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
-    let inbox: Inbox<StepReport> = Inbox::new();
-    let malformed = Malformed::default();
-    let (tx, bad) = (inbox.sender(), malformed.clone());
-    let _reports = session
-        .declare_subscriber(keys::report(run))
-        .callback(
-            move |s| match decode::<StepReport>(&s.payload().to_bytes()) {
-                Ok(r) => {
-                    let _ = tx.send(r);
-                }
-                Err(e) => bad.count(s.key_expr().as_str(), &e),
-            },
+    if let Some(endpoint) = &bus.endpoint {
+        // Where to attach tools (or a hand-started agent) to this run's bus. A
+        // deployed fleet's command writes its own (the endpoint as seen from outside).
+        let bus_path = opts.out.join("bus.json");
+        std::fs::write(
+            &bus_path,
+            serde_json::json!({ "run": run.as_str(), "endpoint": endpoint }).to_string() + "\n",
         )
-        .wait()
-        .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
-    let control = bus::step_publisher(&session, keys::control(run))?;
-    // Where to attach tools (or a hand-started agent) to this run's bus.
-    let bus_path = opts.out.join("bus.json");
-    std::fs::write(
-        &bus_path,
-        serde_json::json!({ "run": run.as_str(), "endpoint": endpoint }).to_string() + "\n",
-    )
-    .with_context(|| format!("cannot write {}", bus_path.display()))?;
+        .with_context(|| format!("cannot write {}", bus_path.display()))?;
+    }
 
-    // The fleet.
-    let bins = fleet::bin_dir()?;
-    let logs = opts.out.join("logs");
     let mut fleet = Fleet::default();
-    let common = vec![
-        "--run".to_owned(),
-        run.to_string(),
-        "--connect".to_owned(),
-        endpoint.clone(),
-    ];
+    let mut memory_fleet = Fleet::default();
     // The memory first, so that the first decision already finds it: what a run
     // retrieves depends only on the memory's contents at its start.
-    let mut memory_fleet = Fleet::default();
     let memory_client = match &opts.memory {
         None => None,
-        Some(plan) => Some(start_memory(
-            plan,
-            &common,
-            &session,
-            run,
-            &bins,
-            &logs,
-            &mut memory_fleet,
-            opts.ready_timeout,
-        )?),
-    };
-    let mut bridge_args = common.clone();
-    bridge_args.extend([
-        "--scenario".to_owned(),
-        scenario_path.display().to_string(),
-        "--work-dir".to_owned(),
-        opts.out.join("sumo").display().to_string(),
-        "--sumo".to_owned(),
-        sumo.sumo.display().to_string(),
-        "--step-deadline".to_owned(),
-        opts.step_deadline.to_string(),
-        "--decision-deadline".to_owned(),
-        opts.decision_deadline.to_string(),
-        "--ready-timeout".to_owned(),
-        opts.ready_timeout.to_string(),
-    ]);
-    fleet.spawn("bridge", &bins.join("convoy-bridge"), &bridge_args, &logs)?;
-    for id in sc.convoy.ids() {
-        let mut args = common.clone();
-        args.extend([
-            "--id".to_owned(),
-            id.to_string(),
-            "--beacon-every".to_owned(),
-            sc.run.beacon_every.to_string(),
-            "--fleet-timeout".to_owned(),
-            opts.ready_timeout.to_string(),
-            "--shield".to_owned(),
-            if opts.shield { "on" } else { "off" }.to_owned(),
-            "--graph-term".to_owned(),
-            opts.graph_term.as_str().to_owned(),
-        ]);
-        if opts.all_decide {
-            args.push("--all-decide".to_owned());
+        Some(plan) => {
+            if let Some(endpoint) = &bus.endpoint {
+                spawn_memory(plan, opts, endpoint, &mut memory_fleet)?;
+            }
+            Some(wait_for_memory(
+                plan,
+                &bus.session,
+                run,
+                &mut memory_fleet,
+                opts.ready_timeout,
+            )?)
         }
-        args.extend(opts.agent_args.iter().cloned());
-        fleet.spawn(id.as_str(), &bins.join("convoy-agent"), &args, &logs)?;
+    };
+    bus.subscribe_reports(run)?;
+    if let (Some(endpoint), Some(sumo)) = (&bus.endpoint, &sumo) {
+        spawn_local(opts, endpoint, &scenario_path, sumo, &mut fleet)?;
     }
-
-    // Reports until the verdict.
-    let mut progress = Progress::new(opts.progress);
-    let mut failures: Vec<String> = Vec::new();
-    let mut first_report: Option<Instant> = None;
-    let mut last_report = Instant::now();
-    let verdict = loop {
-        if shutdown.is_triggered() {
-            break Verdict::Aborted {
-                reason: "interrupted".to_owned(),
-            };
-        }
-        let mut ended = None;
-        let tick = Instant::now() + Duration::from_millis(100);
-        while let Some(report) = inbox.recv_deadline(tick) {
-            first_report.get_or_insert_with(Instant::now);
-            last_report = Instant::now();
-            recorder.record(&report)?;
-            progress.update(&report, recorder.mean_speed());
-            if let Some(v) = report.verdict {
-                ended = Some(v);
-                break;
-            }
-        }
-        if let Some(v) = ended {
-            break v;
-        }
-        for (name, status, last) in memory_fleet.reap() {
-            let line = format!("{name} exited ({status}): {last}");
-            progress.message(&format!("warning: {line} (decisions go zero-shot)"));
-            failures.push(line);
-        }
-        let mut bridge_died = None;
-        for (name, status, last) in fleet.reap() {
-            let line = format!("{name} exited ({status}): {last}");
-            progress.message(&format!("warning: {line}"));
-            if name == "bridge" {
-                bridge_died = Some(line.clone());
-            }
-            failures.push(line);
-        }
-        if let Some(line) = bridge_died {
-            // Reports already sent may still be in flight: take them first.
-            while let Some(report) =
-                inbox.recv_deadline(Instant::now() + Duration::from_millis(200))
-            {
-                recorder.record(&report)?;
-                if let Some(v) = report.verdict {
-                    ended = Some(v);
-                    break;
-                }
-            }
-            break ended.unwrap_or(Verdict::Aborted {
-                reason: format!("the bridge died: {line}"),
-            });
-        }
-    };
-    progress.finish();
-    let loop_time = first_report.map_or(0.0, |t| (last_report - t).as_secs_f64());
-    let _ = bus::put(&control, encode(&Control::Shutdown));
+    let watched = watch(
+        opts,
+        &bus,
+        &mut recorder,
+        &mut fleet,
+        &mut memory_fleet,
+        shutdown,
+    )?;
+    let _ = bus::put(&bus.control, encode(&Control::Shutdown));
+    let mut failures = watched.failures;
     fleet.stop(Duration::from_secs(5));
     for (name, status, last) in fleet.reap() {
         if !status.success() {
             failures.push(format!("{name} exited ({status}): {last}"));
         }
     }
+    let verdict = watched.verdict;
     let interrupted = shutdown.is_triggered();
     let writeback = match (&opts.memory, &memory_client) {
         (Some(plan), Some(client)) if !interrupted => Some(write_back(
@@ -270,17 +330,17 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
         shield: opts.shield,
         graph_term: opts.graph_term.as_str().to_owned(),
     };
-    recorder.count_malformed(malformed.get());
+    recorder.count_malformed(bus.malformed.get());
     let summary = recorder.finish(
         &meta,
         &verdict,
         sc.run.dt,
         started.elapsed().as_secs_f64(),
-        loop_time,
+        watched.loop_time_s,
         failures,
         writeback,
     )?;
-    let _ = session.close().wait();
+    let _ = bus.session.close().wait();
     // The plots are a view of steps.csv: a failure is reported, the results stand.
     let plots = match crate::plots::run_plots(&opts.out, &plot_info(sc, &summary)) {
         Ok(files) => files,
@@ -297,6 +357,235 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
     })
 }
 
+/// Starts the bridge and one agent per CAV, connected to `endpoint`.
+fn spawn_local(
+    opts: &EpisodeOptions,
+    endpoint: &str,
+    scenario: &Path,
+    sumo: &SumoBinaries,
+    fleet: &mut Fleet,
+) -> Result<()> {
+    let bins = fleet::bin_dir()?;
+    let logs = opts.out.join("logs");
+    let common = common_args(opts, endpoint);
+    let mut bridge_args = common.clone();
+    bridge_args.extend([
+        "--scenario".to_owned(),
+        scenario.display().to_string(),
+        "--work-dir".to_owned(),
+        opts.out.join("sumo").display().to_string(),
+        "--sumo".to_owned(),
+        sumo.sumo.display().to_string(),
+    ]);
+    bridge_args.extend(opts.bridge_args());
+    fleet.spawn("bridge", &bins.join("convoy-bridge"), &bridge_args, &logs)?;
+    for id in opts.scenario.convoy.ids() {
+        let mut args = common.clone();
+        args.extend(["--id".to_owned(), id.to_string()]);
+        args.extend(opts.agent_args());
+        fleet.spawn(id.as_str(), &bins.join("convoy-agent"), &args, &logs)?;
+    }
+    Ok(())
+}
+
+/// `--run`, the bus (`--connect` to the coordinator, the configuration file if any).
+fn common_args(opts: &EpisodeOptions, endpoint: &str) -> Vec<String> {
+    let mut common = vec![
+        "--run".to_owned(),
+        opts.run_id.to_string(),
+        "--connect".to_owned(),
+        endpoint.to_owned(),
+    ];
+    if let FleetMode::Local {
+        zenoh_config: Some(file),
+    } = &opts.fleet
+    {
+        common.extend(["--zenoh-config".to_owned(), file.display().to_string()]);
+    }
+    common
+}
+
+/// How the watch of an episode ended.
+struct Watched {
+    verdict: Verdict,
+    failures: Vec<String>,
+    /// From the first report to the last.
+    loop_time_s: f64,
+}
+
+/// Records the reports until the verdict, an interruption, or the bridge's end.
+fn watch(
+    opts: &EpisodeOptions,
+    bus: &CoordinatorBus,
+    recorder: &mut Recorder,
+    fleet: &mut Fleet,
+    memory_fleet: &mut Fleet,
+    shutdown: &Shutdown,
+) -> Result<Watched> {
+    let mut progress = Progress::new(opts.progress);
+    let mut failures: Vec<String> = Vec::new();
+    let mut first_report: Option<Instant> = None;
+    let mut last_report = Instant::now();
+    // A deployed bridge that never shows up is waited for as long as agents are.
+    let bridge_deadline = Instant::now() + Duration::from_secs_f64(opts.ready_timeout + 30.0);
+    let mut bridge_seen = false;
+    let verdict = loop {
+        if shutdown.is_triggered() {
+            break Verdict::Aborted {
+                reason: "interrupted".to_owned(),
+            };
+        }
+        let mut ended = None;
+        let mut bridge_gone = None;
+        let tick = Instant::now() + Duration::from_millis(100);
+        while let Some(event) = bus.inbox.recv_deadline(tick) {
+            match event {
+                Event::Report(report) => {
+                    first_report.get_or_insert_with(Instant::now);
+                    last_report = Instant::now();
+                    recorder.record(&report)?;
+                    progress.update(&report, recorder.mean_speed());
+                    if let Some(v) = report.verdict {
+                        ended = Some(v);
+                        break;
+                    }
+                }
+                Event::Bridge(true) => bridge_seen = true,
+                Event::Bridge(false) => {
+                    bridge_gone = Some("the bridge's liveliness token went away".to_owned());
+                }
+            }
+        }
+        if let Some(v) = ended {
+            break v;
+        }
+        for (name, status, last) in memory_fleet.reap() {
+            let line = format!("{name} exited ({status}): {last}");
+            progress.message(&format!("warning: {line} (decisions go zero-shot)"));
+            failures.push(line);
+        }
+        for (name, status, last) in fleet.reap() {
+            let line = format!("{name} exited ({status}): {last}");
+            progress.message(&format!("warning: {line}"));
+            if name == "bridge" {
+                bridge_gone = Some(line.clone());
+            }
+            failures.push(line);
+        }
+        if !bridge_seen && first_report.is_none() && Instant::now() >= bridge_deadline {
+            bridge_gone = Some(format!(
+                "no bridge appeared on the bus within {:.0} s",
+                opts.ready_timeout + 30.0
+            ));
+        }
+        if let Some(line) = bridge_gone {
+            if let Some(v) = drain(bus, recorder)? {
+                break v;
+            }
+            break Verdict::Aborted {
+                reason: format!("the bridge died: {line}"),
+            };
+        }
+    };
+    progress.finish();
+    Ok(Watched {
+        verdict,
+        failures,
+        loop_time_s: first_report.map_or(0.0, |t| (last_report - t).as_secs_f64()),
+    })
+}
+
+/// Reports already sent may still be in flight when the bridge is gone: takes them, and
+/// the verdict if one is among them.
+fn drain(bus: &CoordinatorBus, recorder: &mut Recorder) -> Result<Option<Verdict>> {
+    while let Some(event) = bus
+        .inbox
+        .recv_deadline(Instant::now() + Duration::from_millis(200))
+    {
+        if let Event::Report(report) = event {
+            recorder.record(&report)?;
+            if let Some(v) = report.verdict {
+                return Ok(Some(v));
+            }
+        }
+    }
+    Ok(None)
+}
+
+/// What `convoy run` (and `convoy fleet up`) prints of an episode: the verdict, the
+/// figures, where the results and plots went.
+pub fn outcome_text(opts: &EpisodeOptions, outcome: &EpisodeOutcome) -> String {
+    use std::fmt::Write as _;
+    let s = &outcome.summary;
+    let mut t = String::new();
+    let verdict = match &outcome.verdict {
+        Verdict::Success => "success".to_owned(),
+        Verdict::Collision { step, vehicles } => format!(
+            "collision at step {step}: {}",
+            vehicles
+                .iter()
+                .map(|v| v.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+        Verdict::Timeout { reason } => format!("timeout: {reason}"),
+        Verdict::Aborted { reason } => format!("aborted: {reason}"),
+    };
+    let _ = writeln!(
+        t,
+        "verdict: {verdict}{}",
+        if s.degraded { " (degraded)" } else { "" }
+    );
+    let _ = writeln!(
+        t,
+        "steps {}  sim {:.2} s  wall {:.2} s  mean convoy speed {:.2} m/s  mean position error {:.3} m",
+        s.steps, s.sim_time_s, s.wall_time_s, s.mean_speed_mps, s.mean_position_error_m
+    );
+    if s.missed_commands > 0 {
+        let by: Vec<String> = s
+            .missed_commands_by_vehicle
+            .iter()
+            .map(|(v, n)| format!("{v} {n}"))
+            .collect();
+        let _ = writeln!(
+            t,
+            "missed commands: {} ({})",
+            s.missed_commands,
+            by.join(", ")
+        );
+    }
+    if opts.retrieves {
+        let _ = writeln!(
+            t,
+            "memory: {} decisions answered by the memory, {} zero-shot (memory away)",
+            s.memory_hits, s.memory_misses
+        );
+    }
+    if let Some(w) = &s.memory_writeback {
+        let _ = match &w.error {
+            Some(e) => writeln!(t, "memory write-back ({}): failed: {e}", w.policy),
+            None => writeln!(
+                t,
+                "memory write-back ({}): {} added, {} replaced, {} refused",
+                w.policy, w.added, w.replaced, w.rejected
+            ),
+        };
+    }
+    if let Some(c) = s.completion_step {
+        let _ = writeln!(
+            t,
+            "{} criterion held at step {c} ({:.2} s)",
+            s.task,
+            c as f64 * opts.scenario.run.dt
+        );
+    }
+    let _ = writeln!(t, "results: {}", outcome.dir.display());
+    if !outcome.plots.is_empty() {
+        let _ = writeln!(t, "plots: {}", outcome.dir.join("plots").display());
+    }
+    t
+}
+
 /// What the plots of a run say about it.
 pub fn plot_info(sc: &Scenario, s: &Summary) -> crate::plots::RunInfo {
     crate::plots::RunInfo {
@@ -311,29 +600,40 @@ pub fn plot_info(sc: &Scenario, s: &Summary) -> crate::plots::RunInfo {
     }
 }
 
-/// Starts the run's memory service and waits until it answers.
-#[allow(clippy::too_many_arguments)]
-fn start_memory(
+/// Starts the run's memory service, connected to `endpoint`.
+fn spawn_memory(
     plan: &MemoryPlan,
-    common: &[String],
-    session: &zenoh::Session,
-    run: &convoy_proto::RunId,
-    bins: &std::path::Path,
-    logs: &std::path::Path,
+    opts: &EpisodeOptions,
+    endpoint: &str,
     memory_fleet: &mut Fleet,
-    ready_timeout: f64,
-) -> Result<MemoryClient> {
+) -> Result<()> {
     if let Some(dir) = plan.store.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
-    let mut args = common.to_vec();
+    let mut args = common_args(opts, endpoint);
     args.extend([
         "--store".to_owned(),
         std::path::absolute(&plan.store)?.display().to_string(),
         "--follow-coordinator".to_owned(),
     ]);
     args.extend(plan.embedder_args.iter().cloned());
-    memory_fleet.spawn("memory", &bins.join("convoy-memory"), &args, logs)?;
+    let bins = fleet::bin_dir()?;
+    memory_fleet.spawn(
+        "memory",
+        &bins.join("convoy-memory"),
+        &args,
+        &opts.out.join("logs"),
+    )
+}
+
+/// Waits until the run's memory service answers.
+fn wait_for_memory(
+    plan: &MemoryPlan,
+    session: &zenoh::Session,
+    run: &RunId,
+    memory_fleet: &mut Fleet,
+    ready_timeout: f64,
+) -> Result<MemoryClient> {
     let client = MemoryClient::new(session.clone(), run.clone(), Duration::from_secs(5));
     let deadline = Instant::now() + Duration::from_secs_f64(ready_timeout);
     loop {
@@ -410,20 +710,20 @@ fn write_back(
 }
 
 /// The live progress line on standard error.
-struct Progress {
+pub(crate) struct Progress {
     line: StatusLine,
     started: Instant,
 }
 
 impl Progress {
-    fn new(enabled: bool) -> Self {
+    pub(crate) fn new(enabled: bool) -> Self {
         Self {
             line: StatusLine::new(enabled, Duration::from_millis(200), Duration::from_secs(5)),
             started: Instant::now(),
         }
     }
 
-    fn update(&mut self, r: &StepReport, mean_speed: f64) {
+    pub(crate) fn update(&mut self, r: &StepReport, mean_speed: f64) {
         if !self.line.due() {
             return;
         }
@@ -435,11 +735,11 @@ impl Progress {
         ));
     }
 
-    fn message(&mut self, text: &str) {
+    pub(crate) fn message(&mut self, text: &str) {
         self.line.message(text);
     }
 
-    fn finish(&mut self) {
+    pub(crate) fn finish(&mut self) {
         self.line.finish();
     }
 }

@@ -59,6 +59,21 @@ pub fn bin_dir() -> Result<PathBuf> {
         .unwrap_or_else(|| PathBuf::from(".")))
 }
 
+/// Replaces this process with `bin subcommand args…` from beside the running `convoy`
+/// (`convoy memory stats` is `convoy-memory stats`): the tools that link the model or
+/// the store live in the binaries that need them.
+pub fn hand_on(bin: &str, subcommand: &str, args: &[String]) -> Result<std::process::ExitCode> {
+    let program = bin_dir()?.join(bin);
+    if !program.is_file() {
+        anyhow::bail!(
+            "{} not found (build it with `cargo build --release`, or run scripts/setup)",
+            program.display()
+        );
+    }
+    let err = Command::new(&program).arg(subcommand).args(args).exec();
+    Err(anyhow::anyhow!("cannot run {}: {err}", program.display()))
+}
+
 /// The bridge and the agents.
 #[derive(Debug, Default)]
 pub struct Fleet {

@@ -1,25 +1,32 @@
 //! The `convoy` command: loads a scenario, launches the local fleet (the bridge and one
-//! agent process per CAV) on a loopback Zenoh bus, runs episodes, records every step
-//! and decision, and writes the results; also the benchmarks.
+//! agent process per CAV) on a loopback Zenoh bus — or a docker compose fleet, a
+//! container per CAV — runs episodes, records every step and decision, and writes the
+//! results; also the benchmarks and the fleet's Zenoh router.
 //!
 //! # Layout
 //!
+//! - [`cli`]: the flags of an episode and their resolution into its options.
 //! - [`episode`]: one episode over a fleet of processes, to its verdict.
 //! - [`fleet`]: child processes, their logs, their orderly shutdown.
+//! - [`compose`]: `convoy fleet up|down`: an episode as a docker compose fleet.
+//! - [`router`]: `convoy router`, a Zenoh router session.
 //! - [`results`]: `steps.csv`, `decisions.jsonl`, `summary.json`.
-//! - [`memory`]: the run's memory service, the write-back policy, `convoy memory`.
+//! - [`memory`]: the memory flags, the write-back policy, `convoy memory seed`.
 //! - [`plots`]: the plots of a run and of an evaluation (PNG and SVG).
 //! - [`eval`]: `convoy eval`: many episodes in parallel, the table, the distributions.
 //! - [`status`]: the live status line of a run and of an evaluation.
 //! - [`bench`]: `convoy bench loop`.
 
 pub mod bench;
+pub mod cli;
+pub mod compose;
 pub mod episode;
 pub mod eval;
 pub mod fleet;
 pub mod memory;
 pub mod plots;
 pub mod results;
+pub mod router;
 pub mod status;
 
 use convoy_proto::RunId;

@@ -1,6 +1,7 @@
-//! The coordinator's side of the shared memory (SPEC §6): starting the run's memory
-//! service, the write-back policy applied after an episode, and `convoy memory
-//! stats|export|import|seed`.
+//! The coordinator's side of the shared memory (SPEC §6): the memory flags of a run, the
+//! write-back policy applied after an episode, and what `convoy memory seed` needs (the
+//! store's tools themselves are `convoy-memory stats|export|import`, which `convoy
+//! memory` hands on to).
 //!
 //! Write-back is a policy, never a prompt: `success` (the default) adds an episode's
 //! decisions when it ended in success, `always` whatever the verdict, `never` keeps
@@ -10,9 +11,8 @@
 //! response that names the applied action.
 
 use anyhow::{Context, Result};
-use convoy_agent::reasoning::{answer, prompt, scene};
-use convoy_memory::embed::EmbedderArgs;
-use convoy_memory::{ClientError, MemoryClient};
+use convoy_memory_client::{ClientError, EmbedderArgs, MemoryClient};
+use convoy_prompt::{answer, prompt, scene};
 use convoy_proto::{
     AddReply, AddRequest, DecisionRecord, DecisionSource, NewExperience, Outcome, Provenance,
     TaskKind, Verdict,
@@ -231,17 +231,28 @@ pub fn write_back(
 /// Experiences per add request of a write-back.
 const WRITEBACK_BATCH: usize = 64;
 
-/// Opens the store at `path` with the embedder it was built with (for stats and export:
-/// no embedder is loaded). A store in use by a running service is refused clearly.
-pub fn open_existing(path: &std::path::Path) -> Result<convoy_memory::Store> {
+/// The experiences in the store at `path`, counted by `convoy-memory stats` (the
+/// coordinator links no store); `None` when there is no store there.
+pub fn stored_experiences(path: &std::path::Path) -> Result<Option<u64>> {
     if !path.is_file() {
+        return Ok(None);
+    }
+    let bin = crate::fleet::bin_dir()?.join("convoy-memory");
+    let out = std::process::Command::new(&bin)
+        .args(["stats", "--json", "--memory"])
+        .arg(path)
+        .output()
+        .with_context(|| format!("cannot run {}", bin.display()))?;
+    if !out.status.success() {
         anyhow::bail!(
-            "no memory store at {} (a run with the memory, or `convoy memory seed`, creates it)",
-            path.display()
+            "convoy-memory stats {}: {}",
+            path.display(),
+            String::from_utf8_lossy(&out.stderr).trim()
         );
     }
-    let info = convoy_memory::Store::embedder_of(path)?;
-    convoy_memory::Store::open(path, &info).context("cannot open the memory store")
+    let counts: convoy_proto::MemoryCounts =
+        serde_json::from_slice(&out.stdout).context("convoy-memory stats printed no counts")?;
+    Ok(Some(counts.total()))
 }
 
 #[cfg(test)]

@@ -107,16 +107,11 @@ pub struct LatencySummary {
 impl LatencySummary {
     /// Nearest-rank percentiles of `ms`.
     pub fn of(ms: &[f64]) -> Self {
-        let mut v: Vec<f64> = ms.iter().copied().filter(|x| x.is_finite()).collect();
-        if v.is_empty() {
-            return Self::default();
-        }
-        v.sort_by(f64::total_cmp);
-        let rank = |p: f64| v[((p * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1];
+        use convoy_node::stats::percentile;
         Self {
-            p50: round(rank(0.5), 3),
-            p95: round(rank(0.95), 3),
-            max: round(v[v.len() - 1], 3),
+            p50: round(percentile(ms, 0.5), 3),
+            p95: round(percentile(ms, 0.95), 3),
+            max: round(percentile(ms, 1.0), 3),
         }
     }
 }
@@ -401,8 +396,4 @@ impl Recorder {
     }
 }
 
-/// `x` rounded to `decimals` places.
-pub fn round(x: f64, decimals: i32) -> f64 {
-    let f = 10f64.powi(decimals);
-    (x * f).round() / f
-}
+pub use convoy_node::stats::round;

@@ -10,15 +10,16 @@
 //!   endpoint).
 //! - [`service`]: the `convoy-memory` process's loop: queryables for retrieve, add and
 //!   count, a liveliness token.
-//! - [`client`]: the blocking, time-bounded client the agents and the coordinator use.
+//! - the client the agents and the coordinator use is its own crate,
+//!   `convoy-memory-client`, so that they link neither the store nor the embedder.
+//! - [`bench`]: `convoy-memory bench` (`convoy bench memory`).
 //! - [`jsonl`]: export and import of a store as JSON lines, every line validated.
 
-pub mod client;
+pub mod bench;
 pub mod embed;
 pub mod jsonl;
 pub mod service;
 pub mod store;
 
-pub use client::{ClientError, MemoryClient};
 pub use embed::{EmbedError, Embedder};
 pub use store::{Added, EmbedderInfo, Hit, Pool, Store, StoreError};

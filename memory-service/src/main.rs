@@ -1,35 +1,42 @@
-//! `convoy-memory`: the shared memory service of one run. Normally started by `convoy
-//! run`; start it yourself (same `--run` and `--connect` as the run's other processes)
-//! for a fleet you launch by hand or in containers.
+//! `convoy-memory`: the shared memory service of one run, and the tools that open its
+//! store (`stats`, `export`, `import`, `bench`; `convoy memory …` and `convoy bench
+//! memory` hand on to them). Normally started by `convoy run`; start it yourself (same
+//! `--run` and `--connect` as the run's other processes) for a fleet you launch by hand
+//! or in containers.
 
-use anyhow::Context;
-use clap::Parser;
-use convoy_memory::embed::EmbedderArgs;
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use convoy_memory::embed::{self, EmbedderArgs};
 use convoy_memory::service::{self, Exit};
 use convoy_memory::Store;
-use convoy_node::{BusConfig, Shutdown};
+use convoy_node::{BusArgs, BusConfig, Shutdown};
 use convoy_proto::RunId;
-use std::path::PathBuf;
+use std::io::Write;
+use std::path::{Path, PathBuf};
 
 /// The shared memory over Zenoh: retrieve, add, count.
 #[derive(Debug, Parser)]
-#[command(name = "convoy-memory", version)]
+#[command(
+    name = "convoy-memory",
+    version,
+    args_override_self = true,
+    args_conflicts_with_subcommands = true
+)]
 struct Args {
+    #[command(subcommand)]
+    cmd: Option<Cmd>,
     /// The store file (created if missing; default $CONVOY_CACHE/memory.redb).
     #[arg(long, env = "CONVOY_MEMORY")]
     store: Option<PathBuf>,
+    /// A store to start from when `--store` does not exist yet: copied to it once (the
+    /// compose fleet's volume, seeded from the host's `convoy memory seed`).
+    #[arg(long)]
+    seed: Option<PathBuf>,
     /// Run id: scopes the key expressions.
     #[arg(long, env = "CONVOY_RUN")]
-    run: RunId,
-    /// Zenoh endpoints to connect to.
-    #[arg(long, env = "CONVOY_CONNECT", value_delimiter = ',')]
-    connect: Vec<String>,
-    /// Zenoh endpoints to listen on (default: an ephemeral loopback port).
-    #[arg(long, value_delimiter = ',')]
-    listen: Vec<String>,
-    /// Zenoh configuration file (JSON5), handed to Zenoh as is.
-    #[arg(long, env = "CONVOY_ZENOH_CONFIG")]
-    zenoh_config: Option<PathBuf>,
+    run: Option<RunId>,
+    #[command(flatten)]
+    bus: BusArgs,
     /// Exit when the run's coordinator is gone (set by `convoy run`).
     #[arg(long)]
     follow_coordinator: bool,
@@ -37,10 +44,58 @@ struct Args {
     embedder: EmbedderArgs,
 }
 
+#[derive(Debug, Subcommand)]
+enum Cmd {
+    /// Experiences per pool, and the store's embedder.
+    Stats {
+        /// The memory store (default: $CONVOY_CACHE/memory.redb).
+        #[arg(long, env = "CONVOY_MEMORY")]
+        memory: Option<PathBuf>,
+        /// Print the counts as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Every experience as JSON lines (a header line, then one per line).
+    Export {
+        #[arg(long, env = "CONVOY_MEMORY")]
+        memory: Option<PathBuf>,
+        /// Output file (default: standard output).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Adds the experiences of a JSONL file; bad lines are reported and skipped.
+    Import {
+        /// The JSONL file (`-`: standard input).
+        file: PathBuf,
+        #[arg(long, env = "CONVOY_MEMORY")]
+        memory: Option<PathBuf>,
+        #[command(flatten)]
+        embedder: EmbedderArgs,
+    },
+    /// Retrieval latency and add throughput of the service, over Zenoh.
+    Bench {
+        /// Print the figures as JSON.
+        #[arg(long)]
+        json: bool,
+        /// Store sizes to measure at.
+        #[arg(long, value_delimiter = ',', default_value = "1000,10000")]
+        sizes: Vec<usize>,
+        /// Retrievals measured per size and kind (an end-to-end one embeds a scene:
+        /// about 0.1 s each with minilm here).
+        #[arg(long, default_value_t = 300)]
+        queries: usize,
+        /// Where the benchmark's store goes (default: a temporary folder).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[command(flatten)]
+        embedder: EmbedderArgs,
+    },
+}
+
 fn main() -> std::process::ExitCode {
     convoy_node::telemetry::init("convoy-memory");
     match real_main() {
-        Ok(()) => std::process::ExitCode::SUCCESS,
+        Ok(code) => code,
         Err(e) => {
             eprintln!("convoy-memory: error: {e:#}");
             std::process::ExitCode::FAILURE
@@ -48,25 +103,27 @@ fn main() -> std::process::ExitCode {
     }
 }
 
-fn real_main() -> anyhow::Result<()> {
-    let args = Args::parse();
+fn real_main() -> Result<std::process::ExitCode> {
+    let args: Args = convoy_node::args::parse();
     let shutdown = Shutdown::on_signals().context("cannot install signal handlers")?;
-    let embedder = args.embedder.load()?;
+    if let Some(cmd) = args.cmd {
+        return tool(cmd, &shutdown);
+    }
+    let run = args.run.context("--run (or CONVOY_RUN) is required")?;
+    let embedder = embed::load(&args.embedder)?;
     let path = args.store.unwrap_or_else(convoy_node::paths::memory_store);
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
+    if let Some(seed) = &args.seed {
+        seed_once(seed, &path)?;
+    }
     let store = Store::open(&path, &embedder.info())?;
-    let bus = BusConfig {
-        listen: args.listen,
-        connect: args.connect,
-        zenoh_config: args.zenoh_config,
-    };
     let (exit, stats) = service::serve(
         store,
         embedder,
-        &bus,
-        &args.run,
+        &BusConfig::from(args.bus),
+        &run,
         args.follow_coordinator,
         &shutdown,
     )?;
@@ -74,5 +131,178 @@ fn real_main() -> anyhow::Result<()> {
         tracing::warn!("the coordinator is gone: exiting");
     }
     tracing::info!(?stats, "bye");
+    Ok(std::process::ExitCode::SUCCESS)
+}
+
+/// Copies `seed` to `store` when `store` does not exist yet (through a temporary file
+/// renamed into place, so that a crash leaves no half store).
+fn seed_once(seed: &Path, store: &Path) -> Result<()> {
+    if store.exists() {
+        return Ok(());
+    }
+    if !seed.is_file() {
+        tracing::warn!(seed = %seed.display(), "no seed store: starting empty");
+        return Ok(());
+    }
+    let part = store.with_extension("redb.part");
+    std::fs::copy(seed, &part)
+        .with_context(|| format!("cannot copy {} to {}", seed.display(), part.display()))?;
+    std::fs::File::open(&part)?.sync_all()?;
+    std::fs::rename(&part, store).with_context(|| format!("cannot create {}", store.display()))?;
+    tracing::info!(seed = %seed.display(), store = %store.display(), "seeded the store");
     Ok(())
+}
+
+/// Opens the store at `path` with the embedder it was built with (for stats and export:
+/// no embedder is loaded). A store in use by a running service is refused clearly.
+fn open_existing(path: &Path) -> Result<Store> {
+    if !path.is_file() {
+        anyhow::bail!(
+            "no memory store at {} (a run with the memory, or `convoy memory seed`, creates it)",
+            path.display()
+        );
+    }
+    let info = Store::embedder_of(path)?;
+    Store::open(path, &info).context("cannot open the memory store")
+}
+
+fn tool(cmd: Cmd, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
+    let store_path = |m: Option<PathBuf>| m.unwrap_or_else(convoy_node::paths::memory_store);
+    match cmd {
+        Cmd::Stats { memory, json } => {
+            let path = store_path(memory);
+            let store = open_existing(&path)?;
+            let c = service::counts(&store);
+            if json {
+                println!("{}", serde_json::to_string(&c)?);
+            } else {
+                println!(
+                    "memory {} ({} embeddings, dimension {})",
+                    path.display(),
+                    c.embedder,
+                    c.dim
+                );
+                for (pool, n) in [
+                    ("avoid", c.avoid),
+                    ("join", c.join),
+                    ("leave", c.leave),
+                    ("escort", c.escort),
+                ] {
+                    println!("  {pool:<7}{n:>8}");
+                }
+                println!("  {:<7}{:>8}", "total", c.total());
+            }
+        }
+        Cmd::Export { memory, out } => {
+            let path = store_path(memory);
+            let store = open_existing(&path)?;
+            let n = match &out {
+                Some(file) => {
+                    let tmp = file.with_extension("jsonl.part");
+                    let mut w = std::io::BufWriter::new(
+                        std::fs::File::create(&tmp)
+                            .with_context(|| format!("cannot create {}", tmp.display()))?,
+                    );
+                    let n = convoy_memory::jsonl::export(&store, &mut w)?;
+                    w.into_inner()
+                        .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", tmp.display()))?
+                        .sync_all()?;
+                    std::fs::rename(&tmp, file)
+                        .with_context(|| format!("cannot write {}", file.display()))?;
+                    n
+                }
+                None => {
+                    let stdout = std::io::stdout();
+                    let mut lock = stdout.lock();
+                    let n = convoy_memory::jsonl::export(&store, &mut lock)?;
+                    lock.flush()?;
+                    n
+                }
+            };
+            eprintln!("exported {n} experiences from {}", path.display());
+        }
+        Cmd::Import {
+            file,
+            memory,
+            embedder,
+        } => return import(&file, &store_path(memory), &embedder),
+        Cmd::Bench {
+            json,
+            sizes,
+            queries,
+            out,
+            embedder,
+        } => {
+            let out = out.unwrap_or_else(|| {
+                std::env::temp_dir().join(format!("convoy-bench-memory-{}", std::process::id()))
+            });
+            let figures =
+                convoy_memory::bench::memory_bench(&out, &embedder, &sizes, queries, shutdown)?;
+            if json {
+                println!("{}", serde_json::to_string(&figures)?);
+            } else {
+                println!("{}", serde_json::to_string_pretty(&figures)?);
+            }
+        }
+    }
+    Ok(std::process::ExitCode::SUCCESS)
+}
+
+fn import(file: &Path, path: &Path, flags: &EmbedderArgs) -> Result<std::process::ExitCode> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)?;
+    }
+    // The store's own embedder if it exists, else the flags'.
+    let mut embedder = embed::load(flags);
+    let info = if path.is_file() {
+        Store::embedder_of(path)?
+    } else {
+        match &embedder {
+            Ok(e) => e.info(),
+            Err(e) => anyhow::bail!("cannot create {}: {e}", path.display()),
+        }
+    };
+    let mut store = Store::open(path, &info)?;
+    let embedder_ref: Option<&mut dyn convoy_memory::Embedder> = match &mut embedder {
+        Ok(e) if e.info() == info => Some(e.as_mut()),
+        Ok(e) => {
+            eprintln!(
+                "warning: the store holds {} embeddings, the flags load {}: lines that need embedding are refused",
+                info.name,
+                e.info().name
+            );
+            None
+        }
+        Err(e) => {
+            eprintln!("warning: no embedder ({e}): lines that need embedding are refused");
+            None
+        }
+    };
+    let report = if file.as_os_str() == "-" {
+        let stdin = std::io::stdin();
+        convoy_memory::jsonl::import(&mut store, embedder_ref, &mut stdin.lock())?
+    } else {
+        let f =
+            std::fs::File::open(file).with_context(|| format!("cannot open {}", file.display()))?;
+        convoy_memory::jsonl::import(&mut store, embedder_ref, &mut std::io::BufReader::new(f))?
+    };
+    for (line, why) in report.bad.iter().take(20) {
+        eprintln!("{}:{line}: {why}", file.display());
+    }
+    if report.bad.len() > 20 {
+        eprintln!("… and {} more bad lines", report.bad.len() - 20);
+    }
+    println!(
+        "imported into {}: {} added, {} replaced, {} embedded again, {} bad lines",
+        path.display(),
+        report.added,
+        report.replaced,
+        report.embedded,
+        report.bad.len()
+    );
+    Ok(if report.bad.is_empty() {
+        std::process::ExitCode::SUCCESS
+    } else {
+        std::process::ExitCode::from(1)
+    })
 }

@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 use zenoh::{query::Query, sample::SampleKind, Wait};
 
 /// Most experiences one retrieval returns.
-pub const MAX_K: u32 = 32;
+pub const MAX_K: u32 = RetrieveRequest::MAX_K;
 /// Most experiences one add carries.
 pub const MAX_BATCH: usize = 10_000;
 

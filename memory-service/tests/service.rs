@@ -5,7 +5,8 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
-use convoy_memory::{ClientError, MemoryClient, Store};
+use convoy_memory::Store;
+use convoy_memory_client::{ClientError, MemoryClient};
 use convoy_node::BusConfig;
 use convoy_proto::{
     decode, keys, Action, AddRequest, MemoryReply, NewExperience, Outcome, Provenance,

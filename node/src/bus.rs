@@ -1,6 +1,8 @@
-//! Opening Zenoh sessions the way the fleet expects: peer mode, explicit endpoints,
-//! multicast scouting off (gossip over the explicit links still lets peers mesh).
-//! One process listens on a known endpoint and the others connect to it.
+//! Opening Zenoh sessions the way the fleet expects: by default peer mode, explicit
+//! endpoints, multicast scouting off (gossip over the explicit links still lets peers
+//! mesh), one process listening on a known endpoint and the others connecting to it; or
+//! Zenoh's own configuration file (clients of a router in the compose fleet), with only
+//! the flags given on top of it.
 
 use std::path::PathBuf;
 use zenoh::{qos::CongestionControl, Session, Wait};
@@ -23,20 +25,58 @@ pub enum BusError {
 pub type Result<T> = std::result::Result<T, BusError>;
 
 /// Where a process listens and whom it connects to.
+///
+/// Without a configuration file: peer mode, multicast scouting off, listening on an
+/// ephemeral loopback port (so that gossiping peers can connect to this one directly)
+/// unless `listen` says otherwise. With one, the file is Zenoh's own and holds: only
+/// what is set here on top of it (`mode`, and `listen` and `connect` when not empty)
+/// overrides it.
 #[derive(Debug, Clone, Default)]
 pub struct BusConfig {
-    /// Endpoints to listen on, e.g. `tcp/127.0.0.1:7447`. Empty: an ephemeral loopback
-    /// port, so that gossiping peers can still connect to this one directly.
+    /// `peer`, `client` or `router`; `None`: the file's, else peer.
+    pub mode: Option<String>,
+    /// Endpoints to listen on, e.g. `tcp/127.0.0.1:7447`.
     pub listen: Vec<String>,
     /// Endpoints to connect to.
     pub connect: Vec<String>,
-    /// A Zenoh JSON5 configuration file handed to Zenoh as is; the endpoints above and
-    /// multicast scouting (off) are set on top of it.
+    /// A Zenoh JSON5 configuration file handed to Zenoh as is.
     pub zenoh_config: Option<PathBuf>,
 }
 
+/// The bus flags every convoy process takes.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct BusArgs {
+    /// Zenoh endpoints to connect to (over a configuration file's).
+    #[arg(long, env = "CONVOY_CONNECT", value_delimiter = ',')]
+    pub connect: Vec<String>,
+    /// Zenoh endpoints to listen on (over a configuration file's; without a file, an
+    /// ephemeral loopback port).
+    #[arg(long, env = "CONVOY_LISTEN", value_delimiter = ',')]
+    pub listen: Vec<String>,
+    /// Zenoh mode: peer, client or router (over a configuration file's; without a
+    /// file, peer).
+    #[arg(long, env = "CONVOY_ZENOH_MODE", value_parser = ["peer", "client", "router"])]
+    pub mode: Option<String>,
+    /// Zenoh configuration file (Zenoh's own JSON5), handed to Zenoh as is; the flags
+    /// above override only what they set.
+    #[arg(long, env = "CONVOY_ZENOH_CONFIG")]
+    pub zenoh_config: Option<PathBuf>,
+}
+
+impl From<BusArgs> for BusConfig {
+    fn from(a: BusArgs) -> Self {
+        Self {
+            mode: a.mode,
+            listen: a.listen,
+            connect: a.connect,
+            zenoh_config: a.zenoh_config,
+        }
+    }
+}
+
 impl BusConfig {
-    /// Connects to `endpoint`, listening on an ephemeral loopback port.
+    /// Connects to `endpoint` (as a peer listening on an ephemeral loopback port unless
+    /// a configuration file says otherwise).
     pub fn connect_to(endpoint: &str) -> Self {
         Self {
             connect: vec![endpoint.to_owned()],
@@ -44,30 +84,39 @@ impl BusConfig {
         }
     }
 
-    fn zenoh(&self) -> Result<zenoh::Config> {
-        let mut config = match &self.zenoh_config {
-            Some(path) => zenoh::Config::from_file(path)
-                .map_err(|e| BusError::Config(format!("{}: {e}", path.display())))?,
-            None => zenoh::Config::default(),
-        };
-        let listen = if self.listen.is_empty() {
-            vec!["tcp/127.0.0.1:0".to_owned()]
-        } else {
-            self.listen.clone()
-        };
+    /// The Zenoh configuration this describes.
+    pub fn zenoh(&self) -> Result<zenoh::Config> {
         let set = |config: &mut zenoh::Config, key: &str, value: String| {
             config
                 .insert_json5(key, &value)
                 .map_err(|e| BusError::Config(format!("{key} = {value}: {e}")))
         };
-        set(&mut config, "mode", "\"peer\"".to_owned())?;
-        set(
-            &mut config,
-            "scouting/multicast/enabled",
-            "false".to_owned(),
-        )?;
-        set(&mut config, "listen/endpoints", json_list(&listen))?;
-        set(&mut config, "connect/endpoints", json_list(&self.connect))?;
+        let mut config = match &self.zenoh_config {
+            Some(path) => zenoh::Config::from_file(path)
+                .map_err(|e| BusError::Config(format!("{}: {e}", path.display())))?,
+            None => {
+                let mut c = zenoh::Config::default();
+                set(&mut c, "mode", "\"peer\"".to_owned())?;
+                set(&mut c, "scouting/multicast/enabled", "false".to_owned())?;
+                if self.listen.is_empty() && self.mode.as_deref() != Some("client") {
+                    set(
+                        &mut c,
+                        "listen/endpoints",
+                        json_list(&["tcp/127.0.0.1:0".to_owned()]),
+                    )?;
+                }
+                c
+            }
+        };
+        if let Some(mode) = &self.mode {
+            set(&mut config, "mode", format!("{mode:?}"))?;
+        }
+        if !self.listen.is_empty() {
+            set(&mut config, "listen/endpoints", json_list(&self.listen))?;
+        }
+        if !self.connect.is_empty() {
+            set(&mut config, "connect/endpoints", json_list(&self.connect))?;
+        }
         Ok(config)
     }
 
@@ -80,6 +129,13 @@ impl BusConfig {
             reason: e.to_string(),
         })
     }
+}
+
+/// A free TCP port on 127.0.0.1 (bound, read, released; a race with other programs is
+/// possible but rare).
+pub fn free_port() -> std::io::Result<u16> {
+    let listener = std::net::TcpListener::bind((std::net::Ipv4Addr::LOCALHOST, 0))?;
+    Ok(listener.local_addr()?.port())
 }
 
 fn json_list(items: &[String]) -> String {
@@ -103,4 +159,67 @@ pub fn put(publisher: &zenoh::pubsub::Publisher<'_>, bytes: Vec<u8>) -> Result<(
         .put(bytes)
         .wait()
         .map_err(|e| BusError::Zenoh(format!("put on {}: {e}", publisher.key_expr())))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn free_port_is_bindable() -> std::io::Result<()> {
+        let port = free_port()?;
+        assert_ne!(port, 0);
+        let _listener = std::net::TcpListener::bind((std::net::Ipv4Addr::LOCALHOST, port))?;
+        Ok(())
+    }
+
+    fn get(c: &zenoh::Config, key: &str) -> String {
+        c.get_json(key).unwrap_or_default()
+    }
+
+    #[test]
+    fn without_a_file_a_peer_listens_on_loopback_with_multicast_off() {
+        let c = BusConfig::connect_to("tcp/127.0.0.1:7000").zenoh().unwrap();
+        assert_eq!(get(&c, "mode"), "\"peer\"");
+        assert_eq!(get(&c, "scouting/multicast/enabled"), "false");
+        assert_eq!(get(&c, "listen/endpoints"), "[\"tcp/127.0.0.1:0\"]");
+        assert_eq!(get(&c, "connect/endpoints"), "[\"tcp/127.0.0.1:7000\"]");
+        let client = BusConfig {
+            mode: Some("client".into()),
+            ..BusConfig::connect_to("tcp/127.0.0.1:7000")
+        };
+        let c = client.zenoh().unwrap();
+        assert_eq!(get(&c, "mode"), "\"client\"");
+        // Zenoh's default listens for routers and peers only.
+        assert!(!get(&c, "listen/endpoints").contains("client"));
+    }
+
+    #[test]
+    fn a_file_holds_except_for_the_flags_given() {
+        let dir = std::env::temp_dir().join(format!("convoy-bus-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("z.json5");
+        std::fs::write(
+            &file,
+            "{ mode: 'client', connect: { endpoints: ['tcp/router:7447'] }, scouting: { multicast: { enabled: false } } }",
+        )
+        .unwrap();
+        let only_file = BusConfig {
+            zenoh_config: Some(file.clone()),
+            ..BusConfig::default()
+        };
+        let c = only_file.zenoh().unwrap();
+        assert_eq!(get(&c, "mode"), "\"client\"");
+        assert_eq!(get(&c, "connect/endpoints"), "[\"tcp/router:7447\"]");
+        let flags = BusConfig {
+            mode: Some("peer".into()),
+            connect: vec!["tcp/other:1".into()],
+            zenoh_config: Some(file),
+            ..BusConfig::default()
+        };
+        let c = flags.zenoh().unwrap();
+        assert_eq!(get(&c, "mode"), "\"peer\"");
+        assert_eq!(get(&c, "connect/endpoints"), "[\"tcp/other:1\"]");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

@@ -43,6 +43,12 @@ pub fn fleet(run: &RunId) -> String {
     format!("convoy/{run}/fleet")
 }
 
+/// Queryable answering [`crate::Claim`] with [`crate::ClaimReply`]: a replica's claim of
+/// a free CAV id; declared by the bridge.
+pub fn claim(run: &RunId) -> String {
+    format!("convoy/{run}/claim")
+}
+
 /// [`crate::StepReport`]s; published by the bridge, read by the coordinator.
 pub fn report(run: &RunId) -> String {
     format!("convoy/{run}/report")

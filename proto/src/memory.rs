@@ -92,6 +92,11 @@ pub struct RetrieveRequest {
     pub wait_ms: u32,
 }
 
+impl RetrieveRequest {
+    /// Most experiences one retrieval returns (a larger `k` is refused).
+    pub const MAX_K: u32 = 32;
+}
+
 /// One retrieved experience, as a few-shot pair.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RetrievedExample {
@@ -192,7 +197,7 @@ mod tests {
             decode::<MemoryReply<MemoryCounts>>(&encode(&refused)),
             Ok(refused)
         );
-        assert_eq!(encode(&MemoryLookup::NotAsked), vec![0x04, 0x00]);
+        assert_eq!(encode(&MemoryLookup::NotAsked), vec![0x05, 0x00]);
         assert_eq!(
             serde_json::to_string(&MemoryLookup::Miss {
                 reason: "memory down".into()

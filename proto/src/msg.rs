@@ -333,8 +333,40 @@ pub struct Ready {
     pub heard: Vec<VehicleId>,
 }
 
-/// The bridge's answer to a fleet query: the CAVs of this run.
+/// The bridge's answer to a fleet query: the CAVs of this run, and which claimant holds
+/// which CAV (replicas that claimed their id; see [`Claim`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Fleet {
     pub cavs: Vec<VehicleId>,
+    pub claims: Vec<Held>,
+}
+
+/// One CAV id held by a claimant.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Held {
+    pub vehicle: VehicleId,
+    pub claimant: String,
+    /// Its agent's liveliness token exists (else the claim is granted and pending).
+    pub alive: bool,
+}
+
+/// agent → bridge (query on [`crate::keys::claim`]): an identical replica asks for a CAV
+/// id of the run. `claimant` names the replica across restarts (its host name and
+/// process id: a container restarted in place asks with the same name).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Claim {
+    pub claimant: String,
+}
+
+/// bridge → agent: the answer to a [`Claim`].
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ClaimReply {
+    /// This id is the claimant's until its liveliness token goes away (or, before the
+    /// token appears, until the grant expires).
+    Granted(VehicleId),
+    /// Ask again later: the id this claimant held is still live (its predecessor has not
+    /// gone yet).
+    Wait(String),
+    /// Every CAV of the run is held.
+    NoneLeft { cavs: Vec<VehicleId> },
 }

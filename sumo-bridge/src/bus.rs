@@ -1,11 +1,15 @@
 //! The bridge's Zenoh adapter: one perception publisher per CAV, the report publisher,
 //! and one inbox fed by the command, readiness, liveliness and control callbacks.
 
+use crate::claims::ClaimBook;
 use convoy_node::{bus, BusConfig, BusError, Inbox, Malformed};
 use convoy_proto::{
-    decode, encode, keys, Command, Control, Fleet, Perception, Ready, RunId, StepReport, VehicleId,
+    decode, encode, keys, Claim, Command, Control, Fleet, Perception, Ready, RunId, StepReport,
+    VehicleId,
 };
 use std::collections::BTreeMap;
+use std::sync::{Arc, Mutex, PoisonError};
+use std::time::Instant;
 use zenoh::{pubsub::Publisher, sample::SampleKind, Session, Wait};
 
 /// What reaches the bridge's loop.
@@ -31,7 +35,7 @@ pub struct BridgeBus {
     // Held for their lifetime: dropping them undeclares them.
     _token: zenoh::liveliness::LivelinessToken,
     _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
-    _queryable: zenoh::query::Queryable<()>,
+    _queryables: Vec<zenoh::query::Queryable<()>>,
 }
 
 fn zerr(e: impl std::fmt::Display) -> BusError {
@@ -88,7 +92,8 @@ impl BridgeBus {
                 .wait()
                 .map_err(zerr)?,
         );
-        let tx = inbox.sender();
+        let claims = Arc::new(Mutex::new(ClaimBook::new(cavs.to_vec())));
+        let (tx, book) = (inbox.sender(), claims.clone());
         subscribers.push(
             session
                 .liveliness()
@@ -96,7 +101,13 @@ impl BridgeBus {
                 .history(true)
                 .callback(move |s| {
                     if let Some(id) = keys::vehicle_of(s.key_expr().as_str()) {
-                        let _ = tx.send(Event::Alive(id, s.kind() == SampleKind::Put));
+                        let alive = s.kind() == SampleKind::Put;
+                        book.lock().unwrap_or_else(PoisonError::into_inner).alive(
+                            &id,
+                            alive,
+                            Instant::now(),
+                        );
+                        let _ = tx.send(Event::Alive(id, alive));
                     }
                 })
                 .wait()
@@ -115,14 +126,42 @@ impl BridgeBus {
                 .wait()
                 .map_err(zerr)?,
         );
-        let fleet = encode(&Fleet {
-            cavs: cavs.to_vec(),
-        });
-        let fleet_key = keys::fleet(run);
-        let queryable = session
+        let (fleet_key, book, all) = (keys::fleet(run), claims.clone(), cavs.to_vec());
+        let fleet = session
             .declare_queryable(fleet_key.clone())
             .callback(move |q| {
-                let _ = q.reply(fleet_key.clone(), fleet.clone()).wait();
+                let claims = book
+                    .lock()
+                    .unwrap_or_else(PoisonError::into_inner)
+                    .held(Instant::now());
+                let fleet = Fleet {
+                    cavs: all.clone(),
+                    claims,
+                };
+                let _ = q.reply(fleet_key.clone(), encode(&fleet)).wait();
+            })
+            .wait()
+            .map_err(zerr)?;
+        let (claim_key, book, bad) = (keys::claim(run), claims, malformed.clone());
+        let claim = session
+            .declare_queryable(claim_key.clone())
+            .callback(move |q| {
+                let request = q
+                    .payload()
+                    .map(|p| decode::<Claim>(&p.to_bytes()))
+                    .transpose();
+                match request {
+                    Ok(Some(c)) => {
+                        let reply = book
+                            .lock()
+                            .unwrap_or_else(PoisonError::into_inner)
+                            .claim(&c.claimant, Instant::now());
+                        tracing::info!(claimant = %c.claimant, ?reply, "claim");
+                        let _ = q.reply(claim_key.clone(), encode(&reply)).wait();
+                    }
+                    Ok(None) => bad.count(&claim_key, &"a claim without a payload"),
+                    Err(e) => bad.count(&claim_key, &e),
+                }
             })
             .wait()
             .map_err(zerr)?;
@@ -148,7 +187,7 @@ impl BridgeBus {
             malformed,
             _token: token,
             _subscribers: subscribers,
-            _queryable: queryable,
+            _queryables: vec![fleet, claim],
         })
     }
 

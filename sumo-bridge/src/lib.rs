@@ -9,6 +9,7 @@
 //!   generated from them.
 //! - [`locate`]: finding SUMO's binaries.
 //! - [`world`]: the vehicles SUMO reports, and what each CAV perceives.
+//! - [`claims`]: which agent replica holds which CAV id.
 //! - [`channel`]: the radio channel: which V2V links exist at a step.
 //! - [`referee`]: the box collision test.
 //! - [`tasks`]: the episode's assignments by step, and the tasks' success criteria.
@@ -18,6 +19,7 @@
 
 pub mod bus;
 pub mod channel;
+pub mod claims;
 pub mod locate;
 pub mod lockstep;
 pub mod referee;

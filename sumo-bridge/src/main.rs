@@ -1,35 +1,30 @@
 //! `convoy-bridge`: keeps SUMO in step with the fleet. Normally started by `convoy run`.
 
 use anyhow::Context;
-use clap::Parser;
-use convoy_node::{BusConfig, Shutdown};
+use convoy_node::{BusArgs, BusConfig, Shutdown};
 use convoy_proto::RunId;
 use convoy_sumo_bridge::{locate::SumoBinaries, scenario::Scenario, BridgeConfig};
 use std::path::PathBuf;
 use std::time::Duration;
 
 /// Keeps SUMO in lockstep with the convoy's agents over Zenoh.
-#[derive(Debug, Parser)]
-#[command(name = "convoy-bridge", version)]
+#[derive(Debug, clap::Parser)]
+#[command(name = "convoy-bridge", version, args_override_self = true)]
 struct Args {
     /// Run id: scopes every key expression.
     #[arg(long, env = "CONVOY_RUN")]
     run: RunId,
     /// Scenario file (TOML); the paper's defaults when absent.
-    #[arg(long, env = "CONVOY_SCENARIO")]
+    #[arg(long, env = "CONVOY_SCENARIO", conflicts_with = "scenario_toml")]
     scenario: Option<PathBuf>,
+    /// The scenario itself, as TOML text (the compose fleet hands it over this way).
+    #[arg(long)]
+    scenario_toml: Option<String>,
     /// Comma-separated seeds, one episode each (default: the scenario's seed).
     #[arg(long, value_delimiter = ',')]
     seeds: Vec<u64>,
-    /// Zenoh endpoints to connect to.
-    #[arg(long, env = "CONVOY_CONNECT", value_delimiter = ',')]
-    connect: Vec<String>,
-    /// Zenoh endpoints to listen on (default: an ephemeral loopback port).
-    #[arg(long, value_delimiter = ',')]
-    listen: Vec<String>,
-    /// Zenoh configuration file (JSON5), handed to Zenoh as is.
-    #[arg(long, env = "CONVOY_ZENOH_CONFIG")]
-    zenoh_config: Option<PathBuf>,
+    #[command(flatten)]
+    bus: BusArgs,
     /// Folder for the SUMO files and SUMO's log.
     #[arg(long, default_value = "bridge-work")]
     work_dir: PathBuf,
@@ -66,10 +61,11 @@ fn main() -> std::process::ExitCode {
 }
 
 fn real_main() -> anyhow::Result<()> {
-    let args = Args::parse();
-    let scenario = match &args.scenario {
-        Some(path) => Scenario::from_file(path)?,
-        None => Scenario::default(),
+    let args: Args = convoy_node::args::parse();
+    let scenario = match (&args.scenario, &args.scenario_toml) {
+        (Some(path), _) => Scenario::from_file(path)?,
+        (None, Some(text)) => Scenario::from_toml(text)?,
+        (None, None) => Scenario::default(),
     };
     let seeds = if args.seeds.is_empty() {
         vec![scenario.run.seed]
@@ -78,11 +74,7 @@ fn real_main() -> anyhow::Result<()> {
     };
     let config = BridgeConfig {
         run: args.run,
-        bus: BusConfig {
-            listen: args.listen,
-            connect: args.connect,
-            zenoh_config: args.zenoh_config,
-        },
+        bus: BusConfig::from(args.bus),
         sumo: SumoBinaries::locate(args.sumo.as_deref())?,
         scenario,
         seeds,

@@ -4,8 +4,7 @@
 //! # Layout
 //!
 //! - [`scene`]: the scene description, as a value and as text; material change.
-//! - [`prompt`]: system message, intentions, actions, few-shot turns, checker re-prompt.
-//! - [`answer`]: the action id after the last `####`.
+//! - [`prompt`], [`answer`]: the prompts and the answer parser (`convoy-prompt`).
 //! - [`model`]: the [`model::ChatModel`] seam, and [`model::ModelBackend`]: any chat
 //!   model as a decision backend (checker re-prompt, `rules` fallback, skipping).
 //! - [`local`]: SmolLM2 in-process through llama.cpp.
@@ -14,20 +13,12 @@
 //! - [`replay`]: decisions read back from a decision log.
 
 /// Lower-case hex of `bytes` (digests in logs).
-pub fn hex(bytes: &[u8]) -> String {
-    use std::fmt::Write as _;
-    bytes
-        .iter()
-        .fold(String::with_capacity(2 * bytes.len()), |mut s, b| {
-            let _ = write!(s, "{b:02x}");
-            s
-        })
-}
+pub use convoy_config::model::hex;
 
-pub mod answer;
+pub use convoy_prompt::answer;
 pub mod local;
 pub mod model;
 pub mod openai;
-pub mod prompt;
+pub use convoy_prompt::prompt;
 pub mod replay;
 pub mod scene;

@@ -6,13 +6,13 @@
 //! and whatever it sends becomes a [`ModelError`], never a panic.
 
 use super::model::{ChatModel, Completion, ModelError};
-use convoy_node::http::{self, excerpt, HttpError, JsonEndpoint};
+use convoy_http::{self as http, excerpt, HttpError, JsonEndpoint};
 use convoy_proto::ChatMessage;
 use serde::Serialize;
 use std::time::Duration;
 use tracing::{debug, warn};
 
-pub use convoy_node::http::EXCERPT_CHARS;
+pub use convoy_http::EXCERPT_CHARS;
 
 /// The largest answer body read: a chat answer is a few KiB, anything past this is a
 /// misbehaving endpoint and is not buffered.
@@ -54,7 +54,7 @@ impl OpenAiConfig {
             max_tokens: 256,
             timeout: Duration::from_secs(20),
             retries: 1,
-            backoff: Duration::from_millis(500),
+            backoff: convoy_config::reasoning::OPENAI_BACKOFF,
         }
     }
 

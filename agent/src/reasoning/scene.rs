@@ -1,18 +1,13 @@
 //! The scene description (REFERENCE, Prompts: scenario description): what the agent
 //! knows, as a value for the decision log ([`describe`]) and as compact text for the
-//! model ([`text`]). Every digit the model reads is a token of prompt time on a small
-//! CPU model, so the text is terse: whole metres, whole m/s for other vehicles, an
-//! acceleration only when it is at least 0.5 m/s², no ids for environment vehicles
-//! (the value keeps all of it, exactly).
-//!
-//! [`Fingerprint`] says when a scene has changed materially, so that a model need not
-//! be asked again about the same situation.
+//! model ([`text`]; the text and [`Fingerprint`], which says when a scene has changed
+//! materially, live in `convoy-prompt`, which the coordinator's write-back shares).
 
 use crate::policy::{nearest_ahead, nearest_behind, Gap, Scene};
+pub use convoy_prompt::scene::{text, Fingerprint};
 use convoy_proto::{
     EgoDescription, LaneTraffic, NeighbourSighting, SceneDescription, Sighting, TaskKind,
 };
-use std::fmt::Write as _;
 
 /// The description of `s`. Traffic is described for the avoid task (as in the
 /// reference), and for the other tasks whenever an environment vehicle is perceived.
@@ -62,110 +57,6 @@ pub fn describe(s: &Scene<'_>) -> SceneDescription {
         },
         traffic,
         neighbours,
-    }
-}
-
-/// The description as the model reads it.
-pub fn text(d: &SceneDescription) -> String {
-    let e = &d.ego;
-    let mut t = String::new();
-    let top = d.lanes.saturating_sub(1);
-    let _ = write!(
-        t,
-        "Road: {} lanes, lane 0 rightmost, lane {top} leftmost.\nYou: {}, convoy vehicle in lane {}, at {:.0} m, {:.1} m/s (target {:.1} m/s), ",
-        d.lanes, e.id, e.lane, e.x, e.speed, e.target_speed
-    );
-    if e.changing_lanes {
-        let _ = writeln!(t, "changing to lane {}.", e.target_lane);
-    } else {
-        t.push_str("keeping your lane.\n");
-    }
-    if !d.traffic.is_empty() {
-        t.push_str("Other vehicles:\n");
-        for l in &d.traffic {
-            let _ = writeln!(
-                t,
-                "- lane {}: {}; {}.",
-                l.lane,
-                sighting_text(l.ahead.as_ref(), "ahead"),
-                sighting_text(l.behind.as_ref(), "behind")
-            );
-        }
-    }
-    if d.neighbours.is_empty() {
-        t.push_str("Convoy neighbours: none.\n");
-    } else {
-        t.push_str("Convoy neighbours:\n");
-        for n in &d.neighbours {
-            let dir = if n.slot.starts_with("front") {
-                "ahead"
-            } else {
-                "behind"
-            };
-            let _ = writeln!(
-                t,
-                "- {}: {}, lane {}, {:.0} m {dir}, {:.0} m/s.",
-                n.slot, n.id, n.lane, n.distance, n.speed
-            );
-        }
-    }
-    t
-}
-
-fn sighting_text(s: Option<&Sighting>, dir: &str) -> String {
-    match s {
-        None => format!("no vehicle {dir}"),
-        Some(s) => {
-            let accel = if s.accel <= -0.5 {
-                format!(", braking {:.1} m/s²", -s.accel)
-            } else if s.accel >= 0.5 {
-                format!(", speeding up {:.1} m/s²", s.accel)
-            } else {
-                String::new()
-            };
-            format!("{dir} {:.0} m at {:.0} m/s{accel}", s.distance, s.speed)
-        }
-    }
-}
-
-/// A scene reduced to what would change a sensible answer: the ego's lane, target lane
-/// and target speed (1 m/s), its speed (2 m/s bands); per lane the nearest vehicle ahead
-/// and behind by id, distance band (10 m, nothing beyond 60 m) and speed band (2 m/s);
-/// the filled neighbour slots by id.
-#[derive(Debug, Clone, PartialEq, Eq, Hash)]
-pub struct Fingerprint(Vec<i64>);
-
-impl Fingerprint {
-    pub fn of(d: &SceneDescription) -> Self {
-        let band = |x: f64, w: f64| (x / w).floor() as i64;
-        let e = &d.ego;
-        let mut v = vec![
-            d.task as i64,
-            i64::from(e.lane),
-            i64::from(e.target_lane),
-            i64::from(e.changing_lanes),
-            e.target_speed.round() as i64,
-            band(e.speed, 2.0),
-        ];
-        let id_num_str = |s: &str| {
-            s.bytes()
-                .fold(0i64, |h, b| h.wrapping_mul(131).wrapping_add(i64::from(b)))
-        };
-        let id_num = |id: &convoy_proto::VehicleId| id_num_str(id.as_str());
-        for l in &d.traffic {
-            for s in [&l.ahead, &l.behind] {
-                match s {
-                    Some(s) if s.distance <= 60.0 => {
-                        v.extend([id_num(&s.id), band(s.distance, 10.0), band(s.speed, 2.0)]);
-                    }
-                    _ => v.push(-1),
-                }
-            }
-        }
-        for n in &d.neighbours {
-            v.extend([id_num_str(&n.slot), id_num(&n.id), i64::from(n.lane)]);
-        }
-        Self(v)
     }
 }
 

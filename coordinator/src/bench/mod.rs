@@ -1,12 +1,9 @@
 //! `convoy bench loop`: closed-loop throughput of the real fleet (bridge, 8 agent
 //! processes, `rules`, lockstep) with beacons every step and every 4 steps, beside bare
 //! SUMO stepping the same scenario through the same TraCI client with nothing to
-//! control, all in one run. [`llm`]: `convoy bench llm`, the local model's decision
-//! latency on recorded scenes. [`memory`]: `convoy bench memory`, retrieval through
-//! the real service at 1,000 and 10,000 experiences.
-
-pub mod llm;
-pub mod memory;
+//! control, all in one run. `convoy bench llm` and `convoy bench memory` hand on to
+//! `convoy-agent bench-llm` and `convoy-memory bench`, which link the model and the
+//! store.
 
 use crate::episode::{run_episode, EpisodeOptions};
 use anyhow::{Context, Result};
@@ -48,21 +45,13 @@ pub fn loop_bench(out: &Path, sumo: Option<PathBuf>, shutdown: &Shutdown) -> Res
         let mut sc = base.clone();
         sc.run.beacon_every = beacon_every;
         let opts = EpisodeOptions {
-            scenario: sc,
-            backend: "rules".to_owned(),
-            agent_args: vec!["--llm".to_owned(), "rules".to_owned()],
-            out: out.join(format!("closed-loop-beacon{beacon_every}")),
-            run_id: crate::new_run_id(),
-            step_deadline: 2.0,
-            decision_deadline: 120.0,
-            ready_timeout: 60.0,
-            all_decide: false,
-            shield: true,
-            graph_term: convoy_agent::params::GraphTerm::Mean,
             sumo: sumo.clone(),
-            progress: false,
-            memory: None,
-            episode: 0,
+            ..EpisodeOptions::local(
+                sc,
+                "rules",
+                vec!["--llm".to_owned(), "rules".to_owned()],
+                out.join(format!("closed-loop-beacon{beacon_every}")),
+            )
         };
         let outcome = run_episode(&opts, shutdown)?;
         if outcome.summary.degraded {

@@ -1,6 +1,6 @@
 //! [`OpenAiEmbedder`]: an [`Embedder`] that is a client of any OpenAI-compatible
 //! `/v1/embeddings` endpoint (Ollama's `/v1`, vLLM, OpenAI), over the fleet's one HTTP
-//! transport ([`convoy_node::http::JsonEndpoint`]: size cap, deadline, retries).
+//! transport ([`convoy_http::JsonEndpoint`]: size cap, deadline, retries).
 //!
 //! The endpoint is untrusted input: whatever it sends becomes an [`EmbedError`], never a
 //! panic, and a vector is only handed on when there is exactly one per input, each of the
@@ -8,7 +8,7 @@
 
 use super::{EmbedError, Embedder};
 use crate::store::EmbedderInfo;
-use convoy_node::http::{self, excerpt, HttpError, JsonEndpoint};
+use convoy_http::{self as http, excerpt, HttpError, JsonEndpoint};
 use serde::Serialize;
 use serde_json::Value;
 use std::time::Duration;

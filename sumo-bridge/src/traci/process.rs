@@ -6,7 +6,7 @@
 
 use std::fs::File;
 use std::io;
-use std::net::{Ipv4Addr, SocketAddr, TcpListener};
+use std::net::{Ipv4Addr, SocketAddr};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::thread;
@@ -20,12 +20,7 @@ const POLL: Duration = Duration::from_millis(50);
 /// Lines of stderr quoted in errors.
 const TAIL_LINES: usize = 20;
 
-/// A free TCP port on 127.0.0.1 (bound, read, released; a race with other programs is
-/// possible but rare).
-pub fn free_port() -> io::Result<u16> {
-    let listener = TcpListener::bind((Ipv4Addr::LOCALHOST, 0))?;
-    Ok(listener.local_addr()?.port())
-}
+pub use convoy_node::bus::free_port;
 
 /// A running SUMO. Dropping it kills and reaps the child if it is still running.
 #[derive(Debug)]
@@ -226,14 +221,6 @@ fn tail(path: &Path, n: usize) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn free_port_is_bindable() -> io::Result<()> {
-        let port = free_port()?;
-        assert_ne!(port, 0);
-        let _listener = TcpListener::bind((Ipv4Addr::LOCALHOST, port))?;
-        Ok(())
-    }
 
     #[test]
     fn missing_binary_names_the_path_and_says_not_installed() {

@@ -1,15 +1,15 @@
-//! `convoy bench llm`: decision latency of the `local` model on a fixed set of scenes
+//! `convoy bench llm` (`convoy-agent bench-llm`): decision latency of the `local` model on a fixed set of scenes
 //! recorded from a `rules` episode (avoid, 20 environment vehicles, seed 1), each asked
 //! through the same prompt builder and model as in a run. The first request reads the
 //! system message into the KV cache and is reported apart (`cold_ms`); the percentiles
 //! are over the others, which reuse it as every decision in a run does.
 
-use crate::results::LatencySummary;
+use crate::reasoning::local::{LocalConfig, LocalMode, LocalModel, MODEL_NAME};
+use crate::reasoning::model::ChatModel;
+use crate::reasoning::prompt::{self, Mission};
+use crate::reasoning::{answer, scene};
 use anyhow::{Context, Result};
-use convoy_agent::reasoning::local::{LocalConfig, LocalMode, LocalModel, MODEL_NAME};
-use convoy_agent::reasoning::model::ChatModel;
-use convoy_agent::reasoning::prompt::{self, Mission};
-use convoy_agent::reasoning::{answer, scene};
+use convoy_node::stats::{percentile, round};
 use convoy_proto::SceneDescription;
 use serde::Serialize;
 use std::path::Path;
@@ -75,23 +75,18 @@ pub fn llm_bench(model: &Path, mode: LocalMode, threads: u32, rounds: usize) -> 
     let requests = times.len();
     let cold = times.remove(0);
     let warm = if times.is_empty() { vec![cold] } else { times };
-    let lat = LatencySummary::of(&warm);
-    let r = |x: f64| (x * 10.0).round() / 10.0;
+    let r = |x: f64| round(x, 1);
     Ok(LlmBench {
         model: MODEL_NAME.to_owned(),
-        mode: match mode {
-            LocalMode::Score => "score",
-            LocalMode::Generate => "generate",
-        }
-        .to_owned(),
+        mode: mode.as_str().to_owned(),
         threads,
         scenes: scenes.len(),
         requests,
         mean_prompt_tokens: r(tokens as f64 / requests as f64),
         cold_ms: r(cold),
-        p50_ms: r(lat.p50),
-        p95_ms: r(lat.p95),
-        max_ms: r(lat.max),
+        p50_ms: r(percentile(&warm, 0.5)),
+        p95_ms: r(percentile(&warm, 0.95)),
+        max_ms: r(percentile(&warm, 1.0)),
         mean_ms: r(warm.iter().sum::<f64>() / warm.len() as f64),
         legal_answers: legal,
     })

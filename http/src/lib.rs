@@ -1,4 +1,4 @@
-//! [`JsonEndpoint`]: a blocking client of one JSON-over-HTTP endpoint, the transport under
+//! `convoy-http`: [`JsonEndpoint`], a blocking client of one JSON-over-HTTP endpoint, the transport under
 //! every OpenAI-compatible client in the fleet (the agent's chat model, the memory
 //! service's embedder). It POSTs a JSON body and hands back the answer's bytes; what the
 //! bytes mean is the caller's business.
@@ -79,20 +79,7 @@ pub fn api_key_from(vars: &[&str], lookup: impl Fn(&str) -> Option<String>) -> O
         .find(|key| !key.is_empty())
 }
 
-/// The worst-case duration of one [`JsonEndpoint::post`] with these settings:
-/// `(retries + 1) × timeout + backoff × (2^retries − 1)`, saturating.
-pub fn worst_case(timeout: Duration, retries: u32, backoff: Duration) -> Duration {
-    let requests = retries.saturating_add(1);
-    let sleeps = (0..retries).fold(Duration::ZERO, |sum, retry| {
-        sum.saturating_add(backoff_before(backoff, retry))
-    });
-    timeout.saturating_mul(requests).saturating_add(sleeps)
-}
-
-/// The wait before retry number `retry` (0-based): `backoff × 2^retry`, saturating.
-fn backoff_before(backoff: Duration, retry: u32) -> Duration {
-    backoff.saturating_mul(1u32.checked_shl(retry).unwrap_or(u32::MAX))
-}
+pub use convoy_node::retry::{backoff_before, worst_case};
 
 /// A client of one JSON endpoint (`POST url`, `Content-Type: application/json`).
 ///
@@ -401,21 +388,6 @@ mod tests {
         assert_eq!(api_key_from(&names, vars(&empty)), Some("o".to_owned()));
         assert_eq!(api_key_from(&names, vars(&[])), None);
         assert_eq!(api_key_from(&[], vars(&both)), None);
-    }
-
-    #[test]
-    fn worst_case_counts_every_request_and_wait() {
-        let s = Duration::from_secs;
-        // 2 × 20 s + 0.5 s.
-        assert_eq!(
-            worst_case(s(20), 1, Duration::from_millis(500)),
-            Duration::from_millis(40_500)
-        );
-        // 3 × 1 s + (1 + 2) s.
-        assert_eq!(worst_case(s(1), 2, s(1)), s(6));
-        assert_eq!(worst_case(s(1), 0, s(1)), s(1));
-        // Saturates instead of overflowing.
-        assert!(worst_case(s(20), 40, Duration::from_millis(500)) > s(1_000_000));
     }
 
     #[test]

@@ -1,4 +1,4 @@
-//! `convoy bench memory`: the memory service as agents meet it, a real `convoy-memory`
+//! `convoy bench memory` (`convoy-memory bench`): the memory service as agents meet it, a real `convoy-memory`
 //! process over Zenoh on loopback. At each store size: retrieval round trips with the
 //! embedding excluded (`search`: the query brings its vector) and included
 //! (`end_to_end`: the service embeds the scene text), the service's embedding time
@@ -10,20 +10,20 @@
 //! of the queries and of the measured adds are synthetic but written by the agents' own
 //! scene-text writer, so their lengths and wording match a run's.
 
-use crate::fleet::{self, Fleet};
-use crate::results::LatencySummary;
+use crate::embed::{self, EmbedderArgs};
+use crate::Store;
 use anyhow::{Context, Result};
-use convoy_agent::reasoning::{prompt, scene};
-use convoy_memory::embed::EmbedderArgs;
-use convoy_memory::{MemoryClient, Store};
+use convoy_memory_client::MemoryClient;
+use convoy_node::stats::{percentile, round};
 use convoy_node::{BusConfig, Shutdown};
+use convoy_prompt::{prompt, scene};
 use convoy_proto::{
     Action, AddRequest, EgoDescription, LaneTraffic, NeighbourSighting, NewExperience, Outcome,
-    Provenance, RetrieveRequest, SceneDescription, Sighting, TaskKind, VehicleId,
+    Provenance, RetrieveRequest, RunId, SceneDescription, Sighting, TaskKind, VehicleId,
 };
-use convoy_sumo_bridge::traci;
 use serde::Serialize;
 use std::path::Path;
+use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 use zenoh::Wait;
 
@@ -62,17 +62,35 @@ pub struct MemoryBench {
 }
 
 fn percentiles(ms: &[f64]) -> Percentiles {
-    let mut v: Vec<f64> = ms.iter().copied().filter(|x| x.is_finite()).collect();
-    v.sort_by(f64::total_cmp);
-    let p50 = LatencySummary::of(&v).p50;
-    let p99 = if v.is_empty() {
-        0.0
-    } else {
-        v[((0.99 * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1]
-    };
     Percentiles {
-        p50,
-        p99: (p99 * 1000.0).round() / 1000.0,
+        p50: round(percentile(ms, 0.5), 3),
+        p99: round(percentile(ms, 0.99), 3),
+    }
+}
+
+/// The service under test, a child `convoy-memory`; killed and reaped when dropped.
+struct Service(Child);
+
+impl Service {
+    fn start(args: &[String], log: &Path) -> Result<Self> {
+        let exe = std::env::current_exe().context("cannot find the running executable")?;
+        let err = std::fs::File::create(log)
+            .with_context(|| format!("cannot create {}", log.display()))?;
+        let child = Command::new(exe)
+            .args(args)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(err)
+            .spawn()
+            .context("cannot start the memory service")?;
+        Ok(Self(child))
+    }
+}
+
+impl Drop for Service {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
     }
 }
 
@@ -209,10 +227,10 @@ pub fn memory_bench(
     let store_path = out.join("bench-memory.redb");
     let _ = std::fs::remove_file(&store_path);
     // The query vectors, embedded here with the service's embedder.
-    let mut local = embedder.load()?;
+    let mut local = embed::load(embedder)?;
     let info = local.info();
 
-    let port = traci::free_port().context("no free port for Zenoh")?;
+    let port = convoy_node::bus::free_port().context("no free port for Zenoh")?;
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let session = BusConfig {
         listen: vec![endpoint.clone()],
@@ -249,8 +267,9 @@ pub fn memory_bench(
         drop(store);
         eprintln!("bench memory: {size} experiences in the store, starting the service");
 
-        let run = crate::new_run_id();
-        let mut fleet = Fleet::default();
+        let run: RunId = format!("bench{}x{size}", std::process::id())
+            .parse()
+            .context("benchmark run id")?;
         let mut args = vec![
             "--run".to_owned(),
             run.to_string(),
@@ -260,12 +279,7 @@ pub fn memory_bench(
             store_path.display().to_string(),
         ];
         args.extend(embedder.to_args());
-        fleet.spawn(
-            "memory",
-            &fleet::bin_dir()?.join("convoy-memory"),
-            &args,
-            &out.join(format!("logs-{size}")),
-        )?;
+        let service = Service::start(&args, &out.join(format!("memory-{size}.log")))?;
         let client = MemoryClient::new(session.clone(), run, Duration::from_secs(10));
         client
             .wait_ready(Duration::from_secs(60))
@@ -320,8 +334,8 @@ pub fn memory_bench(
         }
         let adds_per_s = MEASURED_ADDS as f64 / started.elapsed().as_secs_f64().max(1e-9);
         have += MEASURED_ADDS;
-        fleet.terminate(Duration::from_secs(3));
-        let round1 = |x: f64| (x * 10.0).round() / 10.0;
+        drop(service);
+        let round1 = |x: f64| round(x, 1);
         figures.push(SizeFigures {
             experiences: size,
             adds_per_s: round1(adds_per_s),

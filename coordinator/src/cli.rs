@@ -1,0 +1,253 @@
+//! The flags of `convoy run` — which `convoy fleet up` takes too — and their resolution
+//! into the [`EpisodeOptions`] of one episode: the scenario with the flags applied,
+//! the agents' flags, the memory plan, every check that can be made before a process
+//! starts.
+
+use crate::episode::{EpisodeOptions, FleetMode};
+use crate::memory::{MemoryArgs, MemoryPlan};
+use anyhow::{Context, Result};
+use clap::ValueEnum;
+use convoy_config::model::check_model_file;
+use convoy_config::replay::ReplayScript;
+use convoy_config::{GraphTerm, Llm, ReasoningArgs, Switch};
+use convoy_node::{BusArgs, BusConfig};
+use convoy_proto::RunId;
+use convoy_sumo_bridge::scenario::{Scenario, TaskName};
+use std::path::PathBuf;
+
+/// The task flag's values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Task {
+    /// Avoid obstacles among environment vehicles.
+    Avoid,
+    /// veh1 starts behind the convoy in another lane and joins it.
+    Join,
+    /// One CAV leaves the convoy's communication range.
+    Leave,
+    /// The convoy takes the escort formation around veh4.
+    Escort,
+}
+
+impl Task {
+    pub fn name(self) -> TaskName {
+        match self {
+            Task::Avoid => TaskName::Avoid,
+            Task::Join => TaskName::Join,
+            Task::Leave => TaskName::Leave,
+            Task::Escort => TaskName::Escort,
+        }
+    }
+}
+
+/// The flags of one episode.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RunArgs {
+    /// Scenario file (TOML); flags below override it.
+    #[arg(long, conflicts_with = "scenario_toml")]
+    pub scenario: Option<PathBuf>,
+    /// The scenario as TOML text instead of a file (flags below still override it).
+    #[arg(long, hide = true)]
+    pub scenario_toml: Option<String>,
+    /// The task (default: the scenario's, else avoid).
+    #[arg(long, value_enum)]
+    pub task: Option<Task>,
+    /// join: the joining CAV (default veh1); leave: the leaving CAV (default drawn from
+    /// the seed).
+    #[arg(long)]
+    pub task_vehicle: Option<convoy_proto::VehicleId>,
+    /// Number of environment vehicles (default: the scenario's, else 20 for avoid; join,
+    /// leave and escort run without, as in the paper).
+    #[arg(long)]
+    pub env_vehicles: Option<u32>,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    #[command(flatten)]
+    pub reasoning: ReasoningArgs,
+    #[command(flatten)]
+    pub memory: MemoryArgs,
+    /// Results folder (default: results/<task>-s<seed>-<time>).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Beacons every N steps (1: every step, the paper's perfect knowledge; 4: 10 Hz).
+    #[arg(long)]
+    pub beacon_every: Option<u32>,
+    /// Every CAV decides on decision steps, not only lane leaders.
+    #[arg(long)]
+    pub all_decide: bool,
+    /// Safety additions beyond the paper (the per-step longitudinal guard, exposed
+    /// followers deciding); `off` reproduces the paper's setting.
+    #[arg(long, value_enum, default_value = "on")]
+    pub shield: Switch,
+    /// How the planner's graph term combines the neighbour errors: `mean` as the
+    /// authors' code (the paper's numbers), `sum` as the paper's equation, `shaped` ours
+    /// (a speed offset that can be taken back without overshoot; formations settle in
+    /// about a third of the steps).
+    #[arg(long, value_enum, default_value = "mean")]
+    pub graph_term: GraphTerm,
+    /// Deadline for commands on ordinary steps, seconds.
+    #[arg(long, default_value_t = 2.0)]
+    pub step_deadline: f64,
+    /// Deadline for commands on decision steps, seconds.
+    #[arg(long, default_value_t = 120.0)]
+    pub decision_deadline: f64,
+    /// How long to wait for the fleet to come up, seconds.
+    #[arg(long, default_value_t = 60.0)]
+    pub ready_timeout: f64,
+    /// Step limit of the episode.
+    #[arg(long)]
+    pub max_steps: Option<u64>,
+    /// The `sumo` binary (default: $SUMO_HOME/bin/sumo).
+    #[arg(long, env = "CONVOY_SUMO")]
+    pub sumo: Option<PathBuf>,
+    /// No progress line.
+    #[arg(long, short)]
+    pub quiet: bool,
+    /// The run id (default: a fresh one). A deployed fleet's processes must share it.
+    #[arg(long)]
+    pub run: Option<RunId>,
+    /// Start no processes: the bridge, the agents and the memory are deployed elsewhere
+    /// (the compose fleet) on the bus given by the flags below; wait for them.
+    #[arg(long)]
+    pub deployed: bool,
+    /// The coordinator's bus: with --deployed, where the fleet is (`--connect`); else
+    /// only `--zenoh-config`, which every child gets too.
+    #[command(flatten)]
+    pub bus: BusArgs,
+}
+
+/// `results/<name>-<unix time>`.
+pub fn results_dir(name: &str) -> PathBuf {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    PathBuf::from("results").join(format!("{name}-{secs}"))
+}
+
+impl RunArgs {
+    /// The scenario: the file (or text), then the flags.
+    pub fn scenario(&self) -> Result<Scenario> {
+        let mut sc = match (&self.scenario, &self.scenario_toml) {
+            (Some(path), _) => Scenario::from_file(path)?,
+            (None, Some(text)) => Scenario::from_toml(text)?,
+            (None, None) => Scenario::default(),
+        };
+        if let Some(t) = self.task {
+            sc.task.kind = t.name();
+        }
+        if let Some(v) = &self.task_vehicle {
+            sc.task.vehicle = Some(v.clone());
+        }
+        match self.env_vehicles {
+            Some(n) => sc.traffic.env_vehicles = n,
+            None if !sc.traffic.env_vehicles_given && sc.task.kind != TaskName::Avoid => {
+                sc.traffic.env_vehicles = 0;
+            }
+            None => {}
+        }
+        if let Some(s) = self.seed {
+            sc.run.seed = s;
+        }
+        if let Some(b) = self.beacon_every {
+            sc.run.beacon_every = b;
+        }
+        if let Some(m) = self.max_steps {
+            sc.run.max_steps = m;
+        }
+        sc.validate()?;
+        Ok(sc)
+    }
+
+    /// Checks the reasoning flags against the files and deadlines they need; returns
+    /// them with the paths made absolute. `files`: the model and replay files are on
+    /// this machine (not inside the agents' containers).
+    pub fn checked_reasoning(&self, files: bool) -> Result<ReasoningArgs> {
+        let mut reasoning = self.reasoning.clone();
+        match reasoning.llm {
+            Llm::Local if files => {
+                let path = reasoning.model_path();
+                check_model_file(&path, true)?;
+                reasoning.model = Some(std::path::absolute(&path)?);
+            }
+            Llm::Local => {}
+            Llm::Replay => {
+                let path = reasoning
+                    .replay
+                    .as_ref()
+                    .context("--llm replay needs --replay FILE (a decisions.jsonl)")?;
+                if !path.is_file() {
+                    anyhow::bail!("--replay {}: no such file", path.display());
+                }
+                ReplayScript::load(path)?;
+                reasoning.replay = Some(std::path::absolute(path)?);
+            }
+            Llm::Openai => {
+                // Refuse bad flags here, once, rather than in every agent.
+                let cfg = reasoning.openai()?;
+                // A decision is at most two calls (the answer and one checker re-prompt).
+                // Plus the wait for the memory's examples.
+                let memory = reasoning.memory()?.map_or(0.0, |m| m.timeout.as_secs_f64());
+                let worst = 2.0 * cfg.worst_case().as_secs_f64() + memory;
+                if worst >= self.decision_deadline {
+                    anyhow::bail!(
+                        "--llm-timeout {} s with --llm-retries {} (and --memory-timeout {memory} s) can take {worst:.1} s per decision, over --decision-deadline {} s: lower the timeout or the retries, or raise the deadline",
+                        reasoning.llm_timeout,
+                        reasoning.llm_retries,
+                        self.decision_deadline
+                    );
+                }
+            }
+            Llm::Rules => {}
+        }
+        reasoning.memory()?;
+        Ok(reasoning)
+    }
+
+    /// The episode these flags describe. With `--deployed` nothing is started: the
+    /// processes are waited for on the bus the flags give.
+    pub fn episode(&self) -> Result<EpisodeOptions> {
+        let sc = self.scenario()?;
+        let reasoning = self.checked_reasoning(!self.deployed)?;
+        let fleet = if self.deployed {
+            anyhow::ensure!(
+                !self.bus.connect.is_empty() || self.bus.zenoh_config.is_some(),
+                "--deployed needs the fleet's bus: --connect ENDPOINT or --zenoh-config FILE"
+            );
+            FleetMode::Deployed {
+                bus: BusConfig::from(self.bus.clone()),
+            }
+        } else {
+            anyhow::ensure!(
+                self.bus.connect.is_empty() && self.bus.listen.is_empty() && self.bus.mode.is_none(),
+                "--connect, --listen and --mode go with --deployed: a local run listens on a loopback port of its own"
+            );
+            FleetMode::Local {
+                zenoh_config: self.bus.zenoh_config.clone(),
+            }
+        };
+        let task = sc.task.kind.as_str();
+        let out = self
+            .out
+            .clone()
+            .unwrap_or_else(|| results_dir(&format!("{task}-s{}", sc.run.seed)));
+        Ok(EpisodeOptions {
+            backend: reasoning.llm.as_str().to_owned(),
+            agent_args: reasoning.to_args(),
+            out,
+            run_id: self.run.clone().unwrap_or_else(crate::new_run_id),
+            step_deadline: self.step_deadline,
+            decision_deadline: self.decision_deadline,
+            ready_timeout: self.ready_timeout,
+            all_decide: self.all_decide,
+            shield: self.shield == Switch::On,
+            graph_term: self.graph_term,
+            sumo: self.sumo.clone(),
+            progress: !self.quiet,
+            memory: MemoryPlan::of(&self.memory, reasoning.memory()?.is_some()),
+            retrieves: reasoning.memory()?.is_some(),
+            episode: 0,
+            fleet,
+            scenario: sc,
+        })
+    }
+}

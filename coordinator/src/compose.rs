@@ -1,0 +1,924 @@
+//! `convoy fleet up` (what `deploy/fleet up` runs): one episode as a docker compose
+//! fleet. A Zenoh router, the bridge with SUMO, the memory service with its store on a
+//! named volume, the coordinator writing the results to a bind-mounted folder, and the
+//! `agent` service scaled to one replica per CAV, each claiming its CAV id from the
+//! bridge. Every setting reaches the containers through the environment written here
+//! (one JSON list of arguments per service, `CONVOY_ARGS` inside), computed by the same
+//! code as `convoy run`'s children's command lines, so the same flags give the same
+//! lockstep run and the same `steps.csv`.
+//!
+//! This process follows the run through the router's port published on the host: it
+//! draws the progress line, writes `fleet.json` (which container is which CAV) once
+//! every replica has claimed its id, waits for the verdict, keeps every container's
+//! log and the bridge's SUMO files, and takes the fleet down on success, failure and
+//! Ctrl-C alike.
+
+use crate::cli::RunArgs;
+use crate::episode::{EpisodeOptions, Progress};
+use crate::results::Summary;
+use anyhow::{bail, Context, Result};
+use clap::ValueEnum;
+use convoy_node::{args::to_env, BusConfig, Inbox, Shutdown};
+use convoy_proto::{decode, keys, Fleet, RunId, StepReport, VehicleId};
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+use zenoh::Wait;
+
+/// Which services this command starts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Part {
+    /// Everything on this host.
+    All,
+    /// The router, the bridge, the memory and the coordinator (the agents run
+    /// elsewhere, their router linked to this one).
+    Core,
+    /// A router and the agents (the core runs elsewhere: give `--router-connect`).
+    Agents,
+}
+
+/// The flags of `convoy fleet up`: those of `convoy run`, and the fleet's own.
+#[derive(Debug, clap::Args)]
+pub struct FleetUpArgs {
+    #[command(flatten)]
+    pub run: RunArgs,
+    /// Agent replicas (default: one per CAV of the scenario).
+    #[arg(long)]
+    pub agents: Option<u32>,
+    /// The compose project's name (default: convoy-<run id>).
+    #[arg(long)]
+    pub project: Option<String>,
+    /// Which services to start here.
+    #[arg(long, value_enum, default_value = "all")]
+    pub only: Part,
+    /// Link this fleet's router to another router, e.g. `tcp/core-host:7447` (the core
+    /// of a fleet split over two hosts).
+    #[arg(long)]
+    pub router_connect: Vec<String>,
+    /// Also attach this fleet's router to an existing docker network (two compose
+    /// projects joined only through their routers).
+    #[arg(long)]
+    pub router_network: Option<String>,
+    /// The host address the router's port is published on (0.0.0.0: reachable from
+    /// other hosts).
+    #[arg(long, default_value = "127.0.0.1")]
+    pub router_address: String,
+    /// The host port the router is published on (default: a free one).
+    #[arg(long)]
+    pub router_port: Option<u16>,
+    /// The named volume holding the memory store (seeded once, when empty, from the
+    /// host's store, which `convoy memory seed --if-empty` fills).
+    #[arg(long, default_value = "convoy-memory")]
+    pub memory_volume: String,
+    /// The deploy folder with `compose.yml` (default: `$CONVOY_DEPLOY`, else the
+    /// `deploy/` folder of the source tree the binary was built in, else `./deploy`).
+    #[arg(long, env = "CONVOY_DEPLOY")]
+    pub deploy: Option<PathBuf>,
+}
+
+/// The flags of `convoy fleet down`.
+#[derive(Debug, clap::Args)]
+pub struct FleetDownArgs {
+    /// The compose project (as `convoy fleet up` printed it).
+    #[arg(long)]
+    pub project: String,
+    #[arg(long, env = "CONVOY_DEPLOY")]
+    pub deploy: Option<PathBuf>,
+}
+
+/// One container of the fleet, in `fleet.json`.
+#[derive(Debug, Clone, Serialize, PartialEq, Eq)]
+pub struct Container {
+    pub name: String,
+    pub service: String,
+    /// The CAV an agent container claimed (`null` for the other services).
+    pub vehicle: Option<String>,
+}
+
+/// Inside the containers.
+const ZENOH_CLIENT: &str = "/etc/convoy/zenoh/client.json5";
+const ZENOH_ROUTER: &str = "/etc/convoy/zenoh/router.json5";
+const RESULTS: &str = "/results";
+const REPLAY: &str = "/inputs/replay.jsonl";
+const STORE: &str = "/store/memory.redb";
+const SEED: &str = "/seed/memory.redb";
+const SUMO_WORK: &str = "/work/sumo";
+
+/// The images each part needs.
+fn images(part: Part, memory: bool) -> Vec<&'static str> {
+    let mut v = vec!["convoy-coordinator"];
+    if part != Part::Agents {
+        v.push("convoy-bridge");
+        if memory {
+            v.push("convoy-memory");
+        }
+    }
+    if part != Part::Core {
+        v.push("convoy-agent");
+    }
+    v
+}
+
+/// The services each part starts.
+fn services(part: Part, memory: bool) -> Vec<&'static str> {
+    let mut v = vec!["router"];
+    if part != Part::Agents {
+        v.extend(["bridge", "coordinator"]);
+        if memory {
+            v.push("memory");
+        }
+    }
+    if part != Part::Core {
+        v.push("agent");
+    }
+    v
+}
+
+/// Runs `docker args…`; its standard output, or an error with its standard error.
+fn docker(args: &[&str]) -> Result<String> {
+    let out = Command::new("docker")
+        .args(args)
+        .stdin(Stdio::null())
+        .output()
+        .context("cannot run docker (is Docker Engine installed?)")?;
+    if !out.status.success() {
+        bail!(
+            "docker {}: {}",
+            args.join(" "),
+            String::from_utf8_lossy(&out.stderr).trim()
+        );
+    }
+    Ok(String::from_utf8_lossy(&out.stdout).into_owned())
+}
+
+/// Checks that the engine answers.
+fn check_docker() -> Result<()> {
+    docker(&["info", "--format", "{{.ServerVersion}}"]).map_err(|e| {
+        anyhow::anyhow!(
+            "the fleet needs Docker Engine with docker-compose, and the engine does not answer ({e:#}); start it (`service docker start`) and try again"
+        )
+    })?;
+    let v = Command::new("docker-compose")
+        .arg("version")
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status();
+    if !v.is_ok_and(|s| s.success()) {
+        bail!("the fleet needs docker-compose (1.29 or later; `apt-get install docker-compose`)");
+    }
+    Ok(())
+}
+
+/// The deploy folder.
+fn deploy_dir(given: Option<&Path>) -> Result<PathBuf> {
+    let candidates = match given {
+        Some(d) => vec![d.to_owned()],
+        None => vec![
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy"),
+            PathBuf::from("deploy"),
+        ],
+    };
+    candidates
+        .into_iter()
+        .find(|d| d.join("compose.yml").is_file())
+        .map(|d| std::path::absolute(&d).unwrap_or(d))
+        .context("no deploy/compose.yml found: give --deploy DIR (the project's deploy folder)")
+}
+
+/// A compose project of this fleet.
+struct Project {
+    name: String,
+    files: Vec<PathBuf>,
+    env: BTreeMap<String, String>,
+}
+
+impl Project {
+    fn compose(&self, args: &[&str]) -> Command {
+        let mut c = Command::new("docker-compose");
+        c.arg("--project-name").arg(&self.name);
+        for f in &self.files {
+            c.arg("--file").arg(f);
+        }
+        c.args(args).envs(&self.env).stdin(Stdio::null());
+        c
+    }
+
+    fn run(&self, args: &[&str]) -> Result<()> {
+        let out = self
+            .compose(args)
+            .output()
+            .context("cannot run docker-compose")?;
+        if !out.status.success() {
+            bail!(
+                "docker-compose {}: {}",
+                args.join(" "),
+                String::from_utf8_lossy(&out.stderr).trim()
+            );
+        }
+        Ok(())
+    }
+
+    /// Stops and removes the containers and networks (never the memory volume).
+    fn down(&self) {
+        match self
+            .compose(&["down", "--remove-orphans", "--timeout", "3"])
+            .output()
+        {
+            Ok(o) if o.status.success() => tracing::info!(project = %self.name, "fleet down"),
+            Ok(o) => eprintln!(
+                "warning: docker-compose down of {}: {}",
+                self.name,
+                String::from_utf8_lossy(&o.stderr).trim()
+            ),
+            Err(e) => eprintln!("warning: cannot run docker-compose down: {e}"),
+        }
+    }
+
+    /// The project's containers: (id, name, service).
+    fn containers(&self) -> Result<Vec<(String, String, String)>> {
+        let label = format!("label=com.docker.compose.project={}", self.name);
+        let out = docker(&[
+            "ps",
+            "--all",
+            "--no-trunc",
+            "--filter",
+            &label,
+            "--format",
+            "{{.ID}} {{.Names}} {{.Label \"com.docker.compose.service\"}}",
+        ])?;
+        let mut v: Vec<(String, String, String)> = out
+            .lines()
+            .filter_map(|l| {
+                let mut f = l.split_whitespace();
+                Some((
+                    f.next()?.to_owned(),
+                    f.next()?.to_owned(),
+                    f.next()?.to_owned(),
+                ))
+            })
+            .collect();
+        v.sort_by(|a, b| a.1.cmp(&b.1));
+        Ok(v)
+    }
+}
+
+/// Takes the fleet down when dropped: on success, failure and Ctrl-C alike.
+struct Down<'a>(&'a Project);
+
+impl Drop for Down<'_> {
+    fn drop(&mut self) {
+        self.0.down();
+    }
+}
+
+/// `uid:gid` of this process, for the containers that write the results.
+fn user() -> String {
+    format!("{}:{}", nix::unistd::getuid(), nix::unistd::getgid())
+}
+
+/// The settings of every service, as the environment of `docker-compose`.
+fn environment(
+    a: &FleetUpArgs,
+    opts: &EpisodeOptions,
+    out: &Path,
+    port: u16,
+    part: Part,
+) -> Result<BTreeMap<String, String>> {
+    let run = opts.run_id.to_string();
+    let client = |mut v: Vec<String>| {
+        let mut c = vec![
+            "--run".to_owned(),
+            run.clone(),
+            "--zenoh-config".to_owned(),
+            ZENOH_CLIENT.to_owned(),
+        ];
+        c.append(&mut v);
+        c
+    };
+    let mut router = vec![
+        "router".to_owned(),
+        "--zenoh-config".to_owned(),
+        ZENOH_ROUTER.to_owned(),
+    ];
+    if !a.router_connect.is_empty() {
+        router.extend(["--connect".to_owned(), a.router_connect.join(",")]);
+    }
+    let scenario = opts.scenario.to_toml();
+    let mut bridge = vec![
+        "--scenario-toml".to_owned(),
+        scenario.clone(),
+        "--work-dir".to_owned(),
+        SUMO_WORK.to_owned(),
+    ];
+    bridge.extend(opts.bridge_args());
+    let mut agent = opts.agent_args();
+    let mut replay = "/dev/null".to_owned();
+    if let Some(i) = agent.iter().position(|x| x == "--replay") {
+        if let Some(path) = agent.get_mut(i + 1) {
+            replay = std::mem::replace(path, REPLAY.to_owned());
+        }
+    }
+    if let Some(i) = agent.iter().position(|x| x == "--model") {
+        // The agent image carries the setup's model; another one is not shipped.
+        agent.drain(i..(i + 2).min(agent.len()));
+    }
+    let mut memory = vec![
+        "--store".to_owned(),
+        STORE.to_owned(),
+        "--seed".to_owned(),
+        SEED.to_owned(),
+        "--follow-coordinator".to_owned(),
+    ];
+    let mut coordinator = vec![
+        "run".to_owned(),
+        "--deployed".to_owned(),
+        "--zenoh-config".to_owned(),
+        ZENOH_CLIENT.to_owned(),
+        "--run".to_owned(),
+        run.clone(),
+        "--out".to_owned(),
+        RESULTS.to_owned(),
+        "--scenario-toml".to_owned(),
+        scenario,
+    ];
+    coordinator.extend(opts.agent_args.iter().cloned());
+    if let Some(i) = coordinator.iter().position(|x| x == "--replay") {
+        if let Some(path) = coordinator.get_mut(i + 1) {
+            *path = REPLAY.to_owned();
+        }
+    }
+    coordinator.extend([
+        "--shield".to_owned(),
+        if opts.shield { "on" } else { "off" }.to_owned(),
+        "--graph-term".to_owned(),
+        opts.graph_term.as_str().to_owned(),
+    ]);
+    if opts.all_decide {
+        coordinator.push("--all-decide".to_owned());
+    }
+    coordinator.extend(opts.bridge_args());
+    let mut seed = "/dev/null".to_owned();
+    if let Some(plan) = &opts.memory {
+        if plan.embedder_args.iter().any(|x| x == "--embedder-dir") {
+            bail!("--embedder-dir: the memory image carries the setup's embedder; another one is not shipped to the fleet");
+        }
+        memory.extend(plan.embedder_args.iter().cloned());
+        coordinator.extend([
+            "--memory-writeback".to_owned(),
+            plan.writeback.as_str().to_owned(),
+            "--memory-every".to_owned(),
+            plan.every.to_string(),
+        ]);
+        coordinator.extend(plan.embedder_args.iter().cloned());
+        if plan.store.is_file() {
+            seed = std::path::absolute(&plan.store)?.display().to_string();
+        }
+    }
+    let agents = a.agents.unwrap_or(opts.scenario.convoy.cavs);
+    let env = [
+        ("CONVOY_USER", user()),
+        ("CONVOY_OUT", out.display().to_string()),
+        ("CONVOY_ROUTER_ADDRESS", a.router_address.clone()),
+        ("CONVOY_ROUTER_PORT", port.to_string()),
+        ("CONVOY_ROUTER_ARGS", to_env(&router)),
+        ("CONVOY_BRIDGE_ARGS", to_env(&client(bridge))),
+        ("CONVOY_AGENT_ARGS", to_env(&client(agent))),
+        ("CONVOY_MEMORY_ARGS", to_env(&client(memory))),
+        ("CONVOY_COORDINATOR_ARGS", to_env(&coordinator)),
+        ("CONVOY_REPLAY", replay),
+        ("CONVOY_MEMORY_SEED", seed),
+        ("CONVOY_MEMORY_VOLUME", a.memory_volume.clone()),
+        ("CONVOY_AGENTS", agents.to_string()),
+    ];
+    let _ = part;
+    Ok(env.into_iter().map(|(k, v)| (k.to_owned(), v)).collect())
+}
+
+/// The compose file that attaches the router to an existing network.
+fn router_network_file(dir: &Path, network: &str) -> Result<PathBuf> {
+    let file = dir.join("router-network.yml");
+    let text = format!(
+        "version: \"3.7\"\nservices:\n  router:\n    networks: [default, uplink]\nnetworks:\n  uplink:\n    external: true\n    name: {}\n",
+        serde_json::to_string(network)?
+    );
+    std::fs::write(&file, text).with_context(|| format!("cannot write {}", file.display()))?;
+    Ok(file)
+}
+
+/// `convoy fleet up`.
+pub fn up(a: &FleetUpArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
+    anyhow::ensure!(
+        !a.run.deployed,
+        "--deployed is what the fleet's coordinator runs with; `convoy fleet up` takes the flags of `convoy run`"
+    );
+    let started = Instant::now();
+    let mut opts = a.run.episode()?;
+    let part = a.only;
+    if part == Part::Agents {
+        anyhow::ensure!(
+            !a.router_connect.is_empty() || a.router_network.is_some(),
+            "--only agents needs the core's router: --router-connect ENDPOINT"
+        );
+        anyhow::ensure!(
+            a.run.run.is_some(),
+            "--only agents needs the core's run id: --run RUN (as `convoy fleet up --only core` printed it)"
+        );
+    }
+    let memory = opts.memory.is_some() && part != Part::Agents;
+    check_docker()?;
+    let need = images(part, memory);
+    if let Err(e) = docker(&[&["image", "inspect", "--format", "{{.Id}}"][..], &need[..]].concat())
+    {
+        bail!("the fleet's images are missing ({e:#}): build them with deploy/build-images");
+    }
+    if opts.retrieves && part != Part::Agents {
+        seed_host_memory(&opts)?;
+    }
+    let deploy = deploy_dir(a.deploy.as_deref())?;
+    let out = std::path::absolute(&opts.out)?;
+    std::fs::create_dir_all(out.join("logs"))
+        .with_context(|| format!("cannot create {}", out.display()))?;
+    opts.out = out.clone();
+    let port = match a.router_port {
+        Some(p) => p,
+        None => convoy_node::bus::free_port().context("no free port for the router")?,
+    };
+    let run = opts.run_id.clone();
+    let host_endpoint = format!(
+        "tcp/{}:{port}",
+        if a.router_address == "0.0.0.0" {
+            "127.0.0.1"
+        } else {
+            a.router_address.as_str()
+        }
+    );
+    if part != Part::Agents {
+        std::fs::write(
+            out.join("bus.json"),
+            serde_json::json!({ "run": run.as_str(), "endpoint": host_endpoint }).to_string()
+                + "\n",
+        )?;
+    }
+    let mut files = vec![deploy.join("compose.yml")];
+    let work = std::env::temp_dir().join(format!("convoy-fleet-{}", std::process::id()));
+    std::fs::create_dir_all(&work)?;
+    if let Some(net) = &a.router_network {
+        files.push(router_network_file(&work, net)?);
+    }
+    let project = Project {
+        name: a
+            .project
+            .clone()
+            .unwrap_or_else(|| format!("convoy-{}", run.as_str().to_lowercase())),
+        files,
+        env: environment(a, &opts, &out, port, part)?,
+    };
+    anyhow::ensure!(
+        project.name.starts_with("convoy"),
+        "--project {}: fleet projects are named convoy…",
+        project.name
+    );
+    let agents = a.agents.unwrap_or(opts.scenario.convoy.cavs);
+    eprintln!(
+        "fleet {}: run {run}, {} agent replicas, router on {host_endpoint}",
+        project.name,
+        if part == Part::Core { 0 } else { agents }
+    );
+    let _down = Down(&project);
+    let scale = format!("agent={agents}");
+    let mut up = vec!["up", "--detach", "--no-build"];
+    if part != Part::Core {
+        up.extend(["--scale", &scale]);
+    }
+    let names = services(part, memory);
+    up.extend(names.iter().copied());
+    project.run(&up)?;
+    let bus = BusConfig {
+        mode: Some("client".to_owned()),
+        connect: vec![host_endpoint.clone()],
+        ..BusConfig::default()
+    };
+    let watch = follow(&project, &bus, &run, part, agents, &out, started, shutdown)?;
+    collect(&project, &out, &watch.claims)?;
+    let _ = std::fs::remove_dir_all(&work);
+    if shutdown.is_triggered() {
+        eprintln!("interrupted: the fleet is taken down");
+        return Ok(std::process::ExitCode::from(130));
+    }
+    if part == Part::Agents {
+        println!("agents done: logs in {}", out.join("logs").display());
+        return Ok(std::process::ExitCode::SUCCESS);
+    }
+    let summary_path = out.join("summary.json");
+    let summary: Summary = match std::fs::read_to_string(&summary_path) {
+        Ok(text) => serde_json::from_str(&text)
+            .with_context(|| format!("malformed {}", summary_path.display()))?,
+        Err(_) => bail!(
+            "the fleet's coordinator wrote no summary ({}); its log: {}",
+            watch.coordinator_exit,
+            out.join("logs/coordinator.log").display()
+        ),
+    };
+    let outcome = crate::episode::EpisodeOutcome {
+        verdict: summary_verdict(&summary),
+        plots: if out.join("plots").is_dir() {
+            vec![out.join("plots")]
+        } else {
+            Vec::new()
+        },
+        summary,
+        dir: out.clone(),
+    };
+    if let Some(t) = watch.first_report {
+        println!(
+            "fleet: step 0 after {:.1} s, {:.1} steps/s",
+            t.as_secs_f64(),
+            outcome.summary.steps_per_s
+        );
+    }
+    print!("{}", crate::episode::outcome_text(&opts, &outcome));
+    println!("fleet: {}", out.join("fleet.json").display());
+    Ok(if outcome.summary.verdict == "aborted" {
+        std::process::ExitCode::from(2)
+    } else {
+        std::process::ExitCode::SUCCESS
+    })
+}
+
+/// The verdict a summary records, as far as the outcome text needs it.
+fn summary_verdict(s: &Summary) -> convoy_proto::Verdict {
+    use convoy_proto::Verdict;
+    let detail = s.verdict_detail.clone().unwrap_or_default();
+    match s.verdict.as_str() {
+        "success" => Verdict::Success,
+        "collision" => Verdict::Collision {
+            step: s.collision.as_ref().map_or(0, |c| c.step),
+            vehicles: s
+                .collision
+                .iter()
+                .flat_map(|c| c.vehicles.iter())
+                .filter_map(|v| v.parse().ok())
+                .collect(),
+        },
+        "timeout" => Verdict::Timeout { reason: detail },
+        _ => Verdict::Aborted { reason: detail },
+    }
+}
+
+/// When the host store is empty or missing, seeds it as `scripts/run-episode` does
+/// (`convoy memory seed --if-empty`), so that the volume starts from useful examples.
+fn seed_host_memory(opts: &EpisodeOptions) -> Result<()> {
+    let Some(plan) = &opts.memory else {
+        return Ok(());
+    };
+    if crate::memory::stored_experiences(&plan.store)?.is_some_and(|n| n > 0) {
+        return Ok(());
+    }
+    eprintln!(
+        "fleet: seeding the memory {} (convoy memory seed --if-empty)",
+        plan.store.display()
+    );
+    let exe = std::env::current_exe().context("cannot find the running executable")?;
+    let status = Command::new(exe)
+        .args(["memory", "seed", "--if-empty", "--memory"])
+        .arg(&plan.store)
+        .args(&plan.embedder_args)
+        .stdin(Stdio::null())
+        .status()
+        .context("cannot run convoy memory seed")?;
+    anyhow::ensure!(status.success(), "convoy memory seed failed ({status})");
+    Ok(())
+}
+
+/// What following a fleet found.
+struct Followed {
+    /// Claimant host → vehicle.
+    claims: BTreeMap<String, VehicleId>,
+    /// From `up` to the first step report.
+    first_report: Option<Duration>,
+    coordinator_exit: String,
+}
+
+/// Follows the run until the coordinator's container exits (the agents' containers, for
+/// `--only agents`), or Ctrl-C: the progress line, `fleet.json`.
+#[allow(clippy::too_many_arguments)]
+fn follow(
+    project: &Project,
+    bus: &BusConfig,
+    run: &RunId,
+    part: Part,
+    agents: u32,
+    out: &Path,
+    started: Instant,
+    shutdown: &Shutdown,
+) -> Result<Followed> {
+    let session = open_retrying(bus, Duration::from_secs(30), shutdown)?;
+    let inbox: Inbox<StepReport> = Inbox::new();
+    let tx = inbox.sender();
+    let _reports = session
+        .declare_subscriber(keys::report(run))
+        .callback(move |s| {
+            if let Ok(r) = decode::<StepReport>(&s.payload().to_bytes()) {
+                let _ = tx.send(r);
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+    let mut progress = Progress::new(true);
+    let mut followed = Followed {
+        claims: BTreeMap::new(),
+        first_report: None,
+        coordinator_exit: String::new(),
+    };
+    let mut fleet_written = false;
+    let mut next_poll = Instant::now();
+    let (mut speed_sum, mut speed_n) = (0.0, 0u64);
+    loop {
+        if shutdown.is_triggered() {
+            break;
+        }
+        while let Some(r) = inbox.try_recv() {
+            followed
+                .first_report
+                .get_or_insert_with(|| started.elapsed());
+            speed_sum += r.rows.iter().map(|row| row.speed).sum::<f64>();
+            speed_n += r.rows.len() as u64;
+            progress.update(&r, speed_sum / speed_n.max(1) as f64);
+        }
+        if Instant::now() >= next_poll {
+            next_poll = Instant::now() + Duration::from_millis(500);
+            if !fleet_written && part != Part::Core {
+                if let Some(claims) = claims(&session, run, agents) {
+                    followed.claims = claims;
+                    write_fleet_json(project, out, &followed.claims)?;
+                    fleet_written = true;
+                    progress.message(&format!(
+                        "fleet: every replica claimed its CAV ({})",
+                        out.join("fleet.json").display()
+                    ));
+                }
+            }
+            if let Some(exit) = finished(project, part)? {
+                followed.coordinator_exit = exit;
+                break;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    progress.finish();
+    if !fleet_written {
+        if let Some(claims) = claims(&session, run, 0) {
+            followed.claims = claims;
+        }
+        write_fleet_json(project, out, &followed.claims)?;
+    }
+    let _ = session.close().wait();
+    Ok(followed)
+}
+
+/// Opens a session once the router's published port accepts connections (polled
+/// quietly: Zenoh would log every refused attempt), retrying while the router starts.
+fn open_retrying(bus: &BusConfig, within: Duration, shutdown: &Shutdown) -> Result<zenoh::Session> {
+    let deadline = Instant::now() + within;
+    let addr = bus
+        .connect
+        .first()
+        .and_then(|e| e.strip_prefix("tcp/"))
+        .and_then(|a| std::net::ToSocketAddrs::to_socket_addrs(a).ok()?.next());
+    if let Some(addr) = addr {
+        while std::net::TcpStream::connect_timeout(&addr, Duration::from_millis(200)).is_err() {
+            if Instant::now() >= deadline || shutdown.is_triggered() {
+                bail!("the fleet's router did not come up on {addr} within {within:?} (see logs/router.log)");
+            }
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    }
+    loop {
+        match bus.open() {
+            Ok(s) => return Ok(s),
+            Err(e) if Instant::now() >= deadline || shutdown.is_triggered() => {
+                return Err(e).context("cannot reach the fleet's router");
+            }
+            Err(_) => std::thread::sleep(Duration::from_millis(300)),
+        }
+    }
+}
+
+/// The bridge's claims, once `agents` replicas have claimed and are live (all of them
+/// so far with 0): claimant host → vehicle.
+fn claims(
+    session: &zenoh::Session,
+    run: &RunId,
+    agents: u32,
+) -> Option<BTreeMap<String, VehicleId>> {
+    let replies = session
+        .get(keys::fleet(run))
+        .timeout(Duration::from_millis(500))
+        .wait()
+        .ok()?;
+    let reply = replies.recv().ok()?;
+    let fleet: Fleet = decode(&reply.result().ok()?.payload().to_bytes()).ok()?;
+    let live = fleet.claims.iter().filter(|h| h.alive).count();
+    if agents > 0 && live < agents.min(fleet.cavs.len() as u32) as usize {
+        return None;
+    }
+    Some(
+        fleet
+            .claims
+            .into_iter()
+            .map(|h| {
+                let host = h.claimant.split(':').next().unwrap_or_default().to_owned();
+                (host, h.vehicle)
+            })
+            .collect(),
+    )
+}
+
+/// The vehicle of the container with id `id`, by its claim (a container's host name
+/// is the start of its id).
+fn vehicle_of(id: &str, claims: &BTreeMap<String, VehicleId>) -> Option<VehicleId> {
+    claims
+        .iter()
+        .find(|(host, _)| !host.is_empty() && id.starts_with(host.as_str()))
+        .map(|(_, v)| v.clone())
+}
+
+fn write_fleet_json(
+    project: &Project,
+    out: &Path,
+    claims: &BTreeMap<String, VehicleId>,
+) -> Result<()> {
+    let containers: Vec<Container> = project
+        .containers()?
+        .into_iter()
+        .map(|(id, name, service)| Container {
+            vehicle: (service == "agent")
+                .then(|| vehicle_of(&id, claims).map(|v| v.to_string()))
+                .flatten(),
+            name,
+            service,
+        })
+        .collect();
+    let path = out.join("fleet.json");
+    let tmp = out.join("fleet.json.part");
+    std::fs::write(
+        &tmp,
+        serde_json::to_string_pretty(&serde_json::json!({ "containers": containers }))? + "\n",
+    )?;
+    std::fs::rename(&tmp, &path).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// `Some(how)` once the part's work is over: the coordinator's container has exited
+/// (the agents' containers, for `--only agents`).
+fn finished(project: &Project, part: Part) -> Result<Option<String>> {
+    let containers = project.containers()?;
+    let watched: Vec<&(String, String, String)> = containers
+        .iter()
+        .filter(|(_, _, s)| match part {
+            Part::Agents => s == "agent",
+            _ => s == "coordinator",
+        })
+        .collect();
+    if watched.is_empty() {
+        return Ok(None);
+    }
+    let mut states = Vec::new();
+    for (id, name, _) in &watched {
+        let state = docker(&[
+            "inspect",
+            "--format",
+            "{{.State.Status}} {{.State.ExitCode}}",
+            id,
+        ])?;
+        let mut f = state.split_whitespace();
+        let (status, code) = (f.next().unwrap_or(""), f.next().unwrap_or(""));
+        if status != "exited" && status != "dead" {
+            return Ok(None);
+        }
+        states.push(format!("{name} exited with {code}"));
+    }
+    Ok(Some(states.join(", ")))
+}
+
+/// Every container's log into `logs/` (agents by the CAV they claimed), and the
+/// bridge's SUMO files into `sumo/`.
+fn collect(project: &Project, out: &Path, claims: &BTreeMap<String, VehicleId>) -> Result<()> {
+    let logs = out.join("logs");
+    std::fs::create_dir_all(&logs)?;
+    for (id, name, service) in project.containers()? {
+        let file = match vehicle_of(&id, claims).filter(|_| service == "agent") {
+            Some(v) => format!("{v}.log"),
+            None if service == "agent" => format!("{name}.log"),
+            None => format!("{service}.log"),
+        };
+        let log = std::fs::File::create(logs.join(&file))?;
+        let err = log.try_clone()?;
+        let status = Command::new("docker")
+            .args(["logs", &id])
+            .stdin(Stdio::null())
+            .stdout(log)
+            .stderr(err)
+            .status();
+        if !status.is_ok_and(|s| s.success()) {
+            eprintln!("warning: cannot keep the log of {name}");
+        }
+        if service == "bridge" {
+            let _ = std::fs::remove_dir_all(out.join("sumo"));
+            let from = format!("{id}:{SUMO_WORK}");
+            if let Err(e) = docker(&["cp", &from, &out.join("sumo").display().to_string()]) {
+                eprintln!("warning: cannot copy the bridge's SUMO files: {e:#}");
+            }
+        }
+    }
+    Ok(())
+}
+
+/// `convoy fleet down`.
+pub fn down_cmd(a: &FleetDownArgs) -> Result<std::process::ExitCode> {
+    anyhow::ensure!(
+        a.project.starts_with("convoy"),
+        "--project {}: fleet projects are named convoy…",
+        a.project
+    );
+    check_docker()?;
+    let project = Project {
+        name: a.project.clone(),
+        files: vec![deploy_dir(a.deploy.as_deref())?.join("compose.yml")],
+        env: placeholder_env(),
+    };
+    project.down();
+    Ok(std::process::ExitCode::SUCCESS)
+}
+
+/// Values that let compose read the file for `down` (which needs none of them).
+fn placeholder_env() -> BTreeMap<String, String> {
+    [
+        "CONVOY_USER",
+        "CONVOY_OUT",
+        "CONVOY_ROUTER_ADDRESS",
+        "CONVOY_ROUTER_PORT",
+        "CONVOY_ROUTER_ARGS",
+        "CONVOY_BRIDGE_ARGS",
+        "CONVOY_AGENT_ARGS",
+        "CONVOY_MEMORY_ARGS",
+        "CONVOY_COORDINATOR_ARGS",
+        "CONVOY_REPLAY",
+        "CONVOY_MEMORY_SEED",
+        "CONVOY_MEMORY_VOLUME",
+        "CONVOY_AGENTS",
+    ]
+    .into_iter()
+    .map(|k| {
+        let v = match k {
+            "CONVOY_ROUTER_PORT" => "7447",
+            "CONVOY_ROUTER_ADDRESS" => "127.0.0.1",
+            "CONVOY_MEMORY_VOLUME" => "convoy-memory",
+            "CONVOY_USER" => "0:0",
+            "CONVOY_OUT" | "CONVOY_REPLAY" | "CONVOY_MEMORY_SEED" => "/dev/null",
+            _ => "[]",
+        };
+        (k.to_owned(), v.to_owned())
+    })
+    .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_container_is_matched_to_its_claim_by_host_name() {
+        let claims: BTreeMap<String, VehicleId> = [
+            ("0123456789ab".to_owned(), VehicleId::cav(2)),
+            ("ba9876543210".to_owned(), VehicleId::cav(1)),
+        ]
+        .into_iter()
+        .collect();
+        assert_eq!(
+            vehicle_of("0123456789abcdef0000", &claims),
+            Some(VehicleId::cav(2))
+        );
+        assert_eq!(vehicle_of("ffff", &claims), None);
+        assert_eq!(vehicle_of("x", &BTreeMap::new()), None);
+    }
+
+    #[test]
+    fn each_part_starts_its_services() {
+        assert_eq!(
+            services(Part::All, true),
+            ["router", "bridge", "coordinator", "memory", "agent"]
+        );
+        assert_eq!(
+            services(Part::Core, false),
+            ["router", "bridge", "coordinator"]
+        );
+        assert_eq!(services(Part::Agents, true), ["router", "agent"]);
+        assert_eq!(
+            images(Part::Agents, true),
+            ["convoy-coordinator", "convoy-agent"]
+        );
+    }
+}
