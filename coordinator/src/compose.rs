@@ -221,19 +221,36 @@ impl Project {
         Ok(())
     }
 
-    /// Stops and removes the containers and networks (never the memory volume).
+    /// Stops and removes the containers and networks (never the memory volume). A
+    /// network another project's router is still attached to (a split fleet) is
+    /// removed once that router has gone, waiting up to 30 s.
     fn down(&self) {
         match self
             .compose(&["down", "--remove-orphans", "--timeout", "3"])
             .output()
         {
             Ok(o) if o.status.success() => tracing::info!(project = %self.name, "fleet down"),
-            Ok(o) => eprintln!(
-                "warning: docker-compose down of {}: {}",
-                self.name,
-                String::from_utf8_lossy(&o.stderr).trim()
+            Ok(o) => tracing::debug!(
+                project = %self.name,
+                stderr = %String::from_utf8_lossy(&o.stderr).trim(),
+                "docker-compose down did not finish"
             ),
             Err(e) => eprintln!("warning: cannot run docker-compose down: {e}"),
+        }
+        let label = format!("label=com.docker.compose.project={}", self.name);
+        let left = docker(&["network", "ls", "--quiet", "--filter", &label]).unwrap_or_default();
+        for net in left.split_whitespace() {
+            let deadline = Instant::now() + Duration::from_secs(30);
+            while let Err(e) = docker(&["network", "rm", net]) {
+                if Instant::now() >= deadline {
+                    eprintln!(
+                        "warning: cannot remove network {net} of {}: {e:#}",
+                        self.name
+                    );
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(500));
+            }
         }
     }
 
@@ -487,7 +504,7 @@ pub fn up(a: &FleetUpArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode
         project.name,
         if part == Part::Core { 0 } else { agents }
     );
-    let _down = Down(&project);
+    let down_guard = Down(&project);
     let scale = format!("agent={agents}");
     let mut up = vec!["up", "--detach", "--no-build"];
     if part != Part::Core {
@@ -503,6 +520,7 @@ pub fn up(a: &FleetUpArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode
     };
     let watch = follow(&project, &bus, &run, part, agents, &out, started, shutdown)?;
     collect(&project, &out, &watch.claims)?;
+    drop(down_guard);
     let _ = std::fs::remove_dir_all(&work);
     if shutdown.is_triggered() {
         eprintln!("interrupted: the fleet is taken down");

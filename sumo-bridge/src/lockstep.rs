@@ -413,10 +413,14 @@ impl Bridge {
                 info!(step, vehicle = %id, task = a.task.as_str(), "task assigned");
                 assigned.insert(id, a);
             }
+            // Only the CAVs that got perception(k) can answer it: an agent that comes
+            // (back) during the wait is waited for from the next step on.
+            let mut asked: BTreeSet<VehicleId> = BTreeSet::new();
             for ego in &on_road {
                 if !self.live.contains(&ego.id) {
                     continue;
                 }
+                asked.insert(ego.id.clone());
                 let perception = Perception {
                     episode,
                     step,
@@ -445,9 +449,9 @@ impl Bridge {
                 if self.shutdown.is_triggered() {
                     return Err(BridgeError::Interrupted);
                 }
-                let waiting = on_road
+                let waiting = asked
                     .iter()
-                    .any(|v| self.live.contains(&v.id) && !pending.contains_key(&v.id));
+                    .any(|id| self.live.contains(id) && !pending.contains_key(id));
                 if !waiting {
                     break;
                 }
