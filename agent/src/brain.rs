@@ -11,6 +11,7 @@ use crate::policy::{decides, exposed, Backend, Decision, Scene};
 use convoy_proto::{
     Action, Assignment, Lane, NeighbourIds, Perception, TaskKind, VehicleId, VehicleState,
 };
+use std::collections::VecDeque;
 
 /// What beacon(k) carries besides the SUMO state: the targets and link as they stood
 /// after step k − 1, and the task of step k (an assignment takes effect at once).
@@ -50,6 +51,32 @@ pub struct Brain {
     episode: Option<u32>,
     linked: bool,
     neighbours: Neighbours,
+    /// The last delivered beacon round (the step its beacons were sent at).
+    round: Option<u64>,
+    /// What the sensors saw at recent steps: (step, the CAVs in V2V range), as
+    /// far back as a round can be delivered late.
+    seen: VecDeque<(u64, Vec<VehicleId>)>,
+}
+
+/// The CAVs that the sensors saw in V2V range when a round was sent, so that the round
+/// should have brought their beacons, but that were not heard in it: their V2V state is
+/// missing or stale, so they are obstacles seen by the sensors (the guard, the lane
+/// change hold and the rules keep a gap from what the sensors see; no blind following
+/// of a dead-reckoned ghost). In a fault-free run there are none: every CAV in range
+/// when a round is sent is on its roster.
+pub fn unheard(
+    sensed: &[VehicleState],
+    expected: &[VehicleId],
+    peers: &[Peer],
+    ego_x: f64,
+    range: f64,
+) -> Vec<VehicleState> {
+    sensed
+        .iter()
+        .filter(|c| (c.x - ego_x).abs() <= range && expected.contains(&c.id))
+        .filter(|c| !peers.iter().any(|p| p.id == c.id && !p.stale))
+        .cloned()
+        .collect()
 }
 
 impl Brain {
@@ -62,6 +89,8 @@ impl Brain {
             episode: None,
             linked: false,
             neighbours: Neighbours::default(),
+            round: None,
+            seen: VecDeque::new(),
         }
     }
 
@@ -81,6 +110,54 @@ impl Brain {
         self.episode = None;
         self.linked = false;
         self.neighbours = Neighbours::default();
+        self.round = None;
+        self.seen.clear();
+    }
+
+    /// The last delivered beacon round.
+    pub fn round(&self) -> Option<u64> {
+        self.round
+    }
+
+    /// Records what perception(k) says of the radio and the sensors: the round it
+    /// delivers, if any, and the CAVs in V2V range. Called before the peers of the step
+    /// are taken ([`Brain::step`] calls it too; calling it twice is harmless).
+    pub fn observe(&mut self, perception: &Perception) {
+        let new_episode = self.episode.is_some_and(|e| e != perception.episode);
+        if new_episode || self.planner.is_none() {
+            self.reset(&perception.ego);
+        }
+        self.episode = Some(perception.episode);
+        if let Some(sent) = perception.roster_step {
+            self.round = Some(sent);
+        }
+        if self.seen.back().is_none_or(|(s, _)| *s != perception.step) {
+            let range = perception.timing.comm_range;
+            let ego_x = perception.ego.x;
+            let in_range = perception
+                .sensed
+                .iter()
+                .filter(|c| (c.x - ego_x).abs() <= range)
+                .map(|c| c.id.clone())
+                .collect();
+            self.seen.push_back((perception.step, in_range));
+            let keep = u64::from(perception.timing.delay)
+                + u64::from(perception.timing.beacon_every.max(1));
+            while self
+                .seen
+                .front()
+                .is_some_and(|(s, _)| s + keep < perception.step)
+            {
+                self.seen.pop_front();
+            }
+        }
+    }
+
+    /// The CAVs in V2V range when the last delivered round was sent.
+    fn expected(&self) -> &[VehicleId] {
+        self.round
+            .and_then(|r| self.seen.iter().find(|(s, _)| *s == r))
+            .map_or(&[], |(_, ids)| ids.as_slice())
     }
 
     pub fn task(&self) -> TaskKind {
@@ -147,16 +224,22 @@ impl Brain {
         if positive(t.d_safe) {
             self.params.d_safe = t.d_safe;
         }
-        let new_episode = self.episode.is_some_and(|e| e != perception.episode);
-        if self.planner.is_none() || new_episode {
-            self.reset(&perception.ego);
-        }
+        self.observe(perception);
         self.episode = Some(perception.episode);
         if let Some(a) = &perception.assignment {
             if *a != self.assignment {
                 self.assign(a.clone());
             }
         }
+        // The sensed CAVs the last round should have brought but did not.
+        let mut obstacles = perception.env.clone();
+        obstacles.extend(unheard(
+            &perception.sensed,
+            self.expected(),
+            peers,
+            perception.ego.x,
+            perception.timing.comm_range,
+        ));
         let p = &self.params;
         let ego = &perception.ego;
         let task = self.assignment.task;
@@ -187,7 +270,7 @@ impl Brain {
                 target_speed: planner.target_speed(),
                 changing_lanes: planner.changing_lanes(),
                 road: &perception.road,
-                env: &perception.env,
+                env: &obstacles,
                 neighbours: &nb,
                 peers,
                 assignment: &self.assignment,
@@ -213,7 +296,7 @@ impl Brain {
             None
         };
 
-        let plan = planner.step(ego, &perception.road, &nb, &perception.env, peers, p);
+        let plan = planner.step(ego, &perception.road, &nb, &obstacles, peers, p);
         let out = StepOutput {
             plan,
             target_lane: planner.target_lane(),
@@ -263,12 +346,15 @@ mod tests {
                 beacon_every: 1,
                 comm_range: 60.0,
                 d_safe: 10.0,
+                delay: 0,
             },
             road: road(),
             ego,
             env,
             roster: Vec::new(),
             assignment: None,
+            roster_step: Some(step),
+            sensed: Vec::new(),
         }
     }
 

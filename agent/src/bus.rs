@@ -19,7 +19,8 @@ pub enum Event {
     PeerGone(VehicleId),
     /// The bridge's token appeared (`true`) or went away.
     Bridge(bool),
-    CoordinatorGone,
+    /// The coordinator's token appeared (`true`) or went away.
+    Coordinator(bool),
 }
 
 /// The open bus of one agent.
@@ -209,9 +210,7 @@ impl AgentBus {
                 .liveliness()
                 .declare_subscriber(keys::coordinator_alive(run))
                 .callback(move |s| {
-                    if s.kind() == SampleKind::Delete {
-                        let _ = tx.send(Event::CoordinatorGone);
-                    }
+                    let _ = tx.send(Event::Coordinator(s.kind() == SampleKind::Put));
                 })
                 .wait()
                 .map_err(zerr)?,
@@ -257,6 +256,31 @@ impl AgentBus {
     /// The Zenoh session (for the memory client).
     pub fn session(&self) -> &Session {
         &self.session
+    }
+
+    /// Whether the coordinator's (`coordinator`) or the bridge's liveliness token exists
+    /// now, asked of the network (a liveliness query, bounded).
+    pub fn token_alive(&self, coordinator: bool) -> bool {
+        let key = if coordinator {
+            keys::coordinator_alive(&self.run)
+        } else {
+            keys::bridge_alive(&self.run)
+        };
+        self.session
+            .liveliness()
+            .get(key)
+            .timeout(Duration::from_millis(300))
+            .wait()
+            .map(|replies| replies.recv().is_ok_and(|r| r.result().is_ok()))
+            .unwrap_or(false)
+    }
+
+    /// Whether this process has a live transport to any other Zenoh node: without one
+    /// it is the one cut off (stopped, disconnected), not the others gone.
+    pub fn connected(&self) -> bool {
+        let info = self.session.info();
+        let peers = info.peers_zid().wait().next().is_some();
+        peers || info.routers_zid().wait().next().is_some()
     }
 
     /// Declares this agent's liveliness token: from now on the bridge waits for it.

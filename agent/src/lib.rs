@@ -6,6 +6,7 @@
 //! # Layout
 //!
 //! - [`params`]: every tunable, with the paper's values as the default.
+//! - [`gate`]: only the beacons the radio delivered reach the peer table.
 //! - [`peers`]: the latest beacon of every other CAV; dead reckoning between beacons.
 //! - [`neighbours`]: the six-slot neighbour finder (the locally dynamic graph).
 //! - [`planner`]: the graph control law, speed coordination and lateral rules.
@@ -24,6 +25,7 @@ pub mod brain;
 pub mod bus;
 pub mod cli;
 pub mod decoder;
+pub mod gate;
 pub mod memory;
 pub mod neighbours;
 pub mod node;

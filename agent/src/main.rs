@@ -42,6 +42,10 @@ struct Args {
     /// Longest wait for the roster's beacons in a step, seconds.
     #[arg(long, default_value_t = 1.5)]
     beacon_timeout: f64,
+    /// How long a peer that is not heard any more (lost beacons, a cut link) is
+    /// dead-reckoned from its last beacon before it leaves the graph, seconds.
+    #[arg(long, default_value_t = 0.5)]
+    peer_max_age: f64,
     /// Longest wait for the bridge at start (its claim and fleet queries), seconds.
     #[arg(long, default_value_t = 60.0)]
     fleet_timeout: f64,
@@ -147,6 +151,7 @@ fn real_main() -> anyhow::Result<()> {
         run,
         beacon_every: args.beacon_every,
         beacon_timeout: secs("beacon-timeout", args.beacon_timeout)?,
+        peer_max_age: secs("peer-max-age", args.peer_max_age)?,
         fleet_timeout,
         all_decide: args.all_decide,
         params: Params {

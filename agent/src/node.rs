@@ -5,6 +5,7 @@
 
 use crate::brain::Brain;
 use crate::bus::{AgentBus, Event};
+use crate::gate::Gate;
 use crate::memory::MemoryExamples;
 use crate::params::Params;
 use crate::peers::PeerTable;
@@ -28,6 +29,9 @@ pub struct AgentConfig {
     pub beacon_every: Option<u32>,
     /// Longest wait for the roster's beacons in a step.
     pub beacon_timeout: Duration,
+    /// How long a peer that is not heard any more is dead-reckoned from its last beacon
+    /// before it is dropped from the graph.
+    pub peer_max_age: Duration,
     /// Longest wait for the bridge to answer the fleet query at start.
     pub fleet_timeout: Duration,
     /// Every CAV decides on decision steps, not only lane leaders.
@@ -136,10 +140,12 @@ pub fn run(
     info!(vehicle = %cfg.id, backend = backend.name(), "agent up");
     let mut agent = Agent {
         brain: Brain::new(cfg.id.clone(), cfg.params.clone()),
+        gate: Gate::new(),
         peers: PeerTable::new(),
-        last_roster: Vec::new(),
         episode: None,
         health: AgentHealth::default(),
+        stale: Vec::new(),
+        lost: Lost::default(),
         cfg,
         bus,
     };
@@ -153,12 +159,31 @@ struct Agent {
     cfg: AgentConfig,
     bus: AgentBus,
     brain: Brain,
+    /// Between Zenoh and the peer table: only the beacons the radio delivered pass.
+    gate: Gate,
     peers: PeerTable,
-    /// The roster of the last beacon step (dead reckoning between beacon steps).
-    last_roster: Vec<VehicleId>,
     episode: Option<u32>,
     health: AgentHealth,
+    /// The peers dead-reckoned in the last step, for the log.
+    stale: Vec<VehicleId>,
+    lost: Lost,
 }
+
+/// Since when the coordinator's or the bridge's token has been gone, and whether this
+/// agent was still connected to anybody when it went (if not, it is the one that was
+/// cut off, and the token comes back once its session reconnects).
+#[derive(Debug, Default)]
+struct Lost {
+    coordinator: Option<(Instant, bool)>,
+    bridge: Option<(Instant, bool)>,
+}
+
+/// How long a vanished coordinator or bridge is waited for while this agent is still
+/// connected to the others (they are gone, then: the run is over) ...
+const GONE_GRACE: Duration = Duration::from_millis(500);
+/// ... and while it is connected to nobody (it is the one that was stopped or cut off:
+/// its session reconnects, and the tokens come back).
+const ORPHAN_GRACE: Duration = Duration::from_secs(30);
 
 enum Flow {
     Continue,
@@ -188,31 +213,113 @@ impl Agent {
                     next_hello = Instant::now();
                 }
                 Some(Event::V2v(V2v::Hello(_))) => {}
-                Some(Event::V2v(V2v::Beacon(b))) => {
-                    self.peers.on_beacon(&b);
-                }
+                Some(Event::V2v(V2v::Beacon(b))) => self.offer(b),
                 Some(other) => {
                     if let Flow::Stop(_) = self.on_other(other)? {
                         return Ok(None);
                     }
                 }
-                None => {}
+                None => {
+                    if let Flow::Stop(_) = self.check_lost()? {
+                        return Ok(None);
+                    }
+                }
             }
         }
+    }
+
+    /// A beacon that arrived: into the peer table if the radio delivered it.
+    fn offer(&mut self, b: Beacon) {
+        if let Some(b) = self.gate.offer(b) {
+            self.peers.on_beacon(&b);
+        }
+    }
+
+    /// The newest of the perceptions already queued after `p` (an agent that was stopped
+    /// or cut off catches up at once instead of answering steps the bridge has left
+    /// behind); the other events queued meanwhile are handled on the way.
+    fn newest(&mut self, mut p: Box<Perception>) -> Result<(Box<Perception>, Flow), AgentError> {
+        while let Some(event) = self.bus.inbox.try_recv() {
+            match event {
+                Event::Perception(later) if (later.episode, later.step) > (p.episode, p.step) => {
+                    tracing::debug!(vehicle = %self.cfg.id, skipped = p.step, "catching up");
+                    p = later;
+                }
+                Event::Perception(_) | Event::V2v(V2v::Hello(_)) => {}
+                Event::V2v(V2v::Beacon(b)) => self.offer(b),
+                other => {
+                    if let Flow::Stop(exit) = self.on_other(other)? {
+                        return Ok((p, Flow::Stop(exit)));
+                    }
+                }
+            }
+        }
+        Ok((p, Flow::Continue))
     }
 
     /// Events other than perception and V2V.
     fn on_other(&mut self, event: Event) -> Result<Flow, AgentError> {
         match event {
             Event::Control(Control::Shutdown) => Ok(Flow::Stop(Exit::Shutdown)),
-            Event::CoordinatorGone => Ok(Flow::Stop(Exit::CoordinatorGone)),
-            Event::Bridge(false) => Err(AgentError::BridgeGone),
+            Event::Coordinator(alive) => {
+                self.lost.coordinator = (!alive).then(|| (Instant::now(), self.bus.connected()));
+                self.check_lost()
+            }
+            Event::Bridge(alive) => {
+                self.lost.bridge = (!alive).then(|| (Instant::now(), self.bus.connected()));
+                self.check_lost()
+            }
             Event::PeerGone(id) => {
                 self.peers.forget(&id);
                 Ok(Flow::Continue)
             }
-            Event::Bridge(true) | Event::Perception(_) | Event::V2v(_) => Ok(Flow::Continue),
+            Event::Perception(_) | Event::V2v(_) => Ok(Flow::Continue),
         }
+    }
+
+    /// Whether a vanished coordinator or bridge means the run is over: once the grace
+    /// has passed, the network is asked whether the token exists after all (a link of
+    /// ours that flapped and came back loses every token for a moment and declares them
+    /// again); a token still gone while this agent is connected ends the run, one gone
+    /// while it is connected to nobody is waited for (it is the one cut off).
+    fn check_lost(&mut self) -> Result<Flow, AgentError> {
+        for coordinator in [true, false] {
+            let slot = if coordinator {
+                &mut self.lost.coordinator
+            } else {
+                &mut self.lost.bridge
+            };
+            let Some((since, connected)) = *slot else {
+                continue;
+            };
+            if since.elapsed() < GONE_GRACE {
+                continue;
+            }
+            if self.bus.token_alive(coordinator) {
+                let what = if coordinator { "coordinator" } else { "bridge" };
+                info!(vehicle = %self.cfg.id, what, "token back: a link of ours flapped");
+                if coordinator {
+                    self.lost.coordinator = None;
+                } else {
+                    self.lost.bridge = None;
+                }
+                continue;
+            }
+            let now_connected = self.bus.connected();
+            let give_up = if connected && now_connected {
+                true
+            } else {
+                since.elapsed() >= ORPHAN_GRACE
+            };
+            if give_up {
+                return if coordinator {
+                    Ok(Flow::Stop(Exit::CoordinatorGone))
+                } else {
+                    Err(AgentError::BridgeGone)
+                };
+            }
+        }
+        Ok(Flow::Continue)
     }
 
     fn main_loop(
@@ -232,10 +339,13 @@ impl Agent {
                     let tick = Instant::now() + Duration::from_millis(200);
                     match self.bus.inbox.recv_deadline(tick) {
                         Some(Event::Perception(p)) => break p,
-                        Some(Event::V2v(V2v::Beacon(b))) => {
-                            self.peers.on_beacon(&b);
+                        Some(Event::V2v(V2v::Beacon(b))) => self.offer(b),
+                        Some(Event::V2v(V2v::Hello(_))) => {}
+                        None => {
+                            if let Flow::Stop(exit) = self.check_lost()? {
+                                return Ok(exit);
+                            }
                         }
-                        Some(Event::V2v(V2v::Hello(_))) | None => {}
                         Some(other) => {
                             if let Flow::Stop(exit) = self.on_other(other)? {
                                 return Ok(exit);
@@ -244,10 +354,72 @@ impl Agent {
                     }
                 },
             };
+            let (perception, flow) = self.newest(perception)?;
+            if let Flow::Stop(exit) = flow {
+                return Ok(exit);
+            }
             match self.step(&perception, backend, &mut next)? {
                 Flow::Continue => {}
                 Flow::Stop(exit) => return Ok(exit),
             }
+        }
+    }
+
+    /// Waits (bounded) for the beacons of round `sent` on `p`'s roster. A perception
+    /// that arrives meanwhile (the bridge gave up on us) is kept in `next`.
+    fn wait_for_round(
+        &mut self,
+        p: &Perception,
+        sent: u64,
+        next: &mut Option<Box<Perception>>,
+    ) -> Result<Flow, AgentError> {
+        let deadline = Instant::now() + self.cfg.beacon_timeout;
+        let mut roster = p.roster.clone();
+        loop {
+            let missing = roster
+                .iter()
+                .filter(|id| {
+                    self.peers
+                        .beacon(id)
+                        .is_none_or(|b| b.episode != p.episode || b.step != sent)
+                })
+                .count();
+            if missing == 0 {
+                return Ok(Flow::Continue);
+            }
+            let Some(event) = self.bus.inbox.recv_deadline(deadline) else {
+                self.health.beacons_missed += missing as u64;
+                warn!(vehicle = %self.cfg.id, step = p.step, missing, "beacons missed");
+                return Ok(Flow::Continue);
+            };
+            match event {
+                Event::V2v(V2v::Beacon(b)) => self.offer(b),
+                Event::V2v(V2v::Hello(_)) => {}
+                Event::Perception(later) => *next = Some(later),
+                Event::PeerGone(id) => {
+                    self.peers.forget(&id);
+                    roster.retain(|r| *r != id);
+                }
+                other => {
+                    if let Flow::Stop(exit) = self.on_other(other)? {
+                        return Ok(Flow::Stop(exit));
+                    }
+                }
+            }
+        }
+    }
+
+    /// Logs the peers that turned stale (dead-reckoned, not heard) and heard again.
+    fn log_stale(&mut self, step: u64, peers: &[crate::peers::Peer]) {
+        let stale: Vec<VehicleId> = peers
+            .iter()
+            .filter(|p| p.stale)
+            .map(|p| p.id.clone())
+            .collect();
+        if stale != self.stale {
+            let names: Vec<&str> = stale.iter().map(VehicleId::as_str).collect();
+            info!(vehicle = %self.cfg.id, step, stale = ?names, "peers not heard, dead-reckoned");
+            self.stale = stale;
         }
     }
 
@@ -273,7 +445,6 @@ impl Agent {
             // The table starts afresh by itself on the first beacon of a new episode;
             // beacons of this episode may already be in it (they can overtake our
             // perception), so it is not cleared here.
-            self.last_roster.clear();
         }
         // A new task holds from this step on, its beacon included (every perception
         // carries the present one).
@@ -285,6 +456,7 @@ impl Agent {
             info!(vehicle = %self.cfg.id, step = p.step, task = a.task.as_str(), "task assigned");
             self.brain.assign(a.clone());
         }
+        self.brain.observe(p);
         let beacon_step = p
             .step
             .is_multiple_of(u64::from(p.timing.beacon_every.max(1)));
@@ -303,46 +475,21 @@ impl Agent {
                 task: state.task,
                 linked: state.linked,
             }))?;
-            self.last_roster = p.roster.clone();
-            // Wait for the roster's beacons of this step.
-            let deadline = Instant::now() + self.cfg.beacon_timeout;
-            loop {
-                let missing: Vec<&VehicleId> = self
-                    .last_roster
-                    .iter()
-                    .filter(|id| {
-                        self.peers
-                            .beacon(id)
-                            .is_none_or(|b| b.episode != p.episode || b.step != p.step)
-                    })
-                    .collect();
-                if missing.is_empty() {
-                    break;
-                }
-                let Some(event) = self.bus.inbox.recv_deadline(deadline) else {
-                    self.health.beacons_missed += missing.len() as u64;
-                    warn!(vehicle = %self.cfg.id, step = p.step, missing = missing.len(), "beacons missed");
-                    break;
-                };
-                match event {
-                    Event::V2v(V2v::Beacon(b)) => {
-                        self.peers.on_beacon(&b);
-                    }
-                    Event::V2v(V2v::Hello(_)) => {}
-                    Event::Perception(later) => *next = Some(later),
-                    Event::PeerGone(id) => {
-                        self.peers.forget(&id);
-                        self.last_roster.retain(|r| *r != id);
-                    }
-                    other => {
-                        if let Flow::Stop(exit) = self.on_other(other)? {
-                            return Ok(Flow::Stop(exit));
-                        }
-                    }
-                }
+        }
+        if let Some(sent) = p.roster_step {
+            // The round this step delivers: its held beacons pass, the others go.
+            for b in self.gate.deliver(p.episode, sent, &p.roster) {
+                self.peers.on_beacon(&b);
+            }
+            if let Flow::Stop(exit) = self.wait_for_round(p, sent, next)? {
+                return Ok(Flow::Stop(exit));
             }
         }
-        let peers = self.peers.peers_at(p.step, p.timing.dt, &self.last_roster);
+        let max_age = (self.cfg.peer_max_age.as_secs_f64() / p.timing.dt.max(1e-6)).round() as u64;
+        let peers = self
+            .peers
+            .peers_at(p.step, p.timing.dt, self.brain.round(), max_age);
+        self.log_stale(p.step, &peers);
         let mut timed = Timed {
             inner: backend,
             elapsed: Duration::ZERO,
@@ -374,6 +521,7 @@ impl Agent {
             }
         });
         self.health.malformed_dropped = self.bus.malformed.get();
+        self.health.beacons_discarded = self.gate.discarded();
         self.bus.send_command(&Command {
             episode: p.episode,
             step: p.step,

@@ -1,5 +1,7 @@
-//! What this CAV knows of the other CAVs: the latest beacon of each, and the peer list of
-//! a step (exact on beacon steps, dead-reckoned in between: SPEC §3, step 3).
+//! What this CAV knows of the other CAVs: the latest beacon of each that the radio
+//! delivered, and the peer list of a step (exact for the last delivered round,
+//! dead-reckoned in between, and for a peer that was not heard since, dead-reckoned as
+//! stale until its beacon is too old: SPEC §3, step 3).
 
 use convoy_proto::{Beacon, Lane, TaskKind, VehicleId};
 use std::collections::BTreeMap;
@@ -20,6 +22,8 @@ pub struct Peer {
     pub task: TaskKind,
     /// It has a same-lane front or back neighbour.
     pub linked: bool,
+    /// Not heard in the last delivered beacon round: dead-reckoned from an older beacon.
+    pub stale: bool,
 }
 
 impl Peer {
@@ -35,6 +39,7 @@ impl Peer {
             target_speed: b.target_speed,
             task: b.task,
             linked: b.linked,
+            stale: false,
         }
     }
 
@@ -92,30 +97,24 @@ impl PeerTable {
         self.latest.get(id)
     }
 
-    /// The peers at `step`, sorted by id.
-    ///
-    /// `roster` is the roster of the last beacon step (this step's on a beacon step). Of
-    /// its members, those whose stored beacon comes from the newest beacon step among them
-    /// (at most `step`) are returned: on a beacon step exactly this step's beacons (a
-    /// missed one is absent, not replaced by an older one); between beacon steps each
-    /// dead-reckoned by `x += speed · (step − beacon.step) · dt`.
-    pub fn peers_at(&self, step: u64, dt: f64, roster: &[VehicleId]) -> Vec<Peer> {
-        let heard: Vec<&Beacon> = roster
-            .iter()
-            .filter_map(|id| self.latest.get(id))
-            .filter(|b| b.step <= step)
-            .collect();
-        let Some(last) = heard.iter().map(|b| b.step).max() else {
+    /// The peers at `step`, sorted by id: every CAV whose latest beacon is of the last
+    /// delivered round `round` (fresh), or older but at most `max_age` steps old
+    /// (stale: not heard since, its last beacon kept); each dead-reckoned by
+    /// `x += speed · (step − beacon.step) · dt`. Only beacons the gate admitted are
+    /// here, so a dropped beacon is absent, never replaced by a later or another one.
+    pub fn peers_at(&self, step: u64, dt: f64, round: Option<u64>, max_age: u64) -> Vec<Peer> {
+        let Some(round) = round else {
             return Vec::new();
         };
-        let mut peers: Vec<Peer> = heard
-            .into_iter()
-            .filter(|b| b.step == last)
-            .map(|b| Peer::from_beacon(b, (step - b.step) as f64 * dt))
-            .collect();
-        peers.sort_by(|a, b| a.id.cmp(&b.id));
-        peers.dedup_by(|a, b| a.id == b.id);
-        peers
+        self.latest
+            .values()
+            .filter(|b| b.step <= step)
+            .filter(|b| b.step == round || (b.step < round && step - b.step <= max_age))
+            .map(|b| Peer {
+                stale: b.step < round,
+                ..Peer::from_beacon(b, (step - b.step) as f64 * dt)
+            })
+            .collect()
     }
 }
 
@@ -167,6 +166,7 @@ pub(crate) mod fixtures {
             target_speed: 25.0,
             task: TaskKind::Avoid,
             linked: true,
+            stale: false,
         }
     }
 }
@@ -191,30 +191,40 @@ mod tests {
         }
     }
 
-    fn ids(ns: &[u32]) -> Vec<VehicleId> {
-        ns.iter().map(|&n| VehicleId::cav(n)).collect()
-    }
-
     #[test]
-    fn beacon_step_gives_exactly_this_steps_beacons_sorted() {
+    fn the_last_round_is_fresh_and_older_beacons_stale_until_their_age() {
         let mut t = PeerTable::new();
         t.on_beacon(&beacon(10, 4, 100.0, 1));
         t.on_beacon(&beacon(2, 4, 50.0, 0));
-        t.on_beacon(&beacon(3, 0, 70.0, 0)); // missed at step 4: stale
-        t.on_beacon(&beacon(5, 4, 60.0, 0)); // not on the roster
-        let peers = t.peers_at(4, 0.025, &ids(&[10, 3, 2]));
-        let got: Vec<(&str, f64)> = peers.iter().map(|p| (p.id.as_str(), p.x)).collect();
-        assert_eq!(got, [("veh2", 50.0), ("veh10", 100.0)]);
+        t.on_beacon(&beacon(3, 0, 70.0, 0)); // not heard at step 4
+        let peers = t.peers_at(4, 0.025, Some(4), 8);
+        let got: Vec<(&str, f64, bool)> = peers
+            .iter()
+            .map(|p| (p.id.as_str(), p.x, p.stale))
+            .collect();
+        // 20 m/s × 4 steps × 0.025 s = 2 m of dead reckoning for veh3.
+        assert_eq!(
+            got,
+            [
+                ("veh2", 50.0, false),
+                ("veh3", 72.0, true),
+                ("veh10", 100.0, false)
+            ]
+        );
+        // Past its age it is dropped; before the first round there is nobody.
+        assert_eq!(t.peers_at(9, 0.025, Some(4), 8).len(), 2);
+        assert!(t.peers_at(4, 0.025, None, 8).is_empty());
     }
 
     #[test]
     fn dead_reckons_between_beacon_steps() {
         let mut t = PeerTable::new();
         t.on_beacon(&beacon(2, 4, 50.0, 0));
-        let peers = t.peers_at(7, 0.025, &ids(&[2]));
+        let peers = t.peers_at(7, 0.025, Some(4), 0);
         // 20 m/s × 3 steps × 0.025 s = 1.5 m.
         assert!((peers[0].x - 51.5).abs() < 1e-12);
         assert_eq!(peers[0].lane, 0);
+        assert!(!peers[0].stale);
     }
 
     #[test]
@@ -222,9 +232,9 @@ mod tests {
         let mut t = PeerTable::new();
         assert!(t.on_beacon(&beacon(2, 8, 58.0, 0)));
         assert!(!t.on_beacon(&beacon(2, 4, 50.0, 0)));
-        assert_eq!(t.peers_at(8, 0.025, &ids(&[2]))[0].x, 58.0);
+        assert_eq!(t.peers_at(8, 0.025, Some(8), 0)[0].x, 58.0);
         t.forget(&VehicleId::cav(2));
-        assert!(t.peers_at(8, 0.025, &ids(&[2])).is_empty());
+        assert!(t.peers_at(8, 0.025, Some(8), 0).is_empty());
     }
 
     #[test]
@@ -239,6 +249,6 @@ mod tests {
         late.episode = 0;
         assert!(!t.on_beacon(&late));
         t.reset();
-        assert!(t.peers_at(0, 0.025, &ids(&[3])).is_empty());
+        assert!(t.peers_at(0, 0.025, Some(0), 0).is_empty());
     }
 }

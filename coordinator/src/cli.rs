@@ -12,6 +12,7 @@ use convoy_config::replay::ReplayScript;
 use convoy_config::{GraphTerm, Llm, ReasoningArgs, Switch};
 use convoy_node::{BusArgs, BusConfig};
 use convoy_proto::RunId;
+use convoy_sumo_bridge::channel::{Burst, ChannelSettings, Cut, Partition};
 use convoy_sumo_bridge::scenario::{Scenario, TaskName};
 use std::path::PathBuf;
 
@@ -71,6 +72,12 @@ pub struct RunArgs {
     /// Beacons every N steps (1: every step, the paper's perfect knowledge; 4: 10 Hz).
     #[arg(long)]
     pub beacon_every: Option<u32>,
+    #[command(flatten)]
+    pub channel: ChannelArgs,
+    /// How long an agent dead-reckons a peer it no longer hears from its last beacon
+    /// before the peer leaves its graph, seconds.
+    #[arg(long, default_value_t = 0.5)]
+    pub peer_max_age: f64,
     /// Every CAV decides on decision steps, not only lane leaders.
     #[arg(long)]
     pub all_decide: bool,
@@ -115,6 +122,74 @@ pub struct RunArgs {
     pub bus: BusArgs,
 }
 
+/// The radio channel's faults, over the scenario's `[channel]` (docs: `channel.rs`).
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct ChannelArgs {
+    /// A channel file (TOML: a `[channel]` table, or its fields at the top); the flags
+    /// below override it.
+    #[arg(long, value_name = "FILE")]
+    pub channel: Option<PathBuf>,
+    /// Independent beacon loss, a probability per link and beacon.
+    #[arg(long, value_name = "P")]
+    pub loss: Option<f64>,
+    /// Gilbert-Elliott bursts: good → bad and bad → good probabilities per beacon step,
+    /// and the loss in the bad state (default 1).
+    #[arg(long, value_name = "P_GB,P_BG[,LOSS_BAD]")]
+    pub burst: Option<Burst>,
+    /// Beacons arrive this many steps after they are sent.
+    #[arg(long, value_name = "STEPS")]
+    pub delay: Option<u32>,
+    /// Cut every link of a CAV (or of a pair) for a while; `lead` is the convoy's lead
+    /// when the cut starts. Repeatable.
+    #[arg(long, value_name = "VEH[-VEH]@START_S+DURATION_S")]
+    pub cut: Vec<Cut>,
+    /// The listed CAVs hear nobody outside them for a while. Repeatable.
+    #[arg(long, value_name = "VEH,VEH,…@START_S+DURATION_S")]
+    pub partition: Vec<Partition>,
+}
+
+impl ChannelArgs {
+    /// `base` with the file's settings, then the flags'.
+    pub fn apply(&self, base: &ChannelSettings) -> Result<ChannelSettings> {
+        let mut c = match &self.channel {
+            Some(path) => channel_file(path)?,
+            None => base.clone(),
+        };
+        if let Some(p) = self.loss {
+            c.loss = p;
+        }
+        if let Some(b) = self.burst {
+            c.burst = Some(b);
+        }
+        if let Some(d) = self.delay {
+            c.delay = d;
+        }
+        if !self.cut.is_empty() {
+            c.cut = self.cut.clone();
+        }
+        if !self.partition.is_empty() {
+            c.partition = self.partition.clone();
+        }
+        Ok(c)
+    }
+}
+
+/// A `--channel` file: a `[channel]` table, or its fields at the top.
+fn channel_file(path: &std::path::Path) -> Result<ChannelSettings> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read the channel file {}", path.display()))?;
+    let table: toml::Table = text
+        .parse()
+        .with_context(|| format!("malformed channel file {}", path.display()))?;
+    let inner = match table.get("channel") {
+        Some(toml::Value::Table(t)) if table.len() == 1 => t.clone(),
+        _ => table,
+    };
+    inner
+        .try_into()
+        .with_context(|| format!("malformed channel file {}", path.display()))
+}
+
 /// `results/<name>-<unix time>`.
 pub fn results_dir(name: &str) -> PathBuf {
     let secs = std::time::SystemTime::now()
@@ -154,6 +229,7 @@ impl RunArgs {
         if let Some(m) = self.max_steps {
             sc.run.max_steps = m;
         }
+        sc.channel = self.channel.apply(&sc.channel)?;
         sc.validate()?;
         Ok(sc)
     }
@@ -208,6 +284,11 @@ impl RunArgs {
     pub fn episode(&self) -> Result<EpisodeOptions> {
         let sc = self.scenario()?;
         let reasoning = self.checked_reasoning(!self.deployed)?;
+        anyhow::ensure!(
+            self.peer_max_age.is_finite() && (0.0..=10.0).contains(&self.peer_max_age),
+            "--peer-max-age {}: use 0 to 10 s",
+            self.peer_max_age
+        );
         let fleet = if self.deployed {
             anyhow::ensure!(
                 !self.bus.connect.is_empty() || self.bus.zenoh_config.is_some(),
@@ -239,6 +320,7 @@ impl RunArgs {
             decision_deadline: self.decision_deadline,
             ready_timeout: self.ready_timeout,
             all_decide: self.all_decide,
+            peer_max_age: self.peer_max_age,
             shield: self.shield == Switch::On,
             graph_term: self.graph_term,
             sumo: self.sumo.clone(),

@@ -44,6 +44,8 @@ pub struct EpisodeOptions {
     pub decision_deadline: f64,
     pub ready_timeout: f64,
     pub all_decide: bool,
+    /// How long agents dead-reckon a peer they no longer hear, seconds.
+    pub peer_max_age: f64,
     /// The safety additions beyond the paper (`--shield`); off reproduces the paper.
     pub shield: bool,
     /// How the agents' graph term combines the neighbour errors (`--graph-term`).
@@ -74,6 +76,7 @@ impl EpisodeOptions {
             decision_deadline: 120.0,
             ready_timeout: 60.0,
             all_decide: false,
+            peer_max_age: 0.5,
             shield: true,
             graph_term: GraphTerm::Mean,
             sumo: None,
@@ -110,6 +113,8 @@ impl EpisodeOptions {
             if self.shield { "on" } else { "off" }.to_owned(),
             "--graph-term".to_owned(),
             self.graph_term.as_str().to_owned(),
+            "--peer-max-age".to_owned(),
+            self.peer_max_age.to_string(),
         ];
         if self.all_decide {
             args.push("--all-decide".to_owned());
@@ -329,6 +334,7 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
         beacon_every: sc.run.beacon_every,
         shield: opts.shield,
         graph_term: opts.graph_term.as_str().to_owned(),
+        channel: serde_json::to_value(&sc.channel).unwrap_or_default(),
     };
     recorder.count_malformed(bus.malformed.get());
     let summary = recorder.finish(
@@ -379,6 +385,13 @@ fn spawn_local(
     ]);
     bridge_args.extend(opts.bridge_args());
     fleet.spawn("bridge", &bins.join("convoy-bridge"), &bridge_args, &logs)?;
+    // Every agent's flags but its id, for one started again by hand:
+    // `CONVOY_ARGS="$(cat DIR/agent-args.json)" convoy-agent --id veh3`.
+    let mut shared = common.clone();
+    shared.extend(opts.agent_args());
+    let file = opts.out.join("agent-args.json");
+    std::fs::write(&file, convoy_node::args::to_env(&shared) + "\n")
+        .with_context(|| format!("cannot write {}", file.display()))?;
     for id in opts.scenario.convoy.ids() {
         let mut args = common.clone();
         args.extend(["--id".to_owned(), id.to_string()]);

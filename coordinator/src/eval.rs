@@ -7,6 +7,7 @@
 //! and the speed distributions per density (the paper's Fig. 4).
 
 use crate::fleet::last_error;
+use crate::grid::ChannelVariant;
 use crate::plots;
 use crate::results::{round, Summary};
 use crate::status::StatusLine;
@@ -32,10 +33,14 @@ pub struct EvalOptions {
     pub out: PathBuf,
     /// The backend's name, for the tables.
     pub backend: String,
-    /// Flags every `convoy run` gets besides task, density, seed and folder.
+    /// Flags every `convoy run` gets besides task, density, seed, folder and channel.
     pub run_args: Vec<String>,
+    /// The settings the folder is tied to: `run_args` and the channel grid.
+    pub manifest_args: Vec<String>,
     /// The `convoy` binary to run episodes with.
     pub exe: PathBuf,
+    /// The channel grid: every episode runs under each (one without a grid).
+    pub channels: Vec<ChannelVariant>,
     /// A memory store each parallel slot gets its own copy of (fixed for the whole
     /// evaluation: `--memory-writeback never`); `None`: the runs' own setting.
     pub memory: Option<PathBuf>,
@@ -48,6 +53,10 @@ pub struct Episode {
     pub task: TaskName,
     pub env_vehicles: u32,
     pub seed: u64,
+    /// Its channel of the grid (index into [`EvalOptions::channels`]) and that
+    /// channel's folder name.
+    pub channel: usize,
+    pub channel_label: String,
 }
 
 impl Episode {
@@ -57,9 +66,15 @@ impl Episode {
     }
 
     pub fn dir(&self, out: &Path) -> PathBuf {
-        out.join(self.task.as_str())
-            .join(format!("env{}", self.env_vehicles))
-            .join(format!("s{}", self.seed))
+        let base = out
+            .join(self.task.as_str())
+            .join(format!("env{}", self.env_vehicles));
+        let base = if self.channel_label.is_empty() {
+            base
+        } else {
+            base.join(&self.channel_label)
+        };
+        base.join(format!("s{}", self.seed))
     }
 }
 
@@ -69,6 +84,8 @@ pub struct EpisodeResult {
     pub task: String,
     pub env_vehicles: u32,
     pub seed: u64,
+    /// Its channel of the grid (empty without a grid).
+    pub channel: String,
     /// `success`, `collision`, `timeout`, or `crashed` (no verdict: the run failed or
     /// aborted).
     pub outcome: String,
@@ -89,6 +106,8 @@ pub struct EpisodeResult {
 pub struct Row {
     pub task: String,
     pub env_vehicles: u32,
+    /// The channel of the grid (`null` without a grid): its loss, bursts and delay.
+    pub channel: Option<ChannelVariant>,
     pub episodes: u32,
     pub success_rate: f64,
     pub successes: u32,
@@ -125,7 +144,7 @@ pub struct EvalReport {
 /// with another backend or other flags would mix results, so it is refused.
 fn check_manifest(o: &EvalOptions) -> Result<()> {
     let path = o.out.join("eval-manifest.json");
-    let mine = serde_json::json!({ "backend": o.backend, "run_args": o.run_args });
+    let mine = serde_json::json!({ "backend": o.backend, "run_args": o.manifest_args });
     match std::fs::read_to_string(&path) {
         Ok(text) => {
             let theirs: serde_json::Value = serde_json::from_str(&text)
@@ -188,6 +207,7 @@ fn result_of(
         task: e.task.as_str().to_owned(),
         env_vehicles: e.env_vehicles,
         seed: e.seed,
+        channel: e.channel_label.clone(),
         outcome: "crashed".to_owned(),
         detail: failure,
         mean_speed_mps: None,
@@ -267,7 +287,8 @@ fn run_one(
         .arg("--out")
         .arg(&dir)
         .arg("--quiet")
-        .args(&o.run_args);
+        .args(&o.run_args)
+        .args(&o.channels[e.channel].args);
     if let Some(m) = memory {
         cmd.arg("--memory")
             .arg(m)
@@ -319,46 +340,58 @@ fn mean(xs: impl Iterator<Item = f64>) -> Option<f64> {
     (n > 0).then(|| s / f64::from(n))
 }
 
-/// The rows of the table: one per task and density, in the order given.
-pub fn rows(tasks: &[TaskName], densities: &[u32], results: &[EpisodeResult]) -> Vec<Row> {
+/// The rows of the table: one per task, density and channel, in the order given.
+pub fn rows(
+    tasks: &[TaskName],
+    densities: &[u32],
+    channels: &[ChannelVariant],
+    results: &[EpisodeResult],
+) -> Vec<Row> {
     let mut out = Vec::new();
     for t in tasks {
         for &n in densities {
-            let mine: Vec<&EpisodeResult> = results
-                .iter()
-                .filter(|r| r.task == t.as_str() && r.env_vehicles == n)
-                .collect();
-            let count = |o: &str| mine.iter().filter(|r| r.outcome == o).count() as u32;
-            let episodes = mine.len() as u32;
-            let successes = count("success");
-            let completions: Vec<u64> = mine
-                .iter()
-                .filter(|r| r.outcome == "success")
-                .filter_map(|r| r.completion_step)
-                .collect();
-            out.push(Row {
-                task: t.as_str().to_owned(),
-                env_vehicles: n,
-                episodes,
-                success_rate: if episodes == 0 {
-                    0.0
-                } else {
-                    round(f64::from(successes) / f64::from(episodes), 4)
-                },
-                successes,
-                collisions: count("collision"),
-                timeouts: count("timeout"),
-                crashed: count("crashed"),
-                mean_speed_mps: mean(mine.iter().filter_map(|r| r.mean_speed_mps))
+            for ch in channels {
+                let mine: Vec<&EpisodeResult> = results
+                    .iter()
+                    .filter(|r| {
+                        r.task == t.as_str() && r.env_vehicles == n && r.channel == ch.label
+                    })
+                    .collect();
+                let count = |o: &str| mine.iter().filter(|r| r.outcome == o).count() as u32;
+                let episodes = mine.len() as u32;
+                let successes = count("success");
+                let completions: Vec<u64> = mine
+                    .iter()
+                    .filter(|r| r.outcome == "success")
+                    .filter_map(|r| r.completion_step)
+                    .collect();
+                out.push(Row {
+                    task: t.as_str().to_owned(),
+                    env_vehicles: n,
+                    channel: (!ch.label.is_empty()).then(|| ch.clone()),
+                    episodes,
+                    success_rate: if episodes == 0 {
+                        0.0
+                    } else {
+                        round(f64::from(successes) / f64::from(episodes), 4)
+                    },
+                    successes,
+                    collisions: count("collision"),
+                    timeouts: count("timeout"),
+                    crashed: count("crashed"),
+                    mean_speed_mps: mean(mine.iter().filter_map(|r| r.mean_speed_mps))
+                        .map(|x| round(x, 3)),
+                    mean_position_error_m: mean(
+                        mine.iter().filter_map(|r| r.mean_position_error_m),
+                    )
                     .map(|x| round(x, 3)),
-                mean_position_error_m: mean(mine.iter().filter_map(|r| r.mean_position_error_m))
-                    .map(|x| round(x, 3)),
-                mean_completion_steps: mean(completions.iter().map(|&c| c as f64))
-                    .map(|x| round(x, 1)),
-                max_completion_steps: completions.iter().copied().max(),
-                fallbacks: mine.iter().map(|r| r.fallbacks).sum(),
-                missed_commands: mine.iter().map(|r| r.missed_commands).sum(),
-            });
+                    mean_completion_steps: mean(completions.iter().map(|&c| c as f64))
+                        .map(|x| round(x, 1)),
+                    max_completion_steps: completions.iter().copied().max(),
+                    fallbacks: mine.iter().map(|r| r.fallbacks).sum(),
+                    missed_commands: mine.iter().map(|r| r.missed_commands).sum(),
+                });
+            }
         }
     }
     out
@@ -373,14 +406,25 @@ pub fn markdown(r: &EvalReport) -> String {
         }
         _ => format!("{} seeds", r.seeds.len()),
     };
+    let grid = r.rows.iter().any(|row| row.channel.is_some());
+    let (channel_head, channel_rule) = if grid {
+        (" channel |", "---|")
+    } else {
+        ("", "")
+    };
     let mut s = format!(
-        "# convoy eval: {}, seeds {seeds}\n\nEvery episode: `convoy run {}`.\n\n| task | env. vehicles | episodes | success | collisions | timeouts | crashed | mean speed (m/s) | mean position error (m) | mean completion steps | max completion steps | fallbacks | missed commands |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "# convoy eval: {}, seeds {seeds}\n\nEvery episode: `convoy run {}`.\n\n| task | env. vehicles |{channel_head} episodes | success | collisions | timeouts | crashed | mean speed (m/s) | mean position error (m) | mean completion steps | max completion steps | fallbacks | missed commands |\n|---|---:|{channel_rule}---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
         r.backend,
         r.run_args.join(" ")
     );
     for row in &r.rows {
+        let channel = match (&row.channel, grid) {
+            (Some(c), _) => format!(" {} |", c.describe()),
+            (None, true) => " – |".to_owned(),
+            (None, false) => String::new(),
+        };
         s.push_str(&format!(
-            "| {} | {} | {} | {:.1} % | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            "| {} | {} |{channel} {} | {:.1} % | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
             row.task,
             row.env_vehicles,
             row.episodes,
@@ -400,8 +444,13 @@ pub fn markdown(r: &EvalReport) -> String {
     if !r.crashed.is_empty() {
         s.push_str("\n## Crashed episodes\n\n");
         for c in &r.crashed {
+            let channel = if c.channel.is_empty() {
+                String::new()
+            } else {
+                format!(", channel {}", c.channel)
+            };
             s.push_str(&format!(
-                "- {} at {} env. vehicles, seed {}: {}\n",
+                "- {} at {} env. vehicles{channel}, seed {}: {}\n",
                 c.task,
                 c.env_vehicles,
                 c.seed,
@@ -472,12 +521,16 @@ pub fn eval(o: &EvalOptions, shutdown: &Shutdown) -> Result<EvalReport> {
     let mut all = Vec::new();
     for &task in &o.tasks {
         for &env_vehicles in &densities {
-            for &seed in &o.seeds {
-                all.push(Episode {
-                    task,
-                    env_vehicles,
-                    seed,
-                });
+            for (channel, variant) in o.channels.iter().enumerate() {
+                for &seed in &o.seeds {
+                    all.push(Episode {
+                        task,
+                        env_vehicles,
+                        seed,
+                        channel,
+                        channel_label: variant.label.clone(),
+                    });
+                }
             }
         }
     }
@@ -598,14 +651,19 @@ pub fn eval(o: &EvalOptions, shutdown: &Shutdown) -> Result<EvalReport> {
     bar.draw(results.len(), fresh, not_ok(&results), true);
     bar.line.finish();
     results.sort_by(|a, b| {
-        (a.task.as_str(), a.env_vehicles, a.seed).cmp(&(b.task.as_str(), b.env_vehicles, b.seed))
+        (a.task.as_str(), a.env_vehicles, &a.channel, a.seed).cmp(&(
+            b.task.as_str(),
+            b.env_vehicles,
+            &b.channel,
+            b.seed,
+        ))
     });
     let mut report = EvalReport {
         complete: results.len() == all.len(),
         backend: o.backend.clone(),
         run_args: o.run_args.clone(),
         seeds: o.seeds.clone(),
-        rows: rows(&o.tasks, &densities, &results),
+        rows: rows(&o.tasks, &densities, &o.channels, &results),
         crashed: results
             .iter()
             .filter(|r| r.outcome == "crashed")
@@ -645,6 +703,10 @@ pub fn eval(o: &EvalOptions, shutdown: &Shutdown) -> Result<EvalReport> {
                 t.as_str()
             )),
         }
+    }
+    match crate::plots::loss_plots(&report.rows, &o.backend, &plot_dir) {
+        Ok(files) => report.plots.extend(files),
+        Err(e) => bar.say(&format!("warning: cannot draw the channel plots: {e:#}")),
     }
     let json = serde_json::to_string_pretty(&report)? + "\n";
     std::fs::write(o.out.join("eval.json"), json)
@@ -701,6 +763,7 @@ mod tests {
             task: task.to_owned(),
             env_vehicles: n,
             seed: 1,
+            channel: String::new(),
             outcome: outcome.to_owned(),
             detail: None,
             mean_speed_mps: speed,
@@ -723,7 +786,12 @@ mod tests {
             result("join", 0, "timeout", Some(23.0), None),
             result("join", 20, "collision", Some(20.0), None),
         ];
-        let rows = rows(&[TaskName::Join], &[0, 20, 30], &rs);
+        let rows = rows(
+            &[TaskName::Join],
+            &[0, 20, 30],
+            &[ChannelVariant::none()],
+            &rs,
+        );
         assert_eq!(rows.len(), 3);
         let r = &rows[0];
         assert_eq!(

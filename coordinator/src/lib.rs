@@ -13,6 +13,7 @@
 //! - [`results`]: `steps.csv`, `decisions.jsonl`, `summary.json`.
 //! - [`memory`]: the memory flags, the write-back policy, `convoy memory seed`.
 //! - [`plots`]: the plots of a run and of an evaluation (PNG and SVG).
+//! - [`grid`]: the channel grid of an evaluation (`--loss 0,0.1,0.3`).
 //! - [`eval`]: `convoy eval`: many episodes in parallel, the table, the distributions.
 //! - [`status`]: the live status line of a run and of an evaluation.
 //! - [`bench`]: `convoy bench loop`.
@@ -23,6 +24,7 @@ pub mod compose;
 pub mod episode;
 pub mod eval;
 pub mod fleet;
+pub mod grid;
 pub mod memory;
 pub mod plots;
 pub mod results;

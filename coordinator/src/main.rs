@@ -154,6 +154,9 @@ struct EvalArgs {
     seeds: String,
     #[command(flatten)]
     reasoning: convoy_config::ReasoningArgs,
+    /// The channel grid: every episode runs under each combination.
+    #[command(flatten)]
+    grid: convoy_coordinator::grid::GridArgs,
     /// Episodes at once (default: the number of cores).
     #[arg(long)]
     jobs: Option<usize>,
@@ -362,6 +365,12 @@ fn eval_cmd(args: EvalArgs, shutdown: &Shutdown) -> Result<std::process::ExitCod
         "--out",
         "--quiet",
     ];
+    let channels = args.grid.variants()?;
+    if channels[0].label.is_empty() {
+        // No grid: the runs' own channel flags may go after `--`.
+    } else {
+        own.extend(["--loss", "--burst", "--delay"]);
+    }
     if uses_memory {
         own.extend(["--memory", "--memory-writeback"]);
     }
@@ -374,6 +383,11 @@ fn eval_cmd(args: EvalArgs, shutdown: &Shutdown) -> Result<std::process::ExitCod
     let out = args.out.unwrap_or_else(|| results_dir("eval"));
     let mut run_args = reasoning.to_args();
     run_args.extend(args.run_args);
+    let manifest_args = {
+        let mut a = run_args.clone();
+        a.extend(args.grid.to_args());
+        a
+    };
     let opts = convoy_coordinator::eval::EvalOptions {
         tasks,
         densities: args.env_vehicles,
@@ -390,6 +404,8 @@ fn eval_cmd(args: EvalArgs, shutdown: &Shutdown) -> Result<std::process::ExitCod
         out: std::path::absolute(&out)?,
         backend: reasoning.llm.as_str().to_owned(),
         run_args,
+        manifest_args,
+        channels,
         exe: std::env::current_exe().context("cannot find the running executable")?,
         memory,
         progress: !args.quiet,

@@ -459,6 +459,84 @@ pub fn histogram(
     .render(stem)
 }
 
+/// For an evaluation with a channel grid of loss rates: success, collisions and mean
+/// position error against the loss rate, per task, one line per density (and per burst
+/// and delay setting of the grid). `plots/loss_<task>_{success,collisions,error}`.
+pub fn loss_plots(rows: &[crate::eval::Row], backend: &str, dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut files = Vec::new();
+    let mut tasks: Vec<&str> = rows
+        .iter()
+        .filter(|r| r.channel.as_ref().is_some_and(|c| c.loss.is_some()))
+        .map(|r| r.task.as_str())
+        .collect();
+    tasks.dedup();
+    for task in tasks {
+        let mine: Vec<&crate::eval::Row> = rows
+            .iter()
+            .filter(|r| r.task == task && r.episodes > 0)
+            .filter(|r| r.channel.as_ref().is_some_and(|c| c.loss.is_some()))
+            .collect();
+        // One line per density and per the grid's other settings.
+        let key = |r: &crate::eval::Row| {
+            let c = r.channel.as_ref();
+            let mut k = format!("{} env. vehicles", r.env_vehicles);
+            if let Some(b) = c.and_then(|c| c.burst.as_ref()) {
+                k.push_str(&format!(", burst {b}"));
+            }
+            if let Some(d) = c.and_then(|c| c.delay) {
+                k.push_str(&format!(", delay {d}"));
+            }
+            k
+        };
+        let mut keys: Vec<String> = mine.iter().map(|r| key(r)).collect();
+        keys.sort();
+        keys.dedup();
+        type Metric = fn(&crate::eval::Row) -> Option<f64>;
+        let metrics: [(&str, &str, Metric); 3] = [
+            ("success", "success rate (%)", |r| {
+                Some(r.success_rate * 100.0)
+            }),
+            ("collisions", "collisions (episodes)", |r| {
+                Some(f64::from(r.collisions))
+            }),
+            ("error", "mean position error (m)", |r| {
+                r.mean_position_error_m
+            }),
+        ];
+        for (stem, y_desc, metric) in metrics {
+            let lines = keys
+                .iter()
+                .enumerate()
+                .map(|(i, k)| {
+                    let mut points: Vec<(f64, f64)> = mine
+                        .iter()
+                        .filter(|r| key(r) == *k)
+                        .filter_map(|r| Some((r.channel.as_ref()?.loss?, metric(r)?)))
+                        .collect();
+                    points.sort_by(|a, b| a.0.total_cmp(&b.0));
+                    Line {
+                        label: k.clone(),
+                        points,
+                        color: Some(i),
+                        bold: false,
+                    }
+                })
+                .collect();
+            let figure = Figure {
+                title: format!("{task}, {backend}: {y_desc} against beacon loss"),
+                x_desc: "beacon loss rate".to_owned(),
+                y_desc: y_desc.to_owned(),
+                lines,
+                marker: None,
+                y_range: (stem == "success").then_some(0.0..105.0),
+                integer_y: false,
+            };
+            files.extend(figure.render(&dir.join(format!("loss_{task}_{stem}")))?);
+        }
+    }
+    Ok(files)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -72,6 +72,17 @@ pub struct Summary {
     pub missed_commands_by_vehicle: BTreeMap<String, u64>,
     pub malformed_messages: u64,
     pub beacons_missed: u64,
+    /// The radio channel's faults the run had (`{}`-like defaults: range only).
+    #[serde(default)]
+    pub channel: serde_json::Value,
+    /// Per receiving CAV: beacons the channel delivered, dropped (in range but lost,
+    /// cut or partitioned), and that its agent discarded as on no roster.
+    #[serde(default)]
+    pub beacons_delivered: BTreeMap<String, u64>,
+    #[serde(default)]
+    pub beacons_dropped: BTreeMap<String, u64>,
+    #[serde(default)]
+    pub beacons_discarded: BTreeMap<String, u64>,
     pub steps_per_s: f64,
     pub child_failures: Vec<String>,
 }
@@ -128,6 +139,8 @@ pub struct RunMeta {
     pub beacon_every: u32,
     pub shield: bool,
     pub graph_term: String,
+    /// The channel settings, as `summary.json` gives them.
+    pub channel: serde_json::Value,
 }
 
 /// Writes a run's files as its reports arrive.
@@ -152,6 +165,7 @@ pub struct Recorder {
     malformed: u64,
     own_malformed: u64,
     beacons_missed: u64,
+    beacons: Vec<convoy_proto::BeaconCount>,
 }
 
 fn create(path: &Path) -> Result<BufWriter<File>> {
@@ -185,6 +199,7 @@ impl Recorder {
             malformed: 0,
             own_malformed: 0,
             beacons_missed: 0,
+            beacons: Vec::new(),
         })
     }
 
@@ -214,6 +229,9 @@ impl Recorder {
     pub fn record(&mut self, r: &StepReport) -> Result<()> {
         self.malformed = self.malformed.max(r.malformed_dropped);
         self.beacons_missed = self.beacons_missed.max(r.beacons_missed);
+        if !r.beacons.is_empty() {
+            self.beacons.clone_from(&r.beacons);
+        }
         if r.rows.is_empty() {
             return Ok(());
         }
@@ -378,6 +396,22 @@ impl Recorder {
             missed_commands_by_vehicle: self.missed,
             malformed_messages: self.malformed + self.own_malformed,
             beacons_missed: self.beacons_missed,
+            channel: meta.channel.clone(),
+            beacons_delivered: self
+                .beacons
+                .iter()
+                .map(|c| (c.vehicle.to_string(), c.delivered))
+                .collect(),
+            beacons_dropped: self
+                .beacons
+                .iter()
+                .map(|c| (c.vehicle.to_string(), c.dropped))
+                .collect(),
+            beacons_discarded: self
+                .beacons
+                .iter()
+                .map(|c| (c.vehicle.to_string(), c.discarded))
+                .collect(),
             steps_per_s: round(
                 if loop_time_s > 0.0 {
                     self.steps_seen as f64 / loop_time_s

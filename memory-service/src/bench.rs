@@ -161,6 +161,7 @@ fn synthetic_scene(rng: &mut Rng) -> SceneDescription {
             },
             distance: d,
             speed: rng.range(15.0, 30.0),
+            stale: false,
         });
     }
     SceneDescription {

@@ -24,11 +24,15 @@ pub enum BusError {
 
 pub type Result<T> = std::result::Result<T, BusError>;
 
+/// The link lease of convoy's sessions, ms: a peer not heard for that long is gone
+/// (keep-alives every quarter of it).
+pub const LEASE_MS: u64 = 1000;
+
 /// Where a process listens and whom it connects to.
 ///
-/// Without a configuration file: peer mode, multicast scouting off, listening on an
-/// ephemeral loopback port (so that gossiping peers can connect to this one directly)
-/// unless `listen` says otherwise. With one, the file is Zenoh's own and holds: only
+/// Without a configuration file: peer mode, multicast scouting off, a link lease of
+/// [`LEASE_MS`], listening on an ephemeral loopback port (so that gossiping peers can
+/// connect to this one directly) unless `listen` says otherwise. With one, the file is Zenoh's own and holds: only
 /// what is set here on top of it (`mode`, and `listen` and `connect` when not empty)
 /// overrides it.
 #[derive(Debug, Clone, Default)]
@@ -98,6 +102,11 @@ impl BusConfig {
                 let mut c = zenoh::Config::default();
                 set(&mut c, "mode", "\"peer\"".to_owned())?;
                 set(&mut c, "scouting/multicast/enabled", "false".to_owned())?;
+                // A process that stops answering (SIGSTOP, a frozen container, a cut
+                // link) loses its links, and with them its liveliness token, within
+                // LEASE_MS, not Zenoh's default 10 s.
+                set(&mut c, "transport/link/tx/lease", LEASE_MS.to_string())?;
+                set(&mut c, "transport/link/tx/keep_alive", "4".to_owned())?;
                 if self.listen.is_empty() && self.mode.as_deref() != Some("client") {
                     set(
                         &mut c,

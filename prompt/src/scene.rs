@@ -44,9 +44,15 @@ pub fn text(d: &SceneDescription) -> String {
             } else {
                 "behind"
             };
+            // A peer not heard in the last round is where its last beacon puts it.
+            let stale = if n.stale {
+                " (not heard: estimated)"
+            } else {
+                ""
+            };
             let _ = writeln!(
                 t,
-                "- {}: {}, lane {}, {:.0} m {dir}, {:.0} m/s.",
+                "- {}: {}, lane {}, {:.0} m {dir}, {:.0} m/s{stale}.",
                 n.slot, n.id, n.lane, n.distance, n.speed
             );
         }

@@ -117,6 +117,9 @@ pub struct StepTiming {
     pub comm_range: f64,
     /// D_safe, m: the formation gap the referee's position error measures against.
     pub d_safe: f64,
+    /// The channel's delay, steps: a beacon sent at step s is on rosters of step
+    /// s + delay (agents keep the beacons that needs).
+    pub delay: u32,
 }
 
 /// bridge → agent, once per step: the SUMO state at the start of step `step` as this CAV
@@ -131,10 +134,24 @@ pub struct Perception {
     pub ego: VehicleState,
     /// Environment vehicles within perception range, nearest first, at most 10.
     pub env: Vec<VehicleState>,
-    /// The CAVs whose beacon(step) this CAV will receive (empty on non-beacon steps).
+    /// The CAVs whose beacon of `roster_step` this CAV receives at this step, in id
+    /// order (empty on steps that deliver no beacons). Every other beacon is absent for
+    /// the agent: its bus adapter discards it.
     pub roster: Vec<VehicleId>,
     /// A new task for this CAV, in effect from this step on.
     pub assignment: Option<Assignment>,
+    /// The beacon step the roster's beacons were sent at (`step - delay`); `None` on
+    /// steps that deliver no beacons.
+    pub roster_step: Option<u64>,
+    /// The other CAVs the CAV's own sensors see (within perception range, nearest
+    /// first, at most [`Perception::MAX_SENSED`]): a vehicle it could hit is never known
+    /// through V2V alone.
+    pub sensed: Vec<VehicleState>,
+}
+
+impl Perception {
+    /// Most CAVs a perception reports as sensed.
+    pub const MAX_SENSED: usize = 32;
 }
 
 /// agent → agents (V2V), on beacon steps.
@@ -261,6 +278,9 @@ pub struct AgentHealth {
     pub malformed_dropped: u64,
     /// Beacons on a roster that did not arrive before the agent's wait ran out.
     pub beacons_missed: u64,
+    /// Beacons that arrived but were on no roster (dropped by the channel): discarded
+    /// before anything saw them.
+    pub beacons_discarded: u64,
 }
 
 /// One CAV's row of a step, for the results.
@@ -308,6 +328,19 @@ pub struct StepReport {
     pub beacons_missed: u64,
     /// Set on the last report of an episode.
     pub verdict: Option<Verdict>,
+    /// Per receiving CAV, cumulative: beacons the channel delivered and dropped (in
+    /// range, lost to loss, a burst, a cut or a partition).
+    pub beacons: Vec<BeaconCount>,
+}
+
+/// One CAV's beacon counts, as a receiver.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct BeaconCount {
+    pub vehicle: VehicleId,
+    pub delivered: u64,
+    pub dropped: u64,
+    /// Beacons its agent's gate discarded (they arrived but were on no roster).
+    pub discarded: u64,
 }
 
 /// coordinator → every process.

@@ -87,6 +87,9 @@ pub struct NeighbourSighting {
     /// |Δx| to the ego, m.
     pub distance: f64,
     pub speed: f64,
+    /// Not heard in the last beacon round: dead-reckoned from an older beacon.
+    #[serde(default)]
+    pub stale: bool,
 }
 
 /// Everything a prompt says about the situation, as a value (SPEC §5; REFERENCE,
@@ -150,14 +153,14 @@ mod tests {
 
     #[test]
     fn variant_order_is_pinned() {
-        // Protocol version 5, then the variant index: appending keeps these.
-        assert_eq!(encode(&DecisionSource::Model), vec![0x05, 0x00]);
-        assert_eq!(encode(&DecisionSource::Replay), vec![0x05, 0x05]);
-        assert_eq!(encode(&Role::Assistant), vec![0x05, 0x02]);
-        assert_eq!(encode(&crate::TaskKind::Escort), vec![0x05, 0x04]);
+        // Protocol version 6, then the variant index: appending keeps these.
+        assert_eq!(encode(&DecisionSource::Model), vec![0x06, 0x00]);
+        assert_eq!(encode(&DecisionSource::Replay), vec![0x06, 0x05]);
+        assert_eq!(encode(&Role::Assistant), vec![0x06, 0x02]);
+        assert_eq!(encode(&crate::TaskKind::Escort), vec![0x06, 0x04]);
         assert_eq!(
             encode(&crate::Assignment::plain(crate::TaskKind::Left)),
-            vec![0x05, 0x03, 0x00, 0x00, 0x00]
+            vec![0x06, 0x03, 0x00, 0x00, 0x00]
         );
     }
 
@@ -193,6 +196,7 @@ mod tests {
                 x: 110.0,
                 distance: 10.0,
                 speed: 25.0,
+                stale: false,
             }],
         };
         let record = DecisionRecord {

@@ -66,6 +66,8 @@ struct CavMemory {
     /// The last command received from its agent.
     last: Option<Command>,
     health: AgentHealth,
+    /// The speed it is moved at while its commands are missing.
+    fallback: Option<f64>,
 }
 
 /// The running bridge.
@@ -201,6 +203,7 @@ impl Bridge {
             malformed_dropped: self.bus.malformed.get(),
             beacons_missed: 0,
             verdict: Some(verdict),
+            beacons: Vec::new(),
         };
         if let Err(e) = self.bus.send_report(&report) {
             warn!(%e, "cannot send the final report");
@@ -386,7 +389,13 @@ impl Bridge {
             let results = client.step_with(&[])?;
             self.absorb(client, &mut world, results)?;
         }
-        let mut channel = RadioChannel::new(sc.run.comm_range, sc.run.beacon_every);
+        let mut channel = RadioChannel::with_faults(
+            sc.run.comm_range,
+            sc.run.beacon_every,
+            timing.dt,
+            seed,
+            sc.channel.clone(),
+        );
         let mut memory: BTreeMap<VehicleId, CavMemory> = cavs
             .iter()
             .map(|c| (c.clone(), CavMemory::default()))
@@ -403,7 +412,13 @@ impl Bridge {
                 .filter(|v| self.live.contains(&v.id))
                 .map(|v| (v.id.clone(), v.x))
                 .collect();
-            let mut rosters = channel.rosters(step, &live_positions);
+            // The convoy's lead (a cut of `lead` isolates the one of its first step).
+            let lead = on_road
+                .iter()
+                .filter(|v| task_of(&assigned, &v.id) != TaskKind::Left)
+                .max_by(|a, b| a.x.total_cmp(&b.x).then_with(|| b.id.cmp(&a.id)))
+                .map(|v| v.id.clone());
+            let mut rosters = channel.rosters(step, &live_positions, lead.as_ref());
             // The schedule wins over the referee's `left` at the same step.
             let new_tasks: BTreeMap<VehicleId, Assignment> = referee_assigns
                 .drain(..)
@@ -428,12 +443,14 @@ impl Bridge {
                     timing: timing.clone(),
                     road: road.clone(),
                     env: world.perceived(ego, sc.run.perception_range, sc.run.perception_max),
-                    roster: rosters.remove(&ego.id).unwrap_or_default(),
-                    ego: ego.clone(),
+                    roster: rosters.by_receiver.remove(&ego.id).unwrap_or_default(),
                     // Every perception carries the CAV's present task, so that one
                     // missed (a lost message, an agent that skipped a step, one that
                     // was away) costs nothing.
                     assignment: assigned.get(&ego.id).cloned(),
+                    roster_step: rosters.sent,
+                    sensed: world.sensed_cavs(ego, sc.run.perception_range, Perception::MAX_SENSED),
+                    ego: ego.clone(),
                 };
                 self.bus.send_perception(&perception)?;
             }
@@ -475,6 +492,7 @@ impl Bridge {
                 };
                 let (mv, row) = match pending.remove(&ego.id) {
                     Some(mut c) => {
+                        mem.fallback = None;
                         if let Some(d) = c.decision.take() {
                             decisions.push(d);
                         }
@@ -492,7 +510,16 @@ impl Bridge {
                         (mv, row)
                     }
                     None => {
-                        let speed = mem.last.as_ref().map_or(ego.speed, |c| c.planned_speed);
+                        let last = mem
+                            .fallback
+                            .or(mem.last.as_ref().map(|c| c.planned_speed))
+                            .unwrap_or(ego.speed);
+                        let speed = referee::fallback_speed(
+                            ego,
+                            last,
+                            world.cavs.values().chain(world.env.values()),
+                        );
+                        mem.fallback = Some(speed);
                         let mv = move_to(ego, ego.lane, ego.x + speed * timing.dt, ego.y, 0.0);
                         let row = match &mem.last {
                             Some(c) => {
@@ -586,6 +613,16 @@ impl Bridge {
                         .sum::<u64>(),
                 beacons_missed: memory.values().map(|m| m.health.beacons_missed).sum(),
                 verdict: verdict.clone(),
+                beacons: channel
+                    .counts()
+                    .into_iter()
+                    .map(|mut c| {
+                        c.discarded = memory
+                            .get(&c.vehicle)
+                            .map_or(0, |m| m.health.beacons_discarded);
+                        c
+                    })
+                    .collect(),
             };
             self.bus.send_report(&report)?;
             rows = report.rows;

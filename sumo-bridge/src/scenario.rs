@@ -323,6 +323,8 @@ pub struct Scenario {
     pub traffic: Traffic,
     pub run: RunSettings,
     pub task: TaskSettings,
+    /// The radio channel's faults (range only by default).
+    pub channel: crate::channel::ChannelSettings,
 }
 
 /// An environment vehicle at insertion.
@@ -441,6 +443,9 @@ impl Scenario {
         if s.max_steps == 0 || s.goal_x <= c.rear_x || s.goal_x > r.length {
             return bad("run.goal_x must lie beyond the convoy on the road; max_steps ≥ 1".into());
         }
+        self.channel
+            .validate(&c.ids())
+            .map_err(ScenarioError::Invalid)?;
         self.validate_task()
     }
 
@@ -569,6 +574,7 @@ impl Scenario {
             beacon_every: self.run.beacon_every,
             comm_range: self.run.comm_range,
             d_safe: self.task.d_safe,
+            delay: self.channel.delay,
         }
     }
 

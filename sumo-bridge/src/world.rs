@@ -140,6 +140,22 @@ impl World {
     }
 }
 
+impl World {
+    /// The other CAVs `ego`'s sensors see: within `range` longitudinally, the `max`
+    /// nearest, nearest first (ties by id).
+    pub fn sensed_cavs(&self, ego: &VehicleState, range: f64, max: usize) -> Vec<VehicleState> {
+        let mut near: Vec<(f64, &VehicleState)> = self
+            .cavs
+            .values()
+            .filter(|v| v.id != ego.id)
+            .map(|v| ((v.x - ego.x).abs(), v))
+            .filter(|(d, _)| *d <= range)
+            .collect();
+        near.sort_by(|a, b| a.0.total_cmp(&b.0).then_with(|| a.1.id.cmp(&b.1.id)));
+        near.into_iter().take(max).map(|(_, v)| v.clone()).collect()
+    }
+}
+
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;

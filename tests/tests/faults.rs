@@ -203,3 +203,114 @@ fn bad_input_gets_one_clear_line() -> anyhow::Result<()> {
     assert!(String::from_utf8_lossy(&output.stderr).contains("invalid vehicle id"));
     Ok(())
 }
+
+/// veh3's steps since the start: `missed` commands of a vehicle are the steps the
+/// bridge moved it without one; a vehicle back in the run misses no more.
+fn missed_of(s: &serde_json::Value, veh: &str) -> u64 {
+    s["missed_commands_by_vehicle"][veh].as_u64().unwrap_or(0)
+}
+
+/// kill -9 of an agent at step 400, started again by hand a second later with the
+/// command the README gives (`CONVOY_ARGS="$(cat DIR/agent-args.json)" convoy-agent
+/// --id veh3`): it rejoins, its commands resume, the run ends with a verdict.
+#[test]
+fn a_killed_agent_started_again_by_hand_rejoins() -> anyhow::Result<()> {
+    let out = temp_dir("restart-agent");
+    let child = spawn_run(
+        &["--llm", "rules", "--env-vehicles", "20", "--seed", "3"],
+        &out,
+    )?;
+    wait_for_rows(&out, 400 * 8)?;
+    let pid = poll(Duration::from_secs(5), "veh3's process", || {
+        pid_of(&out, "convoy-agent", Some("--id veh3 "))
+    })?;
+    kill(Pid::from_raw(pid as i32), Signal::SIGKILL)?;
+    let killed_at = (csv_lines(&out) / 8) as u64;
+    std::thread::sleep(Duration::from_secs(1));
+    let args = std::fs::read_to_string(out.join("agent-args.json"))?;
+    let log = std::fs::File::create(out.join("logs/veh3-again.log"))?;
+    let mut again = std::process::Command::new(bin("convoy-agent"))
+        .env("CONVOY_ARGS", args.trim())
+        .args(["--id", "veh3"])
+        .stdin(std::process::Stdio::null())
+        .stderr(log)
+        .spawn()?;
+    let (code, stdout, stderr) = wait_with_timeout(child, Duration::from_secs(120))?;
+    let restarted = again.wait()?;
+    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    assert!(restarted.success(), "the restarted agent failed");
+    let s = summary(&out)?;
+    let missed = missed_of(&s, "veh3");
+    let steps = s["steps"].as_u64().unwrap_or(0);
+    assert!(
+        missed > 0 && killed_at + missed < steps,
+        "veh3 never came back: {s}"
+    );
+    eprintln!("veh3 killed at about step {killed_at}, back after {missed} steps");
+    assert!(fleet_processes(&out).is_empty(), "processes left behind");
+    Ok(())
+}
+
+/// SIGSTOP of an agent: the bridge stops waiting for it within the lease (its CAV
+/// moves on without it); SIGCONT: it rejoins (it does not take the others' vanished
+/// tokens for the end of the run) and the run ends with a verdict.
+#[test]
+fn a_stopped_agent_is_absent_and_rejoins_when_continued() -> anyhow::Result<()> {
+    let out = temp_dir("stop-agent");
+    let child = spawn_run(
+        &["--llm", "rules", "--env-vehicles", "20", "--seed", "1"],
+        &out,
+    )?;
+    wait_for_rows(&out, 400 * 8)?;
+    let pid = poll(Duration::from_secs(5), "veh1's process", || {
+        pid_of(&out, "convoy-agent", Some("--id veh1 "))
+    })?;
+    let stopped_at = csv_lines(&out) / 8;
+    kill(Pid::from_raw(pid as i32), Signal::SIGSTOP)?;
+    // The others go on without it: the run advances while it is stopped.
+    poll(
+        Duration::from_secs(10),
+        "the run to go on without veh1",
+        || (csv_lines(&out) / 8 > stopped_at + 100).then_some(()),
+    )?;
+    std::thread::sleep(Duration::from_secs(1));
+    kill(Pid::from_raw(pid as i32), Signal::SIGCONT)?;
+    let (code, stdout, stderr) = wait_with_timeout(child, Duration::from_secs(120))?;
+    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    let s = summary(&out)?;
+    let missed = missed_of(&s, "veh1");
+    let steps = s["steps"].as_u64().unwrap_or(0);
+    assert!(missed >= 100, "{s}");
+    assert!(
+        stopped_at as u64 + missed < steps,
+        "veh1 never came back: {s}"
+    );
+    assert_eq!(s["child_failures"].as_array().map(Vec::len), Some(0), "{s}");
+    assert!(fleet_processes(&out).is_empty(), "processes left behind");
+    Ok(())
+}
+
+/// kill -9 of the coordinator: every child (bridge, SUMO, agents) is gone within 2 s.
+#[test]
+fn a_killed_coordinator_takes_every_child_down() -> anyhow::Result<()> {
+    let out = temp_dir("kill-coordinator");
+    let child = spawn_run(
+        &["--llm", "rules", "--env-vehicles", "20", "--seed", "2"],
+        &out,
+    )?;
+    wait_for_rows(&out, 200 * 8)?;
+    let before = fleet_processes(&out);
+    assert!(before.len() >= 10, "bridge, SUMO and 8 agents: {before:?}");
+    kill(Pid::from_raw(child.id() as i32), Signal::SIGKILL)?;
+    let killed = std::time::Instant::now();
+    let _ = wait_with_timeout(child, Duration::from_secs(10));
+    poll(Duration::from_secs(2), "every child to exit", || {
+        fleet_processes(&out).is_empty().then_some(())
+    })
+    .map_err(|e| anyhow::anyhow!("{e}: left {:?}", fleet_processes(&out)))?;
+    eprintln!(
+        "every child gone {:?} after the coordinator",
+        killed.elapsed()
+    );
+    Ok(())
+}

@@ -399,3 +399,58 @@ fn fleet_flags_are_checked_before_anything_starts() -> Result<()> {
     assert!(stderr.contains("--router-connect"), "{stderr}");
     Ok(())
 }
+
+/// Network faults applied from the host on a schedule (`--faults`): an agent container
+/// disconnected from the network for 1 s, packet loss in another's network namespace
+/// for 2 s, a third paused for 2 s. The run goes on and ends with a verdict; the
+/// disconnected and the paused CAVs miss commands while they are away and come back;
+/// `faults.json` says when each fault was applied and reverted.
+#[test]
+fn network_faults_from_a_schedule_degrade_the_run_but_it_goes_on() -> Result<()> {
+    let _one = fleet_lock()?;
+    let project = name("faults");
+    let out = temp_dir("fleet-faults");
+    let schedule = out.join("faults.toml");
+    std::fs::write(
+        &schedule,
+        "[[fault]]\nat_step = 300\ntarget = \"veh2\"\nkind = \"disconnect\"\nduration_s = 1.0\n\n\
+         [[fault]]\nat_step = 600\ntarget = \"veh4\"\nkind = \"loss\"\nloss = 0.3\nduration_s = 2.0\n\n\
+         [[fault]]\nat_step = 900\ntarget = \"veh6\"\nkind = \"pause\"\nduration_s = 2.0\n",
+    )?;
+    let schedule_arg = schedule.display().to_string();
+    let mut args = EPISODE.to_vec();
+    args.extend(["--faults", &schedule_arg]);
+    let run_out = out.join("run");
+    let child = fleet_cmd(&args, &run_out, &project)?.spawn()?;
+    let (code, stdout, stderr) = wait_with_timeout(child, Duration::from_secs(300))?;
+    let left = leftovers(&project);
+    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    assert!(left.is_empty(), "left behind: {left:?}");
+    let faults: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_out.join("faults.json"))?)?;
+    let faults = faults.as_array().context("faults.json")?;
+    assert_eq!(faults.len(), 3);
+    for f in faults {
+        assert!(f["error"].is_null(), "{f}");
+        assert!(
+            f["applied_step"].as_u64().is_some() && f["reverted_step"].as_u64().is_some(),
+            "{f}"
+        );
+        assert!(f["held_s"].as_f64().unwrap_or(0.0) >= 1.0, "{f}");
+    }
+    let s = summary(&run_out)?;
+    assert_ne!(s["verdict"], "aborted", "{s}");
+    assert_eq!(s["degraded"], true, "{s}");
+    let steps = s["steps"].as_u64().unwrap_or(0);
+    for (veh, at) in [("veh2", 300), ("veh6", 900)] {
+        let missed = s["missed_commands_by_vehicle"][veh].as_u64().unwrap_or(0);
+        assert!(missed > 0, "{veh} missed nothing: {s}");
+        // It came back before the end: its misses stop.
+        anyhow::ensure!(
+            at + missed + 50 < steps,
+            "{veh} did not come back before the end ({missed} missed of {steps}): {s}"
+        );
+        eprintln!("{veh}: away {missed} steps");
+    }
+    Ok(())
+}

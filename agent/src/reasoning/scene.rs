@@ -41,6 +41,7 @@ pub fn describe(s: &Scene<'_>) -> SceneDescription {
             x: round(p.x, 2),
             distance: round((p.x - ego.x).abs(), 2),
             speed: round(p.speed, 2),
+            stale: p.stale,
         })
         .collect();
     SceneDescription {

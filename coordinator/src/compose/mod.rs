@@ -13,6 +13,9 @@
 //! log and the bridge's SUMO files, and takes the fleet down on success, failure and
 //! Ctrl-C alike.
 
+mod docker;
+mod faults;
+
 use crate::cli::RunArgs;
 use crate::episode::{EpisodeOptions, Progress};
 use crate::results::Summary;
@@ -20,6 +23,7 @@ use anyhow::{bail, Context, Result};
 use clap::ValueEnum;
 use convoy_node::{args::to_env, BusConfig, Inbox, Shutdown};
 use convoy_proto::{decode, keys, Fleet, RunId, StepReport, VehicleId};
+pub use docker::{check_docker, deploy_dir, docker, Down, Project};
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -72,6 +76,10 @@ pub struct FleetUpArgs {
     /// host's store, which `convoy memory seed --if-empty` fills).
     #[arg(long, default_value = "convoy-memory")]
     pub memory_volume: String,
+    /// A fault schedule (TOML): network and container faults applied from the host at
+    /// given steps or times (disconnect, loss, pause, stop, kill; see `faults.rs`).
+    #[arg(long, value_name = "FILE")]
+    pub faults: Option<PathBuf>,
     /// The deploy folder with `compose.yml` (default: `$CONVOY_DEPLOY`, else the
     /// `deploy/` folder of the source tree the binary was built in, else `./deploy`).
     #[arg(long, env = "CONVOY_DEPLOY")]
@@ -134,161 +142,6 @@ fn services(part: Part, memory: bool) -> Vec<&'static str> {
         v.push("agent");
     }
     v
-}
-
-/// Runs `docker args…`; its standard output, or an error with its standard error.
-fn docker(args: &[&str]) -> Result<String> {
-    let out = Command::new("docker")
-        .args(args)
-        .stdin(Stdio::null())
-        .output()
-        .context("cannot run docker (is Docker Engine installed?)")?;
-    if !out.status.success() {
-        bail!(
-            "docker {}: {}",
-            args.join(" "),
-            String::from_utf8_lossy(&out.stderr).trim()
-        );
-    }
-    Ok(String::from_utf8_lossy(&out.stdout).into_owned())
-}
-
-/// Checks that the engine answers.
-fn check_docker() -> Result<()> {
-    docker(&["info", "--format", "{{.ServerVersion}}"]).map_err(|e| {
-        anyhow::anyhow!(
-            "the fleet needs Docker Engine with docker-compose, and the engine does not answer ({e:#}); start it (`service docker start`) and try again"
-        )
-    })?;
-    let v = Command::new("docker-compose")
-        .arg("version")
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status();
-    if !v.is_ok_and(|s| s.success()) {
-        bail!("the fleet needs docker-compose (1.29 or later; `apt-get install docker-compose`)");
-    }
-    Ok(())
-}
-
-/// The deploy folder.
-fn deploy_dir(given: Option<&Path>) -> Result<PathBuf> {
-    let candidates = match given {
-        Some(d) => vec![d.to_owned()],
-        None => vec![
-            Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy"),
-            PathBuf::from("deploy"),
-        ],
-    };
-    candidates
-        .into_iter()
-        .find(|d| d.join("compose.yml").is_file())
-        .map(|d| std::path::absolute(&d).unwrap_or(d))
-        .context("no deploy/compose.yml found: give --deploy DIR (the project's deploy folder)")
-}
-
-/// A compose project of this fleet.
-struct Project {
-    name: String,
-    files: Vec<PathBuf>,
-    env: BTreeMap<String, String>,
-}
-
-impl Project {
-    fn compose(&self, args: &[&str]) -> Command {
-        let mut c = Command::new("docker-compose");
-        c.arg("--project-name").arg(&self.name);
-        for f in &self.files {
-            c.arg("--file").arg(f);
-        }
-        c.args(args).envs(&self.env).stdin(Stdio::null());
-        c
-    }
-
-    fn run(&self, args: &[&str]) -> Result<()> {
-        let out = self
-            .compose(args)
-            .output()
-            .context("cannot run docker-compose")?;
-        if !out.status.success() {
-            bail!(
-                "docker-compose {}: {}",
-                args.join(" "),
-                String::from_utf8_lossy(&out.stderr).trim()
-            );
-        }
-        Ok(())
-    }
-
-    /// Stops and removes the containers and networks (never the memory volume). A
-    /// network another project's router is still attached to (a split fleet) is
-    /// removed once that router has gone, waiting up to 30 s.
-    fn down(&self) {
-        match self
-            .compose(&["down", "--remove-orphans", "--timeout", "3"])
-            .output()
-        {
-            Ok(o) if o.status.success() => tracing::info!(project = %self.name, "fleet down"),
-            Ok(o) => tracing::debug!(
-                project = %self.name,
-                stderr = %String::from_utf8_lossy(&o.stderr).trim(),
-                "docker-compose down did not finish"
-            ),
-            Err(e) => eprintln!("warning: cannot run docker-compose down: {e}"),
-        }
-        let label = format!("label=com.docker.compose.project={}", self.name);
-        let left = docker(&["network", "ls", "--quiet", "--filter", &label]).unwrap_or_default();
-        for net in left.split_whitespace() {
-            let deadline = Instant::now() + Duration::from_secs(30);
-            while let Err(e) = docker(&["network", "rm", net]) {
-                if Instant::now() >= deadline {
-                    eprintln!(
-                        "warning: cannot remove network {net} of {}: {e:#}",
-                        self.name
-                    );
-                    break;
-                }
-                std::thread::sleep(Duration::from_millis(500));
-            }
-        }
-    }
-
-    /// The project's containers: (id, name, service).
-    fn containers(&self) -> Result<Vec<(String, String, String)>> {
-        let label = format!("label=com.docker.compose.project={}", self.name);
-        let out = docker(&[
-            "ps",
-            "--all",
-            "--no-trunc",
-            "--filter",
-            &label,
-            "--format",
-            "{{.ID}} {{.Names}} {{.Label \"com.docker.compose.service\"}}",
-        ])?;
-        let mut v: Vec<(String, String, String)> = out
-            .lines()
-            .filter_map(|l| {
-                let mut f = l.split_whitespace();
-                Some((
-                    f.next()?.to_owned(),
-                    f.next()?.to_owned(),
-                    f.next()?.to_owned(),
-                ))
-            })
-            .collect();
-        v.sort_by(|a, b| a.1.cmp(&b.1));
-        Ok(v)
-    }
-}
-
-/// Takes the fleet down when dropped: on success, failure and Ctrl-C alike.
-struct Down<'a>(&'a Project);
-
-impl Drop for Down<'_> {
-    fn drop(&mut self) {
-        self.0.down();
-    }
 }
 
 /// `uid:gid` of this process, for the containers that write the results.
@@ -373,6 +226,7 @@ fn environment(
         "--graph-term".to_owned(),
         opts.graph_term.as_str().to_owned(),
     ]);
+    coordinator.extend(["--peer-max-age".to_owned(), opts.peer_max_age.to_string()]);
     if opts.all_decide {
         coordinator.push("--all-decide".to_owned());
     }
@@ -498,6 +352,14 @@ pub fn up(a: &FleetUpArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode
         "--project {}: fleet projects are named convoy…",
         project.name
     );
+    // A bad fault file stops the fleet before it starts.
+    let faults = match &a.faults {
+        Some(file) => Some(faults::Schedule::load(
+            file,
+            format!("{}_default", project.name),
+        )?),
+        None => None,
+    };
     let agents = a.agents.unwrap_or(opts.scenario.convoy.cavs);
     eprintln!(
         "fleet {}: run {run}, {} agent replicas, router on {host_endpoint}",
@@ -518,7 +380,17 @@ pub fn up(a: &FleetUpArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode
         connect: vec![host_endpoint.clone()],
         ..BusConfig::default()
     };
-    let watch = follow(&project, &bus, &run, part, agents, &out, started, shutdown)?;
+    let mut w = Watch {
+        project: &project,
+        bus,
+        run: run.clone(),
+        part,
+        agents,
+        out: &out,
+        started,
+        faults,
+    };
+    let watch = follow(&mut w, shutdown)?;
     collect(&project, &out, &watch.claims)?;
     drop(down_guard);
     let _ = std::fs::remove_dir_all(&work);
@@ -620,24 +492,26 @@ struct Followed {
     coordinator_exit: String,
 }
 
-/// Follows the run until the coordinator's container exits (the agents' containers, for
-/// `--only agents`), or Ctrl-C: the progress line, `fleet.json`.
-#[allow(clippy::too_many_arguments)]
-fn follow(
-    project: &Project,
-    bus: &BusConfig,
-    run: &RunId,
+/// What [`follow`] follows.
+struct Watch<'a> {
+    project: &'a Project,
+    bus: BusConfig,
+    run: RunId,
     part: Part,
     agents: u32,
-    out: &Path,
+    out: &'a Path,
     started: Instant,
-    shutdown: &Shutdown,
-) -> Result<Followed> {
-    let session = open_retrying(bus, Duration::from_secs(30), shutdown)?;
+    faults: Option<faults::Schedule>,
+}
+
+/// Follows the run until the coordinator's container exits (the agents' containers, for
+/// `--only agents`), or Ctrl-C: the progress line, `fleet.json`, the fault schedule.
+fn follow(w: &mut Watch<'_>, shutdown: &Shutdown) -> Result<Followed> {
+    let session = open_retrying(&w.bus, Duration::from_secs(30), shutdown)?;
     let inbox: Inbox<StepReport> = Inbox::new();
     let tx = inbox.sender();
     let _reports = session
-        .declare_subscriber(keys::report(run))
+        .declare_subscriber(keys::report(&w.run))
         .callback(move |s| {
             if let Ok(r) = decode::<StepReport>(&s.payload().to_bytes()) {
                 let _ = tx.send(r);
@@ -654,6 +528,10 @@ fn follow(
     let mut fleet_written = false;
     let mut next_poll = Instant::now();
     let (mut speed_sum, mut speed_n) = (0.0, 0u64);
+    let mut last: Option<(u64, f64)> = None;
+    // (name, service) and container name → CAV, once every replica has claimed.
+    let mut containers: Vec<(String, String)> = Vec::new();
+    let mut by_name: BTreeMap<String, VehicleId> = BTreeMap::new();
     loop {
         if shutdown.is_triggered() {
             break;
@@ -661,37 +539,62 @@ fn follow(
         while let Some(r) = inbox.try_recv() {
             followed
                 .first_report
-                .get_or_insert_with(|| started.elapsed());
+                .get_or_insert_with(|| w.started.elapsed());
             speed_sum += r.rows.iter().map(|row| row.speed).sum::<f64>();
             speed_n += r.rows.len() as u64;
+            if !r.rows.is_empty() {
+                last = Some((r.step, r.time_s));
+            }
             progress.update(&r, speed_sum / speed_n.max(1) as f64);
+        }
+        if let (Some(schedule), Some((step, time_s)), true) = (&mut w.faults, last, fleet_written) {
+            for line in schedule.tick(step, time_s, &containers, &by_name) {
+                progress.message(&line);
+            }
         }
         if Instant::now() >= next_poll {
             next_poll = Instant::now() + Duration::from_millis(500);
-            if !fleet_written && part != Part::Core {
-                if let Some(claims) = claims(&session, run, agents) {
+            if !fleet_written && w.part != Part::Core {
+                if let Some(claims) = claims(&session, &w.run, w.agents) {
                     followed.claims = claims;
-                    write_fleet_json(project, out, &followed.claims)?;
+                    write_fleet_json(w.project, w.out, &followed.claims)?;
+                    for (id, name, service) in w.project.containers()? {
+                        if let Some(v) = vehicle_of(&id, &followed.claims) {
+                            by_name.insert(name.clone(), v);
+                        }
+                        containers.push((name, service));
+                    }
                     fleet_written = true;
                     progress.message(&format!(
                         "fleet: every replica claimed its CAV ({})",
-                        out.join("fleet.json").display()
+                        w.out.join("fleet.json").display()
                     ));
                 }
             }
-            if let Some(exit) = finished(project, part)? {
+            if w.part == Part::Core && !fleet_written {
+                for (_, name, service) in w.project.containers()? {
+                    containers.push((name, service));
+                }
+                fleet_written = true;
+            }
+            if let Some(exit) = finished(w.project, w.part)? {
                 followed.coordinator_exit = exit;
                 break;
             }
         }
-        std::thread::sleep(Duration::from_millis(50));
+        std::thread::sleep(Duration::from_millis(20));
     }
     progress.finish();
-    if !fleet_written {
-        if let Some(claims) = claims(&session, run, 0) {
+    if let Some(schedule) = &mut w.faults {
+        schedule.finish(last.map(|(s, _)| s));
+        schedule.write(w.out)?;
+    }
+    // Written already when every replica claimed; else as far as the claims go.
+    if w.part == Part::Core || by_name.is_empty() {
+        if let Some(claims) = claims(&session, &w.run, 0) {
             followed.claims = claims;
         }
-        write_fleet_json(project, out, &followed.claims)?;
+        write_fleet_json(w.project, w.out, &followed.claims)?;
     }
     let _ = session.close().wait();
     Ok(followed)
