@@ -10,7 +10,7 @@ use serde::Serialize;
 /// One combination of the grid.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct ChannelVariant {
-    /// The folder of its episodes (`loss0.3`, `loss0.1-burst0.0125,0.05,1-delay2`);
+    /// The folder of its episodes (`loss0.3`, `loss0.1-burst0.0125_0.05_1-delay2`);
     /// empty when the evaluation has no grid (the folders stay as before).
     pub label: String,
     pub loss: Option<f64>,
@@ -102,7 +102,8 @@ impl GridArgs {
                         args.extend(["--loss".to_owned(), l.to_string()]);
                     }
                     if let Some(b) = &burst {
-                        label.push(format!("burst{b}"));
+                        // No commas in a folder name: SUMO reads them as list separators.
+                        label.push(format!("burst{}", b.replace(',', "_")));
                         args.extend(["--burst".to_owned(), b.clone()]);
                     }
                     if let Some(d) = delay {
@@ -180,6 +181,11 @@ mod tests {
         );
         assert_eq!(v[3].args, ["--loss", "0.3", "--delay", "2"]);
         assert_eq!(v[3].describe(), "loss 0.3, delay 2");
+        let b = GridArgs {
+            burst: vec!["0.0125,0.05".into()],
+            ..GridArgs::default()
+        };
+        assert_eq!(b.variants().unwrap()[0].label, "burst0.0125_0.05");
         let bad = GridArgs {
             loss: vec![1.5],
             ..GridArgs::default()
