@@ -35,4 +35,4 @@ pub mod planner;
 pub mod policy;
 pub mod reasoning;
 
-pub use node::{run, AgentConfig, AgentError, Exit, MemorySettings, PromptLogging};
+pub use node::{run, AgentConfig, AgentError, BeaconFrom, Exit, MemorySettings, PromptLogging};

@@ -46,6 +46,10 @@ struct Args {
     /// dead-reckoned from its last beacon before it leaves the graph, seconds.
     #[arg(long, default_value_t = 0.5)]
     peer_max_age: f64,
+    /// What a beacon says: the commanded pose, sent with the command (the two-hop step),
+    /// or SUMO's state, sent after the perception (three hops).
+    #[arg(long, value_enum, default_value = "plan")]
+    beacon_from: convoy_agent::BeaconFrom,
     /// Longest wait for the bridge at start (its claim and fleet queries), seconds.
     #[arg(long, default_value_t = 60.0)]
     fleet_timeout: f64,
@@ -85,6 +89,7 @@ enum Cmd {
 }
 
 fn main() -> std::process::ExitCode {
+    convoy_node::bus::size_runtime();
     convoy_node::telemetry::init("convoy-agent");
     match real_main() {
         Ok(()) => std::process::ExitCode::SUCCESS,
@@ -152,6 +157,7 @@ fn real_main() -> anyhow::Result<()> {
         beacon_every: args.beacon_every,
         beacon_timeout: secs("beacon-timeout", args.beacon_timeout)?,
         peer_max_age: secs("peer-max-age", args.peer_max_age)?,
+        beacon_from: args.beacon_from,
         fleet_timeout,
         all_decide: args.all_decide,
         params: Params {

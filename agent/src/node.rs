@@ -20,6 +20,8 @@ use std::collections::BTreeSet;
 use std::time::{Duration, Instant};
 use tracing::{info, warn};
 
+pub use convoy_config::v2v::BeaconFrom;
+
 /// Everything one agent needs.
 #[derive(Debug, Clone)]
 pub struct AgentConfig {
@@ -32,6 +34,9 @@ pub struct AgentConfig {
     /// How long a peer that is not heard any more is dead-reckoned from its last beacon
     /// before it is dropped from the graph.
     pub peer_max_age: Duration,
+    /// What a beacon says of the CAV: its commanded pose, sent with the command before
+    /// (the two-hop step, the default), or SUMO's state, sent with the perception.
+    pub beacon_from: BeaconFrom,
     /// Longest wait for the bridge to answer the fleet query at start.
     pub fleet_timeout: Duration,
     /// Every CAV decides on decision steps, not only lane leaders.
@@ -146,6 +151,7 @@ pub fn run(
         health: AgentHealth::default(),
         stale: Vec::new(),
         lost: Lost::default(),
+        early_beacon: None,
         cfg,
         bus,
     };
@@ -167,6 +173,8 @@ struct Agent {
     /// The peers dead-reckoned in the last step, for the log.
     stale: Vec<VehicleId>,
     lost: Lost,
+    /// The (episode, step) of the beacon sent ahead with the last command.
+    early_beacon: Option<(u32, u64)>,
 }
 
 /// Since when the coordinator's or the bridge's token has been gone, and whether this
@@ -305,13 +313,7 @@ impl Agent {
                 }
                 continue;
             }
-            let now_connected = self.bus.connected();
-            let give_up = if connected && now_connected {
-                true
-            } else {
-                since.elapsed() >= ORPHAN_GRACE
-            };
-            if give_up {
+            if connected || since.elapsed() >= ORPHAN_GRACE {
                 return if coordinator {
                     Ok(Flow::Stop(Exit::CoordinatorGone))
                 } else {
@@ -457,10 +459,11 @@ impl Agent {
             self.brain.assign(a.clone());
         }
         self.brain.observe(p);
-        let beacon_step = p
-            .step
-            .is_multiple_of(u64::from(p.timing.beacon_every.max(1)));
-        if beacon_step {
+        let every = u64::from(p.timing.beacon_every.max(1));
+        // Sent already, right after command(k − 1), unless this agent was not there then
+        // (its first step, a rejoin) or the beacons come from SUMO's state.
+        let sent_early = self.early_beacon == Some((p.episode, p.step));
+        if p.step.is_multiple_of(every) && !sent_early {
             let state = self.brain.beacon_state();
             self.bus.send_v2v(&V2v::Beacon(Beacon {
                 episode: p.episode,
@@ -538,6 +541,26 @@ impl Agent {
             decision,
             health: self.health,
         })?;
+        // The two-hop step: this CAV's pose after step k is the one just commanded (the
+        // bridge places it there), so beacon(k + 1) goes now and travels while SUMO
+        // steps, instead of after perception(k + 1).
+        let next = p.step + 1;
+        if self.cfg.beacon_from == BeaconFrom::Plan && next.is_multiple_of(every) {
+            self.bus.send_v2v(&V2v::Beacon(Beacon {
+                episode: p.episode,
+                step: next,
+                id: self.cfg.id.clone(),
+                x: out.plan.x,
+                y: out.plan.y,
+                speed: out.plan.planned_speed,
+                lane: p.road.lane_at(out.plan.y),
+                target_lane: out.target_lane,
+                target_speed: out.target_speed,
+                task: self.brain.task(),
+                linked: out.linked,
+            }))?;
+            self.early_beacon = Some((p.episode, next));
+        }
         Ok(Flow::Continue)
     }
 }

@@ -78,6 +78,11 @@ pub struct RunArgs {
     /// before the peer leaves its graph, seconds.
     #[arg(long, default_value_t = 0.5)]
     pub peer_max_age: f64,
+    /// What a beacon says: `plan`, the pose a CAV was just commanded to, sent with its
+    /// command (a step costs two message hops); `sumo`, SUMO's state, sent after the
+    /// perception (three hops, the reference's knowledge).
+    #[arg(long, value_enum, default_value = "plan")]
+    pub beacon_from: convoy_config::v2v::BeaconFrom,
     /// Every CAV decides on decision steps, not only lane leaders.
     #[arg(long)]
     pub all_decide: bool,
@@ -112,6 +117,10 @@ pub struct RunArgs {
     /// The run id (default: a fresh one). A deployed fleet's processes must share it.
     #[arg(long)]
     pub run: Option<RunId>,
+    /// How the local fleet's processes reach each other: `mesh` (peers, V2V agent to
+    /// agent) or `router` (clients of one Zenoh router, every message through it).
+    #[arg(long, value_enum, default_value = "mesh")]
+    pub topology: crate::episode::Topology,
     /// Start no processes: the bridge, the agents and the memory are deployed elsewhere
     /// (the compose fleet) on the bus given by the flags below; wait for them.
     #[arg(long)]
@@ -304,6 +313,7 @@ impl RunArgs {
             );
             FleetMode::Local {
                 zenoh_config: self.bus.zenoh_config.clone(),
+                topology: self.topology,
             }
         };
         let task = sc.task.kind.as_str();
@@ -321,6 +331,7 @@ impl RunArgs {
             ready_timeout: self.ready_timeout,
             all_decide: self.all_decide,
             peer_max_age: self.peer_max_age,
+            beacon_from: self.beacon_from,
             shield: self.shield == Switch::On,
             graph_term: self.graph_term,
             sumo: self.sumo.clone(),

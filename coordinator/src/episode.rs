@@ -23,12 +23,27 @@ use zenoh::{sample::SampleKind, Wait};
 /// Where an episode's processes come from.
 #[derive(Debug, Clone)]
 pub enum FleetMode {
-    /// Children of this process, on a loopback endpoint it listens on; every one of
-    /// them (and the coordinator's own session) gets the Zenoh configuration file, if
-    /// one is given, under the endpoints.
-    Local { zenoh_config: Option<PathBuf> },
+    /// Children of this process on loopback; every one of them (and the coordinator's
+    /// own session) gets the Zenoh configuration file, if one is given, under the
+    /// endpoints.
+    Local {
+        zenoh_config: Option<PathBuf>,
+        topology: Topology,
+    },
     /// Started elsewhere (the compose fleet), on this bus: nothing is started here.
     Deployed { bus: BusConfig },
+}
+
+/// How a local fleet's processes reach each other (`--topology`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum Topology {
+    /// Peers: the coordinator listens, everyone connects to it, and gossip meshes the
+    /// peers, so that V2V goes agent to agent (N² links).
+    #[default]
+    Mesh,
+    /// Clients of one Zenoh router (a `convoy router` child): N links, every message
+    /// through the router, batched per link.
+    Router,
 }
 
 /// The options of one episode.
@@ -46,6 +61,8 @@ pub struct EpisodeOptions {
     pub all_decide: bool,
     /// How long agents dead-reckon a peer they no longer hear, seconds.
     pub peer_max_age: f64,
+    /// What the agents' beacons say (`--beacon-from`).
+    pub beacon_from: convoy_config::v2v::BeaconFrom,
     /// The safety additions beyond the paper (`--shield`); off reproduces the paper.
     pub shield: bool,
     /// How the agents' graph term combines the neighbour errors (`--graph-term`).
@@ -77,6 +94,7 @@ impl EpisodeOptions {
             ready_timeout: 60.0,
             all_decide: false,
             peer_max_age: 0.5,
+            beacon_from: convoy_config::v2v::BeaconFrom::Plan,
             shield: true,
             graph_term: GraphTerm::Mean,
             sumo: None,
@@ -84,7 +102,10 @@ impl EpisodeOptions {
             memory: None,
             retrieves: false,
             episode: 0,
-            fleet: FleetMode::Local { zenoh_config: None },
+            fleet: FleetMode::Local {
+                zenoh_config: None,
+                topology: Topology::Mesh,
+            },
         }
     }
 
@@ -115,6 +136,8 @@ impl EpisodeOptions {
             self.graph_term.as_str().to_owned(),
             "--peer-max-age".to_owned(),
             self.peer_max_age.to_string(),
+            "--beacon-from".to_owned(),
+            self.beacon_from.as_str().to_owned(),
         ];
         if self.all_decide {
             args.push("--all-decide".to_owned());
@@ -162,22 +185,43 @@ impl CoordinatorBus {
     /// the coordinator's token and the control publisher, and watches the bridge. The
     /// reports are subscribed to by [`CoordinatorBus::subscribe_reports`]: the bridge
     /// starts step 0 only once they are.
-    fn open(opts: &EpisodeOptions) -> Result<Self> {
+    fn open(opts: &EpisodeOptions, infra: &mut Fleet) -> Result<Self> {
         let (config, endpoint) = match &opts.fleet {
-            FleetMode::Local { zenoh_config } => {
+            FleetMode::Local {
+                zenoh_config,
+                topology,
+            } => {
                 let port = bus::free_port().context("no free port for Zenoh")?;
                 let endpoint = format!("tcp/127.0.0.1:{port}");
-                let config = BusConfig {
-                    mode: Some("peer".to_owned()),
-                    listen: vec![endpoint.clone()],
-                    connect: Vec::new(),
-                    zenoh_config: zenoh_config.clone(),
+                let config = match topology {
+                    Topology::Mesh => BusConfig {
+                        mode: Some("peer".to_owned()),
+                        listen: vec![endpoint.clone()],
+                        connect: Vec::new(),
+                        zenoh_config: zenoh_config.clone(),
+                    },
+                    Topology::Router => {
+                        let mut args =
+                            vec!["router".to_owned(), "--listen".to_owned(), endpoint.clone()];
+                        if let Some(file) = zenoh_config {
+                            args.extend(["--zenoh-config".to_owned(), file.display().to_string()]);
+                        }
+                        let exe = std::env::current_exe()
+                            .context("cannot find the running executable")?;
+                        infra.spawn("router", &exe, &args, &opts.out.join("logs"))?;
+                        BusConfig {
+                            mode: Some("client".to_owned()),
+                            listen: Vec::new(),
+                            connect: vec![endpoint.clone()],
+                            zenoh_config: zenoh_config.clone(),
+                        }
+                    }
                 };
                 (config, Some(endpoint))
             }
             FleetMode::Deployed { bus } => (bus.clone(), None),
         };
-        let session = config.open()?;
+        let session = open_retrying(&config, Duration::from_secs(10))?;
         let run = &opts.run_id;
         let token = session
             .liveliness()
@@ -227,6 +271,21 @@ impl CoordinatorBus {
     }
 }
 
+/// Opens a session, retrying while its router starts (a client's first connection
+/// fails at once without one).
+fn open_retrying(config: &BusConfig, within: Duration) -> Result<zenoh::Session> {
+    let deadline = Instant::now() + within;
+    loop {
+        match config.open() {
+            Ok(s) => return Ok(s),
+            Err(e) if Instant::now() >= deadline || config.mode.as_deref() != Some("client") => {
+                return Err(e.into())
+            }
+            Err(_) => std::thread::sleep(Duration::from_millis(50)),
+        }
+    }
+}
+
 /// Runs one episode to its verdict.
 pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<EpisodeOutcome> {
     let started = Instant::now();
@@ -249,7 +308,9 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
     std::fs::write(&scenario_path, sc.to_toml())
         .with_context(|| format!("cannot write {}", scenario_path.display()))?;
     let mut recorder = Recorder::create(&opts.out)?;
-    let mut bus = CoordinatorBus::open(opts)?;
+    // The router of a router topology: started first, stopped last.
+    let mut infra = Fleet::default();
+    let mut bus = CoordinatorBus::open(opts, &mut infra)?;
     let run = &opts.run_id;
     if let Some(endpoint) = &bus.endpoint {
         // Where to attach tools (or a hand-started agent) to this run's bus. A
@@ -347,6 +408,7 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
         writeback,
     )?;
     let _ = bus.session.close().wait();
+    infra.terminate(Duration::from_secs(3));
     // The plots are a view of steps.csv: a failure is reported, the results stand.
     let plots = match crate::plots::run_plots(&opts.out, &plot_info(sc, &summary)) {
         Ok(files) => files,
@@ -410,10 +472,16 @@ fn common_args(opts: &EpisodeOptions, endpoint: &str) -> Vec<String> {
         endpoint.to_owned(),
     ];
     if let FleetMode::Local {
-        zenoh_config: Some(file),
+        zenoh_config,
+        topology,
     } = &opts.fleet
     {
-        common.extend(["--zenoh-config".to_owned(), file.display().to_string()]);
+        if let Some(file) = zenoh_config {
+            common.extend(["--zenoh-config".to_owned(), file.display().to_string()]);
+        }
+        if *topology == Topology::Router {
+            common.extend(["--mode".to_owned(), "client".to_owned()]);
+        }
     }
     common
 }

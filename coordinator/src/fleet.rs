@@ -101,6 +101,8 @@ impl Fleet {
         let err = File::create(&log).with_context(|| format!("cannot create {}", log.display()))?;
         let child = Command::new(program)
             .args(args)
+            // A child gets its settings from its command line, not from ours.
+            .env_remove(convoy_node::args::ENV)
             .stdin(Stdio::null())
             .stdout(Stdio::null())
             .stderr(err)

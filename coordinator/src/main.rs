@@ -177,6 +177,11 @@ struct EvalArgs {
 }
 
 fn main() -> std::process::ExitCode {
+    // A router multiplexes many links: Zenoh's own runtime, not a fleet process's one
+    // thread.
+    if std::env::args().nth(1).as_deref() != Some("router") {
+        convoy_node::bus::size_runtime();
+    }
     convoy_node::telemetry::init("convoy");
     match real_main() {
         Ok(code) => code,

@@ -93,6 +93,7 @@ enum Cmd {
 }
 
 fn main() -> std::process::ExitCode {
+    convoy_node::bus::size_runtime();
     convoy_node::telemetry::init("convoy-memory");
     match real_main() {
         Ok(code) => code,

@@ -24,6 +24,24 @@ pub enum BusError {
 
 pub type Result<T> = std::result::Result<T, BusError>;
 
+/// Zenoh's runtime as convoy's processes use it, unless `ZENOH_RUNTIME` says otherwise:
+/// two threads, one sending (`tx`) and one for the rest (receiving, accepting, the
+/// network, handed over to the application runtime). A process of the fleet handles a
+/// few links and a few messages a step; Zenoh's default (six threads) spends the step's
+/// CPU on waking its own threads (measured, 8 agents on 2 cores: about 340 → 410 steps/s).
+/// `tx` stays apart: with it handed over too, a client of a router loses its links.
+pub const RUNTIME: &str =
+    "(rx: (handover: app), acc: (handover: app), net: (handover: app), app: (worker_threads: 1))";
+
+/// Sizes Zenoh's runtime for a process of the fleet ([`RUNTIME`]) when `ZENOH_RUNTIME`
+/// is unset or empty. Call it first thing in `main`, before any thread or session.
+pub fn size_runtime() {
+    let unset = std::env::var_os("ZENOH_RUNTIME").is_none_or(|v| v.is_empty());
+    if unset {
+        std::env::set_var("ZENOH_RUNTIME", RUNTIME);
+    }
+}
+
 /// The link lease of convoy's sessions, ms: a peer not heard for that long is gone
 /// (keep-alives every quarter of it).
 pub const LEASE_MS: u64 = 1000;

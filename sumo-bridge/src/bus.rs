@@ -38,6 +38,21 @@ pub struct BridgeBus {
     _queryables: Vec<zenoh::query::Queryable<()>>,
 }
 
+/// Answers a query off Zenoh's callback thread: a blocking reply inside the callback
+/// would wait for the very runtime thread it holds (a process has one, `RUNTIME`).
+fn reply_later(q: zenoh::query::Query, key: String, payload: Vec<u8>) {
+    let spawned = std::thread::Builder::new()
+        .name("reply".into())
+        .spawn(move || {
+            if let Err(e) = q.reply(key, payload).wait() {
+                tracing::debug!(%e, "cannot answer a query");
+            }
+        });
+    if let Err(e) = spawned {
+        tracing::warn!(%e, "cannot answer a query: no thread");
+    }
+}
+
 fn zerr(e: impl std::fmt::Display) -> BusError {
     BusError::Zenoh(e.to_string())
 }
@@ -138,7 +153,7 @@ impl BridgeBus {
                     cavs: all.clone(),
                     claims,
                 };
-                let _ = q.reply(fleet_key.clone(), encode(&fleet)).wait();
+                reply_later(q, fleet_key.clone(), encode(&fleet));
             })
             .wait()
             .map_err(zerr)?;
@@ -157,7 +172,7 @@ impl BridgeBus {
                             .unwrap_or_else(PoisonError::into_inner)
                             .claim(&c.claimant, Instant::now());
                         tracing::info!(claimant = %c.claimant, ?reply, "claim");
-                        let _ = q.reply(claim_key.clone(), encode(&reply)).wait();
+                        reply_later(q, claim_key.clone(), encode(&reply));
                     }
                     Ok(None) => bad.count(&claim_key, &"a claim without a payload"),
                     Err(e) => bad.count(&claim_key, &e),

@@ -50,6 +50,7 @@ fn secs(name: &str, s: f64) -> anyhow::Result<Duration> {
 }
 
 fn main() -> std::process::ExitCode {
+    convoy_node::bus::size_runtime();
     convoy_node::telemetry::init("convoy-bridge");
     match real_main() {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -226,7 +226,12 @@ fn environment(
         "--graph-term".to_owned(),
         opts.graph_term.as_str().to_owned(),
     ]);
-    coordinator.extend(["--peer-max-age".to_owned(), opts.peer_max_age.to_string()]);
+    coordinator.extend([
+        "--peer-max-age".to_owned(),
+        opts.peer_max_age.to_string(),
+        "--beacon-from".to_owned(),
+        opts.beacon_from.as_str().to_owned(),
+    ]);
     if opts.all_decide {
         coordinator.push("--all-decide".to_owned());
     }
@@ -704,7 +709,11 @@ fn finished(project: &Project, part: Part) -> Result<Option<String>> {
         })
         .collect();
     if watched.is_empty() {
-        return Ok(None);
+        // Removed from outside (`docker rm`, `fleet down`): nothing left to wait for.
+        return Ok(Some(match part {
+            Part::Agents => "the agent containers are gone".to_owned(),
+            _ => "the coordinator's container is gone".to_owned(),
+        }));
     }
     let mut states = Vec::new();
     for (id, name, _) in &watched {

@@ -7,6 +7,7 @@ use std::time::Duration;
 use zenoh::Wait;
 
 fn main() -> Result<()> {
+    convoy_node::bus::size_runtime();
     let args: Vec<String> = std::env::args().skip(1).collect();
     let [endpoint, count, keys @ ..] = args.as_slice() else {
         bail!("usage: convoy-fault-publisher ENDPOINT COUNT KEY...");
