@@ -6,8 +6,20 @@ use convoy_proto::{
     decode, encode, keys, Claim, ClaimReply, Command, Control, Fleet, Perception, Ready, RunId,
     V2v, VehicleId,
 };
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 use zenoh::{pubsub::Publisher, sample::SampleKind, Session, Wait};
+
+/// Cells per V2V range: a cell is a third of it.
+pub const CELLS_PER_RANGE: f64 = 3.0;
+
+/// Cells subscribed to on either side of this CAV's: a sender in range is at most three
+/// cells away, so one more on each side is subscribed a whole cell (20 m, most of a
+/// second) ahead of need — declarations have travelled long before a beacon there
+/// matters — and the window (about ±100 m) reaches no farther than it must.
+const CELLS_AROUND: i64 = 4;
 
 /// What reaches the agent's loop.
 #[derive(Debug)]
@@ -28,7 +40,14 @@ pub enum Event {
 pub struct AgentBus {
     session: Session,
     run: RunId,
-    beacon: Publisher<'static>,
+    /// V2V by road cell: the cells subscribed to (around this CAV) and published on.
+    cells: BTreeMap<i64, zenoh::pubsub::Subscriber<()>>,
+    cell_publishers: BTreeMap<i64, Publisher<'static>>,
+    /// The cell size, m (the V2V range); `None` before the fleet is known.
+    cell_m: Option<f64>,
+    v2v_tx: std::sync::mpsc::Sender<Event>,
+    /// Every sample the subscriber callbacks received.
+    samples: Arc<AtomicU64>,
     command: Publisher<'static>,
     ready: Publisher<'static>,
     pub inbox: Inbox<Event>,
@@ -116,73 +135,48 @@ impl AgentBus {
     pub fn open(session: Session, run: &RunId, id: &VehicleId) -> Result<Self, BusError> {
         let inbox = Inbox::new();
         let malformed = Malformed::default();
+        let samples = Arc::new(AtomicU64::new(0));
         let mut subs = Vec::new();
 
-        let (tx, bad) = (inbox.sender(), malformed.clone());
+        let (tx, bad, n) = (inbox.sender(), malformed.clone(), samples.clone());
         subs.push(
             session
                 .declare_subscriber(keys::perception(run, id))
-                .callback(
-                    move |s| match decode::<Perception>(&s.payload().to_bytes()) {
+                .callback(move |s| {
+                    n.fetch_add(1, Ordering::Relaxed);
+                    match decode::<Perception>(&s.payload().to_bytes()) {
                         Ok(p) => {
                             let _ = tx.send(Event::Perception(Box::new(p)));
                         }
                         Err(e) => bad.count(s.key_expr().as_str(), &e),
-                    },
-                )
-                .wait()
-                .map_err(zerr)?,
-        );
-        let (tx, bad, me) = (inbox.sender(), malformed.clone(), id.clone());
-        subs.push(
-            session
-                .declare_subscriber(keys::beacons(run))
-                .callback(move |s| {
-                    let key = s.key_expr().as_str();
-                    let Some(sender) = keys::vehicle_of(key) else {
-                        bad.count(key, &"not a vehicle's key");
-                        return;
-                    };
-                    if sender == me {
-                        return;
-                    }
-                    match decode::<V2v>(&s.payload().to_bytes()) {
-                        Ok(v) => {
-                            let from = match &v {
-                                V2v::Hello(id) => id,
-                                V2v::Beacon(b) => &b.id,
-                            };
-                            if *from == sender {
-                                let _ = tx.send(Event::V2v(v));
-                            } else {
-                                bad.count(key, &format!("{from} speaking on {sender}'s key"));
-                            }
-                        }
-                        Err(e) => bad.count(key, &e),
                     }
                 })
                 .wait()
                 .map_err(zerr)?,
         );
-        let (tx, bad) = (inbox.sender(), malformed.clone());
+        let (tx, bad, n) = (inbox.sender(), malformed.clone(), samples.clone());
         subs.push(
             session
                 .declare_subscriber(keys::control(run))
-                .callback(move |s| match decode::<Control>(&s.payload().to_bytes()) {
-                    Ok(c) => {
-                        let _ = tx.send(Event::Control(c));
+                .callback(move |s| {
+                    n.fetch_add(1, Ordering::Relaxed);
+                    match decode::<Control>(&s.payload().to_bytes()) {
+                        Ok(c) => {
+                            let _ = tx.send(Event::Control(c));
+                        }
+                        Err(e) => bad.count(s.key_expr().as_str(), &e),
                     }
-                    Err(e) => bad.count(s.key_expr().as_str(), &e),
                 })
                 .wait()
                 .map_err(zerr)?,
         );
-        let tx = inbox.sender();
+        let (tx, n) = (inbox.sender(), samples.clone());
         subs.push(
             session
                 .liveliness()
                 .declare_subscriber(keys::agents_alive(run))
                 .callback(move |s| {
+                    n.fetch_add(1, Ordering::Relaxed);
                     if s.kind() == SampleKind::Delete {
                         if let Some(id) = keys::vehicle_of(s.key_expr().as_str()) {
                             let _ = tx.send(Event::PeerGone(id));
@@ -216,7 +210,11 @@ impl AgentBus {
                 .map_err(zerr)?,
         );
         Ok(Self {
-            beacon: bus::step_publisher(&session, keys::beacon(run, id))?,
+            cells: BTreeMap::new(),
+            cell_publishers: BTreeMap::new(),
+            cell_m: None,
+            v2v_tx: inbox.sender(),
+            samples,
             command: bus::step_publisher(&session, keys::command(run, id))?,
             ready: bus::step_publisher(&session, keys::ready(run, id))?,
             session,
@@ -295,8 +293,83 @@ impl AgentBus {
         Ok(())
     }
 
-    pub fn send_v2v(&self, v: &V2v) -> Result<(), BusError> {
-        bus::put(&self.beacon, encode(v))
+    /// Every sample the subscriber callbacks received so far.
+    pub fn samples(&self) -> u64 {
+        self.samples.load(Ordering::Relaxed)
+    }
+
+    /// Starts V2V by road cells (a third of the V2V range `comm_range`), around `x`.
+    pub fn use_cells(&mut self, comm_range: f64, x: f64) -> Result<(), BusError> {
+        self.cell_m = Some((comm_range / CELLS_PER_RANGE).max(1.0));
+        self.follow(x)
+    }
+
+    /// Keeps the subscriptions to the cells around `x` (a CAV that moved into another
+    /// cell subscribes to the next one and drops the farthest).
+    pub fn follow(&mut self, x: f64) -> Result<(), BusError> {
+        let Some(cell_m) = self.cell_m else {
+            return Ok(());
+        };
+        let here = keys::cell_of(x, cell_m);
+        self.cells
+            .retain(|c, _| (c - here).abs() <= CELLS_AROUND + 1);
+        self.cell_publishers.retain(|c, _| (c - here).abs() <= 1);
+        for cell in here - CELLS_AROUND..=here + CELLS_AROUND {
+            if self.cells.contains_key(&cell) {
+                continue;
+            }
+            let (tx, bad, me, n) = (
+                self.v2v_tx.clone(),
+                self.malformed.clone(),
+                self.id.clone(),
+                self.samples.clone(),
+            );
+            let sub = self
+                .session
+                .declare_subscriber(keys::beacons_in(&self.run, cell))
+                .callback(move |s| {
+                    n.fetch_add(1, Ordering::Relaxed);
+                    let key = s.key_expr().as_str();
+                    let Some(sender) = keys::vehicle_of(key) else {
+                        bad.count(key, &"not a vehicle's key");
+                        return;
+                    };
+                    if sender == me {
+                        return;
+                    }
+                    match decode::<V2v>(&s.payload().to_bytes()) {
+                        Ok(v) => {
+                            let from = match &v {
+                                V2v::Hello(id) => id,
+                                V2v::Beacon(b) => &b.id,
+                            };
+                            if *from == sender {
+                                let _ = tx.send(Event::V2v(v));
+                            } else {
+                                bad.count(key, &format!("{from} speaking on {sender}'s key"));
+                            }
+                        }
+                        Err(e) => bad.count(key, &e),
+                    }
+                })
+                .wait()
+                .map_err(zerr)?;
+            self.cells.insert(cell, sub);
+        }
+        Ok(())
+    }
+
+    /// Publishes on the V2V key of the cell of `x`, this CAV's position.
+    pub fn send_v2v(&mut self, x: f64, v: &V2v) -> Result<(), BusError> {
+        let cell = keys::cell_of(x, self.cell_m.unwrap_or(20.0));
+        if !self.cell_publishers.contains_key(&cell) {
+            let p = bus::step_publisher(&self.session, keys::beacon(&self.run, cell, &self.id))?;
+            self.cell_publishers.insert(cell, p);
+        }
+        match self.cell_publishers.get(&cell) {
+            Some(p) => bus::put(p, encode(v)),
+            None => Ok(()),
+        }
     }
 
     pub fn send_command(&self, c: &Command) -> Result<(), BusError> {

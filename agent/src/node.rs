@@ -136,7 +136,16 @@ pub fn run(
             fleet: names.join(", "),
         });
     }
-    backend.on_fleet(fleet.cavs.len());
+    backend.on_fleet(fleet.convoy_cavs as usize);
+    // V2V by road cell from the start: around the departure slot until the first
+    // perception says where the CAV is.
+    let start_x = fleet
+        .cavs
+        .iter()
+        .position(|c| *c == cfg.id)
+        .and_then(|i| fleet.start_x.get(i).copied())
+        .unwrap_or(0.0);
+    bus.use_cells(fleet.comm_range, start_x)?;
     if let Some(m) = &cfg.memory {
         let client = MemoryClient::new(bus.session().clone(), cfg.run.clone(), m.timeout);
         backend.use_examples(Box::new(MemoryExamples::new(client, m.few_shot)));
@@ -152,6 +161,7 @@ pub fn run(
         stale: Vec::new(),
         lost: Lost::default(),
         early_beacon: None,
+        start_x,
         cfg,
         bus,
     };
@@ -175,6 +185,8 @@ struct Agent {
     lost: Lost,
     /// The (episode, step) of the beacon sent ahead with the last command.
     early_beacon: Option<(u32, u64)>,
+    /// The departure x: where this CAV says hello before its first perception.
+    start_x: f64,
 }
 
 /// Since when the coordinator's or the bridge's token has been gone, and whether this
@@ -208,7 +220,8 @@ impl Agent {
                 return Ok(None);
             }
             if Instant::now() >= next_hello {
-                self.bus.send_v2v(&V2v::Hello(self.cfg.id.clone()))?;
+                self.bus
+                    .send_v2v(self.start_x, &V2v::Hello(self.cfg.id.clone()))?;
                 self.bus.send_ready(&Ready {
                     id: self.cfg.id.clone(),
                     heard: heard.iter().cloned().collect(),
@@ -463,21 +476,25 @@ impl Agent {
         // Sent already, right after command(k − 1), unless this agent was not there then
         // (its first step, a rejoin) or the beacons come from SUMO's state.
         let sent_early = self.early_beacon == Some((p.episode, p.step));
+        self.bus.follow(p.ego.x)?;
         if p.step.is_multiple_of(every) && !sent_early {
             let state = self.brain.beacon_state();
-            self.bus.send_v2v(&V2v::Beacon(Beacon {
-                episode: p.episode,
-                step: p.step,
-                id: self.cfg.id.clone(),
-                x: p.ego.x,
-                y: p.ego.y,
-                speed: p.ego.speed,
-                lane: p.ego.lane,
-                target_lane: state.target_lane,
-                target_speed: state.target_speed,
-                task: state.task,
-                linked: state.linked,
-            }))?;
+            self.bus.send_v2v(
+                p.ego.x,
+                &V2v::Beacon(Beacon {
+                    episode: p.episode,
+                    step: p.step,
+                    id: self.cfg.id.clone(),
+                    x: p.ego.x,
+                    y: p.ego.y,
+                    speed: p.ego.speed,
+                    lane: p.ego.lane,
+                    target_lane: state.target_lane,
+                    target_speed: state.target_speed,
+                    task: state.task,
+                    linked: state.linked,
+                }),
+            )?;
         }
         if let Some(sent) = p.roster_step {
             // The round this step delivers: its held beacons pass, the others go.
@@ -525,6 +542,7 @@ impl Agent {
         });
         self.health.malformed_dropped = self.bus.malformed.get();
         self.health.beacons_discarded = self.gate.discarded();
+        self.health.samples = self.bus.samples();
         self.bus.send_command(&Command {
             episode: p.episode,
             step: p.step,
@@ -546,19 +564,22 @@ impl Agent {
         // steps, instead of after perception(k + 1).
         let next = p.step + 1;
         if self.cfg.beacon_from == BeaconFrom::Plan && next.is_multiple_of(every) {
-            self.bus.send_v2v(&V2v::Beacon(Beacon {
-                episode: p.episode,
-                step: next,
-                id: self.cfg.id.clone(),
-                x: out.plan.x,
-                y: out.plan.y,
-                speed: out.plan.planned_speed,
-                lane: p.road.lane_at(out.plan.y),
-                target_lane: out.target_lane,
-                target_speed: out.target_speed,
-                task: self.brain.task(),
-                linked: out.linked,
-            }))?;
+            self.bus.send_v2v(
+                out.plan.x,
+                &V2v::Beacon(Beacon {
+                    episode: p.episode,
+                    step: next,
+                    id: self.cfg.id.clone(),
+                    x: out.plan.x,
+                    y: out.plan.y,
+                    speed: out.plan.planned_speed,
+                    lane: p.road.lane_at(out.plan.y),
+                    target_lane: out.target_lane,
+                    target_speed: out.target_speed,
+                    task: self.brain.task(),
+                    linked: out.linked,
+                }),
+            )?;
             self.early_beacon = Some((p.episode, next));
         }
         Ok(Flow::Continue)

@@ -165,6 +165,18 @@ mod tests {
     }
 
     #[test]
+    fn the_planner_stays_within_the_reach_the_bridge_allows() {
+        // The bridge refuses commands beyond `proto::Reach`: the planner's limits must
+        // be inside it, or an honest CAV would be refused.
+        let p = Params::default();
+        assert!(p.max_speed <= convoy_proto::Reach::PLANNER_TOP_SPEED);
+        assert!(p.g_max <= convoy_proto::Reach::GRAPH_TERM_MAX);
+        assert!(p.w_y <= convoy_proto::Reach::LATERAL_GAIN);
+        // Lateral speeds: a lane change's w_y·reach, keeping a lane w_y·offset.
+        assert!(p.lane_change_reach <= 3.6);
+    }
+
+    #[test]
     fn bound_never_panics() {
         assert_eq!(bound(7.0, 0.0, 5.0), 5.0);
         assert_eq!(bound(-1.0, 0.0, 5.0), 0.0);

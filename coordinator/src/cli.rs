@@ -6,38 +6,29 @@
 use crate::episode::{EpisodeOptions, FleetMode};
 use crate::memory::{MemoryArgs, MemoryPlan};
 use anyhow::{Context, Result};
-use clap::ValueEnum;
+use clap::builder::TypedValueParser as _;
 use convoy_config::model::check_model_file;
 use convoy_config::replay::ReplayScript;
 use convoy_config::{GraphTerm, Llm, ReasoningArgs, Switch};
 use convoy_node::{BusArgs, BusConfig};
-use convoy_proto::RunId;
-use convoy_sumo_bridge::channel::{Burst, ChannelSettings, Cut, Partition};
-use convoy_sumo_bridge::scenario::{Scenario, TaskName};
+use convoy_proto::{RunId, TaskKind};
+use convoy_scenario::channel::{Burst, ChannelSettings, Cut, Partition};
+use convoy_scenario::Scenario;
 use std::path::PathBuf;
 
-/// The task flag's values.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum Task {
-    /// Avoid obstacles among environment vehicles.
-    Avoid,
-    /// veh1 starts behind the convoy in another lane and joins it.
-    Join,
-    /// One CAV leaves the convoy's communication range.
-    Leave,
-    /// The convoy takes the escort formation around veh4.
-    Escort,
+/// A flag in seconds: finite and in `lo..=hi`, else an error naming it and the range.
+fn seconds(flag: &str, value: f64, lo: f64, hi: f64) -> Result<()> {
+    anyhow::ensure!(
+        value.is_finite() && (lo..=hi).contains(&value),
+        "{flag} {value}: use a finite number of seconds from {lo} to {hi}"
+    );
+    Ok(())
 }
 
-impl Task {
-    pub fn name(self) -> TaskName {
-        match self {
-            Task::Avoid => TaskName::Avoid,
-            Task::Join => TaskName::Join,
-            Task::Leave => TaskName::Leave,
-            Task::Escort => TaskName::Escort,
-        }
-    }
+/// The task flag's parser: the names of [`TaskKind::TASKS`], listed in `--help`.
+fn task_flag() -> impl clap::builder::TypedValueParser<Value = TaskKind> {
+    clap::builder::PossibleValuesParser::new(TaskKind::TASKS.map(TaskKind::as_str))
+        .try_map(|name| name.parse::<TaskKind>())
 }
 
 /// The flags of one episode.
@@ -50,8 +41,8 @@ pub struct RunArgs {
     #[arg(long, hide = true)]
     pub scenario_toml: Option<String>,
     /// The task (default: the scenario's, else avoid).
-    #[arg(long, value_enum)]
-    pub task: Option<Task>,
+    #[arg(long, value_parser = task_flag())]
+    pub task: Option<TaskKind>,
     /// join: the joining CAV (default veh1); leave: the leaving CAV (default drawn from
     /// the seed).
     #[arg(long)]
@@ -62,6 +53,16 @@ pub struct RunArgs {
     pub env_vehicles: Option<u32>,
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Convoys, one behind the other out of each other's V2V range (the road and the
+    /// traffic grow with them unless the scenario sets a road that fits).
+    #[arg(long)]
+    pub convoys: Option<u32>,
+    /// CAVs per convoy.
+    #[arg(long)]
+    pub cavs: Option<u32>,
+    /// Lanes of the road.
+    #[arg(long)]
+    pub lanes: Option<u8>,
     #[command(flatten)]
     pub reasoning: ReasoningArgs,
     #[command(flatten)]
@@ -118,9 +119,10 @@ pub struct RunArgs {
     #[arg(long)]
     pub run: Option<RunId>,
     /// How the local fleet's processes reach each other: `mesh` (peers, V2V agent to
-    /// agent) or `router` (clients of one Zenoh router, every message through it).
-    #[arg(long, value_enum, default_value = "mesh")]
-    pub topology: crate::episode::Topology,
+    /// agent, N² links) or `router` (clients of one Zenoh router, N links). Default: a
+    /// mesh up to 16 CAVs, a router above (measured: faster each side of that).
+    #[arg(long, value_enum)]
+    pub topology: Option<crate::episode::Topology>,
     /// Start no processes: the bridge, the agents and the memory are deployed elsewhere
     /// (the compose fleet) on the bus given by the flags below; wait for them.
     #[arg(long)]
@@ -217,14 +219,14 @@ impl RunArgs {
             (None, None) => Scenario::default(),
         };
         if let Some(t) = self.task {
-            sc.task.kind = t.name();
+            sc.task.kind = t;
         }
         if let Some(v) = &self.task_vehicle {
             sc.task.vehicle = Some(v.clone());
         }
         match self.env_vehicles {
             Some(n) => sc.traffic.env_vehicles = n,
-            None if !sc.traffic.env_vehicles_given && sc.task.kind != TaskName::Avoid => {
+            None if !sc.traffic.env_vehicles_given && sc.task.kind != TaskKind::Avoid => {
                 sc.traffic.env_vehicles = 0;
             }
             None => {}
@@ -238,6 +240,19 @@ impl RunArgs {
         if let Some(m) = self.max_steps {
             sc.run.max_steps = m;
         }
+        if let Some(k) = self.convoys {
+            sc.convoy.convoys = k;
+        }
+        if let Some(n) = self.cavs {
+            sc.convoy.cavs = n;
+        }
+        if let Some(l) = self.lanes {
+            sc.road.lanes = l;
+        }
+        if self.env_vehicles.is_some() {
+            sc.traffic.env_vehicles_given = true;
+        }
+        sc.fit_road();
         sc.channel = self.channel.apply(&sc.channel)?;
         sc.validate()?;
         Ok(sc)
@@ -293,11 +308,15 @@ impl RunArgs {
     pub fn episode(&self) -> Result<EpisodeOptions> {
         let sc = self.scenario()?;
         let reasoning = self.checked_reasoning(!self.deployed)?;
-        anyhow::ensure!(
-            self.peer_max_age.is_finite() && (0.0..=10.0).contains(&self.peer_max_age),
-            "--peer-max-age {}: use 0 to 10 s",
-            self.peer_max_age
-        );
+        seconds("--peer-max-age", self.peer_max_age, 0.0, 10.0)?;
+        seconds("--step-deadline", self.step_deadline, 0.001, 3_600.0)?;
+        seconds(
+            "--decision-deadline",
+            self.decision_deadline,
+            0.001,
+            86_400.0,
+        )?;
+        seconds("--ready-timeout", self.ready_timeout, 0.001, 3_600.0)?;
         let fleet = if self.deployed {
             anyhow::ensure!(
                 !self.bus.connect.is_empty() || self.bus.zenoh_config.is_some(),
@@ -313,7 +332,11 @@ impl RunArgs {
             );
             FleetMode::Local {
                 zenoh_config: self.bus.zenoh_config.clone(),
-                topology: self.topology,
+                topology: self.topology.unwrap_or(if sc.convoy.total() > 16 {
+                    crate::episode::Topology::Router
+                } else {
+                    crate::episode::Topology::Mesh
+                }),
             }
         };
         let task = sc.task.kind.as_str();

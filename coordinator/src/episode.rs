@@ -14,8 +14,9 @@ use convoy_config::GraphTerm;
 use convoy_memory_client::MemoryClient;
 use convoy_node::{bus, BusConfig, Inbox, Malformed, Shutdown};
 use convoy_proto::{decode, encode, keys, Control, RunId, StepReport, Verdict};
+use convoy_scenario::Scenario;
+use convoy_sumo_bridge::locate::SumoBinaries;
 use convoy_sumo_bridge::tasks::task_vehicle;
-use convoy_sumo_bridge::{locate::SumoBinaries, scenario::Scenario};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 use zenoh::{sample::SampleKind, Wait};
@@ -275,6 +276,19 @@ impl CoordinatorBus {
 /// fails at once without one).
 fn open_retrying(config: &BusConfig, within: Duration) -> Result<zenoh::Session> {
     let deadline = Instant::now() + within;
+    // Quietly first: Zenoh logs every refused connection.
+    let addr = config
+        .connect
+        .first()
+        .and_then(|e| e.strip_prefix("tcp/"))
+        .and_then(|a| std::net::ToSocketAddrs::to_socket_addrs(a).ok()?.next());
+    if let (Some(addr), Some("client")) = (addr, config.mode.as_deref()) {
+        while std::net::TcpStream::connect_timeout(&addr, Duration::from_millis(100)).is_err()
+            && Instant::now() < deadline
+        {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
     loop {
         match config.open() {
             Ok(s) => return Ok(s),
@@ -390,7 +404,7 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
         task_vehicle: task_vehicle(sc, sc.run.seed).map(|v| v.to_string()),
         seed: sc.run.seed,
         env_vehicles: sc.traffic.env_vehicles,
-        cavs: sc.convoy.cavs,
+        cavs: sc.convoy.total(),
         backend: opts.backend.clone(),
         beacon_every: sc.run.beacon_every,
         shield: opts.shield,

@@ -4,7 +4,7 @@
 //! gets, a folder name, and the values the table and the plots show.
 
 use anyhow::{Context, Result};
-use convoy_sumo_bridge::channel::Burst;
+use convoy_scenario::channel::{Burst, ChannelSettings};
 use serde::Serialize;
 
 /// One combination of the grid.
@@ -72,6 +72,15 @@ impl GridArgs {
     pub fn variants(&self) -> Result<Vec<ChannelVariant>> {
         for l in &self.loss {
             anyhow::ensure!((0.0..=1.0).contains(l), "--loss {l}: a probability, 0 to 1");
+        }
+        for d in &self.delay {
+            let c = ChannelSettings {
+                delay: *d,
+                ..ChannelSettings::default()
+            };
+            c.validate(&[])
+                .map_err(|e| anyhow::anyhow!(e))
+                .with_context(|| format!("--delay {d}"))?;
         }
         for b in &self.burst {
             b.parse::<Burst>()

@@ -10,8 +10,9 @@ use convoy_coordinator::fleet::hand_on;
 use convoy_coordinator::memory::{MemoryArgs, MemoryPlan};
 use convoy_coordinator::{bench, episode, memory, router};
 use convoy_node::Shutdown;
+use convoy_proto::TaskKind;
 use convoy_proto::Verdict;
-use convoy_sumo_bridge::scenario::{Scenario, TaskName};
+use convoy_scenario::Scenario;
 use std::path::PathBuf;
 
 /// Dynamic multi-lane convoy control with language models, over SUMO and Zenoh.
@@ -27,7 +28,7 @@ enum Cmd {
     /// Run one episode and write its results.
     Run(Box<RunArgs>),
     /// Run many episodes (tasks × densities × seeds) in parallel and tabulate them.
-    Eval(Box<EvalArgs>),
+    Eval(Box<EvalCmd>),
     /// Draw a run's plots again from its results folder.
     Plot {
         /// The results folder of a `convoy run`.
@@ -122,6 +123,30 @@ enum BenchCmd {
         #[arg(long, env = "CONVOY_SUMO")]
         sumo: Option<PathBuf>,
     },
+    /// How a run's cost grows with its CAVs (convoys of 8, one process each).
+    Scale {
+        /// The numbers of CAVs to run.
+        #[arg(long, value_delimiter = ',', default_value = "8,16,32,64,128,256")]
+        cavs: Vec<u32>,
+        /// Beacons every N steps (4: 10 Hz).
+        #[arg(long, default_value_t = 4)]
+        beacon_every: u32,
+        /// Step limit of each episode (default: the scenario's, to the verdict).
+        #[arg(long)]
+        max_steps: Option<u64>,
+        /// How the processes reach each other.
+        #[arg(long, value_enum, default_value = "router")]
+        topology: convoy_coordinator::episode::Topology,
+        /// Print only JSON on standard output.
+        #[arg(long)]
+        json: bool,
+        /// Where the runs and the plot go (default: a temporary folder).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// The `sumo` binary (default: $SUMO_HOME/bin/sumo).
+        #[arg(long, env = "CONVOY_SUMO")]
+        sumo: Option<PathBuf>,
+    },
     /// Decision latency of the local model on recorded scenes (`convoy-agent bench-llm`).
     #[command(disable_help_flag = true)]
     Llm {
@@ -138,6 +163,28 @@ enum BenchCmd {
         /// for all.
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<String>,
+    },
+}
+
+#[derive(Debug, clap::Args)]
+#[command(args_conflicts_with_subcommands = true)]
+struct EvalCmd {
+    #[command(subcommand)]
+    sub: Option<EvalSub>,
+    #[command(flatten)]
+    args: EvalArgs,
+}
+
+#[derive(Debug, Subcommand)]
+enum EvalSub {
+    /// Tabulates the parts of one evaluation (`--shard I/N` runs, each in its folder).
+    Merge {
+        /// Where the merged table and plots go.
+        #[arg(long)]
+        out: PathBuf,
+        /// The parts' folders.
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
     },
 }
 
@@ -160,6 +207,10 @@ struct EvalArgs {
     /// Episodes at once (default: the number of cores).
     #[arg(long)]
     jobs: Option<usize>,
+    /// Only the I-th of N disjoint parts of the episodes (a batch system's array
+    /// index); `convoy eval merge` tabulates the parts.
+    #[arg(long, value_name = "I/N")]
+    shard: Option<convoy_coordinator::eval::Shard>,
     /// The memory every episode starts from (each parallel slot gets its own copy, and
     /// nothing is written back); default: $CONVOY_CACHE/memory.redb for model backends.
     #[arg(long, env = "CONVOY_MEMORY")]
@@ -197,7 +248,15 @@ fn real_main() -> Result<std::process::ExitCode> {
     let shutdown = Shutdown::on_signals().context("cannot install signal handlers")?;
     match cli.command {
         Cmd::Run(args) => run(&args, &shutdown),
-        Cmd::Eval(args) => eval_cmd(*args, &shutdown),
+        Cmd::Eval(cmd) => match cmd.sub {
+            Some(EvalSub::Merge { out, dirs }) => {
+                let report = convoy_coordinator::eval::merge(&dirs, &out)?;
+                print!("{}", convoy_coordinator::eval::markdown(&report));
+                println!("merged {} parts into {}", dirs.len(), out.display());
+                Ok(std::process::ExitCode::SUCCESS)
+            }
+            None => eval_cmd(cmd.args, &shutdown),
+        },
         Cmd::Plot { dir } => {
             let summary: convoy_coordinator::results::Summary = serde_json::from_str(
                 &std::fs::read_to_string(dir.join("summary.json")).with_context(|| {
@@ -227,6 +286,38 @@ fn real_main() -> Result<std::process::ExitCode> {
                 println!("{}", serde_json::to_string(&figures)?);
             } else {
                 println!("{}", serde_json::to_string_pretty(&figures)?);
+            }
+            Ok(std::process::ExitCode::SUCCESS)
+        }
+        Cmd::Bench {
+            which:
+                BenchCmd::Scale {
+                    cavs,
+                    beacon_every,
+                    max_steps,
+                    topology,
+                    json,
+                    out,
+                    sumo,
+                },
+        } => {
+            let out = out.unwrap_or_else(|| {
+                std::env::temp_dir().join(format!("convoy-bench-scale-{}", std::process::id()))
+            });
+            let figures = bench::scale::scale_bench(
+                &cavs,
+                beacon_every,
+                max_steps,
+                topology,
+                &out,
+                sumo,
+                &shutdown,
+            )?;
+            if json {
+                println!("{}", serde_json::to_string(&figures)?);
+            } else {
+                println!("{}", serde_json::to_string_pretty(&figures)?);
+                println!("plot: {}", out.join("scale.png").display());
             }
             Ok(std::process::ExitCode::SUCCESS)
         }
@@ -302,14 +393,14 @@ fn seed(
         ..MemoryPlan::of(margs, true).context("no memory plan")?
     };
     let mut added = 0;
-    for task in TaskName::ALL {
+    for task in TaskKind::TASKS {
         for seed in 1..=episodes {
             if shutdown.is_triggered() {
                 anyhow::bail!("interrupted");
             }
             let mut sc = Scenario::default();
             sc.task.kind = task;
-            sc.traffic.env_vehicles = if task == TaskName::Avoid {
+            sc.traffic.env_vehicles = if task == TaskKind::Avoid {
                 env_vehicles
             } else {
                 0
@@ -371,6 +462,15 @@ fn eval_cmd(args: EvalArgs, shutdown: &Shutdown) -> Result<std::process::ExitCod
         "--quiet",
     ];
     let channels = args.grid.variants()?;
+    // Every density must fit the road (the default one; a scenario given after `--`
+    // is checked by its episodes).
+    for &d in &args.env_vehicles {
+        let mut sc = Scenario::default();
+        sc.traffic.env_vehicles = d;
+        sc.traffic.env_vehicles_given = true;
+        sc.validate()
+            .with_context(|| format!("--env-vehicles {d}"))?;
+    }
     if channels[0].label.is_empty() {
         // No grid: the runs' own channel flags may go after `--`.
     } else {
@@ -411,6 +511,7 @@ fn eval_cmd(args: EvalArgs, shutdown: &Shutdown) -> Result<std::process::ExitCod
         run_args,
         manifest_args,
         channels,
+        shard: args.shard,
         exe: std::env::current_exe().context("cannot find the running executable")?,
         memory,
         progress: !args.quiet,

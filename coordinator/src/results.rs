@@ -21,6 +21,35 @@ pub struct CollisionSummary {
     pub vehicles: Vec<String>,
 }
 
+/// One convoy's verdict in `summary.json`.
+#[derive(Debug, Clone, Serialize, serde::Deserialize, PartialEq)]
+pub struct ConvoySummary {
+    pub convoy: u32,
+    pub verdict: String,
+    pub detail: Option<String>,
+    pub step: u64,
+}
+
+/// A verdict's name and detail, as `summary.json` writes them.
+pub fn verdict_text(v: &Verdict) -> (&'static str, Option<String>) {
+    match v {
+        Verdict::Success => ("success", None),
+        Verdict::Collision { step, vehicles } => (
+            "collision",
+            Some(format!(
+                "step {step}: {}",
+                vehicles
+                    .iter()
+                    .map(|v| v.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )),
+        ),
+        Verdict::Timeout { reason } => ("timeout", Some(reason.clone())),
+        Verdict::Aborted { reason } => ("aborted", Some(reason.clone())),
+    }
+}
+
 /// `summary.json`.
 #[derive(Debug, Clone, Serialize, serde::Deserialize)]
 pub struct Summary {
@@ -83,6 +112,21 @@ pub struct Summary {
     pub beacons_dropped: BTreeMap<String, u64>,
     #[serde(default)]
     pub beacons_discarded: BTreeMap<String, u64>,
+    /// Every convoy's own verdict (one entry with one convoy).
+    #[serde(default)]
+    pub convoys: Vec<ConvoySummary>,
+    /// Wall time between consecutive step reports, ms.
+    #[serde(default)]
+    pub step_ms_p50: f64,
+    #[serde(default)]
+    pub step_ms_p99: f64,
+    /// Samples the agents' subscriber callbacks received, per CAV and step.
+    #[serde(default)]
+    pub messages_per_cav_step: f64,
+    /// Messages the bridge refused, by reason (`command_too_fast`, …): they were
+    /// decoded but break what the protocol allows, and the CAV went on without them.
+    #[serde(default)]
+    pub refused: BTreeMap<String, u64>,
     pub steps_per_s: f64,
     pub child_failures: Vec<String>,
 }
@@ -166,6 +210,11 @@ pub struct Recorder {
     own_malformed: u64,
     beacons_missed: u64,
     beacons: Vec<convoy_proto::BeaconCount>,
+    convoys: Vec<convoy_proto::ConvoyResult>,
+    /// When each step's report arrived.
+    arrivals: Vec<std::time::Instant>,
+    samples: u64,
+    refused: BTreeMap<String, u64>,
 }
 
 fn create(path: &Path) -> Result<BufWriter<File>> {
@@ -199,7 +248,11 @@ impl Recorder {
             malformed: 0,
             own_malformed: 0,
             beacons_missed: 0,
+            refused: BTreeMap::new(),
             beacons: Vec::new(),
+            convoys: Vec::new(),
+            arrivals: Vec::new(),
+            samples: 0,
         })
     }
 
@@ -220,6 +273,14 @@ impl Recorder {
         }
     }
 
+    /// Wall time between consecutive step reports, ms.
+    fn step_ms(&self) -> Vec<f64> {
+        self.arrivals
+            .windows(2)
+            .map(|w| (w[1] - w[0]).as_secs_f64() * 1000.0)
+            .collect()
+    }
+
     /// Counts payloads the coordinator itself dropped (bad reports).
     pub fn count_malformed(&mut self, n: u64) {
         self.own_malformed = n;
@@ -232,11 +293,20 @@ impl Recorder {
         if !r.beacons.is_empty() {
             self.beacons.clone_from(&r.beacons);
         }
+        if !r.convoys.is_empty() {
+            self.convoys.clone_from(&r.convoys);
+        }
+        self.samples = self.samples.max(r.samples);
+        for (why, n) in &r.refused {
+            let c = self.refused.entry(why.clone()).or_default();
+            *c = (*c).max(*n);
+        }
         if r.rows.is_empty() {
             return Ok(());
         }
         self.steps_seen += 1;
         self.last_step = Some(r.step);
+        self.arrivals.push(std::time::Instant::now());
         for row in &r.rows {
             writeln!(
                 self.steps,
@@ -333,27 +403,16 @@ impl Recorder {
         self.decisions
             .flush()
             .context("cannot write decisions.jsonl")?;
-        let (name, detail, collision) = match verdict {
-            Verdict::Success => ("success", None, None),
-            Verdict::Collision { step, vehicles } => (
-                "collision",
-                Some(format!(
-                    "step {step}: {}",
-                    vehicles
-                        .iter()
-                        .map(|v| v.as_str())
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                )),
-                Some(CollisionSummary {
-                    step: *step,
-                    vehicles: vehicles.iter().map(ToString::to_string).collect(),
-                }),
-            ),
-            Verdict::Timeout { reason } => ("timeout", Some(reason.clone()), None),
-            Verdict::Aborted { reason } => ("aborted", Some(reason.clone()), None),
+        let (name, detail) = verdict_text(verdict);
+        let collision = match verdict {
+            Verdict::Collision { step, vehicles } => Some(CollisionSummary {
+                step: *step,
+                vehicles: vehicles.iter().map(ToString::to_string).collect(),
+            }),
+            _ => None,
         };
         let missed: u64 = self.missed.values().sum();
+        let step_ms = self.step_ms();
         let summary = Summary {
             task: meta.task.clone(),
             task_vehicle: meta.task_vehicle.clone(),
@@ -395,8 +454,28 @@ impl Recorder {
             missed_commands: missed,
             missed_commands_by_vehicle: self.missed,
             malformed_messages: self.malformed + self.own_malformed,
+            refused: self.refused,
             beacons_missed: self.beacons_missed,
             channel: meta.channel.clone(),
+            step_ms_p50: round(convoy_node::stats::percentile(&step_ms, 0.5), 3),
+            step_ms_p99: round(convoy_node::stats::percentile(&step_ms, 0.99), 3),
+            messages_per_cav_step: round(
+                self.samples as f64 / (f64::from(meta.cavs.max(1)) * self.steps_seen.max(1) as f64),
+                2,
+            ),
+            convoys: self
+                .convoys
+                .iter()
+                .map(|c| {
+                    let (verdict, detail) = verdict_text(&c.verdict);
+                    ConvoySummary {
+                        convoy: c.convoy,
+                        verdict: verdict.to_owned(),
+                        detail,
+                        step: c.step,
+                    }
+                })
+                .collect(),
             beacons_delivered: self
                 .beacons
                 .iter()

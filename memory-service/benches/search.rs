@@ -6,7 +6,7 @@
 
 #![allow(clippy::expect_used, clippy::panic)]
 
-use convoy_memory::{EmbedderInfo, Pool, Store};
+use convoy_memory::{EmbedderInfo, Store};
 use convoy_proto::{Action, Experience, Outcome, Provenance, TaskKind, VehicleId};
 use std::time::Instant;
 
@@ -74,7 +74,7 @@ fn main() {
         for _ in 0..300 {
             let q = rng.unit(dim);
             let t = Instant::now();
-            let hits = store.search(Pool::Avoid, &q, 3).expect("search");
+            let hits = store.search(TaskKind::Avoid, &q, 3).expect("search");
             ours.push(t.elapsed().as_secs_f64() * 1e6);
             let t = Instant::now();
             let mut scored: Vec<(f32, usize)> = vectors

@@ -8,8 +8,9 @@
 //! embedder, has its description embedded again by the store's embedder.
 
 use crate::embed::Embedder;
-use crate::store::{Pool, Store, SCHEMA_VERSION};
+use crate::store::{Store, SCHEMA_VERSION};
 use convoy_proto::Experience;
+use convoy_proto::TaskKind;
 use serde::{Deserialize, Serialize};
 use std::io::{BufRead, Write};
 
@@ -53,7 +54,7 @@ pub fn export(store: &Store, out: &mut dyn Write) -> Result<u64, JsonlError> {
     serde_json::to_writer(&mut *out, &header).map_err(std::io::Error::other)?;
     out.write_all(b"\n")?;
     let mut n = 0;
-    for pool in Pool::ALL {
+    for pool in TaskKind::TASKS {
         for exp in store.all(pool)? {
             serde_json::to_writer(&mut *out, &exp).map_err(std::io::Error::other)?;
             out.write_all(b"\n")?;
@@ -333,12 +334,12 @@ mod tests {
         let report = import(&mut b, None, &mut text.as_slice()).unwrap();
         assert_eq!((report.added, report.replaced, report.embedded), (3, 0, 0));
         assert!(report.bad.is_empty(), "{:?}", report.bad);
-        for pool in Pool::ALL {
+        for pool in TaskKind::TASKS {
             assert_eq!(
                 a.all(pool).unwrap(),
                 b.all(pool).unwrap(),
                 "{}",
-                pool.name()
+                pool.as_str()
             );
         }
         // Importing again updates in place.
@@ -369,7 +370,7 @@ mod tests {
         // With one, it is embedded and added.
         let r = import(&mut s, Some(&mut Letters), &mut input.as_bytes()).unwrap();
         assert_eq!((r.added, r.replaced, r.embedded), (1, 1, 1));
-        assert_eq!(s.count(Pool::Join), 1);
+        assert_eq!(s.count(TaskKind::Join), 1);
     }
 
     #[test]
@@ -398,7 +399,7 @@ mod tests {
         let input = format!("{header}\n{line}\n");
         let r = import(&mut s, Some(&mut Letters), &mut input.as_bytes()).unwrap();
         assert_eq!((r.added, r.embedded), (1, 1));
-        let stored = &s.all(Pool::Avoid).unwrap()[0];
+        let stored = &s.all(TaskKind::Avoid).unwrap()[0];
         assert_eq!(stored.embedding, vec![4.0, 1.0, 1.0]);
     }
 }

@@ -22,4 +22,4 @@ pub mod service;
 pub mod store;
 
 pub use embed::{EmbedError, Embedder};
-pub use store::{Added, EmbedderInfo, Hit, Pool, Store, StoreError};
+pub use store::{Added, EmbedderInfo, Hit, Store, StoreError};

@@ -5,8 +5,9 @@
 //! An add is answered only once its batch is committed to disk.
 
 use crate::embed::Embedder;
-use crate::store::{Pool, Store};
+use crate::store::Store;
 use convoy_node::{BusConfig, BusError, Inbox, Malformed, Shutdown};
+use convoy_proto::TaskKind;
 use convoy_proto::{
     decode, encode, keys, AddReply, AddRequest, MemoryCounts, MemoryReply, RetrieveRequest,
     Retrieved, RetrievedExample, RunId,
@@ -203,10 +204,10 @@ fn answer<T: serde::Serialize>(q: &Query, reply: MemoryReply<T>, stats: &mut Ser
 pub fn counts(store: &Store) -> MemoryCounts {
     let n = |p| store.count(p) as u64;
     MemoryCounts {
-        avoid: n(Pool::Avoid),
-        join: n(Pool::Join),
-        leave: n(Pool::Leave),
-        escort: n(Pool::Escort),
+        avoid: n(TaskKind::Avoid),
+        join: n(TaskKind::Join),
+        leave: n(TaskKind::Leave),
+        escort: n(TaskKind::Escort),
         embedder: store.embedder().name.clone(),
         dim: store.embedder().dim,
     }
@@ -219,7 +220,9 @@ pub fn retrieve(
     embedder: &mut dyn Embedder,
     r: &RetrieveRequest,
 ) -> MemoryReply<Retrieved> {
-    let pool = Pool::of(r.task).ok_or_else(|| format!("task {} has no pool", r.task.as_str()))?;
+    let pool = Some(r.task)
+        .filter(|t| t.is_task())
+        .ok_or_else(|| format!("task {} has no pool", r.task.as_str()))?;
     if r.k > MAX_K {
         return Err(format!("k = {} (at most {MAX_K})", r.k));
     }

@@ -21,41 +21,15 @@ const META: TableDefinition<&str, &[u8]> = TableDefinition::new("meta");
 /// Longest description, human message or response kept, bytes.
 const TEXT_CAP: usize = 256 * 1024;
 
-/// One of the four pools.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
-pub enum Pool {
-    Avoid,
-    Join,
-    Leave,
-    Escort,
+/// A pool is a task's ([`TaskKind::TASKS`]): its table of the store. A CAV that has
+/// left has none.
+fn pool_of(task: TaskKind) -> Option<TaskKind> {
+    Some(task).filter(|t| t.is_task())
 }
 
-impl Pool {
-    pub const ALL: [Pool; 4] = [Pool::Avoid, Pool::Join, Pool::Leave, Pool::Escort];
-
-    /// The pool of a task; a vehicle that has left has none.
-    pub fn of(task: TaskKind) -> Option<Pool> {
-        match task {
-            TaskKind::Avoid => Some(Pool::Avoid),
-            TaskKind::Join => Some(Pool::Join),
-            TaskKind::Leave => Some(Pool::Leave),
-            TaskKind::Escort => Some(Pool::Escort),
-            TaskKind::Left => None,
-        }
-    }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Pool::Avoid => "avoid",
-            Pool::Join => "join",
-            Pool::Leave => "leave",
-            Pool::Escort => "escort",
-        }
-    }
-
-    fn records(self) -> TableDefinition<'static, u64, &'static [u8]> {
-        TableDefinition::new(self.name())
-    }
+/// The table of `pool`'s records.
+fn records(pool: TaskKind) -> TableDefinition<'static, u64, &'static [u8]> {
+    TableDefinition::new(pool.as_str())
 }
 
 /// The embedder a store is built with.
@@ -87,7 +61,7 @@ pub enum StoreError {
 /// What an add did.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Added {
-    pub pool: Pool,
+    pub pool: TaskKind,
     pub id: u64,
     /// An experience with the same description was there and was replaced.
     pub replaced: bool,
@@ -157,7 +131,7 @@ pub struct Store {
     path: PathBuf,
     db: Database,
     embedder: EmbedderInfo,
-    mirrors: HashMap<Pool, Mirror>,
+    mirrors: HashMap<TaskKind, Mirror>,
 }
 
 impl Store {
@@ -213,8 +187,8 @@ impl Store {
                     }
                 }
             }
-            for pool in Pool::ALL {
-                tx.open_table(pool.records()).map_err(|e| db_err(&e))?;
+            for pool in TaskKind::TASKS {
+                tx.open_table(records(pool)).map_err(|e| db_err(&e))?;
             }
         }
         tx.commit().map_err(|e| db_err(&e))?;
@@ -273,14 +247,15 @@ impl Store {
 
     fn load_mirrors(&mut self) -> Result<(), StoreError> {
         let tx = self.db.begin_read().map_err(|e| self.db_err(&e))?;
-        for pool in Pool::ALL {
-            let table = tx.open_table(pool.records()).map_err(|e| self.db_err(&e))?;
+        for pool in TaskKind::TASKS {
+            let table = tx.open_table(records(pool)).map_err(|e| self.db_err(&e))?;
             let mut mirror = Mirror::default();
             for row in table.iter().map_err(|e| self.db_err(&e))? {
                 let (k, v) = row.map_err(|e| self.db_err(&e))?;
                 let id = k.value();
-                let exp: Experience = postcard::from_bytes(v.value())
-                    .map_err(|e| self.db_err(&format!("record {} of {}: {e}", id, pool.name())))?;
+                let exp: Experience = postcard::from_bytes(v.value()).map_err(|e| {
+                    self.db_err(&format!("record {} of {}: {e}", id, pool.as_str()))
+                })?;
                 let unit = unit(&exp.embedding)
                     .ok_or_else(|| self.db_err(&format!("record {id} has a zero embedding")))?;
                 if unit.len() != self.embedder.dim as usize {
@@ -303,9 +278,9 @@ impl Store {
 
     /// Checks `exp` against the store: a task with a pool, an embedding of the store's
     /// dimension with finite, not all zero values, an action, texts within bounds.
-    pub fn validate(&self, exp: &Experience) -> Result<Pool, StoreError> {
+    pub fn validate(&self, exp: &Experience) -> Result<TaskKind, StoreError> {
         let bad = |s: String| Err(StoreError::Invalid(s));
-        let Some(pool) = Pool::of(exp.task) else {
+        let Some(pool) = pool_of(exp.task) else {
             return bad(format!("task {} has no pool", exp.task.as_str()));
         };
         if exp.embedding.len() != self.embedder.dim as usize {
@@ -355,10 +330,10 @@ impl Store {
         batch: &[Experience],
     ) -> Result<Vec<Result<Added, StoreError>>, StoreError> {
         // Plan every write against the mirror and the batch so far.
-        let mut planned: HashMap<(Pool, &str), u64> = HashMap::new();
-        let mut next: HashMap<Pool, u64> = HashMap::new();
+        let mut planned: HashMap<(TaskKind, &str), u64> = HashMap::new();
+        let mut next: HashMap<TaskKind, u64> = HashMap::new();
         let mut results = Vec::with_capacity(batch.len());
-        let mut writes: Vec<(Pool, u64, Vec<u8>, usize)> = Vec::new();
+        let mut writes: Vec<(TaskKind, u64, Vec<u8>, usize)> = Vec::new();
         for (i, exp) in batch.iter().enumerate() {
             let pool = match self.validate(exp) {
                 Ok(p) => p,
@@ -401,8 +376,8 @@ impl Store {
             return Ok(results);
         }
         let tx = self.db.begin_write().map_err(|e| self.db_err(&e))?;
-        for pool in Pool::ALL {
-            let mut table = tx.open_table(pool.records()).map_err(|e| self.db_err(&e))?;
+        for pool in TaskKind::TASKS {
+            let mut table = tx.open_table(records(pool)).map_err(|e| self.db_err(&e))?;
             for (_, id, bytes, _) in writes.iter().filter(|w| w.0 == pool) {
                 table
                     .insert(*id, bytes.as_slice())
@@ -426,7 +401,7 @@ impl Store {
     }
 
     /// Experiences in `pool`.
-    pub fn count(&self, pool: Pool) -> usize {
+    pub fn count(&self, pool: TaskKind) -> usize {
         self.mirrors.get(&pool).map_or(0, |m| m.ids.len())
     }
 
@@ -434,7 +409,7 @@ impl Store {
     /// first; ties go to the older experience. Experiences of episodes that failed
     /// (`--memory-writeback always`, imports) are kept and exported, never retrieved:
     /// the prompt calls its examples past successes.
-    pub fn search(&self, pool: Pool, query: &[f32], k: usize) -> Result<Vec<Hit>, StoreError> {
+    pub fn search(&self, pool: TaskKind, query: &[f32], k: usize) -> Result<Vec<Hit>, StoreError> {
         if query.len() != self.embedder.dim as usize {
             return Err(StoreError::Invalid(format!(
                 "a query of {} values; the store's embedder gives {}",
@@ -450,7 +425,7 @@ impl Store {
         let dim = self.embedder.dim as usize;
         let scored = top_k(&mirror.rows(dim), &q, k)?;
         let tx = self.db.begin_read().map_err(|e| self.db_err(&e))?;
-        let table = tx.open_table(pool.records()).map_err(|e| self.db_err(&e))?;
+        let table = tx.open_table(records(pool)).map_err(|e| self.db_err(&e))?;
         scored
             .into_iter()
             .map(|(score, i)| {
@@ -471,9 +446,9 @@ impl Store {
     }
 
     /// Every experience of `pool`, oldest first (for export).
-    pub fn all(&self, pool: Pool) -> Result<Vec<Experience>, StoreError> {
+    pub fn all(&self, pool: TaskKind) -> Result<Vec<Experience>, StoreError> {
         let tx = self.db.begin_read().map_err(|e| self.db_err(&e))?;
-        let table = tx.open_table(pool.records()).map_err(|e| self.db_err(&e))?;
+        let table = tx.open_table(records(pool)).map_err(|e| self.db_err(&e))?;
         let mut out = Vec::new();
         for row in table.iter().map_err(|e| self.db_err(&e))? {
             let (k, v) = row.map_err(|e| self.db_err(&e))?;
@@ -693,7 +668,7 @@ mod tests {
         s.add(&exp(TaskKind::Avoid, "b", [0.0, 1.0, 0.0])).unwrap();
         s.add(&exp(TaskKind::Avoid, "c", [0.7, 0.7, 0.0])).unwrap();
         s.add(&exp(TaskKind::Join, "j", [1.0, 0.0, 0.0])).unwrap();
-        let hits = s.search(Pool::Avoid, &[0.9, 0.1, 0.0], 2).unwrap();
+        let hits = s.search(TaskKind::Avoid, &[0.9, 0.1, 0.0], 2).unwrap();
         let names: Vec<&str> = hits
             .iter()
             .map(|h| h.experience.description.as_str())
@@ -703,18 +678,18 @@ mod tests {
         let mut failed = exp(TaskKind::Avoid, "crashed", [0.9, 0.1, 0.0]);
         failed.outcome = Outcome::Collision;
         s.add(&failed).unwrap();
-        let again = s.search(Pool::Avoid, &[0.9, 0.1, 0.0], 4).unwrap();
+        let again = s.search(TaskKind::Avoid, &[0.9, 0.1, 0.0], 4).unwrap();
         assert!(
             again.iter().all(|h| h.experience.description != "crashed") && again.len() == 3,
             "a failure is never an example"
         );
-        let join = s.search(Pool::Join, &[0.0, 1.0, 0.0], 3).unwrap();
+        let join = s.search(TaskKind::Join, &[0.0, 1.0, 0.0], 3).unwrap();
         assert_eq!(join.len(), 1, "only the join pool");
         assert!(s
-            .search(Pool::Escort, &[1.0, 0.0, 0.0], 3)
+            .search(TaskKind::Escort, &[1.0, 0.0, 0.0], 3)
             .unwrap()
             .is_empty());
-        assert_eq!((s.count(Pool::Avoid), s.count(Pool::Join)), (4, 1));
+        assert_eq!((s.count(TaskKind::Avoid), s.count(TaskKind::Join)), (4, 1));
     }
 
     #[test]
@@ -728,11 +703,11 @@ mod tests {
             let second = s.add(&again).unwrap();
             assert_eq!((second.id, second.replaced), (first.id, true));
             s.add(&exp(TaskKind::Avoid, "b", [0.0, 1.0, 0.0])).unwrap();
-            assert_eq!(s.count(Pool::Avoid), 2);
+            assert_eq!(s.count(TaskKind::Avoid), 2);
         }
         let s = Store::open(&path, &info()).unwrap();
-        assert_eq!(s.count(Pool::Avoid), 2);
-        let hit = &s.search(Pool::Avoid, &[0.0, 0.0, 1.0], 1).unwrap()[0];
+        assert_eq!(s.count(TaskKind::Avoid), 2);
+        let hit = &s.search(TaskKind::Avoid, &[0.0, 0.0, 1.0], 1).unwrap()[0];
         assert_eq!(
             (hit.experience.description.as_str(), hit.experience.action),
             ("a", Action::Left)
@@ -740,7 +715,7 @@ mod tests {
         let mut s = s;
         let c = s.add(&exp(TaskKind::Avoid, "c", [1.0, 1.0, 0.0])).unwrap();
         assert_eq!(c.id, 2, "ids go on after reopening");
-        assert_eq!(s.all(Pool::Avoid).unwrap().len(), 3);
+        assert_eq!(s.all(TaskKind::Avoid).unwrap().len(), 3);
     }
 
     #[test]
@@ -801,12 +776,12 @@ mod tests {
             .collect();
         assert!(r[1].is_err(), "the zero embedding is refused alone");
         assert_eq!(ok, [(1, false), (0, true), (0, false), (1, true)]);
-        assert_eq!((s.count(Pool::Avoid), s.count(Pool::Join)), (2, 1));
+        assert_eq!((s.count(TaskKind::Avoid), s.count(TaskKind::Join)), (2, 1));
         drop(s);
         let s = Store::open(&path, &info()).unwrap();
-        let hit = &s.search(Pool::Avoid, &[1.0, 1.0, 0.0], 1).unwrap()[0];
+        let hit = &s.search(TaskKind::Avoid, &[1.0, 1.0, 0.0], 1).unwrap()[0];
         assert_eq!((hit.id, hit.experience.description.as_str()), (1, "a"));
-        assert_eq!(s.all(Pool::Avoid).unwrap().len(), 2);
+        assert_eq!(s.all(TaskKind::Avoid).unwrap().len(), 2);
     }
 
     #[test]
@@ -899,8 +874,8 @@ mod tests {
         let mut long = exp(TaskKind::Avoid, "x", [1.0, 0.0, 0.0]);
         long.embedding.push(1.0);
         assert!(s.add(&long).unwrap_err().to_string().contains("4 values"));
-        assert!(s.search(Pool::Avoid, &[1.0, 0.0], 3).is_err());
-        assert!(s.search(Pool::Avoid, &[0.0, 0.0, 0.0], 3).is_err());
-        assert_eq!(s.count(Pool::Avoid), 0, "nothing bad got in");
+        assert!(s.search(TaskKind::Avoid, &[1.0, 0.0], 3).is_err());
+        assert!(s.search(TaskKind::Avoid, &[0.0, 0.0, 0.0], 3).is_err());
+        assert_eq!(s.count(TaskKind::Avoid), 0, "nothing bad got in");
     }
 }

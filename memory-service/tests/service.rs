@@ -260,7 +260,7 @@ fn kill_9_during_a_stream_of_adds_loses_nothing_acknowledged() {
     let info = Store::embedder_of(&store).unwrap();
     let s = Store::open(&store, &info).unwrap();
     let have: std::collections::HashSet<String> = s
-        .all(convoy_memory::Pool::Avoid)
+        .all(convoy_proto::TaskKind::Avoid)
         .unwrap()
         .into_iter()
         .map(|e| e.description)

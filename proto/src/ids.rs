@@ -92,6 +92,15 @@ impl VehicleId {
         Self(format!("veh{n}"))
     }
 
+    /// `n` of a CAV `veh{n}`; `None` for any other id.
+    pub fn cav_number(&self) -> Option<u32> {
+        let n = self.0.strip_prefix("veh")?;
+        if n.starts_with('0') {
+            return None;
+        }
+        n.parse().ok()
+    }
+
     /// Splits `veh10` into `("veh", Some(10))` for natural ordering.
     fn natural_key(&self) -> (&str, Option<u64>) {
         let digits = self.0.bytes().rev().take_while(u8::is_ascii_digit).count();

@@ -8,14 +8,28 @@ pub fn perception(run: &RunId, vehicle: &VehicleId) -> String {
     format!("convoy/{run}/perception/{vehicle}")
 }
 
-/// [`crate::V2v`] (hello, then beacons) of one CAV; published by that CAV's agent.
-pub fn beacon(run: &RunId, vehicle: &VehicleId) -> String {
-    format!("convoy/{run}/v2v/{vehicle}")
+/// The road cell of a position: V2V keys are partitioned by `cell_m` metres of road
+/// (the V2V range), so that a CAV subscribes only to the cells a sender in range can
+/// be in.
+pub fn cell_of(x: f64, cell_m: f64) -> i64 {
+    let c = (x / cell_m.max(1.0)).floor();
+    if c.is_finite() {
+        c.clamp(-1e12, 1e12) as i64
+    } else {
+        0
+    }
 }
 
-/// Every CAV's [`crate::V2v`]; subscribed to by agents.
-pub fn beacons(run: &RunId) -> String {
-    format!("convoy/{run}/v2v/*")
+/// [`crate::V2v`] (hello, then beacons) of one CAV in road cell `cell`; published by
+/// that CAV's agent. The sender's id is the last chunk, so that per-vehicle permissions
+/// stay expressible.
+pub fn beacon(run: &RunId, cell: i64, vehicle: &VehicleId) -> String {
+    format!("convoy/{run}/v2v/c{cell}/{vehicle}")
+}
+
+/// Every CAV's [`crate::V2v`] in road cell `cell`; subscribed to by the agents near it.
+pub fn beacons_in(run: &RunId, cell: i64) -> String {
+    format!("convoy/{run}/v2v/c{cell}/*")
 }
 
 /// [`crate::Command`] of one CAV; published by that CAV's agent.
@@ -118,5 +132,22 @@ mod tests {
         assert_eq!(vehicle_of(&command(&run, &veh)), Some(veh.clone()));
         assert_eq!(vehicle_of(&agent_alive(&run, &veh)), Some(veh));
         assert_eq!(vehicle_of("convoy/r1/command/bad*"), None);
+        assert_eq!(
+            beacon(&run, -1, &VehicleId::cav(2)),
+            "convoy/r1/v2v/c-1/veh2"
+        );
+        assert_eq!(
+            vehicle_of(&beacon(&run, 7, &VehicleId::cav(2))),
+            Some(VehicleId::cav(2))
+        );
+        assert_eq!(
+            (
+                cell_of(59.9, 60.0),
+                cell_of(60.0, 60.0),
+                cell_of(-0.1, 60.0)
+            ),
+            (0, 1, -1)
+        );
+        assert_eq!(cell_of(f64::NAN, 60.0), 0);
     }
 }

@@ -54,7 +54,9 @@ impl RoadInfo {
 
 /// What a vehicle is doing for the convoy. `Left` is a vehicle that has left: nobody's
 /// neighbour any more.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize, Default,
+)]
 pub enum TaskKind {
     #[default]
     Avoid,
@@ -65,6 +67,26 @@ pub enum TaskKind {
 }
 
 impl TaskKind {
+    /// The tasks a scenario, a flag, an evaluation or a memory pool names: every kind
+    /// but [`TaskKind::Left`], which is a state a CAV reaches, not a task to give.
+    pub const TASKS: [TaskKind; 4] = [
+        TaskKind::Avoid,
+        TaskKind::Join,
+        TaskKind::Leave,
+        TaskKind::Escort,
+    ];
+
+    /// The task named `name` (lowercase, as [`TaskKind::as_str`] writes it); `left` is
+    /// none.
+    pub fn parse_task(name: &str) -> Option<TaskKind> {
+        Self::TASKS.into_iter().find(|t| t.as_str() == name)
+    }
+
+    /// Whether this is a task one can give (not [`TaskKind::Left`]).
+    pub fn is_task(self) -> bool {
+        self != TaskKind::Left
+    }
+
     pub fn as_str(self) -> &'static str {
         match self {
             TaskKind::Avoid => "avoid",
@@ -73,6 +95,31 @@ impl TaskKind {
             TaskKind::Left => "left",
             TaskKind::Escort => "escort",
         }
+    }
+}
+
+impl std::str::FromStr for TaskKind {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        TaskKind::parse_task(s)
+            .ok_or_else(|| format!("unknown task {s:?}: use avoid, join, leave or escort"))
+    }
+}
+
+/// Serde for a task as its lowercase name (scenario files, the CLI's JSON): `left` is
+/// refused. Use as `#[serde(with = "convoy_proto::msg::task_name")]`.
+pub mod task_name {
+    use super::TaskKind;
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(task: &TaskKind, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(task.as_str())
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<TaskKind, D::Error> {
+        let name = String::deserialize(d)?;
+        name.parse().map_err(serde::de::Error::custom)
     }
 }
 
@@ -271,6 +318,98 @@ pub struct Command {
     pub health: AgentHealth,
 }
 
+/// How far a planner's command may move a CAV in one step, given to the bridge's
+/// plausibility check ([`Command::check_reachable`]): the planner's own limits, with
+/// room to spare. The agent's `Params` stay within them (its tests say so).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Reach {
+    /// Fastest planned speed, m/s: the CAVs' top speed plus the graph term's most.
+    pub max_speed: f64,
+    /// Fastest lateral speed, m/s: the lateral rules' gain times a lane width.
+    pub max_lateral: f64,
+}
+
+impl Reach {
+    /// The graph term's largest speed offset the planner may add, m/s (its `g_max`).
+    pub const GRAPH_TERM_MAX: f64 = 5.0;
+    /// The lateral rules' gain, 1/s (its `w_y`).
+    pub const LATERAL_GAIN: f64 = 1.8;
+    /// Rounding room on every bound, m.
+    pub const SLACK: f64 = 0.01;
+
+    /// The planner's own top target speed, m/s (its `max_speed`).
+    pub const PLANNER_TOP_SPEED: f64 = 30.0;
+
+    /// The reach of CAVs whose type's top speed is `max_speed` on `road`: the fastest of
+    /// that, the road's limit and the planner's top target, plus the graph term.
+    pub fn of(max_speed: f64, road: &RoadInfo) -> Self {
+        let top = max_speed.max(road.speed_limit).max(Self::PLANNER_TOP_SPEED);
+        Self {
+            max_speed: top + Self::GRAPH_TERM_MAX,
+            max_lateral: Self::LATERAL_GAIN * road.lane_width,
+        }
+    }
+}
+
+/// Why the bridge refused a command (counted by these names in `summary.json`).
+pub mod refusal {
+    pub const NOT_FINITE: &str = "command_not_finite";
+    pub const BACKWARDS: &str = "command_backwards";
+    pub const TOO_FAST: &str = "command_too_fast";
+    pub const SIDEWAYS: &str = "command_sideways_too_fast";
+    pub const LANE: &str = "command_lane_jump";
+    pub const OFF_ROAD: &str = "command_off_road";
+}
+
+impl Command {
+    /// Whether this command's pose is one a planner can reach from `ego` (the state the
+    /// bridge sent with this step's perception) in `dt` s: forward no faster than
+    /// `reach.max_speed` and never backwards, sideways no faster than
+    /// `reach.max_lateral`, into its lane or the next one, on the road, and every number
+    /// finite. `Err` names the first bound broken ([`refusal`]).
+    pub fn check_reachable(
+        &self,
+        ego: &VehicleState,
+        dt: f64,
+        reach: &Reach,
+        road: &RoadInfo,
+    ) -> Result<(), &'static str> {
+        let numbers = [
+            self.x,
+            self.y,
+            self.heading,
+            self.planned_speed,
+            self.target_speed,
+            self.position_error,
+        ];
+        if !numbers.iter().all(|v| v.is_finite()) {
+            return Err(refusal::NOT_FINITE);
+        }
+        let (dx, dy) = (self.x - ego.x, self.y - ego.y);
+        if dx < -Reach::SLACK || self.planned_speed < 0.0 {
+            return Err(refusal::BACKWARDS);
+        }
+        if dx > reach.max_speed * dt + Reach::SLACK || self.planned_speed > reach.max_speed {
+            return Err(refusal::TOO_FAST);
+        }
+        if dy.abs() > reach.max_lateral * dt + Reach::SLACK {
+            return Err(refusal::SIDEWAYS);
+        }
+        if self.lane >= road.lanes || self.target_lane >= road.lanes {
+            return Err(refusal::OFF_ROAD);
+        }
+        if self.lane.abs_diff(ego.lane) > 1 {
+            return Err(refusal::LANE);
+        }
+        let half_road = f64::from(road.lanes) * road.lane_width / 2.0;
+        let centre = road.lane0_y + (f64::from(road.lanes) - 1.0) * road.lane_width / 2.0;
+        if (self.y - centre).abs() > half_road {
+            return Err(refusal::OFF_ROAD);
+        }
+        Ok(())
+    }
+}
+
 /// Cumulative counters an agent reports with every command.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub struct AgentHealth {
@@ -281,6 +420,8 @@ pub struct AgentHealth {
     /// Beacons that arrived but were on no roster (dropped by the channel): discarded
     /// before anything saw them.
     pub beacons_discarded: u64,
+    /// Every sample this agent's subscriber callbacks received, used or not.
+    pub samples: u64,
 }
 
 /// One CAV's row of a step, for the results.
@@ -331,6 +472,23 @@ pub struct StepReport {
     /// Per receiving CAV, cumulative: beacons the channel delivered and dropped (in
     /// range, lost to loss, a burst, a cut or a partition).
     pub beacons: Vec<BeaconCount>,
+    /// On the last report: every convoy's own verdict (the run's is `verdict`).
+    pub convoys: Vec<ConvoyResult>,
+    /// Every sample the agents' subscriber callbacks received so far, summed.
+    pub samples: u64,
+    /// Cumulative: the messages the bridge refused, by reason (e.g. a command whose
+    /// pose its CAV cannot reach, [`refusal`]).
+    pub refused: Vec<(String, u64)>,
+}
+
+/// How one convoy of a run ended.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ConvoyResult {
+    /// 0-based.
+    pub convoy: u32,
+    pub verdict: Verdict,
+    /// The step its verdict was reached at.
+    pub step: u64,
 }
 
 /// One CAV's beacon counts, as a receiver.
@@ -372,6 +530,13 @@ pub struct Ready {
 pub struct Fleet {
     pub cavs: Vec<VehicleId>,
     pub claims: Vec<Held>,
+    /// Each CAV's departure x, m, in the order of `cavs`: the road cells an agent
+    /// listens to before its first perception.
+    pub start_x: Vec<f64>,
+    /// The V2V range, m: the size of a road cell.
+    pub comm_range: f64,
+    /// CAVs per convoy.
+    pub convoy_cavs: u32,
 }
 
 /// One CAV id held by a claimant.
@@ -402,4 +567,105 @@ pub enum ClaimReply {
     Wait(String),
     /// Every CAV of the run is held.
     NoneLeft { cavs: Vec<VehicleId> },
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    fn road() -> RoadInfo {
+        RoadInfo {
+            lanes: 3,
+            lane_width: 3.6,
+            lane0_y: -3.6,
+            length: 1000.0,
+            speed_limit: 35.0,
+        }
+    }
+
+    fn ego() -> VehicleState {
+        VehicleState {
+            id: VehicleId::cav(2),
+            x: 100.0,
+            y: 0.0,
+            speed: 25.0,
+            accel: 0.0,
+            lane: 1,
+            heading: 0.0,
+            length: 4.0,
+            width: 1.8,
+        }
+    }
+
+    /// A command as the planner makes one: forward at `speed`, sideways at `lateral`.
+    fn planned(speed: f64, lateral: f64) -> Command {
+        let (e, dt) = (ego(), 0.025);
+        Command {
+            episode: 0,
+            step: 0,
+            id: e.id.clone(),
+            x: e.x + dt * speed,
+            y: e.y + dt * lateral,
+            heading: lateral.atan2(speed),
+            lane: e.lane,
+            planned_speed: speed,
+            target_lane: 2,
+            target_speed: speed,
+            neighbours: NeighbourIds::default(),
+            position_error: 0.0,
+            decision: None,
+            health: AgentHealth::default(),
+        }
+    }
+
+    #[test]
+    fn what_a_planner_can_do_passes_and_the_rest_is_refused_by_reason() {
+        let (e, r) = (ego(), road());
+        let reach = Reach::of(30.0, &r);
+        let check = |c: &Command| c.check_reachable(&e, 0.025, &reach, &r);
+        // The planner's extremes: stopped, its top speed plus the graph term, a lane
+        // change's and a lane keeping's fastest lateral speed.
+        for c in [
+            planned(0.0, 0.0),
+            planned(35.0, 0.0),
+            planned(25.0, 3.6),
+            planned(25.0, -1.8 * 3.6),
+        ] {
+            assert_eq!(check(&c), Ok(()), "{c:?}");
+        }
+        let mut teleport = planned(25.0, 0.0);
+        teleport.x += 50.0;
+        assert_eq!(check(&teleport), Err(refusal::TOO_FAST));
+        assert_eq!(check(&planned(45.0, 0.0)), Err(refusal::TOO_FAST));
+        assert_eq!(check(&planned(25.0, 20.0)), Err(refusal::SIDEWAYS));
+        let mut back = planned(0.0, 0.0);
+        back.x -= 1.0;
+        assert_eq!(check(&back), Err(refusal::BACKWARDS));
+        let mut nan = planned(25.0, 0.0);
+        nan.y = f64::NAN;
+        assert_eq!(check(&nan), Err(refusal::NOT_FINITE));
+        let mut far = planned(25.0, 0.0);
+        far.lane = 3;
+        assert_eq!(check(&far), Err(refusal::OFF_ROAD));
+        let mut jump = planned(25.0, 0.0);
+        jump.lane = 1;
+        let mut from_edge = e.clone();
+        from_edge.lane = 0;
+        from_edge.y = -3.6;
+        jump.y = -3.6;
+        jump.lane = 2;
+        assert_eq!(
+            jump.check_reachable(&from_edge, 0.025, &reach, &r),
+            Err(refusal::LANE)
+        );
+        let mut off = planned(25.0, 0.0);
+        off.y = 30.0;
+        let mut beside = e.clone();
+        beside.y = 30.0;
+        assert_eq!(
+            off.check_reachable(&beside, 0.025, &reach, &r),
+            Err(refusal::OFF_ROAD)
+        );
+    }
 }

@@ -153,14 +153,14 @@ mod tests {
 
     #[test]
     fn variant_order_is_pinned() {
-        // Protocol version 6, then the variant index: appending keeps these.
-        assert_eq!(encode(&DecisionSource::Model), vec![0x06, 0x00]);
-        assert_eq!(encode(&DecisionSource::Replay), vec![0x06, 0x05]);
-        assert_eq!(encode(&Role::Assistant), vec![0x06, 0x02]);
-        assert_eq!(encode(&crate::TaskKind::Escort), vec![0x06, 0x04]);
+        // Protocol version 7, then the variant index: appending keeps these.
+        assert_eq!(encode(&DecisionSource::Model), vec![0x07, 0x00]);
+        assert_eq!(encode(&DecisionSource::Replay), vec![0x07, 0x05]);
+        assert_eq!(encode(&Role::Assistant), vec![0x07, 0x02]);
+        assert_eq!(encode(&crate::TaskKind::Escort), vec![0x07, 0x04]);
         assert_eq!(
             encode(&crate::Assignment::plain(crate::TaskKind::Left)),
-            vec![0x06, 0x03, 0x00, 0x00, 0x00]
+            vec![0x07, 0x03, 0x00, 0x00, 0x00]
         );
     }
 

@@ -58,7 +58,18 @@ fn zerr(e: impl std::fmt::Display) -> BusError {
 }
 
 impl BridgeBus {
-    pub fn open(config: &BusConfig, run: &RunId, cavs: &[VehicleId]) -> Result<Self, BusError> {
+    /// `slots`: every CAV of the run and its departure x; `comm_range` the V2V range;
+    /// `convoy_cavs` the CAVs per convoy (the fleet query's answer).
+    pub fn open(
+        config: &BusConfig,
+        run: &RunId,
+        slots: &[(VehicleId, f64)],
+        comm_range: f64,
+        convoy_cavs: u32,
+    ) -> Result<Self, BusError> {
+        let cavs: Vec<VehicleId> = slots.iter().map(|(id, _)| id.clone()).collect();
+        let cavs = cavs.as_slice();
+        let start_x: Vec<f64> = slots.iter().map(|(_, x)| *x).collect();
         let session = config.open()?;
         let inbox = Inbox::new();
         let malformed = Malformed::default();
@@ -152,6 +163,9 @@ impl BridgeBus {
                 let fleet = Fleet {
                     cavs: all.clone(),
                     claims,
+                    start_x: start_x.clone(),
+                    comm_range,
+                    convoy_cavs,
                 };
                 reply_later(q, fleet_key.clone(), encode(&fleet));
             })

@@ -12,254 +12,21 @@
 //! rosters of step `s + d`.
 
 use crate::rng::SplitMix64;
+use crate::world::{ByX, WINDOW_SLACK};
 use convoy_proto::{BeaconCount, VehicleId};
-use serde::{Deserialize, Serialize};
+use convoy_scenario::channel::{ChannelSettings, CutTarget};
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
-use std::str::FromStr;
 
 /// The channel's faults (a scenario's `[channel]`; the flags `--loss`, `--burst`,
 /// `--delay`, `--cut`, `--partition`, `--channel FILE`). All off by default.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
-#[serde(deny_unknown_fields, default)]
-pub struct ChannelSettings {
-    /// Independent loss probability per link and beacon.
-    pub loss: f64,
-    /// Gilbert-Elliott bursts.
-    pub burst: Option<Burst>,
-    /// Steps between a beacon's sending and its arrival.
-    pub delay: u32,
-    /// Scheduled cuts: every link of a vehicle, or both links of a pair.
-    pub cut: Vec<Cut>,
-    /// Scheduled partitions: the vehicles of a set hear nobody outside it.
-    pub partition: Vec<Partition>,
-}
-
-/// A Gilbert-Elliott channel per link: from good to bad with `p_gb` per beacon step,
-/// back with `p_bg`; a beacon is lost with `loss_bad` in the bad state and `loss_good`
-/// in the good one. The mean loss is `(p_gb·loss_bad + p_bg·loss_good) / (p_gb + p_bg)`,
-/// the mean burst `1 / p_bg` beacon steps.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Burst {
-    pub p_gb: f64,
-    pub p_bg: f64,
-    #[serde(default = "one")]
-    pub loss_bad: f64,
-    #[serde(default)]
-    pub loss_good: f64,
-}
-
-fn one() -> f64 {
-    1.0
-}
-
-/// Who a cut isolates.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub enum CutTarget {
-    /// The convoy's lead (its front CAV) when the cut starts.
-    Lead,
-    Vehicle(VehicleId),
-}
-
-impl std::fmt::Display for CutTarget {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            CutTarget::Lead => f.write_str("lead"),
-            CutTarget::Vehicle(v) => write!(f, "{v}"),
-        }
-    }
-}
-
-impl FromStr for CutTarget {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        if s == "lead" {
-            Ok(CutTarget::Lead)
-        } else {
-            s.parse()
-                .map(CutTarget::Vehicle)
-                .map_err(|e| format!("{s:?}: {e} (a CAV id or `lead`)"))
-        }
-    }
-}
-
-impl Serialize for CutTarget {
-    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
-        s.collect_str(self)
-    }
-}
-
-impl<'de> Deserialize<'de> for CutTarget {
-    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
-        String::deserialize(d)?
-            .parse()
-            .map_err(serde::de::Error::custom)
-    }
-}
-
-/// Every link of `vehicle` (or only those between `vehicle` and `with`) is down from
-/// `at_s` for `duration_s`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Cut {
-    pub vehicle: CutTarget,
-    #[serde(default)]
-    pub with: Option<CutTarget>,
-    pub at_s: f64,
-    pub duration_s: f64,
-}
-
-impl FromStr for Cut {
-    type Err = String;
-    /// `VEH[-VEH]@START_S+DURATION_S`, e.g. `lead@8+1`, `veh3-veh5@2.5+0.5`.
-    fn from_str(s: &str) -> Result<Self, String> {
-        let (who, (at_s, duration_s)) = split_window(s, "VEH[-VEH]@START_S+DURATION_S")?;
-        let (vehicle, with) = match who.split_once('-') {
-            Some((a, b)) => (a.parse()?, Some(b.parse()?)),
-            None => (who.parse()?, None),
-        };
-        Ok(Cut {
-            vehicle,
-            with,
-            at_s,
-            duration_s,
-        })
-    }
-}
-
-/// The `vehicles` hear nobody outside the set, and nobody outside hears them, from
-/// `at_s` for `duration_s`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Partition {
-    pub vehicles: Vec<VehicleId>,
-    pub at_s: f64,
-    pub duration_s: f64,
-}
-
-impl FromStr for Partition {
-    type Err = String;
-    /// `VEH,VEH,…@START_S+DURATION_S`.
-    fn from_str(s: &str) -> Result<Self, String> {
-        let (who, (at_s, duration_s)) = split_window(s, "VEH,VEH,…@START_S+DURATION_S")?;
-        let vehicles = who
-            .split(',')
-            .map(|v| v.parse().map_err(|e| format!("{v:?}: {e}")))
-            .collect::<Result<Vec<VehicleId>, String>>()?;
-        Ok(Partition {
-            vehicles,
-            at_s,
-            duration_s,
-        })
-    }
-}
-
-impl FromStr for Burst {
-    type Err = String;
-    /// `P_GB,P_BG[,LOSS_BAD]`.
-    fn from_str(s: &str) -> Result<Self, String> {
-        let v = s
-            .split(',')
-            .map(|x| x.trim().parse::<f64>().map_err(|e| format!("{x:?}: {e}")))
-            .collect::<Result<Vec<f64>, String>>()?;
-        match v[..] {
-            [p_gb, p_bg] => Ok(Burst {
-                p_gb,
-                p_bg,
-                loss_bad: 1.0,
-                loss_good: 0.0,
-            }),
-            [p_gb, p_bg, loss_bad] => Ok(Burst {
-                p_gb,
-                p_bg,
-                loss_bad,
-                loss_good: 0.0,
-            }),
-            _ => Err(format!("{s:?}: expected P_GB,P_BG[,LOSS_BAD]")),
-        }
-    }
-}
-
-/// `WHO@START+DURATION` → (WHO, (START, DURATION)).
-fn split_window<'a>(s: &'a str, form: &str) -> Result<(&'a str, (f64, f64)), String> {
-    let bad = || format!("{s:?}: expected {form}");
-    let (who, window) = s.split_once('@').ok_or_else(bad)?;
-    let (at, dur) = window.split_once('+').ok_or_else(bad)?;
-    let at: f64 = at.trim().parse().map_err(|_| bad())?;
-    let dur: f64 = dur.trim().parse().map_err(|_| bad())?;
-    Ok((who, (at, dur)))
-}
-
-impl ChannelSettings {
-    /// Whether the channel is range only.
-    pub fn is_perfect(&self) -> bool {
-        *self == ChannelSettings::default()
-    }
-
-    /// Checks every field's range; `cavs` are the run's CAVs.
-    pub fn validate(&self, cavs: &[VehicleId]) -> Result<(), String> {
-        let probability = |name: &str, p: f64| {
-            if (0.0..=1.0).contains(&p) {
-                Ok(())
-            } else {
-                Err(format!("channel.{name} = {p}: a probability, 0 to 1"))
-            }
-        };
-        probability("loss", self.loss)?;
-        if let Some(b) = &self.burst {
-            probability("burst.p_gb", b.p_gb)?;
-            probability("burst.p_bg", b.p_bg)?;
-            probability("burst.loss_bad", b.loss_bad)?;
-            probability("burst.loss_good", b.loss_good)?;
-            if b.p_gb + b.p_bg <= 0.0 {
-                return Err("channel.burst: p_gb and p_bg cannot both be 0".into());
-            }
-        }
-        if self.delay > 400 {
-            return Err(format!("channel.delay = {}: at most 400 steps", self.delay));
-        }
-        let window = |what: &str, at: f64, dur: f64| {
-            if at.is_finite() && at >= 0.0 && dur.is_finite() && dur > 0.0 {
-                Ok(())
-            } else {
-                Err(format!(
-                    "channel.{what}: at_s {at} must be ≥ 0 and duration_s {dur} > 0"
-                ))
-            }
-        };
-        let known = |t: &CutTarget| match t {
-            CutTarget::Lead => Ok(()),
-            CutTarget::Vehicle(v) if cavs.contains(v) => Ok(()),
-            CutTarget::Vehicle(v) => Err(format!("channel.cut: {v} is not a CAV of the run")),
-        };
-        for c in &self.cut {
-            window("cut", c.at_s, c.duration_s)?;
-            known(&c.vehicle)?;
-            if let Some(w) = &c.with {
-                known(w)?;
-            }
-        }
-        for p in &self.partition {
-            window("partition", p.at_s, p.duration_s)?;
-            if p.vehicles.is_empty() {
-                return Err("channel.partition: name at least one vehicle".into());
-            }
-            if let Some(v) = p.vehicles.iter().find(|v| !cavs.contains(v)) {
-                return Err(format!("channel.partition: {v} is not a CAV of the run"));
-            }
-        }
-        Ok(())
-    }
-}
-
-/// A cut whose `lead` has been resolved, for its window of steps.
+/// A cut whose `lead` has been resolved (every convoy's lead), for its window of steps.
 #[derive(Debug, Clone)]
 struct ActiveCut {
     from_step: u64,
     until_step: u64,
-    a: Option<VehicleId>,
-    b: Option<VehicleId>,
-    spec: Cut,
+    a: Vec<VehicleId>,
+    /// `None`: every link of `a`.
+    b: Option<Vec<VehicleId>>,
 }
 
 /// The rosters of one step.
@@ -346,8 +113,9 @@ impl RadioChannel {
         SplitMix64::new(key).next_f64()
     }
 
-    /// The cuts whose window holds `step`, resolving `lead` when one starts.
-    fn update_cuts(&mut self, step: u64, lead: Option<&VehicleId>) {
+    /// The cuts whose window holds `step`, resolving `lead` (each convoy's) when one
+    /// starts.
+    fn update_cuts(&mut self, step: u64, leads: &[VehicleId]) {
         let dt = self.dt;
         let to_step = |s: f64| (s / dt - 1e-9).ceil().max(0.0) as u64;
         for spec in &self.settings.cut {
@@ -356,15 +124,14 @@ impl RadioChannel {
                 continue;
             }
             let resolve = |t: &CutTarget| match t {
-                CutTarget::Lead => lead.cloned(),
-                CutTarget::Vehicle(v) => Some(v.clone()),
+                CutTarget::Lead => leads.to_vec(),
+                CutTarget::Vehicle(v) => vec![v.clone()],
             };
             self.cuts.push(ActiveCut {
                 from_step,
                 until_step: to_step(spec.at_s + spec.duration_s),
                 a: resolve(&spec.vehicle),
-                b: spec.with.as_ref().and_then(resolve),
-                spec: spec.clone(),
+                b: spec.with.as_ref().map(resolve),
             });
             tracing::info!(step, cut = ?spec, "channel cut starts");
         }
@@ -375,10 +142,12 @@ impl RadioChannel {
     fn scheduled_down(&self, step: u64, from: &VehicleId, to: &VehicleId) -> bool {
         let cut = self.cuts.iter().any(|c| {
             step >= c.from_step
-                && match (&c.a, &c.b, &c.spec.with) {
-                    (Some(a), Some(b), _) => (a == from && b == to) || (a == to && b == from),
-                    (Some(a), None, None) => a == from || a == to,
-                    _ => false,
+                && match &c.b {
+                    Some(b) => {
+                        (c.a.contains(from) && b.contains(to))
+                            || (c.a.contains(to) && b.contains(from))
+                    }
+                    None => c.a.contains(from) || c.a.contains(to),
                 }
         });
         let t = step as f64 * self.dt;
@@ -438,22 +207,27 @@ impl RadioChannel {
         up
     }
 
-    /// The rosters of `step`, from `(id, x)` of the live CAVs and the convoy's lead
+    /// The rosters of `step`, from `(id, x)` of the live CAVs and each convoy's lead
     /// (for a cut of `lead` that starts now).
     pub fn rosters(
         &mut self,
         step: u64,
         live: &[(VehicleId, f64)],
-        lead: Option<&VehicleId>,
+        leads: &[VehicleId],
     ) -> Rosters {
-        self.update_cuts(step, lead);
+        self.update_cuts(step, leads);
         if self.is_beacon_step(step) {
             let mut sent = BTreeMap::new();
+            // Only the senders within range can be heard: each receiver looks at its
+            // window of the road (every draw is keyed by its link, so which links are
+            // looked at, and in what order, changes nothing else).
+            let by_x = ByX::new(live.iter().map(|(id, x)| (*x, id)).collect());
             for (to, x_to) in live {
                 let mut roster = Vec::new();
-                for (from, x_from) in live {
-                    if from != to && self.delivers(step, from, to, (x_from - x_to).abs()) {
-                        roster.push(from.clone());
+                let reach = self.range + WINDOW_SLACK;
+                for (x_from, from) in by_x.window(x_to - reach, x_to + reach) {
+                    if *from != to && self.delivers(step, from, to, (x_from - x_to).abs()) {
+                        roster.push((*from).clone());
                     }
                 }
                 roster.sort();
@@ -495,6 +269,7 @@ impl RadioChannel {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use convoy_scenario::channel::Burst;
 
     fn v(n: u32) -> VehicleId {
         VehicleId::cav(n)
@@ -508,18 +283,18 @@ mod tests {
     fn range_and_beacon_steps() {
         let live = vec![(v(1), 0.0), (v(2), 50.0), (v(3), 100.0)];
         let mut ch = RadioChannel::new(60.0, 4);
-        let r = ch.rosters(0, &live, None);
+        let r = ch.rosters(0, &live, &[]);
         assert_eq!(r.sent, Some(0));
         assert_eq!(r.by_receiver[&v(1)], vec![v(2)]);
         assert_eq!(r.by_receiver[&v(2)], vec![v(1), v(3)]);
         assert_eq!(r.by_receiver[&v(3)], vec![v(2)]);
-        assert_eq!(ch.rosters(1, &live, None), Rosters::default());
-        assert_eq!(ch.rosters(8, &live, None).by_receiver[&v(2)].len(), 2);
+        assert_eq!(ch.rosters(1, &live, &[]), Rosters::default());
+        assert_eq!(ch.rosters(8, &live, &[]).by_receiver[&v(2)].len(), 2);
     }
 
     fn delivered(ch: &mut RadioChannel, steps: u64, live: &[(VehicleId, f64)]) -> (u64, u64) {
         for s in 0..steps {
-            ch.rosters(s, live, None);
+            ch.rosters(s, live, &[]);
         }
         ch.counts()
             .iter()
@@ -557,7 +332,7 @@ mod tests {
         let mut lost = 0u64;
         let steps = 40_000u64;
         for s in 0..steps {
-            let heard = !ch.rosters(s, &live, None).by_receiver[&v(2)].is_empty();
+            let heard = !ch.rosters(s, &live, &[]).by_receiver[&v(2)].is_empty();
             if heard {
                 if run > 0 {
                     runs.push(run);
@@ -584,7 +359,7 @@ mod tests {
         let heard = |live: &[(VehicleId, f64)]| {
             let mut ch = RadioChannel::with_faults(60.0, 1, 0.025, 11, settings.clone());
             (0..200)
-                .map(|s| ch.rosters(s, live, None).by_receiver[&v(1)].contains(&v(2)))
+                .map(|s| ch.rosters(s, live, &[]).by_receiver[&v(1)].contains(&v(2)))
                 .collect::<Vec<bool>>()
         };
         assert_eq!(heard(&line(2, 10.0)), heard(&line(3, 10.0)));
@@ -603,7 +378,10 @@ mod tests {
         let mut ch = RadioChannel::with_faults(60.0, 1, 0.025, 1, settings);
         let live = line(3, 10.0);
         let lead = v(3);
-        let at = |ch: &mut RadioChannel, s: u64| ch.rosters(s, &live, Some(&lead)).by_receiver;
+        let at = |ch: &mut RadioChannel, s: u64| {
+            ch.rosters(s, &live, std::slice::from_ref(&lead))
+                .by_receiver
+        };
         assert_eq!(at(&mut ch, 1)[&v(1)], vec![v(2), v(3)]);
         // The lead (veh3) is cut at steps 2 and 3.
         assert_eq!(at(&mut ch, 2)[&v(1)], vec![v(2)]);
@@ -630,42 +408,14 @@ mod tests {
         };
         let mut ch = RadioChannel::with_faults(60.0, 4, 0.025, 1, settings);
         let live = line(2, 10.0);
-        assert_eq!(ch.rosters(0, &live, None), Rosters::default());
-        assert_eq!(ch.rosters(1, &live, None), Rosters::default());
-        let r = ch.rosters(2, &live, None);
+        assert_eq!(ch.rosters(0, &live, &[]), Rosters::default());
+        assert_eq!(ch.rosters(1, &live, &[]), Rosters::default());
+        let r = ch.rosters(2, &live, &[]);
         assert_eq!(r.sent, Some(0));
         assert_eq!(r.by_receiver[&v(1)], vec![v(2)]);
         for s in 3..6 {
-            assert_eq!(ch.rosters(s, &live, None).sent, None, "step {s}");
+            assert_eq!(ch.rosters(s, &live, &[]).sent, None, "step {s}");
         }
-        assert_eq!(ch.rosters(6, &live, None).sent, Some(4));
-    }
-
-    #[test]
-    fn specs_parse_and_bad_ones_say_why() {
-        let c: Cut = "veh3-veh5@2.5+0.5".parse().unwrap();
-        assert_eq!(c.with, Some(CutTarget::Vehicle(v(5))));
-        assert_eq!((c.at_s, c.duration_s), (2.5, 0.5));
-        assert_eq!("lead@8+1".parse::<Cut>().unwrap().vehicle, CutTarget::Lead);
-        assert!("veh3@8"
-            .parse::<Cut>()
-            .unwrap_err()
-            .contains("START_S+DURATION_S"));
-        let p: Partition = "veh1,veh2@1+2".parse().unwrap();
-        assert_eq!(p.vehicles, vec![v(1), v(2)]);
-        let b: Burst = "0.1,0.4,0.9".parse().unwrap();
-        assert_eq!(b.loss_bad, 0.9);
-        assert!("0.1".parse::<Burst>().is_err());
-        let cavs = [v(1), v(2)];
-        let bad = ChannelSettings {
-            loss: 1.5,
-            ..ChannelSettings::default()
-        };
-        assert!(bad.validate(&cavs).unwrap_err().contains("channel.loss"));
-        let unknown = ChannelSettings {
-            cut: vec!["veh9@1+1".parse().unwrap()],
-            ..ChannelSettings::default()
-        };
-        assert!(unknown.validate(&cavs).unwrap_err().contains("veh9"));
+        assert_eq!(ch.rosters(6, &live, &[]).sent, Some(4));
     }
 }

@@ -5,8 +5,8 @@
 //! # Layout
 //!
 //! - [`traci`]: our TraCI client: codec, typed values, the client, starting SUMO.
-//! - [`scenario`]: scenario files (TOML) and the SUMO network, routes and config
-//!   generated from them.
+//! - [`generate`]: the SUMO network, routes and config generated from a scenario
+//!   (`convoy-scenario` holds the scenario's schema and validation).
 //! - [`locate`]: finding SUMO's binaries.
 //! - [`world`]: the vehicles SUMO reports, and what each CAV perceives.
 //! - [`claims`]: which agent replica holds which CAV id.
@@ -20,11 +20,11 @@
 pub mod bus;
 pub mod channel;
 pub mod claims;
+pub mod generate;
 pub mod locate;
 pub mod lockstep;
 pub mod referee;
 pub mod rng;
-pub mod scenario;
 pub mod tasks;
 pub mod traci;
 pub mod world;

@@ -6,17 +6,18 @@
 
 use crate::bus::{BridgeBus, Event};
 use crate::channel::RadioChannel;
+use crate::generate::Generate;
 use crate::locate::SumoBinaries;
 use crate::referee;
-use crate::scenario::{Scenario, TaskName};
 use crate::tasks::{task_of, Answer, Assigned, TaskPlan};
 use crate::traci::{self, constants, Client, MoveToXY, SumoProcess};
 use crate::world::{World, VEHICLE_VARS};
 use convoy_node::{BusConfig, BusError, Shutdown};
 use convoy_proto::{
-    AgentHealth, Assignment, Command, Control, Perception, Ready, RunId, StepReport, StepRow,
-    TaskKind, VehicleId, VehicleState, Verdict,
+    AgentHealth, Assignment, Command, Control, Perception, Reach, Ready, RunId, StepReport,
+    StepRow, TaskKind, VehicleId, VehicleState, Verdict,
 };
+use convoy_scenario::Scenario;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -47,7 +48,9 @@ pub struct BridgeConfig {
 #[derive(Debug, thiserror::Error)]
 pub enum BridgeError {
     #[error(transparent)]
-    Scenario(#[from] crate::scenario::ScenarioError),
+    Scenario(#[from] convoy_scenario::ScenarioError),
+    #[error(transparent)]
+    Generate(#[from] crate::generate::GenerateError),
     #[error("SUMO: {0}")]
     Traci(#[from] traci::TraciError),
     #[error(transparent)]
@@ -77,6 +80,8 @@ pub struct Bridge {
     shutdown: Shutdown,
     live: BTreeSet<VehicleId>,
     ready: BTreeMap<VehicleId, Ready>,
+    /// Commands refused, by reason (cumulative, in every report).
+    refused: BTreeMap<&'static str, u64>,
 }
 
 impl std::fmt::Debug for Bridge {
@@ -89,14 +94,26 @@ impl std::fmt::Debug for Bridge {
 
 /// Runs every episode of `cfg`; returns the verdicts.
 pub fn run(cfg: BridgeConfig, shutdown: Shutdown) -> Result<Vec<Verdict>, BridgeError> {
-    let cavs = cfg.scenario.convoy.ids();
-    let bus = BridgeBus::open(&cfg.bus, &cfg.run, &cavs)?;
+    let slots: Vec<(VehicleId, f64)> = cfg
+        .scenario
+        .slots()
+        .into_iter()
+        .map(|s| (s.id, s.x))
+        .collect();
+    let bus = BridgeBus::open(
+        &cfg.bus,
+        &cfg.run,
+        &slots,
+        cfg.scenario.run.comm_range,
+        cfg.scenario.convoy.cavs,
+    )?;
     let mut bridge = Bridge {
         cfg,
         bus,
         shutdown,
         live: BTreeSet::new(),
         ready: BTreeMap::new(),
+        refused: BTreeMap::new(),
     };
     bridge.run_all()
 }
@@ -204,9 +221,21 @@ impl Bridge {
             beacons_missed: 0,
             verdict: Some(verdict),
             beacons: Vec::new(),
+            convoys: Vec::new(),
+            samples: 0,
+            refused: Vec::new(),
         };
         if let Err(e) = self.bus.send_report(&report) {
             warn!(%e, "cannot send the final report");
+        }
+    }
+
+    /// Counts a refused command by reason; the first of each reason is logged.
+    fn refuse(&mut self, why: &'static str, step: u64, c: &Command) {
+        let n = self.refused.entry(why).or_default();
+        *n += 1;
+        if *n == 1 {
+            warn!(step, vehicle = %c.id, reason = why, x = c.x, y = c.y, "command refused (logged once per reason)");
         }
     }
 
@@ -273,6 +302,19 @@ impl Bridge {
     }
 
     fn not_ready(&self, cavs: &[VehicleId]) -> Vec<String> {
+        let slots = self.cfg.scenario.slots();
+        let range = self.cfg.scenario.run.comm_range;
+        let expected: BTreeMap<&VehicleId, Vec<&VehicleId>> = slots
+            .iter()
+            .map(|s| {
+                let near = slots
+                    .iter()
+                    .filter(|o| o.id != s.id && (o.x - s.x).abs() <= range)
+                    .map(|o| &o.id)
+                    .collect();
+                (&s.id, near)
+            })
+            .collect();
         let mut missing = Vec::new();
         for id in cavs {
             if !self.live.contains(id) {
@@ -283,10 +325,14 @@ impl Bridge {
                 missing.push(format!("{id} has not reported ready"));
                 continue;
             };
-            let deaf: Vec<&str> = cavs
-                .iter()
-                .filter(|o| *o != id && !ready.heard.contains(o))
-                .map(VehicleId::as_str)
+            // It must hear the CAVs its first roster can hold: those in V2V range of
+            // its departure slot (not every agent: start-up stays O(N)).
+            let deaf: Vec<&str> = expected
+                .get(id)
+                .into_iter()
+                .flatten()
+                .filter(|o| !ready.heard.contains(o))
+                .map(|o| o.as_str())
                 .collect();
             if !deaf.is_empty() {
                 missing.push(format!("{id} does not hear {}", deaf.join(",")));
@@ -298,20 +344,6 @@ impl Bridge {
             missing.push("the coordinator is not subscribed to the reports".to_owned());
         }
         missing
-    }
-
-    /// Subscribes a vehicle that just departed and stores its first values.
-    fn adopt(&self, client: &mut Client, world: &mut World, id: &str) -> Result<(), BridgeError> {
-        let first = client.subscribe_vehicle(id, &VEHICLE_VARS)?;
-        if let Ok(vid) = id.parse::<VehicleId>() {
-            if world.is_cav(&vid) {
-                client.set_lane_change_mode(id, 0)?;
-                client.set_speed_mode(id, 0)?;
-            }
-        }
-        world
-            .apply(&first.object_id, &first.values)
-            .map_err(|e| BridgeError::Sumo(e.to_string()))
     }
 
     /// Applies one step's subscription results to the world.
@@ -342,9 +374,23 @@ impl Bridge {
                 other => warn!(response = other, "unexpected subscription response"),
             }
         }
-        for id in departed {
-            self.adopt(client, world, &id)?;
+        // The vehicles this step inserted: subscribed (and the CAVs taken over from
+        // SUMO's own driver) in one round trip.
+        if !departed.is_empty() {
+            let ids: Vec<(&str, bool)> = departed
+                .iter()
+                .map(|id| {
+                    let cav = id.parse::<VehicleId>().is_ok_and(|v| world.is_cav(&v));
+                    (id.as_str(), cav)
+                })
+                .collect();
+            for first in client.adopt_vehicles(&ids, &VEHICLE_VARS)? {
+                world
+                    .apply(&first.object_id, &first.values)
+                    .map_err(|e| BridgeError::Sumo(e.to_string()))?;
+            }
         }
+        world.reindex();
         Ok(())
     }
 
@@ -366,6 +412,7 @@ impl Bridge {
         let cavs = sc.convoy.ids();
         let road = sc.road.info();
         let timing = sc.timing();
+        let reach = Reach::of(sc.convoy.max_speed, &road);
         let mut world = World::new(cavs.iter().cloned());
         client.subscribe_simulation(&[
             constants::sim_var::DEPARTED_IDS,
@@ -400,6 +447,7 @@ impl Bridge {
             .iter()
             .map(|c| (c.clone(), CavMemory::default()))
             .collect();
+        let mut judge = referee::Judge::new(&sc);
         let mut pending: BTreeMap<VehicleId, Command> = BTreeMap::new();
         let mut moves: Vec<MoveToXY> = Vec::with_capacity(cavs.len());
         let mut rows: Vec<StepRow> = Vec::with_capacity(cavs.len());
@@ -412,13 +460,19 @@ impl Bridge {
                 .filter(|v| self.live.contains(&v.id))
                 .map(|v| (v.id.clone(), v.x))
                 .collect();
-            // The convoy's lead (a cut of `lead` isolates the one of its first step).
-            let lead = on_road
-                .iter()
-                .filter(|v| task_of(&assigned, &v.id) != TaskKind::Left)
-                .max_by(|a, b| a.x.total_cmp(&b.x).then_with(|| b.id.cmp(&a.id)))
-                .map(|v| v.id.clone());
-            let mut rosters = channel.rosters(step, &live_positions, lead.as_ref());
+            // Each convoy's lead (a cut of `lead` isolates those of its first step).
+            let leads: Vec<VehicleId> = (0..sc.convoy.convoys)
+                .filter_map(|c| {
+                    let members = sc.convoy.members(c);
+                    on_road
+                        .iter()
+                        .filter(|v| members.contains(&v.id))
+                        .filter(|v| task_of(&assigned, &v.id) != TaskKind::Left)
+                        .max_by(|a, b| a.x.total_cmp(&b.x).then_with(|| b.id.cmp(&a.id)))
+                        .map(|v| v.id.clone())
+                })
+                .collect();
+            let mut rosters = channel.rosters(step, &live_positions, &leads);
             // The schedule wins over the referee's `left` at the same step.
             let new_tasks: BTreeMap<VehicleId, Assignment> = referee_assigns
                 .drain(..)
@@ -476,8 +530,20 @@ impl Bridge {
                     break;
                 };
                 if let Some(c) = self.handle(event)? {
-                    if c.episode == episode && c.step == step && world.cavs.contains_key(&c.id) {
-                        pending.insert(c.id.clone(), *c);
+                    if c.episode != episode || c.step != step {
+                        continue;
+                    }
+                    let Some(ego) = world.cavs.get(&c.id) else {
+                        continue;
+                    };
+                    // A command its CAV cannot reach (forged, or from a broken agent)
+                    // is refused on arrival: the CAV's own command is still waited
+                    // for, and without one it goes on as if it had none.
+                    match c.check_reachable(ego, timing.dt, &reach, &road) {
+                        Ok(()) => {
+                            pending.insert(c.id.clone(), *c);
+                        }
+                        Err(why) => self.refuse(why, step, &c),
                     }
                 }
             }
@@ -551,15 +617,7 @@ impl Bridge {
             let results = client.step_with(&moves)?;
             self.absorb(client, &mut world, results)?;
             // 5. Judge.
-            let hit = referee::collisions(world.cavs.values(), world.env.values());
-            // The convoy's lead: CAVs that have left are not the convoy.
-            let lead_x = world
-                .cavs
-                .values()
-                .filter(|v| task_of(&assigned, &v.id) != TaskKind::Left)
-                .map(|v| v.x)
-                .reduce(f64::max);
-            let done = plan.holds(&world.cavs, &answers, &assigned);
+            let verdict = judge.step(step, &sc, &plan, &world, &answers, &assigned);
             // A CAV told to leave that is out of range has left: nobody's neighbour.
             for (id, a) in &assigned {
                 if a.task == TaskKind::Leave && plan.has_left(id, &world.cavs, &assigned) {
@@ -567,39 +625,6 @@ impl Bridge {
                     referee_assigns.push((id.clone(), Assignment::plain(TaskKind::Left)));
                 }
             }
-            // For join, leave and escort the criterion must hold before the convoy
-            // reaches the goal.
-            let at_goal = lead_x.is_some_and(|x| x >= sc.run.goal_x);
-            let verdict = if !hit.is_empty() {
-                Some(Verdict::Collision {
-                    step,
-                    vehicles: hit,
-                })
-            } else if done && !at_goal {
-                Some(Verdict::Success)
-            } else if at_goal {
-                Some(if plan.kind == TaskName::Avoid {
-                    Verdict::Success
-                } else {
-                    Verdict::Timeout {
-                        reason: format!(
-                            "the convoy reached {} m before the {} criterion held",
-                            sc.run.goal_x,
-                            plan.kind.as_str()
-                        ),
-                    }
-                })
-            } else if world.cavs.is_empty() {
-                Some(Verdict::Timeout {
-                    reason: "every CAV left the road before the goal".to_owned(),
-                })
-            } else if step + 1 >= sc.run.max_steps {
-                Some(Verdict::Timeout {
-                    reason: format!("step limit {} reached", sc.run.max_steps),
-                })
-            } else {
-                None
-            };
             let report = StepReport {
                 episode,
                 step,
@@ -612,7 +637,17 @@ impl Bridge {
                         .map(|m| m.health.malformed_dropped)
                         .sum::<u64>(),
                 beacons_missed: memory.values().map(|m| m.health.beacons_missed).sum(),
+                samples: memory.values().map(|m| m.health.samples).sum(),
+                refused: self
+                    .refused
+                    .iter()
+                    .map(|(why, n)| ((*why).to_owned(), *n))
+                    .collect(),
                 verdict: verdict.clone(),
+                convoys: match &verdict {
+                    Some(v) => judge.results(v, step),
+                    None => Vec::new(),
+                },
                 beacons: channel
                     .counts()
                     .into_iter()

@@ -3,7 +3,8 @@
 use anyhow::Context;
 use convoy_node::{BusArgs, BusConfig, Shutdown};
 use convoy_proto::RunId;
-use convoy_sumo_bridge::{locate::SumoBinaries, scenario::Scenario, BridgeConfig};
+use convoy_scenario::Scenario;
+use convoy_sumo_bridge::{locate::SumoBinaries, BridgeConfig};
 use std::path::PathBuf;
 use std::time::Duration;
 

@@ -1,34 +1,53 @@
 //! The one referee: judges every step on the positions SUMO reports.
 
-use convoy_proto::{VehicleId, VehicleState};
+use crate::tasks::{task_of, Answer, Assigned, TaskPlan};
+use crate::world::{ByX, World, WINDOW_SLACK};
+use convoy_proto::{ConvoyResult, TaskKind, VehicleId, VehicleState, Verdict};
+use convoy_scenario::Scenario;
+use nalgebra::{Point2, Vector2};
+use std::collections::BTreeMap;
 
 /// Centre of a vehicle's box from its front bumper and heading.
-fn centre(v: &VehicleState) -> (f64, f64) {
-    let half = v.length / 2.0;
-    (v.x - half * v.heading.cos(), v.y - half * v.heading.sin())
+fn centre(v: &VehicleState) -> Point2<f64> {
+    Point2::new(v.x, v.y) - Vector2::new(v.heading.cos(), v.heading.sin()) * (v.length / 2.0)
 }
 
 /// The reference's box test: boxes overlap when |Δx| ≤ (l1 + l2)/2 and
 /// |Δy| ≤ (w1 + w2)/2, on the boxes' centres.
 pub fn overlaps(a: &VehicleState, b: &VehicleState) -> bool {
-    let (ax, ay) = centre(a);
-    let (bx, by) = centre(b);
-    (ax - bx).abs() <= (a.length + b.length) / 2.0 && (ay - by).abs() <= (a.width + b.width) / 2.0
+    let d = (centre(a) - centre(b)).abs();
+    d.x <= (a.length + b.length) / 2.0 && d.y <= (a.width + b.width) / 2.0
 }
 
 /// Every vehicle whose box overlaps a CAV's, the CAVs included, sorted; empty when no
-/// CAV collides. Environment vehicles bumping each other are SUMO's business.
+/// CAV collides. Environment vehicles bumping each other are SUMO's business. Each CAV
+/// is tested against the vehicles within reach of it along the road (found in an index
+/// by x), not against every vehicle: two boxes whose fronts are further apart than
+/// their lengths cannot overlap.
 pub fn collisions<'a>(
-    cavs: impl IntoIterator<Item = &'a VehicleState> + Clone,
-    env: impl IntoIterator<Item = &'a VehicleState> + Clone,
+    cavs: impl IntoIterator<Item = &'a VehicleState>,
+    env: impl IntoIterator<Item = &'a VehicleState>,
 ) -> Vec<VehicleId> {
-    let mut hit = Vec::new();
     let cav_list: Vec<&VehicleState> = cavs.into_iter().collect();
-    let env_list: Vec<&VehicleState> = env.into_iter().collect();
-    for (i, a) in cav_list.iter().enumerate() {
-        let others = cav_list[i + 1..].iter().chain(env_list.iter());
-        for b in others {
-            if (a.x - b.x).abs() <= a.length + b.length && overlaps(a, b) {
+    let all = ByX::new(
+        cav_list
+            .iter()
+            .copied()
+            .chain(env)
+            .map(|v| (v.x, v))
+            .collect(),
+    );
+    let longest = all
+        .window(f64::NEG_INFINITY, f64::INFINITY)
+        .iter()
+        .map(|(_, v)| v.length)
+        .filter(|l| l.is_finite())
+        .fold(0.0, f64::max);
+    let mut hit = Vec::new();
+    for a in cav_list {
+        let reach = a.length + longest + WINDOW_SLACK;
+        for (_, b) in all.window(a.x - reach, a.x + reach) {
+            if b.id != a.id && (a.x - b.x).abs() <= a.length + b.length && overlaps(a, b) {
                 hit.push(a.id.clone());
                 hit.push(b.id.clone());
             }
@@ -37,6 +56,131 @@ pub fn collisions<'a>(
     hit.sort();
     hit.dedup();
     hit
+}
+
+/// The referee's memory across the steps of an episode: when each convoy arrived.
+#[derive(Debug, Clone)]
+pub struct Judge {
+    convoys: u32,
+    arrived: BTreeMap<u32, u64>,
+    collided: BTreeMap<u32, u64>,
+}
+
+impl Judge {
+    pub fn new(sc: &Scenario) -> Self {
+        Self {
+            convoys: sc.convoy.convoys.max(1),
+            arrived: BTreeMap::new(),
+            collided: BTreeMap::new(),
+        }
+    }
+
+    /// Judges the step just taken: the run's verdict, if it is over. A collision ends
+    /// the run; with one convoy its task's criterion does (join, leave, escort: before
+    /// the convoy reaches its goal, else a timeout); with several (the avoid task) the
+    /// run succeeds when every convoy's lead has reached its goal.
+    pub fn step(
+        &mut self,
+        step: u64,
+        sc: &Scenario,
+        plan: &TaskPlan,
+        world: &World,
+        answers: &BTreeMap<VehicleId, Answer>,
+        assigned: &Assigned,
+    ) -> Option<Verdict> {
+        let hit = collisions(world.cavs.values(), world.env.values());
+        // Each convoy's lead: CAVs that have left are not the convoy.
+        for c in 0..self.convoys {
+            let members = sc.convoy.members(c);
+            let lead_x = members
+                .iter()
+                .filter(|id| task_of(assigned, id) != TaskKind::Left)
+                .filter_map(|id| world.cavs.get(id))
+                .map(|v| v.x)
+                .reduce(f64::max);
+            if lead_x.is_some_and(|x| x >= sc.goal_of(c)) {
+                self.arrived.entry(c).or_insert(step);
+            }
+            if hit.iter().any(|v| members.contains(v)) {
+                self.collided.entry(c).or_insert(step);
+            }
+        }
+        if !hit.is_empty() {
+            return Some(Verdict::Collision {
+                step,
+                vehicles: hit,
+            });
+        }
+        let at_goal = self.arrived.contains_key(&0);
+        if self.convoys == 1 {
+            let done = plan.holds(&world.cavs, answers, assigned);
+            if done && !at_goal {
+                return Some(Verdict::Success);
+            }
+            if at_goal {
+                return Some(if plan.kind == TaskKind::Avoid {
+                    Verdict::Success
+                } else {
+                    Verdict::Timeout {
+                        reason: format!(
+                            "the convoy reached {} m before the {} criterion held",
+                            sc.run.goal_x,
+                            plan.kind.as_str()
+                        ),
+                    }
+                });
+            }
+        } else if self.arrived.len() as u32 == self.convoys {
+            return Some(Verdict::Success);
+        }
+        if world.cavs.is_empty() {
+            return Some(Verdict::Timeout {
+                reason: "every CAV left the road before the goal".to_owned(),
+            });
+        }
+        if step + 1 >= sc.run.max_steps {
+            return Some(Verdict::Timeout {
+                reason: format!("step limit {} reached", sc.run.max_steps),
+            });
+        }
+        None
+    }
+
+    /// Every convoy's verdict once the run's is `run` at `step`.
+    pub fn results(&self, run: &Verdict, step: u64) -> Vec<ConvoyResult> {
+        (0..self.convoys)
+            .map(|c| {
+                let (verdict, at) = if let Some(&s) = self.collided.get(&c) {
+                    match run {
+                        Verdict::Collision { vehicles, .. } => (
+                            Verdict::Collision {
+                                step: s,
+                                vehicles: vehicles.clone(),
+                            },
+                            s,
+                        ),
+                        _ => (run.clone(), s),
+                    }
+                } else if self.convoys == 1 {
+                    (run.clone(), step)
+                } else if let Some(&s) = self.arrived.get(&c) {
+                    (Verdict::Success, s)
+                } else {
+                    let reason = match run {
+                        Verdict::Collision { .. } => "another convoy collided first".to_owned(),
+                        Verdict::Timeout { reason } | Verdict::Aborted { reason } => reason.clone(),
+                        Verdict::Success => "not at its goal".to_owned(),
+                    };
+                    (Verdict::Timeout { reason }, step)
+                };
+                ConvoyResult {
+                    convoy: c,
+                    verdict,
+                    step: at,
+                }
+            })
+            .collect()
+    }
 }
 
 /// The speed of a CAV whose command is missing (its agent is dead, stopped or cut
@@ -113,5 +257,46 @@ mod tests {
         assert_eq!(ids, ["env3", "veh2"]);
         let env = [vehicle("env4", 150.0, 0.0)];
         assert!(collisions(&cavs, &env).is_empty());
+    }
+
+    #[test]
+    fn the_indexed_collision_test_finds_what_all_pairs_find() {
+        // Dense, seeded scenes of CAVs and traffic with long and short vehicles and
+        // lane offsets: the index by x must name exactly the vehicles all pairs do.
+        let mut s: u64 = 11;
+        let mut next = || {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (s >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut found = 0;
+        for _ in 0..200 {
+            let mut make = |name: String| {
+                let mut v = vehicle(&name, next() * 300.0, (next() * 3.0).floor() * 3.2);
+                v.length = if next() < 0.2 { 16.5 } else { 4.0 + next() };
+                v.heading = (next() - 0.5) * 0.2;
+                v
+            };
+            let cavs: Vec<VehicleState> = (1..=12).map(|i| make(format!("veh{i}"))).collect();
+            let env: Vec<VehicleState> = (0..30).map(|i| make(format!("env{i}"))).collect();
+            let mut all_pairs = Vec::new();
+            for (i, a) in cavs.iter().enumerate() {
+                for b in cavs[i + 1..].iter().chain(env.iter()) {
+                    if overlaps(a, b) {
+                        all_pairs.push(a.id.clone());
+                        all_pairs.push(b.id.clone());
+                    }
+                }
+            }
+            all_pairs.sort();
+            all_pairs.dedup();
+            found += all_pairs.len();
+            assert_eq!(collisions(&cavs, &env), all_pairs);
+        }
+        assert!(
+            found > 100,
+            "the scenes must collide often enough to test: {found}"
+        );
     }
 }

@@ -3,8 +3,8 @@
 //! on the positions SUMO reports.
 
 use crate::rng::SplitMix64;
-use crate::scenario::{Scenario, TaskName};
 use convoy_proto::{Assignment, Lane, NeighbourIds, TaskKind, VehicleId, VehicleState};
+use convoy_scenario::Scenario;
 use std::collections::BTreeMap;
 
 /// The escort slots of the paper's formation around `veh4` (REFERENCE, Prompts).
@@ -37,7 +37,7 @@ pub struct Answer {
 /// An episode's assignments and criterion.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TaskPlan {
-    pub kind: TaskName,
+    pub kind: TaskKind,
     /// The CAV the task is about: the joining or leaving one, the protected one.
     pub vehicle: Option<VehicleId>,
     /// Assignments by the step they take effect at.
@@ -57,29 +57,30 @@ fn step_of(at_s: f64, dt: f64) -> u64 {
 pub fn task_vehicle(sc: &Scenario, seed: u64) -> Option<VehicleId> {
     let t = &sc.task;
     match t.kind {
-        TaskName::Avoid => None,
-        TaskName::Join => Some(t.joiner()),
-        TaskName::Leave => Some(t.vehicle.clone().unwrap_or_else(|| {
+        // A scenario's task is never `Left` (its parser refuses it).
+        TaskKind::Avoid | TaskKind::Left => None,
+        TaskKind::Join => Some(t.joiner()),
+        TaskKind::Leave => Some(t.vehicle.clone().unwrap_or_else(|| {
             let mut rng = SplitMix64::new(seed ^ 0x1EA7_E000_0000_0005);
             VehicleId::cav(1 + rng.below(u64::from(sc.convoy.cavs)) as u32)
         })),
-        TaskName::Escort => Some(t.protected.clone()),
+        TaskKind::Escort => Some(t.protected.clone()),
     }
 }
 
 /// What `task` means for `vehicle` in `sc`: its desired lane, slot, protected vehicle.
-pub fn assignment(sc: &Scenario, vehicle: &VehicleId, task: TaskName) -> Assignment {
+pub fn assignment(sc: &Scenario, vehicle: &VehicleId, task: TaskKind) -> Assignment {
     let index = (1..=sc.convoy.cavs)
         .position(|n| VehicleId::cav(n) == *vehicle)
         .unwrap_or(0);
     match task {
-        TaskName::Avoid => Assignment::AVOID,
-        TaskName::Leave => Assignment::plain(TaskKind::Leave),
-        TaskName::Join => Assignment {
+        TaskKind::Avoid => Assignment::AVOID,
+        TaskKind::Leave | TaskKind::Left => Assignment::plain(task),
+        TaskKind::Join => Assignment {
             desired_lane: Some(sc.convoy.lanes[index % 2]),
             ..Assignment::plain(TaskKind::Join)
         },
-        TaskName::Escort => {
+        TaskKind::Escort => {
             let t = &sc.task;
             let paper = t.escort_lanes == [1, 0, 2, 1, 2, 0, 1, 1] && sc.convoy.cavs == 8;
             let slot = if *vehicle == t.protected {
@@ -108,14 +109,14 @@ impl TaskPlan {
         let mut due: BTreeMap<u64, Vec<(VehicleId, Assignment)>> = BTreeMap::new();
         let at = step_of(t.at_s, dt);
         match t.kind {
-            TaskName::Avoid => {}
-            TaskName::Escort => {
+            TaskKind::Avoid | TaskKind::Left => {}
+            TaskKind::Escort => {
                 for id in sc.convoy.ids() {
-                    let a = assignment(sc, &id, TaskName::Escort);
+                    let a = assignment(sc, &id, TaskKind::Escort);
                     due.entry(at).or_default().push((id, a));
                 }
             }
-            TaskName::Join | TaskName::Leave => {
+            TaskKind::Join | TaskKind::Leave => {
                 if let Some(v) = &vehicle {
                     let a = assignment(sc, v, t.kind);
                     due.entry(at).or_default().push((v.clone(), a));
@@ -206,12 +207,12 @@ impl TaskPlan {
         };
         // Not before the task is given.
         let given = match self.kind {
-            TaskName::Avoid => false,
-            TaskName::Join => task_of(assigned, vehicle) == TaskKind::Join,
-            TaskName::Leave => {
+            TaskKind::Avoid | TaskKind::Left => false,
+            TaskKind::Join => task_of(assigned, vehicle) == TaskKind::Join,
+            TaskKind::Leave => {
                 matches!(task_of(assigned, vehicle), TaskKind::Leave | TaskKind::Left)
             }
-            TaskName::Escort => task_of(assigned, vehicle) == TaskKind::Escort,
+            TaskKind::Escort => task_of(assigned, vehicle) == TaskKind::Escort,
         };
         if !given {
             return false;
@@ -237,15 +238,15 @@ impl TaskPlan {
                 .filter(|id| task_of(assigned, id) != TaskKind::Left)
         };
         match self.kind {
-            TaskName::Avoid => false,
-            TaskName::Join => {
+            TaskKind::Avoid | TaskKind::Left => false,
+            TaskKind::Join => {
                 let linked = answers
                     .get(vehicle)
                     .is_some_and(|a| a.neighbours.front.is_some() || a.neighbours.back.is_some());
                 linked && cavs.contains_key(vehicle) && members().all(in_formation)
             }
-            TaskName::Leave => self.has_left(vehicle, cavs, assigned),
-            TaskName::Escort => members().all(|id| {
+            TaskKind::Leave => self.has_left(vehicle, cavs, assigned),
+            TaskKind::Escort => members().all(|id| {
                 let lane = assigned.get(id).and_then(|a| a.desired_lane);
                 let settled = lane.is_some()
                     && cavs.get(id).map(|v| v.lane) == lane
@@ -267,7 +268,7 @@ mod tests {
         (v.id.clone(), v)
     }
 
-    fn scenario(kind: TaskName) -> Scenario {
+    fn scenario(kind: TaskKind) -> Scenario {
         let mut sc = Scenario::default();
         sc.task.kind = kind;
         sc.validate().unwrap();
@@ -285,11 +286,11 @@ mod tests {
 
     #[test]
     fn assignments_come_at_their_step() {
-        let mut sc = scenario(TaskName::Leave);
+        let mut sc = scenario(TaskKind::Leave);
         sc.task.vehicle = Some(VehicleId::cav(3));
-        sc.task.schedule.push(crate::scenario::Scheduled {
+        sc.task.schedule.push(convoy_scenario::Scheduled {
             vehicle: VehicleId::cav(6),
-            task: TaskName::Leave,
+            task: TaskKind::Leave,
             at_s: 2.0,
         });
         let plan = TaskPlan::of(&sc, 1);
@@ -301,7 +302,7 @@ mod tests {
             "2 s at 0.025 s a step"
         );
         assert!(plan.due(79).is_empty() && plan.due(81).is_empty());
-        let esc = TaskPlan::of(&scenario(TaskName::Escort), 1);
+        let esc = TaskPlan::of(&scenario(TaskKind::Escort), 1);
         let lanes: Vec<Option<Lane>> = esc.due(0).iter().map(|(_, a)| a.desired_lane).collect();
         let want: Vec<Option<Lane>> = [1, 0, 2, 1, 2, 0, 1, 1].into_iter().map(Some).collect();
         assert_eq!(lanes, want);
@@ -311,7 +312,7 @@ mod tests {
 
     #[test]
     fn the_leaver_is_drawn_from_the_seed() {
-        let sc = scenario(TaskName::Leave);
+        let sc = scenario(TaskKind::Leave);
         let a = task_vehicle(&sc, 1);
         assert_eq!(a, task_vehicle(&sc, 1));
         let drawn: std::collections::BTreeSet<_> =
@@ -322,7 +323,7 @@ mod tests {
 
     #[test]
     fn join_needs_a_same_lane_link_and_every_error_small() {
-        let plan = TaskPlan::of(&scenario(TaskName::Join), 1);
+        let plan = TaskPlan::of(&scenario(TaskKind::Join), 1);
         let cavs: BTreeMap<_, _> = [
             at("veh1", 80.0, 1),
             at("veh3", 90.0, 1),
@@ -367,7 +368,7 @@ mod tests {
 
     #[test]
     fn leave_holds_out_of_range_of_everyone_but_those_who_left() {
-        let mut sc = scenario(TaskName::Leave);
+        let mut sc = scenario(TaskKind::Leave);
         sc.task.vehicle = Some(VehicleId::cav(4));
         let plan = TaskPlan::of(&sc, 1);
         let mut cavs: BTreeMap<_, _> = [
@@ -394,7 +395,7 @@ mod tests {
 
     #[test]
     fn escort_needs_every_cav_settled_in_its_lane() {
-        let plan = TaskPlan::of(&scenario(TaskName::Escort), 1);
+        let plan = TaskPlan::of(&scenario(TaskKind::Escort), 1);
         let cavs: BTreeMap<_, _> = [at("veh1", 90.0, 1), at("veh4", 100.0, 1)]
             .into_iter()
             .collect();

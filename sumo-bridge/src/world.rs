@@ -24,6 +24,42 @@ pub struct BadVehicleData {
     pub detail: String,
 }
 
+/// Vehicles in order along the road, for the range queries of perception, rosters and
+/// the referee: on a highway "within r metres" is a window of x, found by binary search,
+/// so a query costs the log of the road's vehicles plus the ones it returns rather than
+/// a pass over all of them.
+#[derive(Debug, Default, Clone)]
+pub struct ByX<T> {
+    items: Vec<(f64, T)>,
+}
+
+impl<T> ByX<T> {
+    /// `items` keyed by x, in any order.
+    pub fn new(mut items: Vec<(f64, T)>) -> Self {
+        items.sort_by(|a, b| a.0.total_cmp(&b.0));
+        Self { items }
+    }
+
+    /// Every item with `lo <= x <= hi` (a window a little wider than the exact test the
+    /// caller then makes, so rounding never leaves one out).
+    pub fn window(&self, lo: f64, hi: f64) -> &[(f64, T)] {
+        let start = self.items.partition_point(|(x, _)| *x < lo);
+        let end = self.items.partition_point(|(x, _)| *x <= hi);
+        self.items.get(start..end.max(start)).unwrap_or(&[])
+    }
+
+    pub fn len(&self) -> usize {
+        self.items.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.items.is_empty()
+    }
+}
+
+/// Slack added to every window, metres: far above any rounding of `|a - b| <= r`.
+pub const WINDOW_SLACK: f64 = 1.0;
+
 /// Every vehicle on the road.
 #[derive(Debug, Default, Clone)]
 pub struct World {
@@ -32,6 +68,9 @@ pub struct World {
     pub cavs: BTreeMap<VehicleId, VehicleState>,
     /// Environment vehicles on the road, by id.
     pub env: BTreeMap<VehicleId, VehicleState>,
+    /// `cavs` and `env` by x, rebuilt by [`World::reindex`]; `None` while stale (a
+    /// query then scans the maps, so it is never wrong, only slower).
+    index: Option<(ByX<VehicleState>, ByX<VehicleState>)>,
 }
 
 impl World {
@@ -54,6 +93,15 @@ impl World {
     pub fn clear(&mut self) {
         self.cavs.clear();
         self.env.clear();
+        self.index = None;
+    }
+
+    /// Rebuilds the index by x (after a step's subscription results are applied).
+    pub fn reindex(&mut self) {
+        let by_x = |m: &BTreeMap<VehicleId, VehicleState>| {
+            ByX::new(m.values().map(|v| (v.x, v.clone())).collect())
+        };
+        self.index = Some((by_x(&self.cavs), by_x(&self.env)));
     }
 
     /// Stores one vehicle's subscription values.
@@ -96,11 +144,20 @@ impl World {
         let finite = [x, y, speed, angle, accel, length, width]
             .iter()
             .all(|v| v.is_finite());
+        if finite && lane < 0 {
+            // SUMO's INVALID lane: a vehicle placed past the road's end (a convoy that
+            // reached its goal drives on while the others still travel). It has left
+            // the road.
+            tracing::debug!(vehicle = %id, x, "off the road");
+            self.remove(&id);
+            return Ok(());
+        }
         if !finite || !(0..=255).contains(&lane) {
             return Err(bad(format!(
                 "values out of range: x {x}, y {y}, speed {speed}, angle {angle}, lane {lane}"
             )));
         }
+        self.index = None;
         let state = VehicleState {
             id: id.clone(),
             x,
@@ -122,38 +179,57 @@ impl World {
 
     /// Removes a vehicle that has left the road.
     pub fn remove(&mut self, id: &VehicleId) {
-        self.cavs.remove(id);
-        self.env.remove(id);
+        if self.cavs.remove(id).is_some() || self.env.remove(id).is_some() {
+            self.index = None;
+        }
     }
 
     /// The environment vehicles `ego` perceives: within `range` longitudinally, the
     /// `max` nearest, nearest first (ties by id).
     pub fn perceived(&self, ego: &VehicleState, range: f64, max: usize) -> Vec<VehicleState> {
-        let mut near: Vec<(f64, &VehicleState)> = self
-            .env
-            .values()
-            .map(|v| ((v.x - ego.x).abs(), v))
-            .filter(|(d, _)| *d <= range)
-            .collect();
-        near.sort_by(|a, b| a.0.total_cmp(&b.0).then_with(|| a.1.id.cmp(&b.1.id)));
-        near.into_iter().take(max).map(|(_, v)| v.clone()).collect()
+        match &self.index {
+            Some((_, env)) => nearest(ego, range, max, window(env, ego.x, range)),
+            None => nearest(ego, range, max, self.env.values()),
+        }
     }
-}
 
-impl World {
     /// The other CAVs `ego`'s sensors see: within `range` longitudinally, the `max`
     /// nearest, nearest first (ties by id).
     pub fn sensed_cavs(&self, ego: &VehicleState, range: f64, max: usize) -> Vec<VehicleState> {
-        let mut near: Vec<(f64, &VehicleState)> = self
-            .cavs
-            .values()
-            .filter(|v| v.id != ego.id)
-            .map(|v| ((v.x - ego.x).abs(), v))
-            .filter(|(d, _)| *d <= range)
-            .collect();
-        near.sort_by(|a, b| a.0.total_cmp(&b.0).then_with(|| a.1.id.cmp(&b.1.id)));
-        near.into_iter().take(max).map(|(_, v)| v.clone()).collect()
+        match &self.index {
+            Some((cavs, _)) => nearest(ego, range, max, window(cavs, ego.x, range)),
+            None => nearest(ego, range, max, self.cavs.values()),
+        }
     }
+
+    /// Every vehicle on the road, CAVs first, by x (`None` while the index is stale).
+    pub fn by_x(&self) -> Option<(&ByX<VehicleState>, &ByX<VehicleState>)> {
+        self.index.as_ref().map(|(c, e)| (c, e))
+    }
+}
+
+fn window(index: &ByX<VehicleState>, x: f64, range: f64) -> impl Iterator<Item = &VehicleState> {
+    index
+        .window(x - range - WINDOW_SLACK, x + range + WINDOW_SLACK)
+        .iter()
+        .map(|(_, v)| v)
+}
+
+/// The `max` vehicles of `candidates` other than `ego` within `range` of it along the
+/// road, nearest first, ties by id.
+fn nearest<'a>(
+    ego: &VehicleState,
+    range: f64,
+    max: usize,
+    candidates: impl Iterator<Item = &'a VehicleState>,
+) -> Vec<VehicleState> {
+    let mut near: Vec<(f64, &VehicleState)> = candidates
+        .filter(|v| v.id != ego.id)
+        .map(|v| ((v.x - ego.x).abs(), v))
+        .filter(|(d, _)| *d <= range)
+        .collect();
+    near.sort_by(|a, b| a.0.total_cmp(&b.0).then_with(|| a.1.id.cmp(&b.1.id)));
+    near.into_iter().take(max).map(|(_, v)| v.clone()).collect()
 }
 
 #[cfg(test)]
@@ -186,5 +262,61 @@ pub(crate) mod tests {
         let ids: Vec<&str> = seen.iter().map(|v| v.id.as_str()).collect();
         assert_eq!(ids, ["env0", "env4", "env2"]);
         assert_eq!(w.perceived(&ego, 150.0, 10).len(), 4);
+        w.reindex();
+        assert_eq!(w.perceived(&ego, 150.0, 3), seen);
+        assert_eq!(w.perceived(&ego, 150.0, 10).len(), 4);
+    }
+
+    #[test]
+    fn the_index_answers_as_the_full_scan_does() {
+        // A seeded spread of vehicles, some at the range's edge: every query of the
+        // index equals the scan's, and a change to the world invalidates the index.
+        let mut w = World::new((1..=40).map(VehicleId::cav));
+        let mut s: u64 = 7;
+        let mut next = || {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (s >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for i in 1..=40 {
+            let v = vehicle(&format!("veh{i}"), next() * 2000.0, 0.0);
+            w.cavs.insert(v.id.clone(), v);
+        }
+        for i in 0..300 {
+            let x = if i % 10 == 0 { 150.0 } else { next() * 2000.0 };
+            let v = vehicle(&format!("env{i}"), x, 0.0);
+            w.env.insert(v.id.clone(), v);
+        }
+        let egos: Vec<VehicleState> = w.cavs.values().cloned().collect();
+        let edge = vehicle("veh99", 0.0, 0.0);
+        let scans: Vec<_> = egos
+            .iter()
+            .chain([&edge])
+            .map(|e| (w.perceived(e, 150.0, 10), w.sensed_cavs(e, 150.0, 16)))
+            .collect();
+        w.reindex();
+        assert!(w.by_x().is_some());
+        let indexed: Vec<_> = egos
+            .iter()
+            .chain([&edge])
+            .map(|e| (w.perceived(e, 150.0, 10), w.sensed_cavs(e, 150.0, 16)))
+            .collect();
+        assert_eq!(scans, indexed);
+        // A vehicle exactly at the range is in it, from the index as from the scan.
+        let all = w.perceived(&edge, 150.0, 1000);
+        assert!(all.iter().any(|v| v.x == 150.0) && all.iter().all(|v| v.x <= 150.0));
+        w.remove(&"env1".parse().unwrap());
+        assert!(w.by_x().is_none(), "a removal leaves the index stale");
+    }
+
+    #[test]
+    fn windows_are_inclusive_and_empty_outside() {
+        let idx = ByX::new(vec![(3.0, 'c'), (1.0, 'a'), (2.0, 'b'), (2.0, 'd')]);
+        let got: Vec<char> = idx.window(2.0, 3.0).iter().map(|(_, c)| *c).collect();
+        assert_eq!(got, ['b', 'd', 'c']);
+        assert!(idx.window(5.0, 9.0).is_empty());
+        assert!(idx.window(3.0, 1.0).is_empty());
+        assert_eq!(idx.len(), 4);
     }
 }

@@ -557,4 +557,44 @@ mod traci {
         client.simulation_step().unwrap();
         assert!(client.vehicle_speed("v0").unwrap() > 5.0);
     }
+
+    #[test]
+    fn adopting_several_vehicles_is_one_message_with_every_block_in_order() {
+        let (_sumo, mut client) = start("adopt");
+        step_until_present(&mut client, "v1");
+        let blocks = client
+            .adopt_vehicles(&[("v1", false), ("v0", true)], &VARS)
+            .unwrap();
+        let ids: Vec<&str> = blocks.iter().map(|b| b.object_id.as_str()).collect();
+        assert_eq!(ids, ["v1", "v0"]);
+        assert!(blocks.iter().all(|b| b.values.len() == VARS.len()));
+        let mode = |client: &mut Client, id: &str, var: u8| client.vehicle_get(id, var).unwrap();
+        assert_eq!(
+            mode(&mut client, "v0", vehicle_var::SPEED_MODE),
+            Value::Int(0)
+        );
+        assert_eq!(
+            mode(&mut client, "v0", vehicle_var::LANE_CHANGE_MODE),
+            Value::Int(0)
+        );
+        assert_ne!(
+            mode(&mut client, "v1", vehicle_var::SPEED_MODE),
+            Value::Int(0)
+        );
+        // Both subscriptions deliver from the next step on.
+        let subs = client.simulation_step().unwrap();
+        for id in ["v0", "v1"] {
+            assert!(
+                subs.iter().any(|s| s.object_id == id),
+                "{id} not subscribed"
+            );
+        }
+        // An unknown vehicle fails the batch with its name, and the client stays usable.
+        match client.adopt_vehicles(&[("ghost", true)], &VARS) {
+            Err(TraciError::Status { object, .. }) => assert_eq!(object, "ghost"),
+            other => panic!("{other:?}"),
+        }
+        assert!(client.adopt_vehicles(&[], &VARS).unwrap().is_empty());
+        client.simulation_step().unwrap();
+    }
 }

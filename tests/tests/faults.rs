@@ -145,6 +145,65 @@ fn malformed_payloads_and_unknown_ids_are_refused() -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Well-formed commands that move a CAV where it cannot go (a 50 m teleport, a
+/// not-a-number pose, a 3 m sideways jump, reversing, a jump over a lane), forged for
+/// veh2 at every step: the bridge refuses each on arrival and counts it by reason, and
+/// veh2's own command still drives it, so the run's steps.csv is byte for byte the one
+/// without the forger.
+#[test]
+fn forged_commands_are_refused_and_change_nothing() -> anyhow::Result<()> {
+    let args = [
+        "--llm",
+        "rules",
+        "--env-vehicles",
+        "20",
+        "--seed",
+        "7",
+        "--max-steps",
+        "1200",
+    ];
+    let clean = temp_dir("forge-clean");
+    let (code, stdout, stderr) = run_to_end(&args, &clean)?;
+    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    let out = temp_dir("forged");
+    let child = spawn_run(&args, &out)?;
+    let (run, endpoint) = poll(Duration::from_secs(30), "bus.json", || bus_of(&out))?;
+    let forger = std::process::Command::new(bin("convoy-fault-publisher"))
+        .args(["forge", endpoint.as_str(), run.as_str(), "veh2", "120"])
+        .stdout(std::process::Stdio::piped())
+        .spawn()?;
+    let (code, stdout, stderr) = wait_with_timeout(child, Duration::from_secs(180))?;
+    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    // The forger outlives the run: stop it.
+    let _ = kill(Pid::from_raw(forger.id() as i32), Signal::SIGKILL);
+    let _ = forger.wait_with_output();
+    let s = summary(&out)?;
+    let refused = s["refused"].as_object().cloned().unwrap_or_default();
+    let count = |k: &str| refused.get(k).and_then(|v| v.as_u64()).unwrap_or(0);
+    let total: u64 = refused.values().filter_map(|v| v.as_u64()).sum();
+    assert!(total > 100, "forged commands refused: {s}");
+    for reason in [
+        "command_too_fast",
+        "command_not_finite",
+        "command_sideways_too_fast",
+        "command_backwards",
+    ] {
+        assert!(count(reason) > 0, "{reason}: {refused:?}");
+    }
+    assert!(
+        count("command_lane_jump") + count("command_off_road") > 0,
+        "{refused:?}"
+    );
+    assert_eq!(
+        std::fs::read(clean.join("steps.csv"))?,
+        std::fs::read(out.join("steps.csv"))?,
+        "the forged commands changed the run"
+    );
+    let _ = std::fs::remove_dir_all(&clean);
+    let _ = std::fs::remove_dir_all(&out);
+    Ok(())
+}
+
 /// Bad input: one clear line, a non-zero exit, no panic.
 #[test]
 fn bad_input_gets_one_clear_line() -> anyhow::Result<()> {

@@ -5,12 +5,15 @@
 //! `convoy-agent bench-llm` and `convoy-memory bench`, which link the model and the
 //! store.
 
+pub mod scale;
+
 use crate::episode::{run_episode, EpisodeOptions};
 use anyhow::{Context, Result};
 use convoy_node::Shutdown;
+use convoy_scenario::Scenario;
+use convoy_sumo_bridge::generate::Generate;
 use convoy_sumo_bridge::{
     locate::SumoBinaries,
-    scenario::Scenario,
     traci::{self, constants, SumoProcess},
     world::VEHICLE_VARS,
 };

@@ -253,7 +253,7 @@ fn environment(
             seed = std::path::absolute(&plan.store)?.display().to_string();
         }
     }
-    let agents = a.agents.unwrap_or(opts.scenario.convoy.cavs);
+    let agents = a.agents.unwrap_or(opts.scenario.convoy.total());
     let env = [
         ("CONVOY_USER", user()),
         ("CONVOY_OUT", out.display().to_string()),
@@ -365,7 +365,7 @@ pub fn up(a: &FleetUpArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode
         )?),
         None => None,
     };
-    let agents = a.agents.unwrap_or(opts.scenario.convoy.cavs);
+    let agents = a.agents.unwrap_or(opts.scenario.convoy.total());
     eprintln!(
         "fleet {}: run {run}, {} agent replicas, router on {host_endpoint}",
         project.name,

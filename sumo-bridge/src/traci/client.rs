@@ -448,6 +448,57 @@ impl Client {
         Ok(block)
     }
 
+    /// Subscribes `vars` of every vehicle of `ids` (0xD4) in ONE message and, for each
+    /// whose flag is set, hands its speed and lane changes to us (lane change mode 0,
+    /// speed mode 0, in that order). Returns the immediate blocks in the order of `ids`.
+    /// The vehicles a step inserted thus cost one round trip, not three each.
+    pub fn adopt_vehicles(
+        &mut self,
+        ids: &[(&str, bool)],
+        vars: &[u8],
+    ) -> Result<Vec<SubscriptionResult>> {
+        if ids.is_empty() {
+            return Ok(Vec::new());
+        }
+        if vars.is_empty() {
+            return Err(TraciError::Malformed(
+                "subscribe with no variables: use unsubscribe".to_owned(),
+            ));
+        }
+        let n = var_count(vars)?;
+        let mut r = self.request(|w| {
+            for (id, take_over) in ids {
+                w.command(vehicle::SUBSCRIBE, |w| {
+                    w.f64(INVALID_DOUBLE)
+                        .f64(INVALID_DOUBLE)
+                        .string(id)
+                        .u8(n)
+                        .bytes(vars);
+                });
+                if *take_over {
+                    w.command(vehicle::SET, |w| {
+                        w.u8(vehicle_var::LANE_CHANGE_MODE).string(id).typed_i32(0);
+                    });
+                    w.command(vehicle::SET, |w| {
+                        w.u8(vehicle_var::SPEED_MODE).string(id).typed_i32(0);
+                    });
+                }
+            }
+        })?;
+        let mut blocks = Vec::with_capacity(ids.len());
+        for (id, take_over) in ids {
+            r.status()?.check(vehicle::SUBSCRIBE, id)?;
+            let block = r.subscription()?;
+            check_block(&block, vehicle::SUBSCRIBE, id)?;
+            blocks.push(block);
+            if *take_over {
+                r.status()?.check(vehicle::SET, id)?;
+                r.status()?.check(vehicle::SET, id)?;
+            }
+        }
+        Ok(blocks)
+    }
+
     /// Subscribe to vehicle variables (0xD4).
     pub fn subscribe_vehicle(&mut self, id: &str, vars: &[u8]) -> Result<SubscriptionResult> {
         self.subscribe(vehicle::SUBSCRIBE, id, vars)

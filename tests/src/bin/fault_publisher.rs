@@ -1,5 +1,8 @@
 //! Fault fixture: connects to a run's bus and publishes payloads that are not valid
-//! messages on the keys it is given. `convoy-fault-publisher ENDPOINT COUNT KEY...`
+//! messages on the keys it is given, `convoy-fault-publisher ENDPOINT COUNT KEY...`; or
+//! forges well-formed commands a CAV cannot reach, answering every perception of the
+//! vehicle it names, `convoy-fault-publisher forge ENDPOINT RUN VEH SECONDS` (teleports,
+//! not-a-number poses, sideways jumps, reversing, lane jumps in turn).
 
 use anyhow::{bail, Context, Result};
 use convoy_node::BusConfig;
@@ -9,6 +12,11 @@ use zenoh::Wait;
 fn main() -> Result<()> {
     convoy_node::bus::size_runtime();
     let args: Vec<String> = std::env::args().skip(1).collect();
+    if let [mode, endpoint, run, vehicle, seconds] = args.as_slice() {
+        if mode == "forge" {
+            return forge(endpoint, run, vehicle, seconds.parse().context("SECONDS")?);
+        }
+    }
     let [endpoint, count, keys @ ..] = args.as_slice() else {
         bail!("usage: convoy-fault-publisher ENDPOINT COUNT KEY...");
     };
@@ -34,6 +42,64 @@ fn main() -> Result<()> {
         std::thread::sleep(Duration::from_millis(5));
     }
     std::thread::sleep(Duration::from_millis(300));
+    let _ = session.close().wait();
+    Ok(())
+}
+
+/// Answers each perception of `vehicle` with a forged command of the same step.
+fn forge(endpoint: &str, run: &str, vehicle: &str, seconds: f64) -> Result<()> {
+    use convoy_proto::{decode, encode, keys, Command, Perception, RunId, VehicleId};
+    let run: RunId = run.parse().map_err(|e| anyhow::anyhow!("RUN: {e}"))?;
+    let id: VehicleId = vehicle.parse().map_err(|e| anyhow::anyhow!("VEH: {e}"))?;
+    let session = BusConfig::connect_to(endpoint).open()?;
+    let command_key = keys::command(&run, &id);
+    let (tx, rx) = std::sync::mpsc::channel::<Perception>();
+    let _sub = session
+        .declare_subscriber(keys::perception(&run, &id))
+        .callback(move |s| {
+            if let Ok(p) = decode::<Perception>(&s.payload().to_bytes()) {
+                let _ = tx.send(p);
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("subscribe: {e}"))?;
+    let end = std::time::Instant::now() + Duration::from_secs_f64(seconds);
+    let mut sent = 0u64;
+    while std::time::Instant::now() < end {
+        let Ok(p) = rx.recv_timeout(Duration::from_millis(100)) else {
+            continue;
+        };
+        let e = &p.ego;
+        let mut c = Command {
+            episode: p.episode,
+            step: p.step,
+            id: id.clone(),
+            x: e.x + e.speed * p.timing.dt,
+            y: e.y,
+            heading: 0.0,
+            lane: e.lane,
+            planned_speed: e.speed,
+            target_lane: e.lane,
+            target_speed: e.speed,
+            neighbours: Default::default(),
+            position_error: 0.0,
+            decision: None,
+            health: Default::default(),
+        };
+        match sent % 5 {
+            0 => c.x = e.x + 50.0,
+            1 => c.y = f64::NAN,
+            2 => c.y = e.y + 3.0,
+            3 => c.x = e.x - 5.0,
+            _ => c.lane = e.lane.saturating_add(2),
+        }
+        session
+            .put(command_key.as_str(), encode(&c))
+            .wait()
+            .map_err(|e| anyhow::anyhow!("put: {e}"))?;
+        sent += 1;
+    }
+    println!("forged {sent}");
     let _ = session.close().wait();
     Ok(())
 }

@@ -6,6 +6,12 @@
 //! interrupted evaluation resumes where it stopped. At the end: `eval.json`, `eval.md`
 //! and the speed distributions per density (the paper's Fig. 4).
 
+mod merge;
+mod table;
+
+pub use merge::{merge, shard_of, Shard};
+pub use table::{markdown, rows};
+
 use crate::fleet::last_error;
 use crate::grid::ChannelVariant;
 use crate::plots;
@@ -13,7 +19,8 @@ use crate::results::{round, Summary};
 use crate::status::StatusLine;
 use anyhow::{Context, Result};
 use convoy_node::Shutdown;
-use convoy_sumo_bridge::scenario::TaskName;
+use convoy_proto::TaskKind;
+
 use serde::Serialize;
 use std::collections::VecDeque;
 use std::io::Write;
@@ -25,7 +32,7 @@ use std::time::{Duration, Instant};
 /// What to evaluate.
 #[derive(Debug, Clone)]
 pub struct EvalOptions {
-    pub tasks: Vec<TaskName>,
+    pub tasks: Vec<TaskKind>,
     pub densities: Vec<u32>,
     pub seeds: Vec<u64>,
     /// Episodes at once.
@@ -41,6 +48,8 @@ pub struct EvalOptions {
     pub exe: PathBuf,
     /// The channel grid: every episode runs under each (one without a grid).
     pub channels: Vec<ChannelVariant>,
+    /// Only this part of the episodes (`--shard I/N`).
+    pub shard: Option<Shard>,
     /// A memory store each parallel slot gets its own copy of (fixed for the whole
     /// evaluation: `--memory-writeback never`); `None`: the runs' own setting.
     pub memory: Option<PathBuf>,
@@ -50,7 +59,7 @@ pub struct EvalOptions {
 /// One episode of the evaluation.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Episode {
-    pub task: TaskName,
+    pub task: TaskKind,
     pub env_vehicles: u32,
     pub seed: u64,
     /// Its channel of the grid (index into [`EvalOptions::channels`]) and that
@@ -335,136 +344,6 @@ fn run_one(
     result_of(e, summary, failure, false)
 }
 
-fn mean(xs: impl Iterator<Item = f64>) -> Option<f64> {
-    let (s, n) = xs.fold((0.0, 0u32), |(s, n), x| (s + x, n + 1));
-    (n > 0).then(|| s / f64::from(n))
-}
-
-/// The rows of the table: one per task, density and channel, in the order given.
-pub fn rows(
-    tasks: &[TaskName],
-    densities: &[u32],
-    channels: &[ChannelVariant],
-    results: &[EpisodeResult],
-) -> Vec<Row> {
-    let mut out = Vec::new();
-    for t in tasks {
-        for &n in densities {
-            for ch in channels {
-                let mine: Vec<&EpisodeResult> = results
-                    .iter()
-                    .filter(|r| {
-                        r.task == t.as_str() && r.env_vehicles == n && r.channel == ch.label
-                    })
-                    .collect();
-                let count = |o: &str| mine.iter().filter(|r| r.outcome == o).count() as u32;
-                let episodes = mine.len() as u32;
-                let successes = count("success");
-                let completions: Vec<u64> = mine
-                    .iter()
-                    .filter(|r| r.outcome == "success")
-                    .filter_map(|r| r.completion_step)
-                    .collect();
-                out.push(Row {
-                    task: t.as_str().to_owned(),
-                    env_vehicles: n,
-                    channel: (!ch.label.is_empty()).then(|| ch.clone()),
-                    episodes,
-                    success_rate: if episodes == 0 {
-                        0.0
-                    } else {
-                        round(f64::from(successes) / f64::from(episodes), 4)
-                    },
-                    successes,
-                    collisions: count("collision"),
-                    timeouts: count("timeout"),
-                    crashed: count("crashed"),
-                    mean_speed_mps: mean(mine.iter().filter_map(|r| r.mean_speed_mps))
-                        .map(|x| round(x, 3)),
-                    mean_position_error_m: mean(
-                        mine.iter().filter_map(|r| r.mean_position_error_m),
-                    )
-                    .map(|x| round(x, 3)),
-                    mean_completion_steps: mean(completions.iter().map(|&c| c as f64))
-                        .map(|x| round(x, 1)),
-                    max_completion_steps: completions.iter().copied().max(),
-                    fallbacks: mine.iter().map(|r| r.fallbacks).sum(),
-                    missed_commands: mine.iter().map(|r| r.missed_commands).sum(),
-                });
-            }
-        }
-    }
-    out
-}
-
-/// `eval.md`: the table, then the crashed episodes.
-pub fn markdown(r: &EvalReport) -> String {
-    let opt = |x: Option<f64>, d: usize| x.map_or("–".to_owned(), |x| format!("{x:.d$}"));
-    let seeds = match (r.seeds.first(), r.seeds.last()) {
-        (Some(a), Some(b)) if Some(r.seeds.len() as u64) == (b - a).checked_add(1) => {
-            format!("{a}-{b}")
-        }
-        _ => format!("{} seeds", r.seeds.len()),
-    };
-    let grid = r.rows.iter().any(|row| row.channel.is_some());
-    let (channel_head, channel_rule) = if grid {
-        (" channel |", "---|")
-    } else {
-        ("", "")
-    };
-    let mut s = format!(
-        "# convoy eval: {}, seeds {seeds}\n\nEvery episode: `convoy run {}`.\n\n| task | env. vehicles |{channel_head} episodes | success | collisions | timeouts | crashed | mean speed (m/s) | mean position error (m) | mean completion steps | max completion steps | fallbacks | missed commands |\n|---|---:|{channel_rule}---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
-        r.backend,
-        r.run_args.join(" ")
-    );
-    for row in &r.rows {
-        let channel = match (&row.channel, grid) {
-            (Some(c), _) => format!(" {} |", c.describe()),
-            (None, true) => " – |".to_owned(),
-            (None, false) => String::new(),
-        };
-        s.push_str(&format!(
-            "| {} | {} |{channel} {} | {:.1} % | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
-            row.task,
-            row.env_vehicles,
-            row.episodes,
-            row.success_rate * 100.0,
-            row.collisions,
-            row.timeouts,
-            row.crashed,
-            opt(row.mean_speed_mps, 2),
-            opt(row.mean_position_error_m, 3),
-            opt(row.mean_completion_steps, 1),
-            row.max_completion_steps
-                .map_or("–".to_owned(), |m| m.to_string()),
-            row.fallbacks,
-            row.missed_commands
-        ));
-    }
-    if !r.crashed.is_empty() {
-        s.push_str("\n## Crashed episodes\n\n");
-        for c in &r.crashed {
-            let channel = if c.channel.is_empty() {
-                String::new()
-            } else {
-                format!(", channel {}", c.channel)
-            };
-            s.push_str(&format!(
-                "- {} at {} env. vehicles{channel}, seed {}: {}\n",
-                c.task,
-                c.env_vehicles,
-                c.seed,
-                c.detail.as_deref().unwrap_or("no detail")
-            ));
-        }
-    }
-    if !r.complete {
-        s.push_str("\n**Incomplete**: interrupted before every episode ran; run the same command again to finish.\n");
-    }
-    s.push_str(&format!("\nWall time {:.0} s.\n", r.wall_time_s));
-    s
-}
-
 /// The progress bar on standard error.
 struct Bar {
     line: StatusLine,
@@ -533,6 +412,16 @@ pub fn eval(o: &EvalOptions, shutdown: &Shutdown) -> Result<EvalReport> {
                 }
             }
         }
+    }
+    // This shard's part: every N-th episode of the whole list, which every shard
+    // builds alike.
+    if let Some(shard) = o.shard {
+        all = all
+            .into_iter()
+            .enumerate()
+            .filter(|(i, _)| shard_of(*i, shard.count) == shard.index)
+            .map(|(_, e)| e)
+            .collect();
     }
     let mut results: Vec<EpisodeResult> = Vec::new();
     let mut queue = VecDeque::new();
@@ -658,72 +547,108 @@ pub fn eval(o: &EvalOptions, shutdown: &Shutdown) -> Result<EvalReport> {
             b.seed,
         ))
     });
-    let mut report = EvalReport {
-        complete: results.len() == all.len(),
-        backend: o.backend.clone(),
-        run_args: o.run_args.clone(),
-        seeds: o.seeds.clone(),
-        rows: rows(&o.tasks, &densities, &o.channels, &results),
-        crashed: results
-            .iter()
-            .filter(|r| r.outcome == "crashed")
-            .cloned()
-            .collect(),
-        wall_time_s: round(started.elapsed().as_secs_f64(), 1),
-        plots: Vec::new(),
+    let table = Table {
+        tasks: &o.tasks,
+        densities: &densities,
+        channels: &o.channels,
+        seeds: &o.seeds,
+        backend: &o.backend,
+        run_args: &o.run_args,
     };
-    let plot_dir = o.out.join("plots");
-    std::fs::create_dir_all(&plot_dir)?;
-    for t in &o.tasks {
-        let groups: Vec<(String, Vec<f64>)> = densities
-            .iter()
-            .map(|&n| {
-                let speeds = results
-                    .iter()
-                    .filter(|r| r.task == t.as_str() && r.env_vehicles == n)
-                    .filter_map(|r| r.mean_speed_mps)
-                    .collect();
-                (format!("{n} env. vehicles"), speeds)
-            })
-            .collect();
-        match plots::histogram(
-            &format!(
-                "Mean convoy speed per episode: {}, {}",
-                t.as_str(),
-                o.backend
-            ),
-            "mean convoy speed of an episode (m/s)",
-            &groups,
-            0.25,
-            &plot_dir.join(format!("speed_{}", t.as_str())),
-        ) {
-            Ok(files) => report.plots.extend(files),
-            Err(e) => bar.say(&format!(
-                "warning: cannot draw the speed plot of {}: {e:#}",
-                t.as_str()
-            )),
-        }
-    }
-    match crate::plots::loss_plots(&report.rows, &o.backend, &plot_dir) {
-        Ok(files) => report.plots.extend(files),
-        Err(e) => bar.say(&format!("warning: cannot draw the channel plots: {e:#}")),
-    }
-    let json = serde_json::to_string_pretty(&report)? + "\n";
-    std::fs::write(o.out.join("eval.json"), json)
-        .with_context(|| format!("cannot write {}", o.out.join("eval.json").display()))?;
-    std::fs::write(o.out.join("eval.md"), markdown(&report))
-        .with_context(|| format!("cannot write {}", o.out.join("eval.md").display()))?;
+    let complete = results.len() == all.len();
+    let report = table.write(&o.out, &results, complete, started, |m| bar.say(m))?;
     Ok(report)
 }
 
+/// What an evaluation's files are drawn from.
+#[derive(Debug, Clone, Copy)]
+pub struct Table<'a> {
+    pub tasks: &'a [TaskKind],
+    pub densities: &'a [u32],
+    pub channels: &'a [ChannelVariant],
+    pub seeds: &'a [u64],
+    pub backend: &'a str,
+    pub run_args: &'a [String],
+}
+
+impl Table<'_> {
+    /// Writes `eval.json`, `eval.md` and the plots of `results` into `out`.
+    pub fn write(
+        &self,
+        out: &Path,
+        results: &[EpisodeResult],
+        complete: bool,
+        started: Instant,
+        warn: impl Fn(&str),
+    ) -> Result<EvalReport> {
+        let mut report = EvalReport {
+            complete,
+            backend: self.backend.to_owned(),
+            run_args: self.run_args.to_vec(),
+            seeds: self.seeds.to_vec(),
+            rows: rows(self.tasks, self.densities, self.channels, results),
+            crashed: results
+                .iter()
+                .filter(|r| r.outcome == "crashed")
+                .cloned()
+                .collect(),
+            wall_time_s: round(started.elapsed().as_secs_f64(), 1),
+            plots: Vec::new(),
+        };
+        let plot_dir = out.join("plots");
+        std::fs::create_dir_all(&plot_dir)?;
+        for t in self.tasks {
+            let groups: Vec<(String, Vec<f64>)> = self
+                .densities
+                .iter()
+                .map(|&n| {
+                    let speeds = results
+                        .iter()
+                        .filter(|r| r.task == t.as_str() && r.env_vehicles == n)
+                        .filter_map(|r| r.mean_speed_mps)
+                        .collect();
+                    (format!("{n} env. vehicles"), speeds)
+                })
+                .collect();
+            match plots::histogram(
+                &format!(
+                    "Mean convoy speed per episode: {}, {}",
+                    t.as_str(),
+                    self.backend
+                ),
+                "mean convoy speed of an episode (m/s)",
+                &groups,
+                0.25,
+                &plot_dir.join(format!("speed_{}", t.as_str())),
+            ) {
+                Ok(files) => report.plots.extend(files),
+                Err(e) => warn(&format!(
+                    "warning: cannot draw the speed plot of {}: {e:#}",
+                    t.as_str()
+                )),
+            }
+        }
+        match crate::plots::loss_plots(&report.rows, self.backend, &plot_dir) {
+            Ok(files) => report.plots.extend(files),
+            Err(e) => warn(&format!("warning: cannot draw the channel plots: {e:#}")),
+        }
+        let json = serde_json::to_string_pretty(&report)? + "\n";
+        std::fs::write(out.join("eval.json"), json)
+            .with_context(|| format!("cannot write {}", out.join("eval.json").display()))?;
+        std::fs::write(out.join("eval.md"), markdown(&report))
+            .with_context(|| format!("cannot write {}", out.join("eval.md").display()))?;
+        Ok(report)
+    }
+}
+
 /// The tasks `--task` names: one, a list, or `all`.
-pub fn parse_tasks(text: &str) -> Result<Vec<TaskName>> {
+pub fn parse_tasks(text: &str) -> Result<Vec<TaskKind>> {
     if text == "all" {
-        return Ok(TaskName::ALL.to_vec());
+        return Ok(TaskKind::TASKS.to_vec());
     }
     let mut out = Vec::new();
     for name in text.split(',').map(str::trim) {
-        let t = TaskName::parse(name).with_context(|| {
+        let t = TaskKind::parse_task(name).with_context(|| {
             format!("unknown task {name:?}: use avoid, join, leave, escort or all")
         })?;
         if !out.contains(&t) {
@@ -747,7 +672,7 @@ mod tests {
         assert_eq!(parse_tasks("all").unwrap().len(), 4);
         assert_eq!(
             parse_tasks("join,leave,join").unwrap(),
-            vec![TaskName::Join, TaskName::Leave]
+            vec![TaskKind::Join, TaskKind::Leave]
         );
         assert!(parse_tasks("fly").is_err());
     }
@@ -787,7 +712,7 @@ mod tests {
             result("join", 20, "collision", Some(20.0), None),
         ];
         let rows = rows(
-            &[TaskName::Join],
+            &[TaskKind::Join],
             &[0, 20, 30],
             &[ChannelVariant::none()],
             &rs,

@@ -4,12 +4,11 @@
 //! only: positions, lanes and speed classes are drawn here with [`SplitMix64`], not by
 //! SUMO.
 
-use crate::rng::SplitMix64;
+pub mod channel;
+
 use convoy_proto::{Lane, RoadInfo, StepTiming, TaskKind, VehicleId};
 use serde::{Deserialize, Serialize};
-use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 /// Why a scenario could not be read or generated.
 #[derive(Debug, thiserror::Error)]
@@ -23,13 +22,6 @@ pub enum ScenarioError {
     Parse { path: PathBuf, message: String },
     #[error("invalid scenario: {0}")]
     Invalid(String),
-    #[error("cannot write {path}: {source}")]
-    Write {
-        path: PathBuf,
-        source: std::io::Error,
-    },
-    #[error("netconvert failed ({binary}): {message}")]
-    Netconvert { binary: PathBuf, message: String },
 }
 
 pub type Result<T> = std::result::Result<T, ScenarioError>;
@@ -75,12 +67,18 @@ impl Road {
     }
 }
 
-/// The convoy and its vehicles.
+/// The convoys and their vehicles: `convoys` convoys of `cavs` CAVs each, one behind
+/// the other, `gap` apart (beyond V2V range by default, so that they do not hear each
+/// other); convoy c holds `veh(c·cavs + 1)` … `veh((c + 1)·cavs)`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Convoy {
-    /// Number of CAVs, `veh1` … `vehN`.
+    /// CAVs per convoy.
     pub cavs: u32,
+    /// Convoys, each with its own lead and formation (1: the paper's one convoy).
+    pub convoys: u32,
+    /// From one convoy's front to the next convoy's rear, m.
+    pub gap: f64,
     /// Interlaced formation: odd vehicles in `lanes[0]`, even ones in `lanes[1]`.
     pub lanes: [Lane; 2],
     /// Front bumper of `veh1`, m.
@@ -104,6 +102,8 @@ impl Default for Convoy {
     fn default() -> Self {
         Self {
             cavs: 8,
+            convoys: 1,
+            gap: 120.0,
             lanes: [1, 0],
             rear_x: 50.0,
             spacing: 10.0,
@@ -126,17 +126,46 @@ pub struct Slot {
 }
 
 impl Convoy {
+    /// Every CAV of every convoy.
     pub fn ids(&self) -> Vec<VehicleId> {
-        (1..=self.cavs).map(VehicleId::cav).collect()
+        (1..=self.total()).map(VehicleId::cav).collect()
     }
 
-    /// Departure slots of the interlaced formation.
+    /// CAVs in all.
+    pub fn total(&self) -> u32 {
+        self.cavs.saturating_mul(self.convoys.max(1))
+    }
+
+    /// The CAVs of convoy `c` (0-based).
+    pub fn members(&self, c: u32) -> Vec<VehicleId> {
+        (c * self.cavs + 1..=(c + 1) * self.cavs)
+            .map(VehicleId::cav)
+            .collect()
+    }
+
+    /// The convoy of a CAV (0-based); `None` for an id that is none of the run's.
+    pub fn convoy_of(&self, id: &VehicleId) -> Option<u32> {
+        let n = id.cav_number()?;
+        (n >= 1 && n <= self.total()).then(|| (n - 1) / self.cavs.max(1))
+    }
+
+    /// From one convoy's rear to the next one's, m.
+    pub fn pitch(&self) -> f64 {
+        self.spacing / 2.0 * f64::from(self.cavs.saturating_sub(1)) + self.gap
+    }
+
+    /// Departure slots of the interlaced formation, convoy after convoy.
     pub fn slots(&self) -> Vec<Slot> {
-        (0..self.cavs)
-            .map(|i| Slot {
-                id: VehicleId::cav(i + 1),
-                lane: self.lanes[(i % 2) as usize],
-                x: self.rear_x + self.spacing / 2.0 * f64::from(i),
+        (0..self.total())
+            .map(|i| {
+                let (c, j) = (i / self.cavs, i % self.cavs);
+                Slot {
+                    id: VehicleId::cav(i + 1),
+                    lane: self.lanes[(j % 2) as usize],
+                    x: self.rear_x
+                        + f64::from(c) * self.pitch()
+                        + self.spacing / 2.0 * f64::from(j),
+                }
             })
             .collect()
     }
@@ -214,41 +243,36 @@ impl Default for RunSettings {
     }
 }
 
-/// The tasks a scenario file names (a CAV that has left is a state, not a task to give).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "lowercase")]
-pub enum TaskName {
-    #[default]
-    Avoid,
-    Join,
-    Leave,
-    Escort,
+/// The longest road a scenario may have, m (and the farthest position on it).
+pub const MAX_ROAD: f64 = 100_000.0;
+
+/// The least room an environment vehicle takes in its lane at insertion, m (its 4 m and
+/// SUMO's 5 m `minGap`).
+const MIN_ENV_PITCH: f64 = 9.0;
+
+/// `value` is finite and in `lo..=hi`, else an error naming `field` and the range.
+fn real(field: &str, value: f64, lo: f64, hi: f64, unit: &str) -> Result<()> {
+    if value.is_finite() && (lo..=hi).contains(&value) {
+        return Ok(());
+    }
+    let unit = if unit.is_empty() {
+        String::new()
+    } else {
+        format!(" {unit}")
+    };
+    Err(ScenarioError::Invalid(format!(
+        "{field} = {value}: use a finite number from {lo} to {hi}{unit}"
+    )))
 }
 
-impl TaskName {
-    pub const ALL: [TaskName; 4] = [
-        TaskName::Avoid,
-        TaskName::Join,
-        TaskName::Leave,
-        TaskName::Escort,
-    ];
-
-    pub fn kind(self) -> TaskKind {
-        match self {
-            TaskName::Avoid => TaskKind::Avoid,
-            TaskName::Join => TaskKind::Join,
-            TaskName::Leave => TaskKind::Leave,
-            TaskName::Escort => TaskKind::Escort,
-        }
+/// `value` is in `lo..=hi`, else an error naming `field` and the range.
+fn count(field: &str, value: u64, lo: u64, hi: u64) -> Result<()> {
+    if (lo..=hi).contains(&value) {
+        return Ok(());
     }
-
-    pub fn as_str(self) -> &'static str {
-        self.kind().as_str()
-    }
-
-    pub fn parse(name: &str) -> Option<TaskName> {
-        Self::ALL.into_iter().find(|t| t.as_str() == name)
-    }
+    Err(ScenarioError::Invalid(format!(
+        "{field} = {value}: use a whole number from {lo} to {hi}"
+    )))
 }
 
 /// An assignment a scenario schedules: `vehicle` takes `task` at `at_s`.
@@ -256,7 +280,8 @@ impl TaskName {
 #[serde(deny_unknown_fields)]
 pub struct Scheduled {
     pub vehicle: VehicleId,
-    pub task: TaskName,
+    #[serde(with = "convoy_proto::msg::task_name")]
+    pub task: TaskKind,
     /// Simulated time from step 0, s (the step that starts at or after it).
     #[serde(default)]
     pub at_s: f64,
@@ -268,7 +293,8 @@ pub struct Scheduled {
 #[serde(deny_unknown_fields, default)]
 pub struct TaskSettings {
     /// The task whose criterion ends the episode.
-    pub kind: TaskName,
+    #[serde(with = "convoy_proto::msg::task_name")]
+    pub kind: TaskKind,
     /// join: the joining CAV (default `veh1`); leave: the leaving CAV (default drawn from
     /// the seed).
     pub vehicle: Option<VehicleId>,
@@ -293,7 +319,7 @@ pub struct TaskSettings {
 impl Default for TaskSettings {
     fn default() -> Self {
         Self {
-            kind: TaskName::Avoid,
+            kind: TaskKind::Avoid,
             vehicle: None,
             at_s: 0.0,
             protected: VehicleId::cav(4),
@@ -325,23 +351,6 @@ pub struct Scenario {
     pub task: TaskSettings,
     /// The radio channel's faults (range only by default).
     pub channel: crate::channel::ChannelSettings,
-}
-
-/// An environment vehicle at insertion.
-#[derive(Debug, Clone, PartialEq)]
-pub struct EnvVehicle {
-    pub id: String,
-    pub lane: Lane,
-    pub x: f64,
-    pub max_speed: f64,
-}
-
-/// The files SUMO needs for one episode.
-#[derive(Debug, Clone)]
-pub struct SumoFiles {
-    pub net: PathBuf,
-    pub routes: PathBuf,
-    pub config: PathBuf,
 }
 
 impl Scenario {
@@ -383,8 +392,33 @@ impl Scenario {
         toml::to_string_pretty(self).unwrap_or_default()
     }
 
+    /// Makes room for every convoy: with several, the road and its first edge grow by
+    /// one convoy pitch per convoy beyond the first (every convoy finds the road the
+    /// first one has), and the environment traffic grows with the first edge unless it
+    /// was given. A road that already fits is left as it is.
+    pub fn fit_road(&mut self) {
+        let extra = self.convoy.pitch() * f64::from(self.convoy.convoys.max(1) - 1);
+        if extra <= 0.0 || self.goal_of(self.convoy.convoys - 1) <= self.road.length {
+            return;
+        }
+        let before = self.road.first_edge;
+        self.road.first_edge += extra;
+        self.road.length += extra;
+        if !self.traffic.env_vehicles_given {
+            let scaled = f64::from(self.traffic.env_vehicles) * self.road.first_edge / before;
+            self.traffic.env_vehicles = scaled.round() as u32;
+        }
+    }
+
+    /// Convoy `c`'s goal: `run.goal_x` for the first, as far beyond its start for each
+    /// next one (every convoy drives the same distance).
+    pub fn goal_of(&self, c: u32) -> f64 {
+        self.run.goal_x + f64::from(c) * self.convoy.pitch()
+    }
+
     /// Checks the ranges that would otherwise make SUMO or the loop misbehave.
     pub fn validate(&self) -> Result<()> {
+        self.check_ranges()?;
         let bad = |m: String| Err(ScenarioError::Invalid(m));
         let r = &self.road;
         if !(r.length > 0.0 && r.first_edge > 0.0 && r.first_edge < r.length) {
@@ -403,13 +437,30 @@ impl Scenario {
         if !(1..=999).contains(&c.cavs) {
             return bad(format!("convoy.cavs = {}: use 1 to 999", c.cavs));
         }
+        if !(1..=256).contains(&c.convoys) || c.total() > 1024 {
+            return bad(format!(
+                "convoy.convoys = {}: use 1 to 256, at most 1024 CAVs in all",
+                c.convoys
+            ));
+        }
+        if !(c.gap.is_finite() && c.gap >= 0.0) {
+            return bad(format!("convoy.gap = {}: a distance ≥ 0 m", c.gap));
+        }
+        if c.convoys > 1 && self.task.kind != TaskKind::Avoid {
+            return bad(format!(
+                "task.kind = {}: several convoys run the avoid task (join, leave and escort with one convoy)",
+                self.task.kind.as_str()
+            ));
+        }
         if c.lanes.iter().any(|&l| l >= r.lanes) {
             return bad(format!(
                 "convoy.lanes {:?} must be lanes of a {}-lane road",
                 c.lanes, r.lanes
             ));
         }
-        let front = c.rear_x + c.spacing / 2.0 * f64::from(c.cavs - 1);
+        let front = c.rear_x
+            + c.pitch() * f64::from(c.convoys - 1)
+            + c.spacing / 2.0 * f64::from(c.cavs - 1);
         if c.rear_x < c.length || front >= r.first_edge || c.spacing < 2.0 * c.length {
             return bad(format!(
                 "the convoy ({} m to {front} m, spacing {}) must fit on the first edge",
@@ -440,13 +491,110 @@ impl Scenario {
         if !(s.dt > 0.0 && s.dt <= 1.0) || s.decision_every == 0 || s.beacon_every == 0 {
             return bad("run.dt must be in (0, 1] s; decision_every and beacon_every ≥ 1".into());
         }
-        if s.max_steps == 0 || s.goal_x <= c.rear_x || s.goal_x > r.length {
-            return bad("run.goal_x must lie beyond the convoy on the road; max_steps ≥ 1".into());
+        let last_goal = self.goal_of(c.convoys - 1);
+        if s.max_steps == 0 || s.goal_x <= c.rear_x || last_goal > r.length {
+            return bad(format!(
+                "run.goal_x must lie beyond the convoy on the road (the last convoy's goal is {last_goal} m, the road {} m long); max_steps ≥ 1",
+                r.length
+            ));
         }
         self.channel
             .validate(&c.ids())
             .map_err(ScenarioError::Invalid)?;
         self.validate_task()
+    }
+
+    /// Every number of the file on its own: finite and in its range, the error naming
+    /// the field and the range. What the numbers mean together is [`Scenario::validate`]'s.
+    fn check_ranges(&self) -> Result<()> {
+        let (r, c, t, s, k) = (
+            &self.road,
+            &self.convoy,
+            &self.traffic,
+            &self.run,
+            &self.task,
+        );
+        let m = "m";
+        let mps = "m/s";
+        let mps2 = "m/s²";
+        let sec = "s";
+        real("road.length", r.length, 10.0, MAX_ROAD, m)?;
+        real("road.first_edge", r.first_edge, 1.0, MAX_ROAD, m)?;
+        real("road.lane_width", r.lane_width, 2.0, 6.0, m)?;
+        real("road.speed_limit", r.speed_limit, 1.0, 100.0, mps)?;
+        real("convoy.gap", c.gap, 0.0, 10_000.0, m)?;
+        real("convoy.rear_x", c.rear_x, 0.0, MAX_ROAD, m)?;
+        real("convoy.spacing", c.spacing, 1.0, 1_000.0, m)?;
+        real("convoy.max_speed", c.max_speed, 1.0, 100.0, mps)?;
+        real("convoy.depart_speed", c.depart_speed, 0.1, 100.0, mps)?;
+        real("convoy.length", c.length, 1.0, 30.0, m)?;
+        real("convoy.width", c.width, 0.5, 5.0, m)?;
+        real("convoy.decel", c.decel, 0.1, 100.0, mps2)?;
+        real(
+            "convoy.emergency_decel",
+            c.emergency_decel,
+            0.1,
+            100.0,
+            mps2,
+        )?;
+        for (i, [speed, p]) in t.max_speeds.iter().enumerate() {
+            real(
+                &format!("traffic.max_speeds[{i}] speed"),
+                *speed,
+                1.0,
+                100.0,
+                mps,
+            )?;
+            real(
+                &format!("traffic.max_speeds[{i}] probability"),
+                *p,
+                0.0,
+                1.0,
+                "",
+            )?;
+        }
+        real("traffic.min_clearance", t.min_clearance, 0.0, 1_000.0, m)?;
+        real(
+            "traffic.max_depart_delay",
+            t.max_depart_delay,
+            0.0,
+            3_600.0,
+            sec,
+        )?;
+        real("run.dt", s.dt, 0.001, 1.0, sec)?;
+        count("run.decision_every", u64::from(s.decision_every), 1, 10_000)?;
+        count("run.beacon_every", u64::from(s.beacon_every), 1, 10_000)?;
+        count("run.max_steps", s.max_steps, 1, 10_000_000)?;
+        real("run.goal_x", s.goal_x, 0.0, MAX_ROAD, m)?;
+        real("run.comm_range", s.comm_range, 1.0, 10_000.0, m)?;
+        real("run.perception_range", s.perception_range, 1.0, 10_000.0, m)?;
+        count("run.perception_max", s.perception_max as u64, 0, 64)?;
+        real("task.at_s", k.at_s, 0.0, 1e7, sec)?;
+        real("task.join_gap", k.join_gap, 0.0, 10_000.0, m)?;
+        real(
+            "task.position_tolerance",
+            k.position_tolerance,
+            1e-6,
+            1_000.0,
+            m,
+        )?;
+        real("task.d_safe", k.d_safe, 0.1, 1_000.0, m)?;
+        // What the road can hold: every environment vehicle needs its clearance (at
+        // least a vehicle and SUMO's gap) in its lane of the first edge.
+        if r.first_edge.is_finite() && (1..=8).contains(&r.lanes) {
+            let per_lane = (r.first_edge / t.min_clearance.max(MIN_ENV_PITCH)).floor();
+            let room = (per_lane * f64::from(r.lanes)) as u64;
+            count("traffic.env_vehicles", u64::from(t.env_vehicles), 0, room).map_err(|_| {
+                ScenarioError::Invalid(format!(
+                    "traffic.env_vehicles = {}: use at most {room} (what a {} m first edge of {} lanes holds at {} m clearance)",
+                    t.env_vehicles,
+                    r.first_edge,
+                    r.lanes,
+                    t.min_clearance.max(MIN_ENV_PITCH)
+                ))
+            })?;
+        }
+        Ok(())
     }
 
     fn validate_task(&self) -> Result<()> {
@@ -461,7 +609,7 @@ impl Scenario {
                 t.at_s
             ));
         }
-        if t.vehicle.is_some() && matches!(t.kind, TaskName::Avoid | TaskName::Escort) {
+        if t.vehicle.is_some() && matches!(t.kind, TaskKind::Avoid | TaskKind::Escort) {
             return bad(format!(
                 "task.vehicle names the joining or leaving CAV: {} has none (escort protects task.protected)",
                 t.kind.as_str()
@@ -474,7 +622,7 @@ impl Scenario {
             ));
         }
         let escort =
-            t.kind == TaskName::Escort || t.schedule.iter().any(|s| s.task == TaskName::Escort);
+            t.kind == TaskKind::Escort || t.schedule.iter().any(|s| s.task == TaskKind::Escort);
         if escort {
             if !known(&t.protected) {
                 return bad(format!(
@@ -496,7 +644,7 @@ impl Scenario {
                 ));
             }
         }
-        if t.kind == TaskName::Join {
+        if t.kind == TaskKind::Join {
             if t.join_lane >= self.road.lanes {
                 return bad(format!(
                     "task.join_lane {} is not a lane of the road",
@@ -542,7 +690,7 @@ impl Scenario {
     /// `convoy.rear_x` in `task.join_lane` and the others `task.join_gap` ahead.
     pub fn slots(&self) -> Vec<Slot> {
         let mut slots = self.convoy.slots();
-        if self.task.kind != TaskName::Join {
+        if self.task.kind != TaskKind::Join {
             return slots;
         }
         let joiner = self.task.joiner();
@@ -577,180 +725,6 @@ impl Scenario {
             delay: self.channel.delay,
         }
     }
-
-    /// The environment vehicles of `seed`: lanes uniform, positions uniform on the
-    /// first edge with at least `min_clearance` to any vehicle in the same lane.
-    pub fn env_vehicles(&self, seed: u64) -> Result<Vec<EnvVehicle>> {
-        let t = &self.traffic;
-        let mut rng = SplitMix64::new(seed ^ 0x0C0A_0E5E_ED00_0001);
-        let mut taken: Vec<(Lane, f64)> = self.slots().iter().map(|s| (s.lane, s.x)).collect();
-        let length = 4.0;
-        let mut out = Vec::with_capacity(t.env_vehicles as usize);
-        for i in 0..t.env_vehicles {
-            let mut placed = None;
-            for _ in 0..10_000 {
-                let lane = rng.below(u64::from(self.road.lanes)) as Lane;
-                let x = length + rng.next_f64() * (self.road.first_edge - length - 1.0);
-                let free = taken
-                    .iter()
-                    .all(|&(l, other)| l != lane || (other - x).abs() >= t.min_clearance);
-                if free {
-                    placed = Some((lane, x));
-                    break;
-                }
-            }
-            let Some((lane, x)) = placed else {
-                return Err(ScenarioError::Invalid(format!(
-                    "cannot place {} environment vehicles {} m apart on a {} m, {}-lane edge",
-                    t.env_vehicles, t.min_clearance, self.road.first_edge, self.road.lanes
-                )));
-            };
-            let draw = rng.next_f64();
-            let mut acc = 0.0;
-            let mut max_speed = t.max_speeds.last().map_or(20.0, |p| p[0]);
-            for p in &t.max_speeds {
-                acc += p[1];
-                if draw < acc {
-                    max_speed = p[0];
-                    break;
-                }
-            }
-            taken.push((lane, x));
-            out.push(EnvVehicle {
-                id: format!("env{i}"),
-                lane,
-                x: (x * 100.0).round() / 100.0,
-                max_speed,
-            });
-        }
-        out.sort_by(|a, b| a.x.total_cmp(&b.x).then(a.lane.cmp(&b.lane)));
-        Ok(out)
-    }
-
-    /// Writes the network (once per directory) and the routes and configuration of
-    /// `seed` into `dir`.
-    pub fn write_sumo_files(&self, dir: &Path, seed: u64, netconvert: &Path) -> Result<SumoFiles> {
-        let write = |path: PathBuf, text: &str| -> Result<PathBuf> {
-            std::fs::write(&path, text).map_err(|source| ScenarioError::Write {
-                path: path.clone(),
-                source,
-            })?;
-            Ok(path)
-        };
-        std::fs::create_dir_all(dir).map_err(|source| ScenarioError::Write {
-            path: dir.to_owned(),
-            source,
-        })?;
-        let r = &self.road;
-        let nodes = write(
-            dir.join("road.nod.xml"),
-            &format!(
-                "<nodes>\n  <node id=\"n0\" x=\"0\" y=\"0\"/>\n  <node id=\"n1\" x=\"{}\" y=\"0\"/>\n  <node id=\"n2\" x=\"{}\" y=\"0\"/>\n</nodes>\n",
-                r.first_edge, r.length
-            ),
-        )?;
-        let edge = |id: &str, from: &str, to: &str| {
-            format!(
-                "  <edge id=\"{id}\" from=\"{from}\" to=\"{to}\" numLanes=\"{}\" speed=\"{}\" width=\"{}\" spreadType=\"center\"/>\n",
-                r.lanes, r.speed_limit, r.lane_width
-            )
-        };
-        let edges = write(
-            dir.join("road.edg.xml"),
-            &format!(
-                "<edges>\n{}{}</edges>\n",
-                edge("e0", "n0", "n1"),
-                edge("e1", "n1", "n2")
-            ),
-        )?;
-        let net = dir.join("road.net.xml");
-        let output = Command::new(netconvert)
-            .arg("--node-files")
-            .arg(&nodes)
-            .arg("--edge-files")
-            .arg(&edges)
-            .arg("--output-file")
-            .arg(&net)
-            .args([
-                "--offset.disable-normalization",
-                "true",
-                "--no-turnarounds",
-                "true",
-                "--no-warnings",
-                "true",
-            ])
-            .output()
-            .map_err(|e| ScenarioError::Netconvert {
-                binary: netconvert.to_owned(),
-                message: e.to_string(),
-            })?;
-        if !output.status.success() {
-            return Err(ScenarioError::Netconvert {
-                binary: netconvert.to_owned(),
-                message: String::from_utf8_lossy(&output.stderr).trim().to_owned(),
-            });
-        }
-        let routes = write(
-            dir.join(format!("seed{seed}.rou.xml")),
-            &self.routes_xml(seed)?,
-        )?;
-        let config = write(
-            dir.join(format!("seed{seed}.sumocfg")),
-            &format!(
-                "<configuration>\n  <input>\n    <net-file value=\"{}\"/>\n    <route-files value=\"{}\"/>\n  </input>\n  <time>\n    <step-length value=\"{}\"/>\n  </time>\n  <processing>\n    <max-depart-delay value=\"{}\"/>\n    <eager-insert value=\"true\"/>\n    <collision.action value=\"none\"/>\n    <time-to-teleport value=\"-1\"/>\n    <lanechange.duration value=\"1.5\"/>\n  </processing>\n  <random_number>\n    <seed value=\"{seed}\"/>\n  </random_number>\n  <report>\n    <no-warnings value=\"true\"/>\n    <no-step-log value=\"true\"/>\n    <duration-log.disable value=\"true\"/>\n  </report>\n</configuration>\n",
-                file_name(&net),
-                file_name(&routes),
-                self.run.dt,
-                self.traffic.max_depart_delay
-            ),
-        )?;
-        Ok(SumoFiles {
-            net,
-            routes,
-            config,
-        })
-    }
-
-    /// The route file of `seed`: vehicle types, the CAVs, the environment vehicles.
-    pub fn routes_xml(&self, seed: u64) -> Result<String> {
-        let c = &self.convoy;
-        let mut xml = String::from("<routes>\n");
-        let _ = writeln!(
-            xml,
-            "  <vType id=\"cav\" length=\"{}\" width=\"{}\" maxSpeed=\"{}\" accel=\"1.0\" decel=\"{}\" emergencyDecel=\"{}\" sigma=\"0\" tau=\"0.025\" minGap=\"0\" lcKeepRight=\"0\" color=\"yellow\"/>",
-            c.length, c.width, c.max_speed, c.decel, c.emergency_decel
-        );
-        for [speed, _] in &self.traffic.max_speeds {
-            let _ = writeln!(
-                xml,
-                "  <vType id=\"env{speed}\" carFollowModel=\"IDM\" length=\"4\" width=\"1.8\" accel=\"5\" decel=\"5\" minGap=\"5\" sigma=\"0.5\" maxSpeed=\"{speed}\" lcCooperative=\"0.2\" lcStrategic=\"0\" lcSpeedGain=\"0\" lcKeepRight=\"0\" color=\"red\"/>"
-            );
-        }
-        let _ = writeln!(xml, "  <route id=\"road\" edges=\"e0 e1\"/>");
-        for s in self.slots() {
-            let _ = writeln!(
-                xml,
-                "  <vehicle id=\"{}\" type=\"cav\" route=\"road\" depart=\"0\" departPos=\"{}\" departLane=\"{}\" departSpeed=\"{}\"/>",
-                s.id, s.x, s.lane, c.depart_speed
-            );
-        }
-        for v in self.env_vehicles(seed)? {
-            let _ = writeln!(
-                xml,
-                "  <vehicle id=\"{}\" type=\"env{}\" route=\"road\" depart=\"0\" departPos=\"{}\" departLane=\"{}\" departSpeed=\"max\"/>",
-                v.id, v.max_speed, v.x, v.lane
-            );
-        }
-        xml.push_str("</routes>\n");
-        Ok(xml)
-    }
-}
-
-/// A path's file name: SUMO resolves the config's paths relative to the config.
-fn file_name(path: &Path) -> String {
-    path.file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default()
 }
 
 #[cfg(test)]
@@ -782,29 +756,6 @@ mod tests {
     }
 
     #[test]
-    fn environment_depends_on_the_seed_only() {
-        let mut s = Scenario::default();
-        s.traffic.env_vehicles = 40;
-        let a = s.env_vehicles(3).unwrap();
-        assert_eq!(a, s.env_vehicles(3).unwrap());
-        assert_ne!(a, s.env_vehicles(4).unwrap());
-        assert_eq!(a.len(), 40);
-        for v in &a {
-            assert!(v.x >= 4.0 && v.x < 700.0 && v.lane < 3);
-            for w in &a {
-                if v.id != w.id && v.lane == w.lane {
-                    assert!((v.x - w.x).abs() >= 24.99, "{v:?} {w:?}");
-                }
-            }
-            for c in s.convoy.slots() {
-                assert!(c.lane != v.lane || (c.x - v.x).abs() >= 24.99);
-            }
-        }
-        s.traffic.env_vehicles = 1000;
-        assert!(s.env_vehicles(1).is_err());
-    }
-
-    #[test]
     fn round_trips_through_toml() {
         let mut s = Scenario::default();
         s.traffic.env_vehicles = 30;
@@ -826,5 +777,62 @@ mod tests {
         let given = Scenario::from_toml("[traffic]\nenv_vehicles = 20\n").unwrap();
         assert!(given.traffic.env_vehicles_given);
         assert!(!Scenario::default().traffic.env_vehicles_given);
+    }
+
+    #[test]
+    fn every_number_is_finite_and_in_its_range_with_the_field_named() {
+        // Each case: one bad value, the field the error must name. TOML has nan and
+        // inf literals, so a file can say them.
+        let cases = [
+            ("[run]\ncomm_range = nan", "run.comm_range"),
+            ("[run]\ncomm_range = -5.0", "run.comm_range"),
+            ("[run]\nperception_range = inf", "run.perception_range"),
+            ("[run]\nperception_max = 100000", "run.perception_max"),
+            ("[run]\ngoal_x = nan", "run.goal_x"),
+            ("[run]\ndt = nan", "run.dt"),
+            ("[run]\nbeacon_every = 0", "run.beacon_every"),
+            ("[run]\ndecision_every = 4000000000", "run.decision_every"),
+            ("[run]\nmax_steps = 0", "run.max_steps"),
+            (
+                "[traffic]\nenv_vehicles = 4000000000",
+                "traffic.env_vehicles",
+            ),
+            ("[traffic]\nenv_vehicles = 85", "traffic.env_vehicles"),
+            ("[traffic]\nmin_clearance = nan", "traffic.min_clearance"),
+            (
+                "[traffic]\nmax_depart_delay = inf",
+                "traffic.max_depart_delay",
+            ),
+            (
+                "[traffic]\nmax_speeds = [[nan, 1.0]]",
+                "traffic.max_speeds[0] speed",
+            ),
+            ("[road]\nlength = nan", "road.length"),
+            ("[road]\nspeed_limit = inf", "road.speed_limit"),
+            ("[road]\nlane_width = 1.0", "road.lane_width"),
+            ("[convoy]\nmax_speed = nan", "convoy.max_speed"),
+            ("[convoy]\nlength = 0.0", "convoy.length"),
+            ("[convoy]\nwidth = nan", "convoy.width"),
+            ("[convoy]\nspacing = inf", "convoy.spacing"),
+            ("[convoy]\ngap = -1.0", "convoy.gap"),
+            ("[convoy]\ndecel = nan", "convoy.decel"),
+            ("[task]\nd_safe = nan", "task.d_safe"),
+            (
+                "[task]\nposition_tolerance = inf",
+                "task.position_tolerance",
+            ),
+            ("[channel]\nloss = nan", "channel.loss"),
+        ];
+        for (text, field) in cases {
+            let e = Scenario::from_toml(text).unwrap_err().to_string();
+            assert!(e.contains(field), "{text:?}: {e}");
+            assert!(e.contains("use "), "{text:?} must say what to use: {e}");
+            assert!(!e.contains('\n'), "one line: {e}");
+        }
+        // The road's capacity grows with it: 84 vehicles fit the default first edge.
+        assert!(Scenario::from_toml("[traffic]\nenv_vehicles = 84").is_ok());
+        // A task that is a state, not a task, is refused by name.
+        let e = Scenario::from_toml("[task]\nkind = \"left\"").unwrap_err();
+        assert!(e.to_string().contains("unknown task"), "{e}");
     }
 }
