@@ -170,22 +170,6 @@ impl AgentBus {
                 .wait()
                 .map_err(zerr)?,
         );
-        let (tx, n) = (inbox.sender(), samples.clone());
-        subs.push(
-            session
-                .liveliness()
-                .declare_subscriber(keys::agents_alive(run))
-                .callback(move |s| {
-                    n.fetch_add(1, Ordering::Relaxed);
-                    if s.kind() == SampleKind::Delete {
-                        if let Some(id) = keys::vehicle_of(s.key_expr().as_str()) {
-                            let _ = tx.send(Event::PeerGone(id));
-                        }
-                    }
-                })
-                .wait()
-                .map_err(zerr)?,
-        );
         let tx = inbox.sender();
         subs.push(
             session
@@ -290,6 +274,34 @@ impl AgentBus {
             .wait()
             .map_err(zerr)?;
         self.token = Some(token);
+        Ok(())
+    }
+
+    /// Watches the liveliness of `peers` (this CAV's convoy): one whose token goes is
+    /// forgotten at once ([`Event::PeerGone`]). One token key each, not every agent's:
+    /// with a wildcard, N agents starting together make the router deliver N² token
+    /// declarations, which at 256 agents on 2 cores kept some of them from coming up.
+    /// A peer of another convoy that goes silent leaves the graph by its age and the
+    /// rosters by the bridge's own liveliness view.
+    pub fn watch_peers(&mut self, peers: &[VehicleId]) -> Result<(), BusError> {
+        for peer in peers.iter().filter(|p| **p != self.id) {
+            let (tx, n) = (self.inbox.sender(), self.samples.clone());
+            let sub = self
+                .session
+                .liveliness()
+                .declare_subscriber(keys::agent_alive(&self.run, peer))
+                .callback(move |s| {
+                    n.fetch_add(1, Ordering::Relaxed);
+                    if s.kind() == SampleKind::Delete {
+                        if let Some(id) = keys::vehicle_of(s.key_expr().as_str()) {
+                            let _ = tx.send(Event::PeerGone(id));
+                        }
+                    }
+                })
+                .wait()
+                .map_err(zerr)?;
+            self._subscribers.push(sub);
+        }
         Ok(())
     }
 

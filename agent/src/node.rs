@@ -146,6 +146,17 @@ pub fn run(
         .and_then(|i| fleet.start_x.get(i).copied())
         .unwrap_or(0.0);
     bus.use_cells(fleet.comm_range, start_x)?;
+    let members: Vec<VehicleId> = match cfg.id.cav_number() {
+        Some(n) if fleet.convoy_cavs > 0 => {
+            let first = (n - 1) / fleet.convoy_cavs * fleet.convoy_cavs + 1;
+            (first..first + fleet.convoy_cavs)
+                .map(VehicleId::cav)
+                .filter(|v| fleet.cavs.contains(v))
+                .collect()
+        }
+        _ => fleet.cavs.clone(),
+    };
+    bus.watch_peers(&members)?;
     if let Some(m) = &cfg.memory {
         let client = MemoryClient::new(bus.session().clone(), cfg.run.clone(), m.timeout);
         backend.use_examples(Box::new(MemoryExamples::new(client, m.few_shot)));

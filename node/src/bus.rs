@@ -125,6 +125,24 @@ impl BusConfig {
                 // LEASE_MS, not Zenoh's default 10 s.
                 set(&mut c, "transport/link/tx/lease", LEASE_MS.to_string())?;
                 set(&mut c, "transport/link/tx/keep_alive", "4".to_owned())?;
+                // Hundreds of processes start at once: the one they connect to may
+                // refuse some of them for a moment (a full accept queue), so keep
+                // trying for 30 s, then fail with a clear error (a client's default
+                // is one try). A listener takes that many handshakes at a time.
+                set(&mut c, "connect/timeout_ms", "30000".to_owned())?;
+                set(&mut c, "connect/exit_on_failure", "true".to_owned())?;
+                set(
+                    &mut c,
+                    "connect/retry",
+                    "{period_init_ms: 100, period_max_ms: 1000, period_increase_factor: 2}"
+                        .to_owned(),
+                )?;
+                set(
+                    &mut c,
+                    "transport/unicast/accept_pending",
+                    "2048".to_owned(),
+                )?;
+                set(&mut c, "transport/unicast/max_sessions", "4096".to_owned())?;
                 if self.listen.is_empty() && self.mode.as_deref() != Some("client") {
                     set(
                         &mut c,

@@ -24,6 +24,9 @@ use std::time::{Duration, Instant};
 /// What `convoy bench loop --json` prints.
 #[derive(Debug, Serialize)]
 pub struct LoopBench {
+    /// The bus's security mode: `insecure` (unauthenticated Zenoh) until the security
+    /// issue's mutual TLS lands.
+    pub security: String,
     pub cavs: u32,
     pub steps: u64,
     pub closed_loop_steps_per_s: f64,
@@ -67,6 +70,7 @@ pub fn loop_bench(out: &Path, sumo: Option<PathBuf>, shutdown: &Shutdown) -> Res
     }
     let bare = bare_sumo(&base, steps, &out.join("bare-sumo"), sumo.as_deref())?;
     Ok(LoopBench {
+        security: "insecure".to_owned(),
         cavs: base.convoy.cavs,
         steps,
         closed_loop_steps_per_s: rates[0],

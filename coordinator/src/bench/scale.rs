@@ -45,7 +45,7 @@ pub struct Fit {
     pub slope: f64,
     pub intercept: f64,
     pub r2: f64,
-    /// y − fit, per N in the order of `runs`.
+    /// y − fit, per N in the order of `runs` (those that stepped).
     pub residuals: Vec<f64>,
 }
 
@@ -249,7 +249,12 @@ pub fn scale_bench(
             step_ms_p50: s.step_ms_p50,
             step_ms_p99: s.step_ms_p99,
             messages_per_cav_step: s.messages_per_cav_step,
-            cpu_ms_per_step: round(cpu / s.steps.max(1) as f64, 3),
+            // No steps, no cost per step (the start-up's CPU is not a step's).
+            cpu_ms_per_step: if s.steps == 0 {
+                0.0
+            } else {
+                round(cpu / s.steps as f64, 3)
+            },
             rss_mb_per_agent: round(rss.per_agent, 1),
             rss_mb_total: round(rss.total, 1),
         });
@@ -258,14 +263,17 @@ pub fn scale_bench(
             s.verdict, s.steps, s.steps_per_s
         );
     }
+    // The fit and the plot are over the runs that stepped (one that never came up has
+    // no step time).
+    let stepped: Vec<&ScaleRun> = runs.iter().filter(|r| r.steps > 0).collect();
     let points = |f: fn(&ScaleRun) -> f64| -> Vec<(f64, f64)> {
-        runs.iter().map(|r| (f64::from(r.cavs), f(r))).collect()
+        stepped.iter().map(|r| (f64::from(r.cavs), f(r))).collect()
     };
     let step_fit = fit(&points(|r| r.step_ms_p50));
     let msg_fit = fit(&points(|r| r.messages_per_cav_step));
     let line = |f: &Fit, label: &str, color: usize| Line {
         label: label.to_owned(),
-        points: runs
+        points: stepped
             .iter()
             .map(|r| {
                 let x = f64::from(r.cavs);
