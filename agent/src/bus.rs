@@ -3,8 +3,8 @@
 
 use convoy_node::{bus, BusConfig, BusError, Inbox, Malformed};
 use convoy_proto::{
-    decode, encode, keys, Claim, ClaimReply, Command, Control, Fleet, Perception, Ready, RunId,
-    V2v, VehicleId,
+    caps, decode_within, encode, keys, Claim, ClaimReply, Command, Control, Fleet, Perception,
+    Ready, RunId, V2v, VehicleId,
 };
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -113,7 +113,7 @@ pub fn claim(
             let Ok(sample) = reply.result() else {
                 continue;
             };
-            match decode::<ClaimReply>(&sample.payload().to_bytes()) {
+            match decode_within::<ClaimReply>(&sample.payload().to_bytes(), caps::CLAIM) {
                 Ok(ClaimReply::Wait(why)) => {
                     if !said_wait {
                         tracing::info!(%why, "claim: waiting");
@@ -144,7 +144,7 @@ impl AgentBus {
                 .declare_subscriber(keys::perception(run, id))
                 .callback(move |s| {
                     n.fetch_add(1, Ordering::Relaxed);
-                    match decode::<Perception>(&s.payload().to_bytes()) {
+                    match decode_within::<Perception>(&s.payload().to_bytes(), caps::PERCEPTION) {
                         Ok(p) => {
                             let _ = tx.send(Event::Perception(Box::new(p)));
                         }
@@ -160,7 +160,7 @@ impl AgentBus {
                 .declare_subscriber(keys::control(run))
                 .callback(move |s| {
                     n.fetch_add(1, Ordering::Relaxed);
-                    match decode::<Control>(&s.payload().to_bytes()) {
+                    match decode_within::<Control>(&s.payload().to_bytes(), caps::CONTROL) {
                         Ok(c) => {
                             let _ = tx.send(Event::Control(c));
                         }
@@ -223,10 +223,12 @@ impl AgentBus {
                 .map_err(zerr)?;
             while let Ok(reply) = replies.recv() {
                 match reply.result() {
-                    Ok(sample) => match decode::<Fleet>(&sample.payload().to_bytes()) {
-                        Ok(f) => return Ok(Some(f)),
-                        Err(e) => self.malformed.count(sample.key_expr().as_str(), &e),
-                    },
+                    Ok(sample) => {
+                        match decode_within::<Fleet>(&sample.payload().to_bytes(), caps::FLEET) {
+                            Ok(f) => return Ok(Some(f)),
+                            Err(e) => self.malformed.count(sample.key_expr().as_str(), &e),
+                        }
+                    }
                     Err(e) => tracing::debug!(?e, "fleet query error reply"),
                 }
             }
@@ -349,7 +351,7 @@ impl AgentBus {
                     if sender == me {
                         return;
                     }
-                    match decode::<V2v>(&s.payload().to_bytes()) {
+                    match decode_within::<V2v>(&s.payload().to_bytes(), caps::BEACON) {
                         Ok(v) => {
                             let from = match &v {
                                 V2v::Hello(id) => id,

@@ -21,12 +21,38 @@ struct Round {
     roster: Vec<VehicleId>,
 }
 
+/// The steps a beacon may be of, at the perception of `step` in `episode`: from
+/// `step − delay − every` (a round the channel still holds back) to `step + 1 + every`
+/// (the next beacon of a peer that already has the next perception, sent with its
+/// command), or the first beacon steps of the next episode.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Window {
+    pub episode: u32,
+    pub step: u64,
+    pub delay: u64,
+    pub every: u64,
+}
+
+impl Window {
+    pub fn admits(&self, b: &Beacon) -> bool {
+        if b.episode == self.episode {
+            let oldest = self.step.saturating_sub(self.delay + self.every);
+            b.step >= oldest && b.step <= self.step.saturating_add(self.every + 1)
+        } else {
+            Some(b.episode) == self.episode.checked_add(1) && b.step <= self.every + 1
+        }
+    }
+}
+
 /// Beacons between Zenoh and the peer table.
 #[derive(Debug, Clone, Default)]
 pub struct Gate {
     round: Option<Round>,
     held: Vec<Beacon>,
     discarded: u64,
+    /// The protocol's window at the present perception (`None` before the first).
+    window: Option<Window>,
+    out_of_window: u64,
 }
 
 impl Gate {
@@ -39,9 +65,24 @@ impl Gate {
         self.discarded
     }
 
+    /// Beacons ignored so far for a step outside the protocol's window.
+    pub fn out_of_window(&self) -> u64 {
+        self.out_of_window
+    }
+
+    /// The window of the perception being handled: beacons outside it are ignored, not
+    /// held (a far-future one would otherwise sit in the hold, or push real ones out).
+    pub fn set_window(&mut self, w: Window) {
+        self.window = Some(w);
+    }
+
     /// A beacon that just arrived: `Some` if the delivered round admits it, `None` if
     /// it is held for a later round or discarded.
     pub fn offer(&mut self, b: Beacon) -> Option<Beacon> {
+        if self.window.is_some_and(|w| !w.admits(&b)) {
+            self.out_of_window += 1;
+            return None;
+        }
         match &self.round {
             Some(r) if (b.episode, b.step) == (r.episode, r.sent) => {
                 if r.roster.contains(&b.id) {
@@ -154,5 +195,47 @@ mod tests {
         next.episode = 2;
         assert!(g.offer(next).is_none());
         assert_eq!(ids(&g.deliver(2, 0, &[VehicleId::cav(2)])), [2]);
+    }
+
+    #[test]
+    fn beacons_outside_the_protocols_window_are_ignored_not_held() {
+        let mut g = Gate::new();
+        g.set_window(Window {
+            episode: 0,
+            step: 40,
+            delay: 2,
+            every: 4,
+        });
+        // In the window: a delayed round (34 = 40 − 2 − 4), the present one, the next
+        // (up to 45: a peer a step ahead sends it with its command).
+        for step in [34, 40, 44, 45] {
+            assert!(g.offer(beacon(2, step)).is_none());
+        }
+        assert_eq!(g.out_of_window(), 0);
+        // Too old, too far ahead, another episode, the next episode's later steps.
+        let mut next_episode = beacon(2, 0);
+        next_episode.episode = 1;
+        let mut far_episode = beacon(2, 0);
+        far_episode.episode = u32::MAX;
+        let mut later_next = beacon(2, 8);
+        later_next.episode = 1;
+        for b in [
+            beacon(2, 33),
+            beacon(2, 46),
+            beacon(2, u64::MAX),
+            far_episode,
+            later_next,
+        ] {
+            assert!(g.offer(b).is_none());
+        }
+        assert_eq!(g.out_of_window(), 5);
+        assert!(g.offer(next_episode).is_none());
+        assert_eq!(
+            g.out_of_window(),
+            5,
+            "the next episode's first beacon is held"
+        );
+        // The held in-window beacon of step 44 is delivered with its round.
+        assert_eq!(ids(&g.deliver(0, 44, &[VehicleId::cav(2)])), [2]);
     }
 }

@@ -5,7 +5,7 @@
 
 use crate::brain::Brain;
 use crate::bus::{AgentBus, Event};
-use crate::gate::Gate;
+use crate::gate::{Gate, Window};
 use crate::memory::MemoryExamples;
 use crate::params::Params;
 use crate::peers::PeerTable;
@@ -172,6 +172,7 @@ pub fn run(
         stale: Vec::new(),
         lost: Lost::default(),
         early_beacon: None,
+        constants: None,
         start_x,
         cfg,
         bus,
@@ -198,6 +199,8 @@ struct Agent {
     early_beacon: Option<(u32, u64)>,
     /// The departure x: where this CAV says hello before its first perception.
     start_x: f64,
+    /// The run's timing and road, from the first perception.
+    constants: Option<(convoy_proto::StepTiming, convoy_proto::RoadInfo)>,
 }
 
 /// Since when the coordinator's or the bridge's token has been gone, and whether this
@@ -457,14 +460,38 @@ impl Agent {
         backend: &mut dyn Backend,
         next: &mut Option<Box<Perception>>,
     ) -> Result<Flow, AgentError> {
-        if let Some(ours) = self.cfg.beacon_every {
-            if ours != p.timing.beacon_every {
-                return Err(AgentError::BeaconMismatch {
-                    ours,
-                    bridge: p.timing.beacon_every,
-                });
+        // The run's constants come with the first perception (a mismatch with this
+        // agent's own flags is a configuration error); a later perception that changes
+        // them, or one of another CAV, is refused and counted, not obeyed.
+        match &self.constants {
+            None => {
+                if let Some(ours) = self.cfg.beacon_every {
+                    if ours != p.timing.beacon_every {
+                        return Err(AgentError::BeaconMismatch {
+                            ours,
+                            bridge: p.timing.beacon_every,
+                        });
+                    }
+                }
+                self.constants = Some((p.timing.clone(), p.road.clone()));
             }
+            Some((timing, road))
+                if *timing != p.timing || *road != p.road || p.ego.id != self.cfg.id =>
+            {
+                self.health.perceptions_refused += 1;
+                if self.health.perceptions_refused == 1 {
+                    warn!(vehicle = %self.cfg.id, step = p.step, ego = %p.ego.id, "perception refused: it changes the run's constants or is another CAV's (logged once)");
+                }
+                return Ok(Flow::Continue);
+            }
+            Some(_) => {}
         }
+        self.gate.set_window(Window {
+            episode: p.episode,
+            step: p.step,
+            delay: u64::from(p.timing.delay),
+            every: u64::from(p.timing.beacon_every.max(1)),
+        });
         if self.episode != Some(p.episode) {
             self.episode = Some(p.episode);
             self.brain.reset(&p.ego);
@@ -553,6 +580,7 @@ impl Agent {
         });
         self.health.malformed_dropped = self.bus.malformed.get();
         self.health.beacons_discarded = self.gate.discarded();
+        self.health.beacons_out_of_window = self.gate.out_of_window();
         self.health.samples = self.bus.samples();
         self.bus.send_command(&Command {
             episode: p.episode,

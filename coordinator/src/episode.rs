@@ -13,7 +13,7 @@ use anyhow::{Context, Result};
 use convoy_config::GraphTerm;
 use convoy_memory_client::MemoryClient;
 use convoy_node::{bus, BusConfig, Inbox, Malformed, Shutdown};
-use convoy_proto::{decode, encode, keys, Control, RunId, StepReport, Verdict};
+use convoy_proto::{caps, decode_within, encode, keys, Control, RunId, StepReport, Verdict};
 use convoy_scenario::Scenario;
 use convoy_sumo_bridge::locate::SumoBinaries;
 use convoy_sumo_bridge::tasks::task_vehicle;
@@ -257,14 +257,14 @@ impl CoordinatorBus {
         let reports = self
             .session
             .declare_subscriber(keys::report(run))
-            .callback(
-                move |s| match decode::<StepReport>(&s.payload().to_bytes()) {
+            .callback(move |s| {
+                match decode_within::<StepReport>(&s.payload().to_bytes(), caps::REPORT) {
                     Ok(r) => {
                         let _ = tx.send(Event::Report(Box::new(r)));
                     }
                     Err(e) => bad.count(s.key_expr().as_str(), &e),
-                },
-            )
+                }
+            })
             .wait()
             .map_err(zerr)?;
         self._subscribers.push(reports);

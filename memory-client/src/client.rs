@@ -4,8 +4,8 @@
 //! not decode is an error, never a panic.
 
 use convoy_proto::{
-    decode, encode, keys, AddReply, AddRequest, MemoryCounts, MemoryReply, RetrieveRequest,
-    Retrieved, RunId,
+    caps, decode_within, encode, keys, AddReply, AddRequest, MemoryCounts, MemoryReply,
+    RetrieveRequest, Retrieved, RunId,
 };
 use serde::de::DeserializeOwned;
 use std::time::{Duration, Instant};
@@ -140,7 +140,7 @@ impl MemoryClient {
         let sample = reply.result().map_err(|e| {
             ClientError::Refused(String::from_utf8_lossy(&e.payload().to_bytes()).into_owned())
         })?;
-        let answer: MemoryReply<T> = decode(&sample.payload().to_bytes())
+        let answer: MemoryReply<T> = decode_within(&sample.payload().to_bytes(), caps::MEMORY)
             .map_err(|e| ClientError::Malformed(e.to_string()))?;
         answer.map_err(ClientError::Refused)
     }

@@ -9,8 +9,8 @@ use crate::store::Store;
 use convoy_node::{BusConfig, BusError, Inbox, Malformed, Shutdown};
 use convoy_proto::TaskKind;
 use convoy_proto::{
-    decode, encode, keys, AddReply, AddRequest, MemoryCounts, MemoryReply, RetrieveRequest,
-    Retrieved, RetrievedExample, RunId,
+    caps, decode_within, encode, keys, AddReply, AddRequest, MemoryCounts, MemoryReply,
+    RetrieveRequest, Retrieved, RetrievedExample, RunId,
 };
 use std::time::{Duration, Instant};
 use zenoh::{query::Query, sample::SampleKind, Wait};
@@ -184,7 +184,7 @@ fn decode_query<T: serde::de::DeserializeOwned>(
         malformed.count(q.key_expr().as_str(), &"a query without a payload");
         return Err("a query without a payload".into());
     };
-    decode::<T>(&payload.to_bytes()).map_err(|e| {
+    decode_within::<T>(&payload.to_bytes(), caps::MEMORY).map_err(|e| {
         malformed.count(q.key_expr().as_str(), &e);
         format!("malformed query: {e}")
     })

@@ -143,6 +143,13 @@ impl BusConfig {
                     "2048".to_owned(),
                 )?;
                 set(&mut c, "transport/unicast/max_sessions", "4096".to_owned())?;
+                // No message larger than the largest the protocol allows (Zenoh's
+                // default is 1 GiB); each kind has its own, smaller cap on decoding.
+                set(
+                    &mut c,
+                    "transport/link/rx/max_message_size",
+                    convoy_proto::caps::ANY.to_string(),
+                )?;
                 if self.listen.is_empty() && self.mode.as_deref() != Some("client") {
                     set(
                         &mut c,

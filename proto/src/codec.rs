@@ -21,6 +21,8 @@ pub enum DecodeError {
     Version { found: u16 },
     #[error("{extra} trailing bytes after a complete message")]
     Trailing { extra: usize },
+    #[error("payload of {len} bytes over this message's cap of {cap}")]
+    TooLarge { len: usize, cap: usize },
 }
 
 /// Encodes `body` in a [`Frame`] of the current protocol version.
@@ -37,6 +39,40 @@ pub fn encode<T: Serialize>(body: &T) -> Vec<u8> {
         body,
     })
     .unwrap_or_default()
+}
+
+/// The largest payload of each kind of message, bytes: [`decode_within`] refuses a
+/// larger one before it decodes anything. Each is far above what the protocol sends
+/// (a beacon is about 100 bytes, a perception under 4 KiB, a command with its decision
+/// record and prompts under 64 KiB) and far below Zenoh's own limit, which the
+/// sessions set to [`caps::ANY`].
+pub mod caps {
+    const KIB: usize = 1024;
+    pub const BEACON: usize = 4 * KIB;
+    pub const CONTROL: usize = 4 * KIB;
+    pub const CLAIM: usize = 4 * KIB;
+    pub const PERCEPTION: usize = 256 * KIB;
+    pub const READY: usize = 256 * KIB;
+    pub const FLEET: usize = 1024 * KIB;
+    /// A command carries its decision record (the prompt and the model's answer).
+    pub const COMMAND: usize = 2 * 1024 * KIB;
+    /// Memory queries and replies carry experiences (each text capped at 256 KiB).
+    pub const MEMORY: usize = 16 * 1024 * KIB;
+    /// A step report carries every CAV's row and the step's decisions.
+    pub const REPORT: usize = 64 * 1024 * KIB;
+    /// The largest of all: Zenoh's message size limit on every link.
+    pub const ANY: usize = REPORT;
+}
+
+/// [`decode`], after refusing a payload longer than `cap` (one of [`caps`]).
+pub fn decode_within<T: DeserializeOwned>(bytes: &[u8], cap: usize) -> Result<T, DecodeError> {
+    if bytes.len() > cap {
+        return Err(DecodeError::TooLarge {
+            len: bytes.len(),
+            cap,
+        });
+    }
+    decode(bytes)
 }
 
 /// Decodes a payload written by [`encode`]; refuses other versions and trailing bytes.
@@ -89,5 +125,22 @@ mod tests {
             decode::<Control>(&[]),
             Err(DecodeError::Malformed { .. })
         ));
+    }
+
+    #[test]
+    fn a_payload_over_its_cap_is_refused_before_decoding() {
+        let bytes = encode(&Control::Shutdown);
+        assert_eq!(
+            decode_within::<Control>(&bytes, caps::CONTROL),
+            Ok(Control::Shutdown)
+        );
+        let huge = vec![0u8; caps::CONTROL + 1];
+        assert_eq!(
+            decode_within::<Control>(&huge, caps::CONTROL),
+            Err(DecodeError::TooLarge {
+                len: caps::CONTROL + 1,
+                cap: caps::CONTROL
+            })
+        );
     }
 }

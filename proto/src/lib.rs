@@ -21,7 +21,7 @@ pub mod memory;
 pub mod msg;
 pub mod reasoning;
 
-pub use codec::{decode, encode, DecodeError, Frame, PROTOCOL_VERSION};
+pub use codec::{caps, decode, decode_within, encode, DecodeError, Frame, PROTOCOL_VERSION};
 pub use ids::{IdError, RunId, VehicleId};
 pub use memory::*;
 pub use msg::*;

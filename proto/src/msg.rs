@@ -359,6 +359,9 @@ pub mod refusal {
     pub const SIDEWAYS: &str = "command_sideways_too_fast";
     pub const LANE: &str = "command_lane_jump";
     pub const OFF_ROAD: &str = "command_off_road";
+    /// Counted by the agents ([`super::AgentHealth`]), summed by the bridge.
+    pub const BEACON_WINDOW: &str = "beacon_out_of_window";
+    pub const PERCEPTION: &str = "perception_refused";
 }
 
 impl Command {
@@ -422,6 +425,12 @@ pub struct AgentHealth {
     pub beacons_discarded: u64,
     /// Every sample this agent's subscriber callbacks received, used or not.
     pub samples: u64,
+    /// Beacons of a step outside the window the protocol allows (older than the
+    /// channel's delay and a beacon period, or beyond the next beacon step): ignored.
+    pub beacons_out_of_window: u64,
+    /// Perceptions refused: another CAV's, or changing the run's constants (timing,
+    /// road) after the first.
+    pub perceptions_refused: u64,
 }
 
 /// One CAV's row of a step, for the results.

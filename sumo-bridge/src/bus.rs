@@ -4,8 +4,8 @@
 use crate::claims::ClaimBook;
 use convoy_node::{bus, BusConfig, BusError, Inbox, Malformed};
 use convoy_proto::{
-    decode, encode, keys, Claim, Command, Control, Fleet, Perception, Ready, RunId, StepReport,
-    VehicleId,
+    caps, decode_within, encode, keys, Claim, Command, Control, Fleet, Perception, Ready, RunId,
+    StepReport, VehicleId,
 };
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex, PoisonError};
@@ -79,15 +79,19 @@ impl BridgeBus {
         subscribers.push(
             session
                 .declare_subscriber(keys::commands(run))
-                .callback(move |s| match decode::<Command>(&s.payload().to_bytes()) {
-                    Ok(c) if keys::vehicle_of(s.key_expr().as_str()).as_ref() == Some(&c.id) => {
-                        let _ = tx.send(Event::Command(Box::new(c)));
+                .callback(move |s| {
+                    match decode_within::<Command>(&s.payload().to_bytes(), caps::COMMAND) {
+                        Ok(c)
+                            if keys::vehicle_of(s.key_expr().as_str()).as_ref() == Some(&c.id) =>
+                        {
+                            let _ = tx.send(Event::Command(Box::new(c)));
+                        }
+                        Ok(c) => bad.count(
+                            s.key_expr().as_str(),
+                            &format!("command of {} on another vehicle's key", c.id),
+                        ),
+                        Err(e) => bad.count(s.key_expr().as_str(), &e),
                     }
-                    Ok(c) => bad.count(
-                        s.key_expr().as_str(),
-                        &format!("command of {} on another vehicle's key", c.id),
-                    ),
-                    Err(e) => bad.count(s.key_expr().as_str(), &e),
                 })
                 .wait()
                 .map_err(zerr)?,
@@ -96,11 +100,13 @@ impl BridgeBus {
         subscribers.push(
             session
                 .declare_subscriber(keys::readies(run))
-                .callback(move |s| match decode::<Ready>(&s.payload().to_bytes()) {
-                    Ok(r) => {
-                        let _ = tx.send(Event::Ready(r));
+                .callback(move |s| {
+                    match decode_within::<Ready>(&s.payload().to_bytes(), caps::READY) {
+                        Ok(r) => {
+                            let _ = tx.send(Event::Ready(r));
+                        }
+                        Err(e) => bad.count(s.key_expr().as_str(), &e),
                     }
-                    Err(e) => bad.count(s.key_expr().as_str(), &e),
                 })
                 .wait()
                 .map_err(zerr)?,
@@ -109,11 +115,13 @@ impl BridgeBus {
         subscribers.push(
             session
                 .declare_subscriber(keys::control(run))
-                .callback(move |s| match decode::<Control>(&s.payload().to_bytes()) {
-                    Ok(c) => {
-                        let _ = tx.send(Event::Control(c));
+                .callback(move |s| {
+                    match decode_within::<Control>(&s.payload().to_bytes(), caps::CONTROL) {
+                        Ok(c) => {
+                            let _ = tx.send(Event::Control(c));
+                        }
+                        Err(e) => bad.count(s.key_expr().as_str(), &e),
                     }
-                    Err(e) => bad.count(s.key_expr().as_str(), &e),
                 })
                 .wait()
                 .map_err(zerr)?,
@@ -177,7 +185,7 @@ impl BridgeBus {
             .callback(move |q| {
                 let request = q
                     .payload()
-                    .map(|p| decode::<Claim>(&p.to_bytes()))
+                    .map(|p| decode_within::<Claim>(&p.to_bytes(), caps::CLAIM))
                     .transpose();
                 match request {
                     Ok(Some(c)) => {

@@ -14,8 +14,8 @@ use crate::traci::{self, constants, Client, MoveToXY, SumoProcess};
 use crate::world::{World, VEHICLE_VARS};
 use convoy_node::{BusConfig, BusError, Shutdown};
 use convoy_proto::{
-    AgentHealth, Assignment, Command, Control, Perception, Reach, Ready, RunId, StepReport,
-    StepRow, TaskKind, VehicleId, VehicleState, Verdict,
+    refusal, AgentHealth, Assignment, Command, Control, Perception, Reach, Ready, RunId,
+    StepReport, StepRow, TaskKind, VehicleId, VehicleState, Verdict,
 };
 use convoy_scenario::Scenario;
 use std::collections::{BTreeMap, BTreeSet};
@@ -638,11 +638,29 @@ impl Bridge {
                         .sum::<u64>(),
                 beacons_missed: memory.values().map(|m| m.health.beacons_missed).sum(),
                 samples: memory.values().map(|m| m.health.samples).sum(),
-                refused: self
-                    .refused
-                    .iter()
-                    .map(|(why, n)| ((*why).to_owned(), *n))
-                    .collect(),
+                refused: {
+                    // The bridge's own refusals and those the agents count.
+                    let mut all = self.refused.clone();
+                    let agents = [
+                        (
+                            refusal::BEACON_WINDOW,
+                            memory
+                                .values()
+                                .map(|m| m.health.beacons_out_of_window)
+                                .sum(),
+                        ),
+                        (
+                            refusal::PERCEPTION,
+                            memory.values().map(|m| m.health.perceptions_refused).sum(),
+                        ),
+                    ];
+                    for (why, n) in agents {
+                        if n > 0 {
+                            all.insert(why, n);
+                        }
+                    }
+                    all.iter().map(|(why, n)| ((*why).to_owned(), *n)).collect()
+                },
                 verdict: verdict.clone(),
                 convoys: match &verdict {
                     Some(v) => judge.results(v, step),

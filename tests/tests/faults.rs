@@ -204,6 +204,60 @@ fn forged_commands_are_refused_and_change_nothing() -> anyhow::Result<()> {
     Ok(())
 }
 
+/// A perception that changes the run's constants (here its beacon period, for the next
+/// step) is refused by its agent, not fatal, and a beacon for a step far outside the
+/// protocol's window (episode and step u32::MAX and u64::MAX) is ignored; both are
+/// counted by reason in summary.json, and the run goes on to its verdict.
+#[test]
+fn forged_perceptions_and_beacons_out_of_window_are_refused() -> anyhow::Result<()> {
+    let out = temp_dir("forged-perception");
+    let child = spawn_run(
+        &[
+            "--llm",
+            "rules",
+            "--env-vehicles",
+            "20",
+            "--seed",
+            "8",
+            "--max-steps",
+            "800",
+        ],
+        &out,
+    )?;
+    let (run, endpoint) = poll(Duration::from_secs(30), "bus.json", || bus_of(&out))?;
+    let forger = std::process::Command::new(bin("convoy-fault-publisher"))
+        .args([
+            "forge-perception",
+            endpoint.as_str(),
+            run.as_str(),
+            "veh3",
+            "120",
+        ])
+        .stdout(std::process::Stdio::piped())
+        .spawn()?;
+    let (code, stdout, stderr) = wait_with_timeout(child, Duration::from_secs(180))?;
+    let _ = kill(Pid::from_raw(forger.id() as i32), Signal::SIGKILL);
+    let _ = forger.wait_with_output();
+    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    assert!(
+        !stderr.contains("veh3 exited"),
+        "the forged perceptions killed veh3: {stderr}"
+    );
+    let s = summary(&out)?;
+    let refused = &s["refused"];
+    assert!(
+        refused["perception_refused"].as_u64().unwrap_or(0) > 0,
+        "{s}"
+    );
+    assert!(
+        refused["beacon_out_of_window"].as_u64().unwrap_or(0) > 0,
+        "{s}"
+    );
+    assert!(!s["verdict"].as_str().unwrap_or("").is_empty());
+    let _ = std::fs::remove_dir_all(&out);
+    Ok(())
+}
+
 /// Bad input: one clear line, a non-zero exit, no panic.
 #[test]
 fn bad_input_gets_one_clear_line() -> anyhow::Result<()> {

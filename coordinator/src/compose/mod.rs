@@ -22,7 +22,7 @@ use crate::results::Summary;
 use anyhow::{bail, Context, Result};
 use clap::ValueEnum;
 use convoy_node::{args::to_env, BusConfig, Inbox, Shutdown};
-use convoy_proto::{decode, keys, Fleet, RunId, StepReport, VehicleId};
+use convoy_proto::{caps, decode_within, keys, Fleet, RunId, StepReport, VehicleId};
 pub use docker::{check_docker, deploy_dir, docker, Down, Project};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -518,7 +518,7 @@ fn follow(w: &mut Watch<'_>, shutdown: &Shutdown) -> Result<Followed> {
     let _reports = session
         .declare_subscriber(keys::report(&w.run))
         .callback(move |s| {
-            if let Ok(r) = decode::<StepReport>(&s.payload().to_bytes()) {
+            if let Ok(r) = decode_within::<StepReport>(&s.payload().to_bytes(), caps::REPORT) {
                 let _ = tx.send(r);
             }
         })
@@ -646,7 +646,8 @@ fn claims(
         .wait()
         .ok()?;
     let reply = replies.recv().ok()?;
-    let fleet: Fleet = decode(&reply.result().ok()?.payload().to_bytes()).ok()?;
+    let fleet: Fleet =
+        decode_within(&reply.result().ok()?.payload().to_bytes(), caps::FLEET).ok()?;
     let live = fleet.claims.iter().filter(|h| h.alive).count();
     if agents > 0 && live < agents.min(fleet.cavs.len() as u32) as usize {
         return None;

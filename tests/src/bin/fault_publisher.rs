@@ -2,7 +2,10 @@
 //! messages on the keys it is given, `convoy-fault-publisher ENDPOINT COUNT KEY...`; or
 //! forges well-formed commands a CAV cannot reach, answering every perception of the
 //! vehicle it names, `convoy-fault-publisher forge ENDPOINT RUN VEH SECONDS` (teleports,
-//! not-a-number poses, sideways jumps, reversing, lane jumps in turn).
+//! not-a-number poses, sideways jumps, reversing, lane jumps in turn); or, with
+//! `forge-perception` in place of `forge`, answers every perception of the vehicle with
+//! a copy for the next step whose run constants differ and with a beacon in its name
+//! for a step far outside the protocol's window, beside it on V2V.
 
 use anyhow::{bail, Context, Result};
 use convoy_node::BusConfig;
@@ -15,6 +18,10 @@ fn main() -> Result<()> {
     if let [mode, endpoint, run, vehicle, seconds] = args.as_slice() {
         if mode == "forge" {
             return forge(endpoint, run, vehicle, seconds.parse().context("SECONDS")?);
+        }
+        if mode == "forge-perception" {
+            let seconds = seconds.parse().context("SECONDS")?;
+            return forge_perception(endpoint, run, vehicle, seconds);
         }
     }
     let [endpoint, count, keys @ ..] = args.as_slice() else {
@@ -95,6 +102,68 @@ fn forge(endpoint: &str, run: &str, vehicle: &str, seconds: f64) -> Result<()> {
         }
         session
             .put(command_key.as_str(), encode(&c))
+            .wait()
+            .map_err(|e| anyhow::anyhow!("put: {e}"))?;
+        sent += 1;
+    }
+    println!("forged {sent}");
+    let _ = session.close().wait();
+    Ok(())
+}
+
+/// Answers each perception of `vehicle` with a forged perception of the next step that
+/// changes the run's beacon period, and a beacon of another CAV for a step far ahead.
+fn forge_perception(endpoint: &str, run: &str, vehicle: &str, seconds: f64) -> Result<()> {
+    use convoy_proto::{decode, encode, keys, Beacon, Perception, RunId, TaskKind, V2v, VehicleId};
+    let run: RunId = run.parse().map_err(|e| anyhow::anyhow!("RUN: {e}"))?;
+    let id: VehicleId = vehicle.parse().map_err(|e| anyhow::anyhow!("VEH: {e}"))?;
+    let session = BusConfig::connect_to(endpoint).open()?;
+    let perception_key = keys::perception(&run, &id);
+    let (tx, rx) = std::sync::mpsc::channel::<Perception>();
+    let _sub = session
+        .declare_subscriber(perception_key.as_str())
+        .callback(move |s| {
+            if let Ok(p) = decode::<Perception>(&s.payload().to_bytes()) {
+                let _ = tx.send(p);
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("subscribe: {e}"))?;
+    let end = std::time::Instant::now() + Duration::from_secs_f64(seconds);
+    let mut sent = 0u64;
+    while std::time::Instant::now() < end {
+        let Ok(mut p) = rx.recv_timeout(Duration::from_millis(100)) else {
+            continue;
+        };
+        // Our own copies come back too: only the bridge's (unchanged beacon period).
+        if p.timing.beacon_every > 8 {
+            continue;
+        }
+        let cell = keys::cell_of(p.ego.x, p.timing.comm_range / 3.0);
+        let beacon = V2v::Beacon(Beacon {
+            episode: u32::MAX,
+            step: u64::MAX,
+            id: VehicleId::cav(2),
+            x: p.ego.x + 5.0,
+            y: p.ego.y,
+            speed: 0.0,
+            lane: p.ego.lane,
+            target_lane: p.ego.lane,
+            target_speed: 0.0,
+            task: TaskKind::Avoid,
+            linked: false,
+        });
+        session
+            .put(
+                keys::beacon(&run, cell, &VehicleId::cav(2)),
+                encode(&beacon),
+            )
+            .wait()
+            .map_err(|e| anyhow::anyhow!("put: {e}"))?;
+        p.step += 1;
+        p.timing.beacon_every += 10;
+        session
+            .put(perception_key.as_str(), encode(&p))
             .wait()
             .map_err(|e| anyhow::anyhow!("put: {e}"))?;
         sent += 1;
