@@ -173,6 +173,7 @@ pub fn run(
         lost: Lost::default(),
         early_beacon: None,
         constants: None,
+        mismatched: 0,
         start_x,
         cfg,
         bus,
@@ -201,6 +202,8 @@ struct Agent {
     start_x: f64,
     /// The run's timing and road, from the first perception.
     constants: Option<(convoy_proto::StepTiming, convoy_proto::RoadInfo)>,
+    /// First perceptions refused in a row for another beacon period than ours.
+    mismatched: u32,
 }
 
 /// Since when the coordinator's or the bridge's token has been gone, and whether this
@@ -218,6 +221,10 @@ const GONE_GRACE: Duration = Duration::from_millis(500);
 /// ... and while it is connected to nobody (it is the one that was stopped or cut off:
 /// its session reconnects, and the tokens come back).
 const ORPHAN_GRACE: Duration = Duration::from_secs(30);
+/// First perceptions in a row whose beacon period disagrees with this agent's
+/// `--beacon-every` before the disagreement is a configuration error (fewer are
+/// refused as possible forgeries).
+const MISMATCH_LIMIT: u32 = 5;
 
 enum Flow {
     Continue,
@@ -263,6 +270,14 @@ impl Agent {
         }
     }
 
+    /// Whether `p` agrees with the run's constants and is this CAV's (always, before
+    /// the first perception fixed them).
+    fn consistent(&self, p: &Perception) -> bool {
+        self.constants.as_ref().is_none_or(|(timing, road)| {
+            *timing == p.timing && *road == p.road && p.ego.id == self.cfg.id
+        })
+    }
+
     /// A beacon that arrived: into the peer table if the radio delivered it.
     fn offer(&mut self, b: Beacon) {
         if let Some(b) = self.gate.offer(b) {
@@ -276,6 +291,10 @@ impl Agent {
     fn newest(&mut self, mut p: Box<Perception>) -> Result<(Box<Perception>, Flow), AgentError> {
         while let Some(event) = self.bus.inbox.try_recv() {
             match event {
+                Event::Perception(later) if !self.consistent(&later) => {
+                    // Refused where it arrives: it cannot push a real one aside.
+                    self.health.perceptions_refused += 1;
+                }
                 Event::Perception(later) if (later.episode, later.step) > (p.episode, p.step) => {
                     tracing::debug!(vehicle = %self.cfg.id, skipped = p.step, "catching up");
                     p = later;
@@ -424,6 +443,9 @@ impl Agent {
             match event {
                 Event::V2v(V2v::Beacon(b)) => self.offer(b),
                 Event::V2v(V2v::Hello(_)) => {}
+                Event::Perception(later) if !self.consistent(&later) => {
+                    self.health.perceptions_refused += 1;
+                }
                 Event::Perception(later) => *next = Some(later),
                 Event::PeerGone(id) => {
                     self.peers.forget(&id);
@@ -467,17 +489,25 @@ impl Agent {
             None => {
                 if let Some(ours) = self.cfg.beacon_every {
                     if ours != p.timing.beacon_every {
-                        return Err(AgentError::BeaconMismatch {
-                            ours,
-                            bridge: p.timing.beacon_every,
-                        });
+                        // One disagreeing perception may be a forgery: refused. Only a
+                        // bridge that keeps disagreeing is a configuration error.
+                        self.health.perceptions_refused += 1;
+                        self.mismatched += 1;
+                        if self.mismatched >= MISMATCH_LIMIT {
+                            return Err(AgentError::BeaconMismatch {
+                                ours,
+                                bridge: p.timing.beacon_every,
+                            });
+                        }
+                        if self.mismatched == 1 {
+                            warn!(vehicle = %self.cfg.id, step = p.step, ours, theirs = p.timing.beacon_every, "perception refused: another beacon period than this agent's");
+                        }
+                        return Ok(Flow::Continue);
                     }
                 }
                 self.constants = Some((p.timing.clone(), p.road.clone()));
             }
-            Some((timing, road))
-                if *timing != p.timing || *road != p.road || p.ego.id != self.cfg.id =>
-            {
+            Some(_) if !self.consistent(p) => {
                 self.health.perceptions_refused += 1;
                 if self.health.perceptions_refused == 1 {
                     warn!(vehicle = %self.cfg.id, step = p.step, ego = %p.ego.id, "perception refused: it changes the run's constants or is another CAV's (logged once)");

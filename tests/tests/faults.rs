@@ -231,7 +231,7 @@ fn forged_perceptions_and_beacons_out_of_window_are_refused() -> anyhow::Result<
             endpoint.as_str(),
             run.as_str(),
             "veh3",
-            "120",
+            "10",
         ])
         .stdout(std::process::Stdio::piped())
         .spawn()?;
