@@ -461,17 +461,22 @@ impl Bridge {
                 .map(|v| (v.id.clone(), v.x))
                 .collect();
             // Each convoy's lead (a cut of `lead` isolates those of its first step).
-            let leads: Vec<VehicleId> = (0..sc.convoy.convoys)
-                .filter_map(|c| {
-                    let members = sc.convoy.members(c);
-                    on_road
-                        .iter()
-                        .filter(|v| members.contains(&v.id))
-                        .filter(|v| task_of(&assigned, &v.id) != TaskKind::Left)
-                        .max_by(|a, b| a.x.total_cmp(&b.x).then_with(|| b.id.cmp(&a.id)))
-                        .map(|v| v.id.clone())
-                })
-                .collect();
+            // One pass over the road, not one per convoy.
+            let mut front: BTreeMap<u32, &VehicleState> = BTreeMap::new();
+            for v in &on_road {
+                let Some(c) = sc.convoy.convoy_of(&v.id) else {
+                    continue;
+                };
+                if task_of(&assigned, &v.id) == TaskKind::Left {
+                    continue;
+                }
+                let ahead =
+                    |f: &VehicleState| v.x.total_cmp(&f.x).then_with(|| f.id.cmp(&v.id)).is_ge();
+                if front.get(&c).is_none_or(|f| ahead(f)) {
+                    front.insert(c, v);
+                }
+            }
+            let leads: Vec<VehicleId> = front.values().map(|v| v.id.clone()).collect();
             let mut rosters = channel.rosters(step, &live_positions, &leads);
             // The schedule wins over the referee's `left` at the same step.
             let new_tasks: BTreeMap<VehicleId, Assignment> = referee_assigns

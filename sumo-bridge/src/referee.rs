@@ -89,21 +89,24 @@ impl Judge {
         assigned: &Assigned,
     ) -> Option<Verdict> {
         let hit = collisions(world.cavs.values(), world.env.values());
-        // Each convoy's lead: CAVs that have left are not the convoy.
-        for c in 0..self.convoys {
-            let members = sc.convoy.members(c);
-            let lead_x = members
-                .iter()
-                .filter(|id| task_of(assigned, id) != TaskKind::Left)
-                .filter_map(|id| world.cavs.get(id))
-                .map(|v| v.x)
-                .reduce(f64::max);
-            if lead_x.is_some_and(|x| x >= sc.goal_of(c)) {
+        // Each convoy's lead, in one pass over the CAVs: those that have left are not
+        // the convoy.
+        let mut lead_x: BTreeMap<u32, f64> = BTreeMap::new();
+        for v in world.cavs.values() {
+            if let Some(c) = sc.convoy.convoy_of(&v.id) {
+                if task_of(assigned, &v.id) != TaskKind::Left {
+                    let x = lead_x.entry(c).or_insert(v.x);
+                    *x = x.max(v.x);
+                }
+            }
+        }
+        for (&c, &x) in &lead_x {
+            if x >= sc.goal_of(c) {
                 self.arrived.entry(c).or_insert(step);
             }
-            if hit.iter().any(|v| members.contains(v)) {
-                self.collided.entry(c).or_insert(step);
-            }
+        }
+        for c in hit.iter().filter_map(|v| sc.convoy.convoy_of(v)) {
+            self.collided.entry(c).or_insert(step);
         }
         if !hit.is_empty() {
             return Some(Verdict::Collision {
@@ -263,13 +266,8 @@ mod tests {
     fn the_indexed_collision_test_finds_what_all_pairs_find() {
         // Dense, seeded scenes of CAVs and traffic with long and short vehicles and
         // lane offsets: the index by x must name exactly the vehicles all pairs do.
-        let mut s: u64 = 11;
-        let mut next = || {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (s >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut rng = crate::rng::SplitMix64::new(11);
+        let mut next = || rng.next_f64();
         let mut found = 0;
         for _ in 0..200 {
             let mut make = |name: String| {

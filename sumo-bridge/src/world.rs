@@ -272,13 +272,8 @@ pub(crate) mod tests {
         // A seeded spread of vehicles, some at the range's edge: every query of the
         // index equals the scan's, and a change to the world invalidates the index.
         let mut w = World::new((1..=40).map(VehicleId::cav));
-        let mut s: u64 = 7;
-        let mut next = || {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (s >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut rng = crate::rng::SplitMix64::new(7);
+        let mut next = || rng.next_f64();
         for i in 1..=40 {
             let v = vehicle(&format!("veh{i}"), next() * 2000.0, 0.0);
             w.cavs.insert(v.id.clone(), v);

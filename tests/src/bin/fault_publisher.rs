@@ -55,27 +55,11 @@ fn main() -> Result<()> {
 
 /// Answers each perception of `vehicle` with a forged command of the same step.
 fn forge(endpoint: &str, run: &str, vehicle: &str, seconds: f64) -> Result<()> {
-    use convoy_proto::{decode, encode, keys, Command, Perception, RunId, VehicleId};
-    let run: RunId = run.parse().map_err(|e| anyhow::anyhow!("RUN: {e}"))?;
-    let id: VehicleId = vehicle.parse().map_err(|e| anyhow::anyhow!("VEH: {e}"))?;
-    let session = BusConfig::connect_to(endpoint).open()?;
-    let command_key = keys::command(&run, &id);
-    let (tx, rx) = std::sync::mpsc::channel::<Perception>();
-    let _sub = session
-        .declare_subscriber(keys::perception(&run, &id))
-        .callback(move |s| {
-            if let Ok(p) = decode::<Perception>(&s.payload().to_bytes()) {
-                let _ = tx.send(p);
-            }
-        })
-        .wait()
-        .map_err(|e| anyhow::anyhow!("subscribe: {e}"))?;
-    let end = std::time::Instant::now() + Duration::from_secs_f64(seconds);
-    let mut sent = 0u64;
-    while std::time::Instant::now() < end {
-        let Ok(p) = rx.recv_timeout(Duration::from_millis(100)) else {
-            continue;
-        };
+    use convoy_proto::{encode, keys, Command};
+    let tap = Tap::open(endpoint, run, vehicle)?;
+    let command_key = keys::command(&tap.run, &tap.id);
+    let id = tap.id.clone();
+    tap.answer(seconds, |session, p, sent| {
         let e = &p.ego;
         let mut c = Command {
             episode: p.episode,
@@ -104,40 +88,21 @@ fn forge(endpoint: &str, run: &str, vehicle: &str, seconds: f64) -> Result<()> {
             .put(command_key.as_str(), encode(&c))
             .wait()
             .map_err(|e| anyhow::anyhow!("put: {e}"))?;
-        sent += 1;
-    }
-    println!("forged {sent}");
-    let _ = session.close().wait();
-    Ok(())
+        Ok(true)
+    })
 }
 
 /// Answers each perception of `vehicle` with a forged perception of the next step that
 /// changes the run's beacon period, and a beacon of another CAV for a step far ahead.
 fn forge_perception(endpoint: &str, run: &str, vehicle: &str, seconds: f64) -> Result<()> {
-    use convoy_proto::{decode, encode, keys, Beacon, Perception, RunId, TaskKind, V2v, VehicleId};
-    let run: RunId = run.parse().map_err(|e| anyhow::anyhow!("RUN: {e}"))?;
-    let id: VehicleId = vehicle.parse().map_err(|e| anyhow::anyhow!("VEH: {e}"))?;
-    let session = BusConfig::connect_to(endpoint).open()?;
-    let perception_key = keys::perception(&run, &id);
-    let (tx, rx) = std::sync::mpsc::channel::<Perception>();
-    let _sub = session
-        .declare_subscriber(perception_key.as_str())
-        .callback(move |s| {
-            if let Ok(p) = decode::<Perception>(&s.payload().to_bytes()) {
-                let _ = tx.send(p);
-            }
-        })
-        .wait()
-        .map_err(|e| anyhow::anyhow!("subscribe: {e}"))?;
-    let end = std::time::Instant::now() + Duration::from_secs_f64(seconds);
-    let mut sent = 0u64;
-    while std::time::Instant::now() < end {
-        let Ok(mut p) = rx.recv_timeout(Duration::from_millis(100)) else {
-            continue;
-        };
+    use convoy_proto::{encode, keys, Beacon, TaskKind, V2v, VehicleId};
+    let tap = Tap::open(endpoint, run, vehicle)?;
+    let perception_key = keys::perception(&tap.run, &tap.id);
+    let tap_run = tap.run.clone();
+    tap.answer(seconds, |session, mut p, _| {
         // Our own copies come back too: only the bridge's (unchanged beacon period).
         if p.timing.beacon_every > 8 {
-            continue;
+            return Ok(false);
         }
         let cell = keys::cell_of(p.ego.x, p.timing.comm_range / 3.0);
         let beacon = V2v::Beacon(Beacon {
@@ -155,7 +120,7 @@ fn forge_perception(endpoint: &str, run: &str, vehicle: &str, seconds: f64) -> R
         });
         session
             .put(
-                keys::beacon(&run, cell, &VehicleId::cav(2)),
+                keys::beacon(&tap_run, cell, &VehicleId::cav(2)),
                 encode(&beacon),
             )
             .wait()
@@ -166,9 +131,63 @@ fn forge_perception(endpoint: &str, run: &str, vehicle: &str, seconds: f64) -> R
             .put(perception_key.as_str(), encode(&p))
             .wait()
             .map_err(|e| anyhow::anyhow!("put: {e}"))?;
-        sent += 1;
+        Ok(true)
+    })
+}
+
+/// The perceptions of one vehicle, heard on a run's bus.
+struct Tap {
+    session: zenoh::Session,
+    run: convoy_proto::RunId,
+    id: convoy_proto::VehicleId,
+    rx: std::sync::mpsc::Receiver<convoy_proto::Perception>,
+    _sub: zenoh::pubsub::Subscriber<()>,
+}
+
+impl Tap {
+    fn open(endpoint: &str, run: &str, vehicle: &str) -> Result<Self> {
+        use convoy_proto::{decode, keys, Perception, RunId, VehicleId};
+        let run: RunId = run.parse().map_err(|e| anyhow::anyhow!("RUN: {e}"))?;
+        let id: VehicleId = vehicle.parse().map_err(|e| anyhow::anyhow!("VEH: {e}"))?;
+        let session = BusConfig::connect_to(endpoint).open()?;
+        let (tx, rx) = std::sync::mpsc::channel::<Perception>();
+        let sub = session
+            .declare_subscriber(keys::perception(&run, &id))
+            .callback(move |s| {
+                if let Ok(p) = decode::<Perception>(&s.payload().to_bytes()) {
+                    let _ = tx.send(p);
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("subscribe: {e}"))?;
+        Ok(Self {
+            session,
+            run,
+            id,
+            rx,
+            _sub: sub,
+        })
     }
-    println!("forged {sent}");
-    let _ = session.close().wait();
-    Ok(())
+
+    /// Calls `forge` with each perception for `seconds` (with how many it forged so
+    /// far; it says whether it forged one), then prints the count.
+    fn answer(
+        self,
+        seconds: f64,
+        mut forge: impl FnMut(&zenoh::Session, convoy_proto::Perception, u64) -> Result<bool>,
+    ) -> Result<()> {
+        let end = std::time::Instant::now() + Duration::from_secs_f64(seconds);
+        let mut sent = 0u64;
+        while std::time::Instant::now() < end {
+            let Ok(p) = self.rx.recv_timeout(Duration::from_millis(100)) else {
+                continue;
+            };
+            if forge(&self.session, p, sent)? {
+                sent += 1;
+            }
+        }
+        println!("forged {sent}");
+        let _ = self.session.close().wait();
+        Ok(())
+    }
 }
