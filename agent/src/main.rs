@@ -127,6 +127,13 @@ fn real_main() -> anyhow::Result<()> {
     let fleet_timeout = secs("fleet-timeout", args.fleet_timeout)?;
     let memory = args.reasoning.memory()?;
     let shutdown = Shutdown::on_signals().context("cannot install signal handlers")?;
+    // `tcp/ADDR:PORT` endpoints given as flags: where this agent joined the bus.
+    let joined_through: Vec<std::net::SocketAddr> = args
+        .bus
+        .connect
+        .iter()
+        .filter_map(|e| e.strip_prefix("tcp/")?.parse().ok())
+        .collect();
     let session = bus::connect(&BusConfig::from(args.bus))?;
     let id = match args.id {
         Some(id) => id,
@@ -168,6 +175,7 @@ fn real_main() -> anyhow::Result<()> {
         },
         log_prompts: args.reasoning.log_prompts,
         memory,
+        joined_through,
     };
     let exit = convoy_agent::run(session, config, backend.as_mut(), shutdown)?;
     tracing::info!(?exit, "agent done");

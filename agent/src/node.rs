@@ -46,6 +46,9 @@ pub struct AgentConfig {
     pub log_prompts: PromptLogging,
     /// Few-shot examples from the run's shared memory; `None`: zero-shot.
     pub memory: Option<MemorySettings>,
+    /// The TCP endpoints this agent joined the bus through (`--connect`); empty when a
+    /// configuration file names them.
+    pub joined_through: Vec<std::net::SocketAddr>,
 }
 
 pub use convoy_config::{MemorySettings, PromptLogging};
@@ -221,6 +224,15 @@ const GONE_GRACE: Duration = Duration::from_millis(500);
 /// ... and while it is connected to nobody (it is the one that was stopped or cut off:
 /// its session reconnects, and the tokens come back).
 const ORPHAN_GRACE: Duration = Duration::from_secs(30);
+/// Whether every one of `endpoints` (at least one) refuses a TCP connection now.
+fn endpoints_refuse(endpoints: &[std::net::SocketAddr]) -> bool {
+    !endpoints.is_empty()
+        && endpoints.iter().all(|a| {
+            std::net::TcpStream::connect_timeout(a, Duration::from_millis(300))
+                .is_err_and(|e| e.kind() == std::io::ErrorKind::ConnectionRefused)
+        })
+}
+
 /// First perceptions in a row whose beacon period disagrees with this agent's
 /// `--beacon-every` before the disagreement is a configuration error (fewer are
 /// refused as possible forgeries).
@@ -359,7 +371,17 @@ impl Agent {
                 }
                 continue;
             }
-            if connected || since.elapsed() >= ORPHAN_GRACE {
+            // Gone for good: we could reach the others when its token went and still
+            // can; or we reach nobody and every endpoint we joined through refuses
+            // connections (the process behind it is gone, e.g. the coordinator a mesh
+            // hangs off). Reaching nobody otherwise is a cut link of ours: its session
+            // reconnects and the tokens come back, or the orphan grace runs out.
+            let gone = if self.bus.connected() {
+                connected
+            } else {
+                endpoints_refuse(&self.cfg.joined_through)
+            };
+            if gone || since.elapsed() >= ORPHAN_GRACE {
                 return if coordinator {
                     Ok(Flow::Stop(Exit::CoordinatorGone))
                 } else {
