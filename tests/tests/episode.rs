@@ -91,14 +91,17 @@ fn avoid_episode_is_deterministic_under_load() -> anyhow::Result<()> {
         &["--llm", "rules", "--env-vehicles", "20", "--seed", "1"],
         &a,
     )?;
-    // During the run: one convoy-agent process per CAV (and one bridge).
+    // During the run: one convoy-agent process per CAV (and one bridge). Counted once
+    // SUMO runs: while the bridge forks netconvert and SUMO, the child briefly carries
+    // the bridge's command line.
     let agents = poll(Duration::from_secs(60), "8 agent processes", || {
         let procs = fleet_processes(&a);
         let n = procs
             .iter()
             .filter(|(_, name)| name == "convoy-agent")
             .count();
-        (n == 8).then_some(procs)
+        let sumo = procs.iter().any(|(_, name)| name == "sumo");
+        (n == 8 && sumo).then_some(procs)
     })?;
     assert_eq!(
         agents.iter().filter(|(_, n)| n == "convoy-bridge").count(),
