@@ -328,11 +328,11 @@ impl Agent {
         match event {
             Event::Control(Control::Shutdown) => Ok(Flow::Stop(Exit::Shutdown)),
             Event::Coordinator(alive) => {
-                self.lost.coordinator = (!alive).then(|| (Instant::now(), self.bus.connected()));
+                self.lost.coordinator = self.token_event("coordinator", alive);
                 self.check_lost()
             }
             Event::Bridge(alive) => {
-                self.lost.bridge = (!alive).then(|| (Instant::now(), self.bus.connected()));
+                self.lost.bridge = self.token_event("bridge", alive);
                 self.check_lost()
             }
             Event::PeerGone(id) => {
@@ -343,21 +343,39 @@ impl Agent {
         }
     }
 
+    /// A coordinator's or bridge's token that came or went: since when it is gone, and
+    /// whether this agent was connected to anybody then; logged, for the faults' story.
+    fn token_event(&self, what: &str, alive: bool) -> Option<(Instant, bool)> {
+        let connected = self.bus.connected();
+        info!(vehicle = %self.cfg.id, what, alive, connected, "liveliness token");
+        (!alive).then(|| (Instant::now(), connected))
+    }
+
     /// Whether a vanished coordinator or bridge means the run is over: once the grace
     /// has passed, the network is asked whether the token exists after all (a link of
     /// ours that flapped and came back loses every token for a moment and declares them
     /// again); a token still gone while this agent is connected ends the run, one gone
     /// while it is connected to nobody is waited for (it is the one cut off).
     fn check_lost(&mut self) -> Result<Flow, AgentError> {
+        if self.lost.coordinator.is_none() && self.lost.bridge.is_none() {
+            return Ok(Flow::Continue);
+        }
+        let connected_now = self.bus.connected();
         for coordinator in [true, false] {
             let slot = if coordinator {
                 &mut self.lost.coordinator
             } else {
                 &mut self.lost.bridge
             };
-            let Some((since, connected)) = *slot else {
+            let Some((since, connected)) = slot.as_mut() else {
                 continue;
             };
+            // Connected throughout, or not: one look at being cut off since the token
+            // went makes this agent the one that was cut off (the token's delete can
+            // arrive a moment before the session drops the dead link, so "connected"
+            // at the delete alone does not tell).
+            *connected &= connected_now;
+            let (since, connected) = (*since, *connected);
             if since.elapsed() < GONE_GRACE {
                 continue;
             }
@@ -376,12 +394,15 @@ impl Agent {
             // connections (the process behind it is gone, e.g. the coordinator a mesh
             // hangs off). Reaching nobody otherwise is a cut link of ours: its session
             // reconnects and the tokens come back, or the orphan grace runs out.
-            let gone = if self.bus.connected() {
+            let gone = if connected_now {
                 connected
             } else {
                 endpoints_refuse(&self.cfg.joined_through)
             };
             if gone || since.elapsed() >= ORPHAN_GRACE {
+                let what = if coordinator { "coordinator" } else { "bridge" };
+                info!(vehicle = %self.cfg.id, what, connected_now, connected_throughout = connected,
+                      gone_s = since.elapsed().as_secs_f64(), "token gone for good");
                 return if coordinator {
                     Ok(Flow::Stop(Exit::CoordinatorGone))
                 } else {

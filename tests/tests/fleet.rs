@@ -384,6 +384,13 @@ fn agent_containers_decide_with_their_own_model_and_the_fleets_memory() -> Resul
     Ok(())
 }
 
+/// The last `lines` lines of a log, for a failure message.
+fn log_tail(log: &Path, lines: usize) -> String {
+    let text = std::fs::read_to_string(log).unwrap_or_else(|e| format!("({}: {e})", log.display()));
+    let all: Vec<&str> = text.lines().collect();
+    all[all.len().saturating_sub(lines)..].join("\n")
+}
+
 /// Bad fleet flags are refused before any container starts.
 #[test]
 fn fleet_flags_are_checked_before_anything_starts() -> Result<()> {
@@ -448,7 +455,9 @@ fn network_faults_from_a_schedule_degrade_the_run_but_it_goes_on() -> Result<()>
         // It came back before the end: its misses stop.
         anyhow::ensure!(
             at + missed + 50 < steps,
-            "{veh} did not come back before the end ({missed} missed of {steps}): {s}"
+            "{veh} did not come back before the end ({missed} missed of {steps}): {s}\n\
+             its log ends:\n{}",
+            log_tail(&run_out.join(format!("logs/{veh}.log")), 40)
         );
         eprintln!("{veh}: away {missed} steps");
     }
