@@ -7,7 +7,7 @@ use crate::neighbours::{EgoView, Neighbours};
 use crate::params::Params;
 use crate::peers::Peer;
 use crate::planner::{Plan, Planner};
-use crate::policy::{decides, exposed, Backend, Decision, Scene};
+use crate::policy::{decides, exposed, Backend, Decision, Scene, Shield};
 use convoy_proto::{
     Action, Assignment, Lane, NeighbourIds, Perception, TaskKind, VehicleId, VehicleState,
 };
@@ -34,9 +34,10 @@ pub struct StepOutput {
     pub position_error: f64,
     /// Has a same-lane front or back neighbour.
     pub linked: bool,
-    /// On decision steps of a CAV that decides: the backend's decision and the action
-    /// the decoder applied (IDLE when the asked one was impossible). Latency is the
-    /// caller's to measure.
+    /// On decision steps of a CAV that decides: the backend's decision (with the
+    /// shield's veto in its trace) and the action the decoder applied (the shield's
+    /// replacement, or IDLE when the asked one was impossible). Latency is the caller's
+    /// to measure.
     pub decision: Option<(Decision, Action)>,
 }
 
@@ -260,7 +261,8 @@ impl Brain {
         let deciding = decides(task, &nb, all_decide)
             || (p.guard_followers && exposed(&nb, planner.target_lane(), planner.changing_lanes()));
         let scripted = backend.scripted(perception.step);
-        let decision = if (perception.step.is_multiple_of(every) && deciding) || scripted {
+        let ask = (perception.step.is_multiple_of(every) && deciding) || scripted;
+        let decision = if ask || backend.landed() {
             let scene = Scene {
                 step: perception.step,
                 ego,
@@ -276,22 +278,32 @@ impl Brain {
                 assignment: &self.assignment,
                 params: p,
             };
-            let mut d = backend.decide(&scene);
-            // Every decision's log line keeps the scene it was taken in (the memory
-            // learns from rules decisions too).
-            if d.trace.scene.is_none() {
-                d.trace.scene = Some(crate::reasoning::scene::describe(&scene));
-            }
-            let decoded = decode(
-                d.action,
-                planner.lane(),
-                planner.target_lane(),
-                planner.target_speed(),
-                &perception.road,
-                p,
-            );
-            planner.set_targets(decoded.target_lane, decoded.target_speed);
-            Some((d, decoded.applied))
+            backend.poll(&scene, ask).map(|mut d| {
+                // Every decision's log line keeps the scene it was taken in (the memory
+                // learns from rules decisions too).
+                if d.trace.scene.is_none() {
+                    d.trace.scene = Some(crate::reasoning::scene::describe(&scene));
+                }
+                // Judged against the scene of the step it is applied at (in real time,
+                // a later one than it was asked about).
+                let action = if p.shield {
+                    let (action, veto) = Shield::new().check(&scene, d.action);
+                    d.trace.shield = veto;
+                    action
+                } else {
+                    d.action
+                };
+                let decoded = decode(
+                    action,
+                    planner.lane(),
+                    planner.target_lane(),
+                    planner.target_speed(),
+                    &perception.road,
+                    p,
+                );
+                planner.set_targets(decoded.target_lane, decoded.target_speed);
+                (d, decoded.applied)
+            })
         } else {
             None
         };

@@ -1,7 +1,7 @@
 //! The agent's backend, built from the reasoning flags (`convoy_config::ReasoningArgs`,
 //! which `convoy run` parses too and hands on to every agent it starts).
 
-use crate::policy::{Backend, Rules};
+use crate::policy::{Adversary, Backend, Rules};
 use crate::reasoning::local::{LocalConfig, LocalModel};
 use crate::reasoning::model::{ModelBackend, SkipPolicy};
 use crate::reasoning::openai::{OpenAi, OpenAiConfig};
@@ -37,6 +37,7 @@ pub fn openai_config(args: &ReasoningArgs) -> Result<OpenAiConfig, FlagError> {
 pub fn backend(args: &ReasoningArgs, id: &VehicleId) -> Result<Box<dyn Backend>, CliError> {
     Ok(match args.llm {
         Llm::Rules => Box::new(Rules::new()),
+        Llm::Adversary => Box::new(Adversary::new()),
         Llm::Replay => {
             let path = args.replay.as_ref().ok_or_else(|| {
                 CliError::Flag(FlagError(

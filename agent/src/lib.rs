@@ -11,12 +11,14 @@
 //! - [`neighbours`]: the six-slot neighbour finder (the locally dynamic graph).
 //! - [`planner`]: the graph control law, speed coordination and lateral rules.
 //! - [`decoder`]: actions into target lane and target speed.
-//! - [`policy`]: the decision-backend seam and the `rules` backend.
+//! - [`policy`]: the decision-backend seam, the `rules` and `adversary` backends, the
+//!   action shield.
 //! - [`reasoning`]: scene descriptions, prompts, answers, and the language-model backends.
 //! - [`brain`]: the pure per-step core tying the above together.
 //! - [`memory`]: few-shot examples from the shared memory, zero-shot when it is away.
 //! - [`bus`]: the agent's Zenoh adapter (the only I/O).
 //! - [`node`]: the step loop gluing bus and brain.
+//! - [`realtime`]: `--realtime`: the backend on its own thread, answers applied late.
 //! - [`cli`]: the backend built from the reasoning flags (`convoy-config`).
 //! - [`bench`]: `convoy-agent bench-llm`, the local model's decision latency.
 
@@ -33,6 +35,7 @@ pub mod params;
 pub mod peers;
 pub mod planner;
 pub mod policy;
+pub mod realtime;
 pub mod reasoning;
 
 pub use node::{run, AgentConfig, AgentError, BeaconFrom, Exit, MemorySettings, PromptLogging};

@@ -56,8 +56,13 @@ struct Args {
     /// Every CAV decides on decision steps, not only lane leaders.
     #[arg(long)]
     all_decide: bool,
-    /// Safety additions beyond the paper: the per-step longitudinal guard and exposed
-    /// followers deciding. `off` reproduces the paper's setting.
+    /// Real time: the backend answers on a thread of its own while the CAV plans on;
+    /// an answer is applied at the step it lands (the bridge paces the steps).
+    #[arg(long)]
+    realtime: bool,
+    /// Safety additions beyond the paper: the action shield over every backend, the
+    /// per-step longitudinal guard and exposed followers deciding. `off` reproduces the
+    /// paper's setting.
     #[arg(long, value_enum, default_value = "on")]
     shield: Switch,
     /// How the graph term combines the neighbour errors: `mean` as the authors' code,
@@ -157,7 +162,14 @@ fn real_main() -> anyhow::Result<()> {
             }
         }
     };
-    let mut backend = convoy_agent::cli::backend(&args.reasoning, &id)?;
+    let mut backend: Box<dyn convoy_agent::policy::Backend> = if args.realtime {
+        let (reasoning, id) = (args.reasoning.clone(), id.clone());
+        Box::new(convoy_agent::realtime::Pipelined::spawn(move || {
+            convoy_agent::cli::backend(&reasoning, &id)
+        })?)
+    } else {
+        convoy_agent::cli::backend(&args.reasoning, &id)?
+    };
     let config = AgentConfig {
         id,
         run,
@@ -168,6 +180,7 @@ fn real_main() -> anyhow::Result<()> {
         fleet_timeout,
         all_decide: args.all_decide,
         params: Params {
+            shield: args.shield == Switch::On,
             longitudinal_guard: args.shield == Switch::On,
             guard_followers: args.shield == Switch::On,
             graph_term: args.graph_term,

@@ -109,6 +109,18 @@ impl Backend for Timed<'_> {
     fn scripted(&self, step: u64) -> bool {
         self.inner.scripted(step)
     }
+    fn poll(&mut self, scene: &Scene, ask: bool) -> Option<Decision> {
+        let start = Instant::now();
+        let d = self.inner.poll(scene, ask);
+        self.elapsed += start.elapsed();
+        d
+    }
+    fn landed(&mut self) -> bool {
+        self.inner.landed()
+    }
+    fn overruns(&self) -> u64 {
+        self.inner.overruns()
+    }
 }
 
 /// How the loop ended without error.
@@ -636,7 +648,7 @@ impl Agent {
                 backend: backend_name,
                 action: applied,
                 reasoning: d.reasoning,
-                latency_ms: timed.elapsed.as_secs_f64() * 1000.0,
+                latency_ms: t.took.unwrap_or(timed.elapsed).as_secs_f64() * 1000.0,
                 model: t.model,
                 raw_action: t.raw_action,
                 source: t.source,
@@ -649,12 +661,15 @@ impl Agent {
                 scores: t.scores,
                 scene: t.scene,
                 memory: t.memory,
+                shield: t.shield,
+                age_steps: t.age_steps,
             }
         });
         self.health.malformed_dropped = self.bus.malformed.get();
         self.health.beacons_discarded = self.gate.discarded();
         self.health.beacons_out_of_window = self.gate.out_of_window();
         self.health.samples = self.bus.samples();
+        self.health.decision_overruns = timed.overruns();
         self.bus.send_command(&Command {
             episode: p.episode,
             step: p.step,

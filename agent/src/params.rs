@@ -73,6 +73,10 @@ pub struct Params {
     /// another lane. Without it such a follower drives on blind into whatever its leader
     /// uncovers, the commonest collision in our SUMO runs.
     pub guard_followers: bool,
+    /// Not in the reference (`false` reproduces it; SPEC §9): the action shield checks
+    /// every backend's action against the gaps and times to collision it leads into and
+    /// replaces an unsafe one ([`crate::policy::shield`]).
+    pub shield: bool,
     /// Not in the reference (`false` reproduces it; SPEC §9): the per-step longitudinal
     /// guard. The planned speed is capped so that the ego can always brake at
     /// `guard_brake` to the speed of the vehicle ahead in its path before the gap falls
@@ -119,6 +123,7 @@ impl Default for Params {
             hold_window: 5.0,
             lane_change_reach: 2.0,
             guard_followers: true,
+            shield: true,
             longitudinal_guard: true,
             guard_min_gap: 2.0,
             guard_headway: 0.5,

@@ -19,15 +19,24 @@ pub enum Llm {
     Rules,
     /// Decisions read from a decision log (`--replay FILE`).
     Replay,
+    /// The action most likely to cause a collision, at every decision: for tests and
+    /// studies of the shield (`--shield off` lets it crash).
+    Adversary,
 }
 
 impl Llm {
+    /// A plain backend: no model, no memory, instant (run in parallel by `convoy eval`).
+    pub fn is_plain(self) -> bool {
+        matches!(self, Llm::Rules | Llm::Adversary)
+    }
+
     pub fn as_str(self) -> &'static str {
         match self {
             Llm::Local => "local",
             Llm::Openai => "openai",
             Llm::Rules => "rules",
             Llm::Replay => "replay",
+            Llm::Adversary => "adversary",
         }
     }
 }

@@ -87,8 +87,9 @@ pub struct RunArgs {
     /// Every CAV decides on decision steps, not only lane leaders.
     #[arg(long)]
     pub all_decide: bool,
-    /// Safety additions beyond the paper (the per-step longitudinal guard, exposed
-    /// followers deciding); `off` reproduces the paper's setting.
+    /// Safety additions beyond the paper (the action shield over every backend, the
+    /// per-step longitudinal guard, exposed followers deciding); `off` reproduces the
+    /// paper's setting.
     #[arg(long, value_enum, default_value = "on")]
     pub shield: Switch,
     /// How the planner's graph term combines the neighbour errors: `mean` as the
@@ -97,6 +98,12 @@ pub struct RunArgs {
     /// about a third of the steps).
     #[arg(long, value_enum, default_value = "mean")]
     pub graph_term: GraphTerm,
+    /// Real time: the bridge paces the steps to FACTOR × the wall clock (default 1),
+    /// models answer beside the planning (a CAV plans on with its targets while its
+    /// model thinks; a late answer is applied at the step it lands). Default: lockstep,
+    /// every step waits for every answer.
+    #[arg(long, value_name = "FACTOR", num_args = 0..=1, default_missing_value = "1")]
+    pub realtime: Option<f64>,
     /// Deadline for commands on ordinary steps, seconds.
     #[arg(long, default_value_t = 2.0)]
     pub step_deadline: f64,
@@ -288,7 +295,7 @@ impl RunArgs {
                 // Plus the wait for the memory's examples.
                 let memory = reasoning.memory()?.map_or(0.0, |m| m.timeout.as_secs_f64());
                 let worst = 2.0 * cfg.worst_case().as_secs_f64() + memory;
-                if worst >= self.decision_deadline {
+                if worst >= self.decision_deadline && self.realtime.is_none() {
                     anyhow::bail!(
                         "--llm-timeout {} s with --llm-retries {} (and --memory-timeout {memory} s) can take {worst:.1} s per decision, over --decision-deadline {} s: lower the timeout or the retries, or raise the deadline",
                         reasoning.llm_timeout,
@@ -297,7 +304,7 @@ impl RunArgs {
                     );
                 }
             }
-            Llm::Rules => {}
+            Llm::Rules | Llm::Adversary => {}
         }
         reasoning.memory()?;
         Ok(reasoning)
@@ -317,6 +324,12 @@ impl RunArgs {
             86_400.0,
         )?;
         seconds("--ready-timeout", self.ready_timeout, 0.001, 3_600.0)?;
+        if let Some(f) = self.realtime {
+            anyhow::ensure!(
+                f.is_finite() && (0.01..=100.0).contains(&f),
+                "--realtime {f}: use a finite factor of real time from 0.01 to 100"
+            );
+        }
         let fleet = if self.deployed {
             anyhow::ensure!(
                 !self.bus.connect.is_empty() || self.bus.zenoh_config.is_some(),
@@ -351,6 +364,7 @@ impl RunArgs {
             run_id: self.run.clone().unwrap_or_else(crate::new_run_id),
             step_deadline: self.step_deadline,
             decision_deadline: self.decision_deadline,
+            realtime: self.realtime,
             ready_timeout: self.ready_timeout,
             all_decide: self.all_decide,
             peer_max_age: self.peer_max_age,

@@ -68,6 +68,9 @@ pub struct EpisodeOptions {
     pub shield: bool,
     /// How the agents' graph term combines the neighbour errors (`--graph-term`).
     pub graph_term: GraphTerm,
+    /// `--realtime`: the bridge paces steps to FACTOR × real time and the agents' models
+    /// answer beside the planning; `None`: lockstep.
+    pub realtime: Option<f64>,
     pub sumo: Option<PathBuf>,
     /// Show the live progress line.
     pub progress: bool,
@@ -98,6 +101,7 @@ impl EpisodeOptions {
             beacon_from: convoy_config::v2v::BeaconFrom::Plan,
             shield: true,
             graph_term: GraphTerm::Mean,
+            realtime: None,
             sumo: None,
             progress: false,
             memory: None,
@@ -113,14 +117,18 @@ impl EpisodeOptions {
     /// The bridge's flags besides run, bus, scenario, work folder and SUMO binary: the
     /// same for a local and a deployed bridge.
     pub fn bridge_args(&self) -> Vec<String> {
-        vec![
+        let mut args = vec![
             "--step-deadline".to_owned(),
             self.step_deadline.to_string(),
             "--decision-deadline".to_owned(),
             self.decision_deadline.to_string(),
             "--ready-timeout".to_owned(),
             self.ready_timeout.to_string(),
-        ]
+        ];
+        if let Some(factor) = self.realtime {
+            args.extend(["--realtime".to_owned(), factor.to_string()]);
+        }
+        args
     }
 
     /// Every agent's flags besides run, bus and id: the same for a local agent and a
@@ -142,6 +150,9 @@ impl EpisodeOptions {
         ];
         if self.all_decide {
             args.push("--all-decide".to_owned());
+        }
+        if self.realtime.is_some() {
+            args.push("--realtime".to_owned());
         }
         args.extend(self.agent_args.iter().cloned());
         args
@@ -410,6 +421,7 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
         shield: opts.shield,
         graph_term: opts.graph_term.as_str().to_owned(),
         channel: serde_json::to_value(&sc.channel).unwrap_or_default(),
+        realtime: opts.realtime,
     };
     recorder.count_malformed(bus.malformed.get());
     let summary = recorder.finish(

@@ -500,7 +500,7 @@ fn eval_cmd(args: EvalArgs, shutdown: &Shutdown) -> Result<std::process::ExitCod
         // A model episode keeps the cores busy by itself (and its deadlines are wall
         // time); rules episodes are light.
         jobs: args.jobs.unwrap_or_else(|| {
-            if reasoning.llm == Llm::Rules {
+            if reasoning.llm.is_plain() {
                 std::thread::available_parallelism().map_or(2, |n| n.get())
             } else {
                 1

@@ -116,8 +116,13 @@ impl Candidate {
     /// The decision as an experience candidate, if it is eligible.
     pub fn of(d: &DecisionRecord) -> Option<Self> {
         // Skipped decisions asked nobody; a fallback's text is the rules', not the
-        // backend's answer.
-        if matches!(d.source, DecisionSource::Skipped | DecisionSource::Fallback) {
+        // backend's answer; the adversary's are what not to do; a vetoed action was
+        // unsafe (and is not the one applied).
+        if matches!(
+            d.source,
+            DecisionSource::Skipped | DecisionSource::Fallback | DecisionSource::Adversary
+        ) || d.shield.is_some()
+        {
             return None;
         }
         let desc = d.scene.as_ref()?;
@@ -343,6 +348,8 @@ mod tests {
             scores: Vec::new(),
             scene: Some(scene),
             memory: convoy_proto::MemoryLookup::NotAsked,
+            shield: None,
+            age_steps: 0,
         };
         let c = Candidate::of(&record).expect("eligible");
         assert_eq!(
@@ -350,7 +357,11 @@ mod tests {
             format!("{}Which action do you take?", c.description)
         );
         assert!(c.description.starts_with("Road: 3 lanes"));
-        for source in [DecisionSource::Skipped, DecisionSource::Fallback] {
+        for source in [
+            DecisionSource::Skipped,
+            DecisionSource::Fallback,
+            DecisionSource::Adversary,
+        ] {
             let other = DecisionRecord {
                 source,
                 ..record.clone()
@@ -363,6 +374,15 @@ mod tests {
             ..record.clone()
         };
         assert!(Candidate::of(&decoded).is_none());
+        // Vetoed by the shield: unsafe, whatever was applied instead.
+        let vetoed = DecisionRecord {
+            shield: Some(convoy_proto::ShieldVeto {
+                asked: Action::Accelerate,
+                reason: "too close".into(),
+            }),
+            ..record.clone()
+        };
+        assert!(Candidate::of(&vetoed).is_none());
         let no_scene = DecisionRecord {
             scene: None,
             ..record

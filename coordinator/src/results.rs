@@ -87,6 +87,24 @@ pub struct Summary {
     pub decision_sources: BTreeMap<String, u64>,
     /// Decisions where the model gave nothing usable and the rules decided.
     pub fallbacks: u64,
+    /// Decisions whose action the shield replaced as unsafe (`shield` in
+    /// `decisions.jsonl` says what was asked and why).
+    #[serde(default)]
+    pub shield_vetoes: u64,
+    /// `--realtime`: the wall-clock factor the bridge paced the steps to; `null` in
+    /// lockstep.
+    #[serde(default)]
+    pub realtime: Option<f64>,
+    /// Steps between the scene a decision was asked about and the step it was applied
+    /// at (0 in lockstep), over the decisions that were not skipped.
+    #[serde(default)]
+    pub decision_age_steps: LatencySummary,
+    /// Real time: decision steps that found the CAV's previous request still running.
+    #[serde(default)]
+    pub decision_overruns: u64,
+    /// Real time: steps the bridge finished after their wall-clock slot.
+    #[serde(default)]
+    pub late_steps: u64,
     /// Requests to a model, checker re-prompts and retries included.
     pub llm_calls: u64,
     /// Decision latency over the decisions that were not skipped, ms.
@@ -185,6 +203,8 @@ pub struct RunMeta {
     pub graph_term: String,
     /// The channel settings, as `summary.json` gives them.
     pub channel: serde_json::Value,
+    /// `--realtime`: the wall-clock factor; `None` in lockstep.
+    pub realtime: Option<f64>,
 }
 
 /// Writes a run's files as its reports arrive.
@@ -215,6 +235,11 @@ pub struct Recorder {
     arrivals: Vec<std::time::Instant>,
     samples: u64,
     refused: BTreeMap<String, u64>,
+    shield_vetoes: u64,
+    /// Real time: every applied decision's age, steps.
+    ages: Vec<f64>,
+    overruns: u64,
+    late_steps: u64,
 }
 
 fn create(path: &Path) -> Result<BufWriter<File>> {
@@ -249,6 +274,10 @@ impl Recorder {
             own_malformed: 0,
             beacons_missed: 0,
             refused: BTreeMap::new(),
+            shield_vetoes: 0,
+            ages: Vec::new(),
+            overruns: 0,
+            late_steps: 0,
             beacons: Vec::new(),
             convoys: Vec::new(),
             arrivals: Vec::new(),
@@ -297,6 +326,8 @@ impl Recorder {
             self.convoys.clone_from(&r.convoys);
         }
         self.samples = self.samples.max(r.samples);
+        self.overruns = self.overruns.max(r.decision_overruns);
+        self.late_steps = self.late_steps.max(r.late_steps);
         for (why, n) in &r.refused {
             let c = self.refused.entry(why.clone()).or_default();
             *c = (*c).max(*n);
@@ -359,6 +390,8 @@ impl Recorder {
                 "scores": d.scores,
                 "scene": d.scene,
                 "memory": d.memory,
+                "shield": d.shield,
+                "age_steps": d.age_steps,
             });
             writeln!(self.decisions, "{line}")?;
             self.decision_count += 1;
@@ -367,6 +400,12 @@ impl Recorder {
                 .entry(d.source.as_str().to_owned())
                 .or_default() += 1;
             self.llm_calls += u64::from(d.llm_calls);
+            if d.shield.is_some() {
+                self.shield_vetoes += 1;
+            }
+            if d.source != DecisionSource::Skipped {
+                self.ages.push(d.age_steps as f64);
+            }
             if d.source != DecisionSource::Skipped {
                 self.latencies_ms.push(d.latency_ms);
             }
@@ -445,6 +484,11 @@ impl Recorder {
             ),
             decisions: self.decision_count,
             fallbacks: self.sources.get("fallback").copied().unwrap_or(0),
+            shield_vetoes: self.shield_vetoes,
+            realtime: meta.realtime,
+            decision_age_steps: LatencySummary::of(&self.ages),
+            decision_overruns: self.overruns,
+            late_steps: self.late_steps,
             decision_sources: self.sources,
             llm_calls: self.llm_calls,
             decision_latency_ms: LatencySummary::of(&self.latencies_ms),

@@ -2,7 +2,7 @@
 
 use crate::ids::VehicleId;
 use crate::memory::MemoryLookup;
-use crate::reasoning::{DecisionSource, PromptLog, SceneDescription};
+use crate::reasoning::{DecisionSource, PromptLog, SceneDescription, ShieldVeto};
 use serde::{Deserialize, Serialize};
 
 /// Index of a lane on the road; 0 is the rightmost lane.
@@ -286,6 +286,11 @@ pub struct DecisionRecord {
     pub scene: Option<SceneDescription>,
     /// How the few-shot examples were found.
     pub memory: MemoryLookup,
+    /// The action shield's veto, when it replaced the backend's action.
+    pub shield: Option<ShieldVeto>,
+    /// Real time: the steps between the scene the backend was asked about and the step
+    /// its answer was applied at (0 in lockstep).
+    pub age_steps: u64,
 }
 
 /// The six neighbour slots, in the reference's order.
@@ -431,6 +436,8 @@ pub struct AgentHealth {
     /// Perceptions refused: another CAV's, or changing the run's constants (timing,
     /// road) after the first.
     pub perceptions_refused: u64,
+    /// Real time: decision steps that found the previous request still running.
+    pub decision_overruns: u64,
 }
 
 /// One CAV's row of a step, for the results.
@@ -488,6 +495,11 @@ pub struct StepReport {
     /// Cumulative: the messages the bridge refused, by reason (e.g. a command whose
     /// pose its CAV cannot reach, [`refusal`]).
     pub refused: Vec<(String, u64)>,
+    /// Cumulative, every agent's: real-time decision steps that found the previous
+    /// request still running.
+    pub decision_overruns: u64,
+    /// Cumulative, real time: steps the bridge finished after their wall-clock slot.
+    pub late_steps: u64,
 }
 
 /// How one convoy of a run ended.

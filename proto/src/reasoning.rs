@@ -3,7 +3,7 @@
 //! from.
 
 use crate::ids::VehicleId;
-use crate::msg::{Lane, TaskKind};
+use crate::msg::{Action, Lane, TaskKind};
 use serde::{Deserialize, Serialize};
 
 /// Who speaks a chat message.
@@ -121,6 +121,8 @@ pub enum DecisionSource {
     Rules,
     /// Read from a decision log.
     Replay,
+    /// The `adversary` backend: the action most likely to cause a collision.
+    Adversary,
 }
 
 impl DecisionSource {
@@ -132,8 +134,17 @@ impl DecisionSource {
             DecisionSource::Skipped => "skipped",
             DecisionSource::Rules => "rules",
             DecisionSource::Replay => "replay",
+            DecisionSource::Adversary => "adversary",
         }
     }
+}
+
+/// The action shield replaced a backend's action (SPEC §9): what was asked and why it
+/// was unsafe. The decision's `action` is the one applied instead.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ShieldVeto {
+    pub asked: Action,
+    pub reason: String,
 }
 
 /// The prompt of a decision as the log keeps it.
@@ -153,14 +164,15 @@ mod tests {
 
     #[test]
     fn variant_order_is_pinned() {
-        // Protocol version 7, then the variant index: appending keeps these.
-        assert_eq!(encode(&DecisionSource::Model), vec![0x07, 0x00]);
-        assert_eq!(encode(&DecisionSource::Replay), vec![0x07, 0x05]);
-        assert_eq!(encode(&Role::Assistant), vec![0x07, 0x02]);
-        assert_eq!(encode(&crate::TaskKind::Escort), vec![0x07, 0x04]);
+        // Protocol version 8, then the variant index: appending keeps these.
+        assert_eq!(encode(&DecisionSource::Model), vec![0x08, 0x00]);
+        assert_eq!(encode(&DecisionSource::Replay), vec![0x08, 0x05]);
+        assert_eq!(encode(&DecisionSource::Adversary), vec![0x08, 0x06]);
+        assert_eq!(encode(&Role::Assistant), vec![0x08, 0x02]);
+        assert_eq!(encode(&crate::TaskKind::Escort), vec![0x08, 0x04]);
         assert_eq!(
             encode(&crate::Assignment::plain(crate::TaskKind::Left)),
-            vec![0x07, 0x03, 0x00, 0x00, 0x00]
+            vec![0x08, 0x03, 0x00, 0x00, 0x00]
         );
     }
 
@@ -218,6 +230,11 @@ mod tests {
             scores: vec![-1.0, -0.5],
             scene: Some(scene),
             memory: crate::MemoryLookup::Hit { ids: vec![3, 1] },
+            shield: Some(ShieldVeto {
+                asked: Action::Left,
+                reason: "lane 2: env3 2.0 m behind".into(),
+            }),
+            age_steps: 7,
         };
         assert_eq!(decode::<DecisionRecord>(&encode(&record)), Ok(record));
     }

@@ -40,6 +40,9 @@ pub struct BridgeConfig {
     pub decision_deadline: Duration,
     /// How long to wait for every agent to be ready before the first step.
     pub ready_timeout: Duration,
+    /// Real time: steps paced to this factor × the wall clock, each step's commands
+    /// waited for until its slot ends; `None`: lockstep.
+    pub realtime: Option<f64>,
     /// Wait for a coordinator to subscribe to the reports, and exit when it is gone.
     pub expect_coordinator: bool,
 }
@@ -224,6 +227,8 @@ impl Bridge {
             convoys: Vec::new(),
             samples: 0,
             refused: Vec::new(),
+            decision_overruns: 0,
+            late_steps: 0,
         };
         if let Err(e) = self.bus.send_report(&report) {
             warn!(%e, "cannot send the final report");
@@ -451,7 +456,15 @@ impl Bridge {
         let mut pending: BTreeMap<VehicleId, Command> = BTreeMap::new();
         let mut moves: Vec<MoveToXY> = Vec::with_capacity(cavs.len());
         let mut rows: Vec<StepRow> = Vec::with_capacity(cavs.len());
+        // Real time: step k's slot ends at (k + 1) · dt / factor after the first.
+        let slot = self
+            .cfg
+            .realtime
+            .map(|f| Duration::from_secs_f64(timing.dt / f));
+        let started = Instant::now();
+        let mut late_steps = 0u64;
         for step in 0..sc.run.max_steps {
+            let slot_end = slot.map(|s| started + s.mul_f64((step + 1) as f64));
             let time_s = step as f64 * timing.dt;
             // 1. Perception and rosters.
             let on_road: Vec<VehicleState> = world.cavs.values().cloned().collect();
@@ -514,12 +527,18 @@ impl Bridge {
                 self.bus.send_perception(&perception)?;
             }
             // 2. Commands, until every live CAV on the road has answered or the deadline.
-            let deadline = Instant::now()
-                + if step.is_multiple_of(u64::from(timing.decision_every)) {
-                    self.cfg.decision_deadline
-                } else {
-                    self.cfg.step_deadline
-                };
+            let now = Instant::now();
+            let deadline = match (slot, slot_end) {
+                // Until the slot ends, at least one slot's length when behind.
+                (Some(s), Some(end)) => end.max(now + s).min(now + self.cfg.step_deadline),
+                _ => {
+                    now + if step.is_multiple_of(u64::from(timing.decision_every)) {
+                        self.cfg.decision_deadline
+                    } else {
+                        self.cfg.step_deadline
+                    }
+                }
+            };
             pending.clear();
             loop {
                 if self.shutdown.is_triggered() {
@@ -666,6 +685,8 @@ impl Bridge {
                     }
                     all.iter().map(|(why, n)| ((*why).to_owned(), *n)).collect()
                 },
+                decision_overruns: memory.values().map(|m| m.health.decision_overruns).sum(),
+                late_steps,
                 verdict: verdict.clone(),
                 convoys: match &verdict {
                     Some(v) => judge.results(v, step),
@@ -686,6 +707,14 @@ impl Bridge {
             rows = report.rows;
             if let Some(v) = verdict {
                 return Ok(v);
+            }
+            if let Some(end) = slot_end {
+                let now = Instant::now();
+                if now > end {
+                    late_steps += 1;
+                } else {
+                    std::thread::sleep(end - now);
+                }
             }
         }
         Ok(Verdict::Timeout {

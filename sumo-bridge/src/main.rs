@@ -41,6 +41,10 @@ struct Args {
     /// How long to wait for the agents before the first step, seconds.
     #[arg(long, default_value_t = 60.0)]
     ready_timeout: f64,
+    /// Pace the steps to FACTOR × the wall clock (each step's commands are waited for
+    /// until its slot ends); default: lockstep.
+    #[arg(long, value_name = "FACTOR")]
+    realtime: Option<f64>,
     /// Do not wait for a coordinator.
     #[arg(long)]
     standalone: bool,
@@ -84,6 +88,12 @@ fn real_main() -> anyhow::Result<()> {
         step_deadline: secs("step-deadline", args.step_deadline)?,
         decision_deadline: secs("decision-deadline", args.decision_deadline)?,
         ready_timeout: secs("ready-timeout", args.ready_timeout)?,
+        realtime: match args.realtime {
+            Some(f) if !(f.is_finite() && (0.01..=100.0).contains(&f)) => {
+                anyhow::bail!("--realtime {f}: use a finite factor of real time from 0.01 to 100")
+            }
+            f => f,
+        },
         expect_coordinator: !args.standalone,
     };
     let shutdown = Shutdown::on_signals().context("cannot install signal handlers")?;

@@ -1,6 +1,7 @@
 //! Gaps and time to collision: another vehicle seen from the ego in one lane. Public so
 //! that the rules and the safety shield judge any action by the same measures.
 
+use crate::peers::Peer;
 use convoy_proto::{Lane, RoadInfo, VehicleState};
 
 /// Another vehicle seen from the ego in one lane.
@@ -109,6 +110,21 @@ fn nearest<'a>(
             ahead,
         })
         .min_by(|a, b| a.gap.total_cmp(&b.gap))
+}
+
+/// A convoy vehicle as an obstacle, with the ego's size (beacons carry none).
+pub fn peer_as_vehicle(p: &Peer, ego: &VehicleState) -> VehicleState {
+    VehicleState {
+        id: p.id.clone(),
+        x: p.x,
+        y: p.y,
+        speed: p.speed,
+        accel: 0.0,
+        lane: p.lane,
+        heading: 0.0,
+        length: ego.length,
+        width: ego.width,
+    }
 }
 
 /// Lateral slack in [`occupies`] for the rules, m.

@@ -5,19 +5,25 @@
 //!
 //! - [`gaps`]: gaps and time to collision per lane, shared by the rules and the shield.
 //! - [`rules`]: the `rules` backend: the driving intentions applied as rules.
+//! - [`shield`]: the action shield every backend's action passes before the decoder.
+//! - [`adversary`]: the `adversary` backend: the action most likely to crash.
 
+pub mod adversary;
 pub mod gaps;
 pub mod rules;
+pub mod shield;
 
+pub use adversary::Adversary;
 pub use gaps::*;
 pub use rules::*;
+pub use shield::{Shield, ShieldMargins};
 
 use crate::neighbours::Neighbours;
 use crate::params::Params;
 use crate::peers::Peer;
 use convoy_proto::{
     Action, Assignment, ChatMessage, DecisionSource, Lane, MemoryLookup, RoadInfo,
-    SceneDescription, TaskKind, VehicleState,
+    SceneDescription, ShieldVeto, TaskKind, VehicleState,
 };
 
 /// Everything a backend may look at when it decides.
@@ -94,6 +100,12 @@ pub struct Trace {
     pub scene: Option<SceneDescription>,
     /// How the few-shot examples were found.
     pub memory: MemoryLookup,
+    /// The shield's veto, when it replaced the backend's action (the brain's to set).
+    pub shield: Option<ShieldVeto>,
+    /// Real time: steps between the scene it was asked about and the step it landed.
+    pub age_steps: u64,
+    /// Real time: how long the backend took on its own thread.
+    pub took: Option<std::time::Duration>,
 }
 
 impl Trace {
@@ -111,6 +123,9 @@ impl Trace {
             scores: Vec::new(),
             scene: None,
             memory: MemoryLookup::NotAsked,
+            shield: None,
+            age_steps: 0,
+            took: None,
         }
     }
 }
@@ -130,6 +145,21 @@ pub trait Backend {
     /// Few-shot examples are available from `source` (the shared memory). Default:
     /// this backend does not use them.
     fn use_examples(&mut self, _source: Box<dyn crate::reasoning::model::ExampleSource>) {}
+    /// The decision to apply at `scene`'s step, if there is one: `ask` says that the CAV
+    /// decides at this step. Default: decides at once when asked, nothing otherwise. A
+    /// real-time backend ([`crate::realtime::Pipelined`]) hands the scene to its model
+    /// and answers with the decision that landed meanwhile, if any.
+    fn poll(&mut self, scene: &Scene<'_>, ask: bool) -> Option<Decision> {
+        ask.then(|| self.decide(scene))
+    }
+    /// Whether a decision asked earlier waits to be applied. Default: never.
+    fn landed(&mut self) -> bool {
+        false
+    }
+    /// Decision steps that found the previous request still running. Default: none.
+    fn overruns(&self) -> u64 {
+        0
+    }
 }
 
 /// Whether a CAV decides this round: lane leaders (no same-lane front neighbour) and any

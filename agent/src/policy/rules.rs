@@ -16,7 +16,7 @@
 use super::gaps::*;
 use super::{Backend, Decision, Scene};
 use crate::peers::Peer;
-use convoy_proto::{Action, Lane, TaskKind, VehicleState};
+use convoy_proto::{Action, Lane, TaskKind};
 use std::fmt::Write as _;
 
 /// How the way ahead looks.
@@ -456,7 +456,7 @@ impl Rules {
                 .front
                 .iter()
                 .filter(|f| f.target_lane != s.target_lane && lanes.contains(&f.lane))
-                .map(|f| as_vehicle(f, s.ego)),
+                .map(|f| peer_as_vehicle(f, s.ego)),
         );
         let lead = lanes
             .iter()
@@ -566,21 +566,6 @@ fn lane_change_text(why: &mut String, o: &LaneOption<'_>, purpose: &str) {
     );
 }
 
-/// A convoy vehicle as an obstacle, with the ego's size (beacons carry none).
-fn as_vehicle(p: &Peer, ego: &VehicleState) -> VehicleState {
-    VehicleState {
-        id: p.id.clone(),
-        x: p.x,
-        y: p.y,
-        speed: p.speed,
-        accel: 0.0,
-        lane: p.lane,
-        heading: 0.0,
-        length: ego.length,
-        width: ego.width,
-    }
-}
-
 /// The action, or IDLE where the decoder would make it IDLE anyway.
 fn possible(action: Action, s: &Scene<'_>) -> Action {
     let p = s.params;
@@ -597,7 +582,7 @@ mod tests {
     use crate::neighbours::Neighbours;
     use crate::params::Params;
     use crate::peers::fixtures::{peer, road, vehicle};
-    use convoy_proto::{Assignment, RoadInfo};
+    use convoy_proto::{Assignment, RoadInfo, VehicleState};
 
     /// The ego `veh5` in lane 1 at x = 100, driving and targeting `speed`.
     struct Setup {

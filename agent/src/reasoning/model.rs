@@ -86,7 +86,7 @@ impl SkipPolicy {
 }
 
 /// Where few-shot examples come from (the shared memory); none means zero-shot.
-pub trait ExampleSource {
+pub trait ExampleSource: Send {
     /// The examples for a scene of `task` described by `description`, in the order the
     /// prompt shows them; or why
     /// there are none this time (the memory is down, slow or failed), and the decision

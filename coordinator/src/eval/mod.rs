@@ -104,6 +104,9 @@ pub struct EpisodeResult {
     pub completion_step: Option<u64>,
     pub steps: u64,
     pub fallbacks: u64,
+    /// Actions the shield replaced as unsafe.
+    #[serde(default)]
+    pub shield_vetoes: u64,
     pub missed_commands: u64,
     pub wall_time_s: f64,
     /// Taken from an earlier run of the evaluation.
@@ -130,6 +133,7 @@ pub struct Row {
     pub mean_completion_steps: Option<f64>,
     pub max_completion_steps: Option<u64>,
     pub fallbacks: u64,
+    pub shield_vetoes: u64,
     pub missed_commands: u64,
 }
 
@@ -224,6 +228,7 @@ fn result_of(
         completion_step: None,
         steps: 0,
         fallbacks: 0,
+        shield_vetoes: 0,
         missed_commands: 0,
         wall_time_s: 0.0,
         resumed,
@@ -237,6 +242,7 @@ fn result_of(
             completion_step: s.completion_step,
             steps: s.steps,
             fallbacks: s.fallbacks,
+            shield_vetoes: s.shield_vetoes,
             missed_commands: s.missed_commands,
             wall_time_s: s.wall_time_s,
             ..base
@@ -696,6 +702,7 @@ mod tests {
             completion_step: done,
             steps: 100,
             fallbacks: 1,
+            shield_vetoes: 3,
             missed_commands: 0,
             wall_time_s: 1.0,
             resumed: false,
@@ -728,6 +735,7 @@ mod tests {
         assert_eq!(r.mean_completion_steps, Some(400.0));
         assert_eq!(r.max_completion_steps, Some(500));
         assert_eq!(r.fallbacks, 4);
+        assert_eq!(r.shield_vetoes, 12);
         assert_eq!(rows[1].collisions, 1);
         assert_eq!((rows[2].episodes, rows[2].mean_speed_mps), (0, None));
         let md = markdown(&EvalReport {
@@ -752,7 +760,7 @@ mod tests {
         );
         assert!(
             md.contains(
-                "| join | 0 | 4 | 50.0 % | 0 | 1 | 1 | 24.00 | 0.500 | 400.0 | 500 | 4 | 0 |"
+                "| join | 0 | 4 | 50.0 % | 0 | 1 | 1 | 24.00 | 0.500 | 400.0 | 500 | 4 | 12 | 0 |"
             ),
             "{md}"
         );

@@ -60,6 +60,7 @@ pub fn rows(
                         .map(|x| round(x, 1)),
                     max_completion_steps: completions.iter().copied().max(),
                     fallbacks: mine.iter().map(|r| r.fallbacks).sum(),
+                    shield_vetoes: mine.iter().map(|r| r.shield_vetoes).sum(),
                     missed_commands: mine.iter().map(|r| r.missed_commands).sum(),
                 });
             }
@@ -84,7 +85,7 @@ pub fn markdown(r: &EvalReport) -> String {
         ("", "")
     };
     let mut s = format!(
-        "# convoy eval: {}, seeds {seeds}\n\nEvery episode: `convoy run {}`.\n\n| task | env. vehicles |{channel_head} episodes | success | collisions | timeouts | crashed | mean speed (m/s) | mean position error (m) | mean completion steps | max completion steps | fallbacks | missed commands |\n|---|---:|{channel_rule}---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "# convoy eval: {}, seeds {seeds}\n\nEvery episode: `convoy run {}`.\n\n| task | env. vehicles |{channel_head} episodes | success | collisions | timeouts | crashed | mean speed (m/s) | mean position error (m) | mean completion steps | max completion steps | fallbacks | shield vetoes | missed commands |\n|---|---:|{channel_rule}---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
         r.backend,
         r.run_args.join(" ")
     );
@@ -95,7 +96,7 @@ pub fn markdown(r: &EvalReport) -> String {
             (None, false) => String::new(),
         };
         s.push_str(&format!(
-            "| {} | {} |{channel} {} | {:.1} % | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            "| {} | {} |{channel} {} | {:.1} % | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
             row.task,
             row.env_vehicles,
             row.episodes,
@@ -109,6 +110,7 @@ pub fn markdown(r: &EvalReport) -> String {
             row.max_completion_steps
                 .map_or("–".to_owned(), |m| m.to_string()),
             row.fallbacks,
+            row.shield_vetoes,
             row.missed_commands
         ));
     }
