@@ -143,7 +143,7 @@ impl Planner {
         Plan {
             x: ego.x + p.dt * long,
             y: ego.y + p.dt * lat,
-            heading: lat.atan2(long),
+            heading: heading(lat, long, p),
             planned_speed: long,
             lane: self.lane,
         }
@@ -188,6 +188,23 @@ impl Planner {
         }
     }
 }
+
+/// The heading of a step that moves `lat` m/s sideways and `long` m/s along the road:
+/// the reference's atan2(lat, long), which turns a stopped CAV with any lateral motion
+/// left (a lane change finishing, the lane-keeping rule's last millimetres) to ±90°, and
+/// its box across the neighbouring lane (SUMO turns it; the referee then sees a
+/// collision). With the safety additions (`Params::shield`), the longitudinal speed in
+/// it is at least `HEADING_FLOOR`: a car at a standstill does not yaw across the road.
+fn heading(lat: f64, long: f64, p: &Params) -> f64 {
+    if p.shield {
+        lat.atan2(long.max(HEADING_FLOOR))
+    } else {
+        lat.atan2(long)
+    }
+}
+
+/// m/s; see [`heading`].
+const HEADING_FLOOR: f64 = 1.0;
 
 /// Whether a vehicle other than `ego` is in `lane` within ± `window` m along the road.
 pub fn next_lane_occupied(
@@ -603,6 +620,22 @@ mod tests {
             &p,
         );
         assert!(close(pl.lateral_speed(), -1.8));
+    }
+
+    #[test]
+    fn a_stopped_cav_does_not_yaw_across_the_road() {
+        let p = Params::default();
+        assert!(heading(-0.004, 0.0, &p).abs() < 0.01);
+        assert_eq!(heading(0.0, 25.0, &p), 0.0);
+        assert!(close(heading(-0.9, 25.0, &p), (-0.9f64).atan2(25.0)));
+        let reference = Params {
+            shield: false,
+            ..Params::default()
+        };
+        assert!(close(
+            heading(-0.004, 0.0, &reference),
+            -std::f64::consts::FRAC_PI_2
+        ));
     }
 
     #[test]
