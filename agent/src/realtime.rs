@@ -186,24 +186,33 @@ impl Backend for Pipelined {
         &self.name
     }
 
-    /// Asked directly (not through [`Backend::poll`]): waits for the answer.
+    /// Asked directly (not through [`Backend::poll`]): the answer that landed, else the
+    /// one in flight, else one for `scene`, waited for.
     fn decide(&mut self, scene: &Scene<'_>) -> Decision {
-        loop {
-            if let Some(d) = self.poll(scene, self.outstanding.is_none()) {
-                return d;
+        self.pull();
+        if self.landed.is_none()
+            && self.outstanding.is_none()
+            && self
+                .jobs
+                .send(Job::Decide(Box::new(OwnedScene::of(scene))))
+                .is_ok()
+        {
+            self.outstanding = Some(scene.step);
+        }
+        if self.landed.is_none() {
+            if let Ok(a) = self.answers.recv() {
+                self.outstanding = None;
+                self.landed = Some(a);
             }
-            match self.answers.recv() {
-                Ok(a) => {
-                    self.outstanding = None;
-                    self.landed = Some(a);
-                }
-                Err(_) => {
-                    return Decision::answer(
-                        convoy_proto::Action::Idle,
-                        "The decision thread is gone.",
-                    )
-                }
+        }
+        match self.landed.take() {
+            Some(a) => {
+                let mut d = a.decision;
+                d.trace.age_steps = scene.step.saturating_sub(a.asked);
+                d.trace.took = Some(a.took);
+                d
             }
+            None => Decision::answer(convoy_proto::Action::Idle, "The decision thread is gone."),
         }
     }
 
@@ -308,9 +317,11 @@ mod tests {
             .took
             .is_some_and(|t| t >= Duration::from_millis(100)));
         assert!(!p.landed());
-        // The blocking path waits.
+        // The blocking path waits, and leaves nothing in flight.
         let d = p.decide(&at(20).scene());
         assert_eq!(d.trace.age_steps, 0);
+        assert!(p.poll(&at(30).scene(), true).is_none());
+        assert_eq!(p.overruns(), 1, "nothing was left running");
     }
 
     #[test]
