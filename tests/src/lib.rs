@@ -189,3 +189,21 @@ pub fn fleet_processes(out: &Path) -> Vec<(u32, String)> {
     }
     procs
 }
+
+/// Starts `convoy-fake-llm args…` (an OpenAI-compatible endpoint on a free loopback
+/// port); returns it with its base URL (`http://127.0.0.1:PORT/v1`).
+pub fn fake_llm(args: &[&str]) -> Result<(Child, String)> {
+    let mut server = Command::new(bin("convoy-fake-llm"))
+        .args(args)
+        .stdout(Stdio::piped())
+        .spawn()?;
+    let mut line = String::new();
+    let stdout = server.stdout.take().context("convoy-fake-llm's stdout")?;
+    std::io::BufRead::read_line(&mut std::io::BufReader::new(stdout), &mut line)?;
+    let port = line
+        .trim()
+        .strip_prefix("port ")
+        .with_context(|| format!("convoy-fake-llm printed {line:?}, not its port"))?
+        .to_owned();
+    Ok((server, format!("http://127.0.0.1:{port}/v1")))
+}

@@ -4,8 +4,6 @@
 
 use anyhow::Context;
 use convoy_e2e::*;
-use std::io::{BufRead, BufReader};
-use std::process::{Command, Stdio};
 use std::time::Duration;
 
 fn decisions(out: &std::path::Path) -> anyhow::Result<Vec<serde_json::Value>> {
@@ -81,18 +79,7 @@ fn the_shield_stops_the_adversary() -> anyhow::Result<()> {
 /// run ends with a verdict.
 #[test]
 fn in_real_time_a_slow_model_does_not_hold_the_steps() -> anyhow::Result<()> {
-    let mut server = Command::new(bin("convoy-fake-llm"))
-        .args(["--good", "--delay-ms", "2000"])
-        .stdout(Stdio::piped())
-        .spawn()?;
-    let mut line = String::new();
-    BufReader::new(server.stdout.take().context("stdout")?).read_line(&mut line)?;
-    let port = line
-        .trim()
-        .strip_prefix("port ")
-        .context("port line")?
-        .to_owned();
-    let url = format!("http://127.0.0.1:{port}/v1");
+    let (mut server, url) = fake_llm(&["--good", "--delay-ms", "2000"])?;
     let out = temp_dir("realtime").join("r");
     let child = spawn_run(
         &[

@@ -5,7 +5,7 @@
 
 use anyhow::Context;
 use convoy_e2e::*;
-use std::io::{BufRead, BufReader, Write};
+use std::io::Write;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
@@ -80,18 +80,7 @@ fn few_shot_from_the_memory_survives_its_crash_and_is_written_back() -> anyhow::
     assert!(stderr.contains(":4: not an experience"), "{stderr}");
 
     // A well-behaved model, slow enough that the run outlives a memory restart.
-    let mut server = Command::new(bin("convoy-fake-llm"))
-        .args(["--good", "--delay-ms", "40"])
-        .stdout(Stdio::piped())
-        .spawn()?;
-    let mut line = String::new();
-    BufReader::new(server.stdout.take().context("stdout")?).read_line(&mut line)?;
-    let port = line
-        .trim()
-        .strip_prefix("port ")
-        .context("port line")?
-        .to_owned();
-    let url = format!("http://127.0.0.1:{port}/v1");
+    let (mut server, url) = fake_llm(&["--good", "--delay-ms", "40"])?;
 
     let out = dir.join("run");
     let run = spawn_run(

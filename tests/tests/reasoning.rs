@@ -3,8 +3,6 @@
 
 use anyhow::Context;
 use convoy_e2e::*;
-use std::io::{BufRead, BufReader};
-use std::process::{Command, Stdio};
 
 fn decisions(out: &std::path::Path) -> anyhow::Result<Vec<serde_json::Value>> {
     let text = std::fs::read_to_string(out.join("decisions.jsonl"))?;
@@ -66,18 +64,7 @@ fn replay_reproduces_a_recorded_run_byte_for_byte() -> anyhow::Result<()> {
 #[test]
 fn a_misbehaving_endpoint_gets_checker_prompts_and_fallbacks_and_the_run_goes_on(
 ) -> anyhow::Result<()> {
-    let mut server = Command::new(bin("convoy-fake-llm"))
-        .args(["--stall-ms", "3000"])
-        .stdout(Stdio::piped())
-        .spawn()?;
-    let mut line = String::new();
-    BufReader::new(server.stdout.take().context("stdout")?).read_line(&mut line)?;
-    let port = line
-        .trim()
-        .strip_prefix("port ")
-        .context("port line")?
-        .to_owned();
-    let url = format!("http://127.0.0.1:{port}/v1");
+    let (mut server, url) = fake_llm(&["--stall-ms", "3000"])?;
     let out = temp_dir("openai").join("r");
     let result = run_to_end(
         &[
