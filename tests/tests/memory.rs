@@ -105,6 +105,9 @@ fn few_shot_from_the_memory_survives_its_crash_and_is_written_back() -> anyhow::
         &out,
     )?;
     let mut restarted: Option<std::process::Child> = None;
+    // How many decisions were logged when the memory was killed: a miss before that is
+    // a retrieval that outlasted `--memory-timeout` on a loaded machine, not the crash.
+    let mut logged_at_kill = 0;
     let result = (|| -> anyhow::Result<()> {
         poll(Duration::from_secs(120), "a decision with examples", || {
             decisions(&out).iter().any(is_hit).then_some(())
@@ -114,12 +117,16 @@ fn few_shot_from_the_memory_survives_its_crash_and_is_written_back() -> anyhow::
             .into_iter()
             .find(|(_, name)| name == "convoy-memory")
             .context("the run's memory process")?;
+        logged_at_kill = decisions(&out).len();
         nix::sys::signal::kill(
             nix::unistd::Pid::from_raw(memory.0 as i32),
             nix::sys::signal::Signal::SIGKILL,
         )?;
         poll(Duration::from_secs(60), "a zero-shot decision", || {
-            decisions(&out).iter().any(is_miss).then_some(())
+            decisions(&out)
+                .get(logged_at_kill..)
+                .is_some_and(|after| after.iter().any(is_miss))
+                .then_some(())
         })?;
         // Back, on the same store and bus.
         restarted = Some(
@@ -153,10 +160,17 @@ fn few_shot_from_the_memory_survives_its_crash_and_is_written_back() -> anyhow::
     assert_eq!(code, 0, "{stdout}\n{stderr}");
 
     let ds = decisions(&out);
-    let first_miss = ds.iter().position(is_miss).context("a miss")?;
-    assert!(ds[..first_miss].iter().any(is_hit), "hits before the crash");
     assert!(
-        ds[first_miss..].iter().any(is_hit),
+        ds[..logged_at_kill].iter().any(is_hit),
+        "hits before the crash"
+    );
+    let crash_miss = logged_at_kill
+        + ds[logged_at_kill..]
+            .iter()
+            .position(is_miss)
+            .context("a miss after the crash")?;
+    assert!(
+        ds[crash_miss..].iter().any(is_hit),
         "the memory is used again after its restart"
     );
     for d in ds.iter().filter(|d| is_miss(d)) {
