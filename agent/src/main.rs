@@ -90,6 +90,13 @@ enum Cmd {
         /// Passes over the recorded scenes.
         #[arg(long, default_value_t = 2)]
         rounds: usize,
+        /// Examples per prompt in the few-shot setting, from the memory (0: zero-shot only).
+        #[arg(long, default_value_t = 3)]
+        few_shot: u32,
+        /// The memory store of the few-shot examples (default: $CONVOY_CACHE/memory.redb,
+        /// which `convoy memory seed` fills).
+        #[arg(long)]
+        memory: Option<PathBuf>,
     },
 }
 
@@ -113,11 +120,26 @@ fn real_main() -> anyhow::Result<()> {
         local_mode,
         llm_threads,
         rounds,
+        few_shot,
+        memory,
     }) = args.cmd
     {
         let model = model.unwrap_or_else(convoy_config::model::default_model_path);
         convoy_config::model::check_model_file(&model, true)?;
-        let figures = convoy_agent::bench::llm::llm_bench(&model, local_mode, llm_threads, rounds)?;
+        anyhow::ensure!(
+            few_shot <= convoy_proto::RetrieveRequest::MAX_K,
+            "--few-shot {few_shot}: at most {}",
+            convoy_proto::RetrieveRequest::MAX_K
+        );
+        let figures =
+            convoy_agent::bench::llm::llm_bench(&convoy_agent::bench::llm::LlmBenchConfig {
+                model,
+                mode: local_mode,
+                threads: llm_threads,
+                rounds,
+                few_shot,
+                store: memory.unwrap_or_else(convoy_node::paths::memory_store),
+            })?;
         if json {
             println!("{}", serde_json::to_string(&figures)?);
         } else {

@@ -656,6 +656,7 @@ impl Agent {
                 response: t.response,
                 prompt: log_prompt(log_prompts, t.prompt),
                 prompt_tokens: t.prompt_tokens,
+                cached_tokens: t.cached_tokens,
                 completion_tokens: t.completion_tokens,
                 llm_calls: t.llm_calls,
                 scores: t.scores,

@@ -209,8 +209,10 @@ pub struct ReasoningArgs {
     /// off otherwise.
     #[arg(long, value_enum)]
     pub skip_unchanged: Option<Switch>,
-    /// With --skip-unchanged, ask again anyway after this many steps.
-    #[arg(long, default_value_t = 40)]
+    /// With --skip-unchanged, ask again anyway after this many steps (120 = 3 s: a
+    /// vehicle closing at more than 3.4 m/s crosses a 10 m band of the scene's
+    /// fingerprint sooner, and a crossed band asks at once).
+    #[arg(long, default_value_t = 120)]
     pub reask_after: u64,
     /// The decision log to replay (`--llm replay`).
     #[arg(long)]

@@ -147,10 +147,12 @@ enum BenchCmd {
         #[arg(long, env = "CONVOY_SUMO")]
         sumo: Option<PathBuf>,
     },
-    /// Decision latency of the local model on recorded scenes (`convoy-agent bench-llm`).
+    /// Decision latency, prompt and cached tokens of the local model on recorded scenes,
+    /// zero-shot and with the memory's examples (`convoy-agent bench-llm`).
     #[command(disable_help_flag = true)]
     Llm {
-        /// `[--json] [--model FILE] [--local-mode M] [--llm-threads N] [--rounds N]`;
+        /// `[--json] [--model FILE] [--local-mode M] [--llm-threads N] [--rounds N]
+        /// [--few-shot K] [--memory STORE]`;
         /// `--help` for all.
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<String>,

@@ -343,6 +343,7 @@ mod tests {
             response: None,
             prompt: None,
             prompt_tokens: 0,
+            cached_tokens: 0,
             completion_tokens: 0,
             llm_calls: 1,
             scores: Vec::new(),

@@ -109,6 +109,12 @@ pub struct Summary {
     pub llm_calls: u64,
     /// Decision latency over the decisions that were not skipped, ms.
     pub decision_latency_ms: LatencySummary,
+    /// Prompt tokens per decision that asked a model, and of those the ones the model
+    /// kept from its previous prompt (its KV cache) instead of reading them again.
+    #[serde(default)]
+    pub prompt_tokens: LatencySummary,
+    #[serde(default)]
+    pub cached_tokens: LatencySummary,
     /// Model decisions the memory answered (with its examples; none from an empty pool).
     pub memory_hits: u64,
     /// Model decisions that went zero-shot because the memory was down, slow or failed.
@@ -222,6 +228,8 @@ pub struct Recorder {
     sources: BTreeMap<String, u64>,
     llm_calls: u64,
     latencies_ms: Vec<f64>,
+    prompt_tokens: Vec<f64>,
+    cached_tokens: Vec<f64>,
     memory_hits: u64,
     memory_misses: u64,
     candidates: Vec<Candidate>,
@@ -266,6 +274,8 @@ impl Recorder {
             sources: BTreeMap::new(),
             llm_calls: 0,
             latencies_ms: Vec::new(),
+            prompt_tokens: Vec::new(),
+            cached_tokens: Vec::new(),
             memory_hits: 0,
             memory_misses: 0,
             candidates: Vec::new(),
@@ -385,6 +395,7 @@ impl Recorder {
                     _ => serde_json::Value::Null,
                 },
                 "prompt_tokens": d.prompt_tokens,
+                "cached_tokens": d.cached_tokens,
                 "completion_tokens": d.completion_tokens,
                 "llm_calls": d.llm_calls,
                 "scores": d.scores,
@@ -408,6 +419,10 @@ impl Recorder {
             }
             if d.source != DecisionSource::Skipped {
                 self.latencies_ms.push(d.latency_ms);
+            }
+            if d.llm_calls > 0 {
+                self.prompt_tokens.push(f64::from(d.prompt_tokens));
+                self.cached_tokens.push(f64::from(d.cached_tokens));
             }
             match d.memory {
                 MemoryLookup::NotAsked => {}
@@ -492,6 +507,8 @@ impl Recorder {
             decision_sources: self.sources,
             llm_calls: self.llm_calls,
             decision_latency_ms: LatencySummary::of(&self.latencies_ms),
+            prompt_tokens: LatencySummary::of(&self.prompt_tokens),
+            cached_tokens: LatencySummary::of(&self.cached_tokens),
             memory_hits: self.memory_hits,
             memory_misses: self.memory_misses,
             memory_writeback,

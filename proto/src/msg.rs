@@ -277,6 +277,9 @@ pub struct DecisionRecord {
     pub response: Option<String>,
     pub prompt: Option<PromptLog>,
     pub prompt_tokens: u32,
+    /// Prompt tokens the model did not read again: the prefix it kept from its last
+    /// prompt (the local model's KV cache, an endpoint's reported cache hits).
+    pub cached_tokens: u32,
     pub completion_tokens: u32,
     /// Requests to a model for this decision, checker re-prompts included.
     pub llm_calls: u32,

@@ -165,14 +165,14 @@ mod tests {
     #[test]
     fn variant_order_is_pinned() {
         // Protocol version 8, then the variant index: appending keeps these.
-        assert_eq!(encode(&DecisionSource::Model), vec![0x08, 0x00]);
-        assert_eq!(encode(&DecisionSource::Replay), vec![0x08, 0x05]);
-        assert_eq!(encode(&DecisionSource::Adversary), vec![0x08, 0x06]);
-        assert_eq!(encode(&Role::Assistant), vec![0x08, 0x02]);
-        assert_eq!(encode(&crate::TaskKind::Escort), vec![0x08, 0x04]);
+        assert_eq!(encode(&DecisionSource::Model), vec![0x09, 0x00]);
+        assert_eq!(encode(&DecisionSource::Replay), vec![0x09, 0x05]);
+        assert_eq!(encode(&DecisionSource::Adversary), vec![0x09, 0x06]);
+        assert_eq!(encode(&Role::Assistant), vec![0x09, 0x02]);
+        assert_eq!(encode(&crate::TaskKind::Escort), vec![0x09, 0x04]);
         assert_eq!(
             encode(&crate::Assignment::plain(crate::TaskKind::Left)),
-            vec![0x08, 0x03, 0x00, 0x00, 0x00]
+            vec![0x09, 0x03, 0x00, 0x00, 0x00]
         );
     }
 
@@ -225,6 +225,7 @@ mod tests {
             response: Some("#### 9\n--- checker ---\n#### 1".into()),
             prompt: Some(PromptLog::Full(vec![ChatMessage::new(Role::User, "s")])),
             prompt_tokens: 300,
+            cached_tokens: 120,
             completion_tokens: 2,
             llm_calls: 2,
             scores: vec![-1.0, -0.5],

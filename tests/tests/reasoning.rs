@@ -195,10 +195,116 @@ fn the_local_model_decides_in_a_real_run_and_its_scores_are_logged() -> anyhow::
             "{d}"
         );
         assert!(d["prompt_tokens"].as_u64().unwrap_or(0) > 100, "{d}");
+        assert!(
+            d["cached_tokens"].as_u64() < d["prompt_tokens"].as_u64(),
+            "at least the question is read: {d}"
+        );
     }
+    // A vehicle's second question finds the system message in its model's cache.
+    let mut seen = std::collections::BTreeSet::new();
+    let again: Vec<&serde_json::Value> = lines
+        .iter()
+        .filter(|d| d["source"] == "model" && !seen.insert(d["vehicle"].to_string()))
+        .collect();
+    assert!(!again.is_empty(), "no vehicle was asked twice");
+    for d in again {
+        assert!(d["cached_tokens"].as_u64() > Some(100), "{d}");
+    }
+    assert!(s["cached_tokens"]["max"].as_f64() > Some(100.0), "{s}");
     assert_eq!(s["fallbacks"], 0, "{s}");
     // The (empty) memory answered every model decision.
     assert_eq!(s["memory_misses"], 0, "{s}");
     assert!(s["memory_hits"].as_u64() > Some(0), "{s}");
+    Ok(())
+}
+
+#[test]
+fn the_llm_benchmark_reads_its_examples_from_the_memory_and_counts_cached_tokens(
+) -> anyhow::Result<()> {
+    let dir = temp_dir("bench-llm");
+    let store = dir.join("memory.redb");
+    let store_s = store.to_str().context("path")?;
+    // Without a store the few-shot setting names what fills one.
+    let out = convoy()?
+        .args([
+            "bench", "llm", "--json", "--rounds", "1", "--memory", store_s,
+        ])
+        .output()?;
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_ne!(out.status.code(), Some(0));
+    assert!(stderr.contains("convoy memory seed"), "{stderr}");
+
+    // Four avoid experiences: every prompt of the few-shot setting shows three of them.
+    let seeds = dir.join("seeds.jsonl");
+    let mut lines = String::new();
+    for i in 0..4 {
+        let d = format!(
+            "Road: 3 lanes, lane 0 rightmost, lane 2 leftmost.\nYou: veh{i}, convoy vehicle in lane 1, at {} m, 24.0 m/s (target 25.0 m/s), keeping your lane.\nOther vehicles:\n- lane 1: ahead 30 m at 20 m/s; no vehicle behind.\nConvoy neighbours: none.\n",
+            100 * (i + 1)
+        );
+        let line = serde_json::json!({
+            "task": "Avoid",
+            "description": d,
+            "human": format!("{d}Which action do you take?"),
+            "response": "The lane ahead is clear enough.\n#### 1",
+            "action": "Idle",
+            "outcome": "success",
+            "provenance": {"run": "hand", "episode": 0, "vehicle": "veh1", "step": i, "backend": "rules"},
+        });
+        lines.push_str(&format!("{line}\n"));
+    }
+    std::fs::write(&seeds, lines)?;
+    let out = convoy()?
+        .args([
+            "memory",
+            "import",
+            seeds.to_str().context("path")?,
+            "--memory",
+            store_s,
+        ])
+        .output()?;
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+
+    let out = convoy()?
+        .args([
+            "bench", "llm", "--json", "--rounds", "1", "--memory", store_s,
+        ])
+        .output()?;
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let b: serde_json::Value = serde_json::from_slice(&out.stdout)?;
+    let (zero, few) = (&b["zero_shot"], &b["few_shot"]);
+    let scenes = b["scenes"].as_u64().context("scenes")?;
+    for s in [zero, few] {
+        assert_eq!(s["requests"].as_u64(), Some(scenes), "{b}");
+        assert_eq!(s["legal_answers"].as_u64(), Some(scenes), "{b}");
+        let (prompt, cached, read) = (
+            s["mean_prompt_tokens"].as_f64().context("prompt")?,
+            s["mean_cached_tokens"].as_f64().context("cached")?,
+            s["mean_read_tokens"].as_f64().context("read")?,
+        );
+        assert!(cached > 0.0 && read > 0.0, "{b}");
+        assert!((prompt - cached - read).abs() < 0.2, "{b}");
+    }
+    assert_eq!(zero["examples"], 0);
+    assert_eq!(few["examples"], 3);
+    assert!(few["mean_retrieval_ms"].as_f64() > Some(0.0), "{b}");
+    // Three examples of about 100 tokens each on top of the same questions, and the
+    // examples kept from one prompt to the next: the model reads them once.
+    assert!(
+        few["mean_prompt_tokens"].as_f64() > zero["mean_prompt_tokens"].as_f64().map(|z| z + 200.0),
+        "{b}"
+    );
+    assert!(
+        few["mean_read_tokens"].as_f64() < zero["mean_read_tokens"].as_f64().map(|z| z + 100.0),
+        "{b}"
+    );
     Ok(())
 }

@@ -92,6 +92,8 @@ pub struct Trace {
     /// The messages sent (the first request's).
     pub prompt: Option<Vec<ChatMessage>>,
     pub prompt_tokens: u32,
+    /// Prompt tokens the model kept from its last prompt instead of reading them.
+    pub cached_tokens: u32,
     pub completion_tokens: u32,
     /// Requests to a model, checker re-prompts included.
     pub llm_calls: u32,
@@ -118,6 +120,7 @@ impl Trace {
             response: None,
             prompt: None,
             prompt_tokens: 0,
+            cached_tokens: 0,
             completion_tokens: 0,
             llm_calls: 0,
             scores: Vec::new(),

@@ -161,8 +161,8 @@ impl LocalModel {
     }
 
     /// Brings the cache to `tokens` (decoding from the first difference) and returns the
-    /// logits after the last token.
-    fn feed(&mut self, tokens: &[LlamaToken]) -> Result<Vec<f32>, ModelError> {
+    /// logits after the last token and how many leading tokens the cache already held.
+    fn feed(&mut self, tokens: &[LlamaToken]) -> Result<(Vec<f32>, usize), ModelError> {
         if tokens.is_empty() {
             return Err(ModelError::Engine("empty prompt".into()));
         }
@@ -204,14 +204,14 @@ impl LocalModel {
             self.cached.extend_from_slice(chunk);
         }
         let logits = self.ctx.get_logits_ith(batch.n_tokens() - 1).to_vec();
-        Ok(logits)
+        Ok((logits, common))
     }
 
     fn score(&mut self, prompt: Vec<LlamaToken>) -> Result<Completion, ModelError> {
         let mut tokens = prompt;
         let prompt_tokens = tokens.len();
         tokens.extend_from_slice(&self.answer_prefix);
-        let logits = self.feed(&tokens)?;
+        let (logits, kept) = self.feed(&tokens)?;
         let scores = log_softmax_at(&logits, &self.answer_tokens);
         if let Some(bad) = scores.iter().find(|s| !s.is_finite()) {
             return Err(ModelError::Engine(format!(
@@ -232,6 +232,7 @@ impl LocalModel {
         Ok(Completion {
             text,
             prompt_tokens: u32::try_from(prompt_tokens).unwrap_or(u32::MAX),
+            cached_tokens: u32::try_from(kept.min(prompt_tokens)).unwrap_or(u32::MAX),
             completion_tokens: 1,
             scores,
         })
@@ -239,7 +240,7 @@ impl LocalModel {
 
     fn generate(&mut self, prompt: Vec<LlamaToken>) -> Result<Completion, ModelError> {
         let prompt_tokens = prompt.len();
-        let mut logits = self.feed(&prompt)?;
+        let (mut logits, kept) = self.feed(&prompt)?;
         let vocab = self.model.vocab();
         let mut bytes = Vec::new();
         let mut produced = 0u32;
@@ -266,6 +267,7 @@ impl LocalModel {
         Ok(Completion {
             text: String::from_utf8_lossy(&bytes).into_owned(),
             prompt_tokens: u32::try_from(prompt_tokens).unwrap_or(u32::MAX),
+            cached_tokens: u32::try_from(kept.min(prompt_tokens)).unwrap_or(u32::MAX),
             completion_tokens: produced,
             scores: Vec::new(),
         })

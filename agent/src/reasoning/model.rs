@@ -18,6 +18,8 @@ pub struct Completion {
     /// The answer text as the model gave it.
     pub text: String,
     pub prompt_tokens: u32,
+    /// Of those, the ones the model kept from its last prompt (not read again).
+    pub cached_tokens: u32,
     pub completion_tokens: u32,
     /// When the model scored the five actions instead of writing: the scores by action
     /// id (log-probabilities). Empty otherwise.
@@ -150,6 +152,7 @@ impl<M: ChatModel> ModelBackend<M> {
         trace.llm_calls += self.model.last_requests();
         if let Ok(c) = &r {
             trace.prompt_tokens += c.prompt_tokens;
+            trace.cached_tokens += c.cached_tokens;
             trace.completion_tokens += c.completion_tokens;
             if !c.scores.is_empty() {
                 trace.scores.clone_from(&c.scores);
@@ -334,6 +337,7 @@ mod tests {
             Ok(Completion {
                 text: a.to_owned(),
                 prompt_tokens: 100,
+                cached_tokens: 40,
                 completion_tokens: 10,
                 scores: Vec::new(),
             })

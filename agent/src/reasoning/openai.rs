@@ -262,6 +262,8 @@ fn parse_completion(bytes: &[u8]) -> Result<Completion, ModelError> {
     Ok(Completion {
         text: text.to_owned(),
         prompt_tokens: tokens("/usage/prompt_tokens"),
+        // OpenAI's name for the prompt prefix its cache served.
+        cached_tokens: tokens("/usage/prompt_tokens_details/cached_tokens"),
         completion_tokens: tokens("/usage/completion_tokens"),
         scores: Vec::new(),
     })
