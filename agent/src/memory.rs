@@ -8,9 +8,9 @@
 //! service is asked for the `3k` nearest, and the `k` the prompt shows are the last
 //! prompt's examples still among them (in the last prompt's order), then the nearest new
 //! ones. A local model reads a prompt only from its first token that differs from the
-//! last one (its KV cache), so an example that stays is not read again; with the plain
-//! `k` nearest sorted by id, the same set came back for 51 % of consecutive decisions of a
-//! measured `local` run and any change re-read everything after it.
+//! last one (its KV cache), so an example that stays is not read again. In the default
+//! episode (avoid, 20 vehicles, seed 1), the plain `k` nearest sorted by id gave the same
+//! set to 12 of 55 consecutive decisions of a vehicle; kept this way, 45 of 65.
 
 use crate::reasoning::model::ExampleSource;
 use crate::reasoning::prompt::Example;
