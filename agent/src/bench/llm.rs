@@ -20,11 +20,12 @@ use anyhow::{Context, Result};
 use convoy_memory_client::MemoryClient;
 use convoy_node::bus::{free_port, BusConfig};
 use convoy_node::stats::{percentile, round};
-use convoy_proto::{RunId, SceneDescription, TaskKind};
+use convoy_proto::{keys, RunId, SceneDescription, TaskKind};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
+use zenoh::Wait;
 
 /// The recorded scenes, one `SceneDescription` as JSON per line.
 const SCENES: &str = include_str!("scenes.jsonl");
@@ -187,10 +188,12 @@ fn setting(
 }
 
 /// The memory service the few-shot setting asks, on a loopback endpoint of its own;
-/// stopped when dropped.
+/// stopped when dropped, and following this process as a run's memory follows its
+/// coordinator (it exits when this process's liveliness token goes, also on a kill).
 struct BenchMemory {
     child: Child,
     client: MemoryClient,
+    _token: zenoh::liveliness::LivelinessToken,
     _session: zenoh::Session,
 }
 
@@ -211,11 +214,17 @@ impl BenchMemory {
         let run: RunId = format!("bench-llm-{}", std::process::id())
             .parse()
             .map_err(|e| anyhow::anyhow!("run id: {e}"))?;
+        let token = session
+            .liveliness()
+            .declare_token(keys::coordinator_alive(&run))
+            .wait()
+            .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
         let exe = std::env::current_exe().context("cannot find the running executable")?;
         let bin = exe.with_file_name("convoy-memory");
         let child = Command::new(&bin)
             .args(["--run", run.as_str(), "--connect", &endpoint, "--store"])
             .arg(store)
+            .arg("--follow-coordinator")
             .stdin(Stdio::null())
             .stdout(Stdio::null())
             .stderr(Stdio::inherit())
@@ -224,6 +233,7 @@ impl BenchMemory {
         let mut memory = Self {
             child,
             client: MemoryClient::new(session.clone(), run, Duration::from_secs(10)),
+            _token: token,
             _session: session,
         };
         let deadline = Instant::now() + Duration::from_secs(60);
