@@ -100,21 +100,25 @@ pub fn llm_bench(cfg: &LlmBenchConfig) -> Result<LlmBench> {
         threads: cfg.threads,
         ..LocalConfig::new(cfg.model.clone())
     };
-    let mut llm = LocalModel::load(&local)?;
-    let zero_shot = setting(&mut llm, &scenes, cfg.rounds, None)?;
-    let few_shot = if cfg.few_shot == 0 {
-        None
-    } else {
-        let memory = BenchMemory::start(&cfg.store)?;
-        let mut examples = MemoryExamples::new(memory.client.clone(), cfg.few_shot);
-        // A fresh cache, as a new agent's.
-        let mut llm = LocalModel::load(&local)?;
-        Some(setting(
-            &mut llm,
-            &scenes,
-            cfg.rounds,
-            Some((cfg.few_shot, &mut examples)),
-        )?)
+    // The store is checked first, so that a missing one is said before minutes of
+    // zero-shot requests; the service idles meanwhile.
+    let memory = match cfg.few_shot {
+        0 => None,
+        _ => Some(BenchMemory::start(&cfg.store)?),
+    };
+    let zero_shot = setting(&mut LocalModel::load(&local)?, &scenes, cfg.rounds, None)?;
+    let few_shot = match &memory {
+        None => None,
+        Some(memory) => {
+            let mut examples = MemoryExamples::new(memory.client.clone(), cfg.few_shot);
+            // A fresh cache, as a new agent's.
+            Some(setting(
+                &mut LocalModel::load(&local)?,
+                &scenes,
+                cfg.rounds,
+                Some((cfg.few_shot, &mut examples)),
+            )?)
+        }
     };
     Ok(LlmBench {
         model: MODEL_NAME.to_owned(),
