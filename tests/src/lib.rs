@@ -207,3 +207,18 @@ pub fn fake_llm(args: &[&str]) -> Result<(Child, String)> {
         .to_owned();
     Ok((server, format!("http://127.0.0.1:{port}/v1")))
 }
+
+/// A hand-written avoid experience for `convoy memory import`: a success whose human
+/// message is `description` and the question, answered IDLE, without an embedding (the
+/// import embeds it); `step` tells the lines apart in its provenance.
+pub fn avoid_experience(description: &str, step: usize) -> serde_json::Value {
+    serde_json::json!({
+        "task": "Avoid",
+        "description": description,
+        "human": format!("{description}Which action do you take?"),
+        "response": "The lane ahead is clear enough.\n#### 1",
+        "action": "Idle",
+        "outcome": "success",
+        "provenance": {"run": "hand", "episode": 0, "vehicle": "veh7", "step": step, "backend": "rules"},
+    })
+}

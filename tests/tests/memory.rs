@@ -50,16 +50,7 @@ fn few_shot_from_the_memory_survives_its_crash_and_is_written_back() -> anyhow::
     let seeds = dir.join("seeds.jsonl");
     let mut f = std::fs::File::create(&seeds)?;
     for (i, d) in SEEDS.iter().enumerate() {
-        let line = serde_json::json!({
-            "task": "Avoid",
-            "description": d,
-            "human": format!("{d}Which action do you take?"),
-            "response": "The lane ahead is clear enough.\n#### 1",
-            "action": "Idle",
-            "outcome": "success",
-            "provenance": {"run": "hand", "episode": 0, "vehicle": "veh7", "step": i, "backend": "rules"},
-        });
-        writeln!(f, "{line}")?;
+        writeln!(f, "{}", avoid_experience(d, i))?;
     }
     writeln!(f, "{{\"task\": \"Avoid\", \"description\": 7}}")?;
     drop(f);

@@ -242,16 +242,7 @@ fn the_llm_benchmark_reads_its_examples_from_the_memory_and_counts_cached_tokens
             "Road: 3 lanes, lane 0 rightmost, lane 2 leftmost.\nYou: veh{i}, convoy vehicle in lane 1, at {} m, 24.0 m/s (target 25.0 m/s), keeping your lane.\nOther vehicles:\n- lane 1: ahead 30 m at 20 m/s; no vehicle behind.\nConvoy neighbours: none.\n",
             100 * (i + 1)
         );
-        let line = serde_json::json!({
-            "task": "Avoid",
-            "description": d,
-            "human": format!("{d}Which action do you take?"),
-            "response": "The lane ahead is clear enough.\n#### 1",
-            "action": "Idle",
-            "outcome": "success",
-            "provenance": {"run": "hand", "episode": 0, "vehicle": "veh1", "step": i, "backend": "rules"},
-        });
-        lines.push_str(&format!("{line}\n"));
+        lines.push_str(&format!("{}\n", avoid_experience(&d, i)));
     }
     std::fs::write(&seeds, lines)?;
     let out = convoy()?
