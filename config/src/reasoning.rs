@@ -231,47 +231,49 @@ pub struct ReasoningArgs {
 }
 
 impl ReasoningArgs {
-    /// The flags again, for an agent's command line.
+    /// The flags again, for an agent's command line: the backend and the flags it
+    /// uses, no others (an evaluation's flag line lists these, so a `rules` evaluation
+    /// does not name the local model's settings).
     pub fn to_args(&self) -> Vec<String> {
-        let mut a = vec![
-            "--llm".to_owned(),
-            self.llm.as_str().to_owned(),
-            "--llm-threads".to_owned(),
-            self.llm_threads.to_string(),
-            "--local-mode".to_owned(),
-            self.local_mode.as_str().to_owned(),
-            "--llm-temperature".to_owned(),
-            self.llm_temperature.to_string(),
-            "--llm-timeout".to_owned(),
-            self.llm_timeout.to_string(),
-            "--llm-retries".to_owned(),
-            self.llm_retries.to_string(),
-            "--reask-after".to_owned(),
-            self.reask_after.to_string(),
-            "--few-shot".to_owned(),
-            self.few_shot.to_string(),
-            "--memory-timeout".to_owned(),
-            self.memory_timeout.to_string(),
-            "--log-prompts".to_owned(),
-            self.log_prompts.as_str().to_owned(),
-        ];
-        if let Some(n) = self.llm_max_tokens {
-            a.extend(["--llm-max-tokens".to_owned(), n.to_string()]);
+        let mut a = vec!["--llm".to_owned(), self.llm.as_str().to_owned()];
+        let mut flag = |name: &str, value: String| a.extend([name.to_owned(), value]);
+        match self.llm {
+            Llm::Rules | Llm::Adversary => {}
+            Llm::Replay => {
+                if let Some(r) = &self.replay {
+                    flag("--replay", r.display().to_string());
+                }
+            }
+            Llm::Local => {
+                flag("--llm-threads", self.llm_threads.to_string());
+                flag("--local-mode", self.local_mode.as_str().to_owned());
+                if let Some(m) = &self.model {
+                    flag("--model", m.display().to_string());
+                }
+            }
+            Llm::Openai => {
+                flag("--llm-temperature", self.llm_temperature.to_string());
+                flag("--llm-timeout", self.llm_timeout.to_string());
+                flag("--llm-retries", self.llm_retries.to_string());
+                if let Some(u) = &self.llm_url {
+                    flag("--llm-url", u.clone());
+                }
+                if let Some(m) = &self.llm_model {
+                    flag("--llm-model", m.clone());
+                }
+            }
         }
-        if let Some(u) = &self.llm_url {
-            a.extend(["--llm-url".to_owned(), u.clone()]);
-        }
-        if let Some(m) = &self.llm_model {
-            a.extend(["--llm-model".to_owned(), m.clone()]);
-        }
-        if let Some(m) = &self.model {
-            a.extend(["--model".to_owned(), m.display().to_string()]);
-        }
-        if let Some(s) = self.skip_unchanged {
-            a.extend(["--skip-unchanged".to_owned(), s.as_str().to_owned()]);
-        }
-        if let Some(r) = &self.replay {
-            a.extend(["--replay".to_owned(), r.display().to_string()]);
+        if self.uses_model() {
+            flag("--reask-after", self.reask_after.to_string());
+            flag("--few-shot", self.few_shot.to_string());
+            flag("--memory-timeout", self.memory_timeout.to_string());
+            flag("--log-prompts", self.log_prompts.as_str().to_owned());
+            if let Some(n) = self.llm_max_tokens {
+                flag("--llm-max-tokens", n.to_string());
+            }
+            if let Some(s) = self.skip_unchanged {
+                flag("--skip-unchanged", s.as_str().to_owned());
+            }
         }
         a
     }
@@ -389,15 +391,51 @@ mod tests {
             "on",
             "--log-prompts",
             "hash",
-            "--local-mode",
-            "generate",
+            "--llm-timeout",
+            "7",
         ]);
         let again = parse(&r.to_args().iter().map(String::as_str).collect::<Vec<_>>());
         assert_eq!(again.to_args(), r.to_args());
         assert_eq!(again.llm, Llm::Openai);
         assert_eq!(again.log_prompts, PromptLogging::Hash);
-        assert_eq!(again.local_mode, LocalMode::Generate);
+        assert_eq!(again.llm_timeout, 7.0);
         assert!(again.skips_unchanged());
+        let local = parse(&[
+            "--llm",
+            "local",
+            "--local-mode",
+            "generate",
+            "--few-shot",
+            "0",
+        ]);
+        let again = parse(
+            &local
+                .to_args()
+                .iter()
+                .map(String::as_str)
+                .collect::<Vec<_>>(),
+        );
+        assert_eq!(again.local_mode, LocalMode::Generate);
+        assert_eq!(again.few_shot, 0);
+    }
+
+    #[test]
+    fn an_agent_gets_only_the_flags_its_backend_uses() {
+        let flags = |args: &[&str]| -> Vec<String> {
+            parse(args)
+                .to_args()
+                .into_iter()
+                .filter(|a| a.starts_with("--"))
+                .collect()
+        };
+        assert_eq!(flags(&["--llm", "rules", "--llm-threads", "2"]), ["--llm"]);
+        assert_eq!(flags(&["--llm", "adversary", "--few-shot", "5"]), ["--llm"]);
+        let local = flags(&["--llm", "local"]);
+        assert!(local.iter().any(|f| f == "--llm-threads"), "{local:?}");
+        assert!(!local.iter().any(|f| f == "--llm-timeout"), "{local:?}");
+        let openai = flags(&["--llm", "openai", "--llm-url", "u", "--llm-model", "m"]);
+        assert!(openai.iter().any(|f| f == "--llm-retries"), "{openai:?}");
+        assert!(!openai.iter().any(|f| f == "--llm-threads"), "{openai:?}");
     }
 
     #[test]

@@ -441,22 +441,23 @@ pub fn histogram(
             }
         })
         .collect();
-    let top = counts
-        .iter()
-        .map(|c| c.iter().sum::<u32>())
-        .max()
-        .unwrap_or(1)
-        .max(1);
     Figure {
         title: title.to_owned(),
         x_desc: x_desc.to_owned(),
         y_desc: "episodes".to_owned(),
         lines,
         marker: None,
-        y_range: Some(0.0..f64::from(top) * 1.05),
+        y_range: Some(count_range(&counts)),
         integer_y: false,
     }
     .render(stem)
+}
+
+/// A histogram's count axis: up to its fullest bin and a tenth more (not to the
+/// number of values, which flattened every distribution against the floor).
+fn count_range(counts: &[Vec<u32>]) -> Range<f64> {
+    let top = counts.iter().flatten().copied().max().unwrap_or(0).max(1);
+    0.0..f64::from(top) * 1.1
 }
 
 /// For an evaluation with a channel grid of loss rates: success, collisions and mean
@@ -615,6 +616,9 @@ mod tests {
         // 22.4 in the eighth; NaN in none.
         assert_eq!(counts[0], vec![0, 0, 0, 0, 0, 2, 0, 1, 0]);
         assert_eq!(counts[1], vec![0, 1, 0, 0, 0, 0, 0, 0, 0]);
+        // The count axis ends at the fullest bin (2), not at the 3 episodes.
+        assert!((count_range(&counts).end - 2.2).abs() < 1e-9);
+        assert_eq!(count_range(&[]).end, 1.1);
         let files = histogram("speeds", "m/s", &groups, 0.5, &dir.join("h")).unwrap();
         let svg = std::fs::read_to_string(&files[1]).unwrap();
         assert!(svg.contains("20 vehicles (3 episodes)"));
