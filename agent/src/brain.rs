@@ -20,7 +20,7 @@ pub struct BeaconState {
     pub target_lane: Lane,
     pub target_speed: f64,
     pub task: TaskKind,
-    pub linked: bool,
+    pub enclosed: bool,
 }
 
 /// Everything command(k) needs from the core.
@@ -32,8 +32,8 @@ pub struct StepOutput {
     pub neighbours: NeighbourIds,
     /// SPEC §4's position error over this step's neighbours, m.
     pub position_error: f64,
-    /// Has a same-lane front or back neighbour.
-    pub linked: bool,
+    /// Has both a same-lane front and a same-lane back neighbour.
+    pub enclosed: bool,
     /// On decision steps of a CAV that decides: the backend's decision (with the
     /// shield's veto in its trace) and the action the decoder applied (the shield's
     /// replacement, or IDLE when the asked one was impossible). Latency is the caller's
@@ -50,7 +50,7 @@ pub struct Brain {
     planner: Option<Planner>,
     /// The episode of the last step; a step of another one starts afresh.
     episode: Option<u32>,
-    linked: bool,
+    enclosed: bool,
     neighbours: Neighbours,
     /// The last delivered beacon round (the step its beacons were sent at).
     round: Option<u64>,
@@ -88,7 +88,7 @@ impl Brain {
             assignment: Assignment::AVOID,
             planner: None,
             episode: None,
-            linked: false,
+            enclosed: false,
             neighbours: Neighbours::default(),
             round: None,
             seen: VecDeque::new(),
@@ -109,7 +109,7 @@ impl Brain {
         self.assignment = Assignment::AVOID;
         self.planner = Some(Planner::new(ego, &self.params));
         self.episode = None;
-        self.linked = false;
+        self.enclosed = false;
         self.neighbours = Neighbours::default();
         self.round = None;
         self.seen.clear();
@@ -187,7 +187,7 @@ impl Brain {
     }
 
     /// For beacon(k): targets, task and link after step k − 1 (after [`Brain::reset`]:
-    /// the ego's lane and the desired speed, unlinked; before any reset: lane 0).
+    /// the ego's lane and the desired speed, not enclosed; before any reset: lane 0).
     pub fn beacon_state(&self) -> BeaconState {
         let (target_lane, target_speed) = self
             .planner
@@ -199,7 +199,7 @@ impl Brain {
             target_lane,
             target_speed,
             task: self.assignment.task,
-            linked: self.linked,
+            enclosed: self.enclosed,
         }
     }
 
@@ -315,10 +315,10 @@ impl Brain {
             target_speed: planner.target_speed(),
             neighbours: nb.ids(),
             position_error: nb.position_error(ego.x, p.d_safe),
-            linked: nb.linked(),
+            enclosed: nb.enclosed(),
             decision,
         };
-        self.linked = out.linked;
+        self.enclosed = out.enclosed;
         self.neighbours = nb;
         out
     }
@@ -421,7 +421,7 @@ mod tests {
             false,
         );
         assert!(out.decision.is_none());
-        assert!(out.linked && b.beacon_state().linked);
+        assert!(!out.enclosed && !b.beacon_state().enclosed, "a front only");
         let out = b.step(
             &perception(10, ego.clone(), vec![]),
             std::slice::from_ref(&front),
@@ -449,12 +449,29 @@ mod tests {
     }
 
     #[test]
+    fn the_beacon_says_enclosed_with_a_same_lane_front_and_back() {
+        let ego = vehicle("veh5", 100.0, 1, 25.0);
+        let mut backend = Fixed {
+            action: Action::Idle,
+            calls: 0,
+        };
+        let mut b = brain(&ego);
+        let out = b.step(
+            &perception(0, ego, vec![]),
+            &[peer(7, 110.0, 1), peer(3, 90.0, 1)],
+            &mut backend,
+            false,
+        );
+        assert!(out.enclosed && b.beacon_state().enclosed);
+    }
+
+    #[test]
     fn beacon_state_is_the_state_after_the_previous_step() {
         let ego = vehicle("veh5", 100.0, 1, 25.0);
         let mut b = brain(&ego);
         let s = b.beacon_state();
         assert_eq!(
-            (s.target_lane, s.target_speed, s.task, s.linked),
+            (s.target_lane, s.target_speed, s.task, s.enclosed),
             (1, 25.0, TaskKind::Avoid, false)
         );
         let mut backend = Fixed {
@@ -469,7 +486,7 @@ mod tests {
         );
         assert_eq!(out.target_lane, 0);
         let s = b.beacon_state();
-        assert_eq!((s.target_lane, s.linked), (0, true));
+        assert_eq!((s.target_lane, s.enclosed), (0, false), "a back only");
         assert!((out.position_error - 0.0).abs() < 1e-12);
     }
 

@@ -146,7 +146,7 @@ mod tests {
             target_lane: 0,
             target_speed: 25.0,
             task: TaskKind::Avoid,
-            linked: false,
+            enclosed: false,
         }
     }
 

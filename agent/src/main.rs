@@ -5,7 +5,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use convoy_agent::bus::{self, ClaimOutcome};
 use convoy_agent::{params::Params, AgentConfig};
-use convoy_config::{GraphTerm, LocalMode, ReasoningArgs, Switch};
+use convoy_config::{GraphTerm, LocalMode, Profile, ReasoningArgs, Switch};
 use convoy_node::{BusArgs, BusConfig, Shutdown};
 use convoy_proto::{RunId, VehicleId};
 use std::path::PathBuf;
@@ -69,6 +69,11 @@ struct Args {
     /// `sum` as the paper's equation, `shaped` ours (no overshoot, settles soonest).
     #[arg(long, value_enum, default_value = "mean")]
     graph_term: GraphTerm,
+    /// `reference`: the planner behaves as the authors' code where ours differs (the
+    /// lane-change hold counts convoy vehicles only; speed coordination follows an
+    /// avoiding front only).
+    #[arg(long, value_enum, default_value = "default")]
+    profile: Profile,
 }
 
 #[derive(Debug, Subcommand)]
@@ -206,6 +211,8 @@ fn real_main() -> anyhow::Result<()> {
             longitudinal_guard: args.shield == Switch::On,
             guard_followers: args.shield == Switch::On,
             graph_term: args.graph_term,
+            hold_counts_env: args.profile.switches().hold_counts_env,
+            coordinate_any_front: args.profile.switches().coordinate_any_front,
             ..Params::default()
         },
         log_prompts: args.reasoning.log_prompts,

@@ -230,6 +230,13 @@ impl Neighbours {
         self.front.is_some() || self.back.is_some()
     }
 
+    /// Whether the ego has both a same-lane front and a same-lane back neighbour: what
+    /// the others' graph terms ask of a joining or leaving CAV (REFERENCE; the authors'
+    /// `graph_force` skips one whose front or back is missing).
+    pub fn enclosed(&self) -> bool {
+        self.front.is_some() && self.back.is_some()
+    }
+
     pub fn is_empty(&self) -> bool {
         self.iter().next().is_none()
     }
@@ -285,6 +292,10 @@ mod tests {
         let nb = find(&ego(70.0, 1, 1), &peers, &env);
         assert!(nb.front.is_none(), "veh7 is behind env1");
         assert_eq!(id(&nb.back), Some("veh3"));
+        // Linked by its back, but not enclosed: a joining or leaving ego would be
+        // skipped by the others' graph terms.
+        assert!(nb.linked() && !nb.enclosed());
+        assert!(find(&ego(70.0, 1, 1), &peers, &[]).enclosed());
         // An environment vehicle in a lane that is neither the ego's nor its target lane
         // does not break anything.
         let env = [vehicle("env1", 75.0, 2, 20.0)];

@@ -615,7 +615,7 @@ impl Agent {
                     target_lane: state.target_lane,
                     target_speed: state.target_speed,
                     task: state.task,
-                    linked: state.linked,
+                    enclosed: state.enclosed,
                 }),
             )?;
         }
@@ -705,7 +705,7 @@ impl Agent {
                     target_lane: out.target_lane,
                     target_speed: out.target_speed,
                     task: self.brain.task(),
-                    linked: out.linked,
+                    enclosed: out.enclosed,
                 }),
             )?;
             self.early_beacon = Some((p.episode, next));

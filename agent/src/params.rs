@@ -64,6 +64,12 @@ pub struct Params {
     /// A lane change is held while any vehicle in the next lane is within this |Δx|, m
     /// (REFERENCE, Planner).
     pub hold_window: f64,
+    /// The lane-change hold counts environment vehicles as well as convoy vehicles
+    /// (`false`: convoy vehicles only, the reference profile; [`convoy_config::Switches`]).
+    pub hold_counts_env: bool,
+    /// Speed coordination blends towards any same-lane front (`false`: only towards a
+    /// front whose task is avoid, the reference profile; [`convoy_config::Switches`]).
+    pub coordinate_any_front: bool,
     /// Lane-change lateral speed is `w_y * (lane_change_reach - d_line)`, m (REFERENCE:
     /// 2.0, so a vehicle at its lane centre starts at 1.8 · 0.2 m/s on a 3.6 m lane).
     pub lane_change_reach: f64,
@@ -121,6 +127,8 @@ impl Default for Params {
             min_speed: 1.0,
             max_speed: 30.0,
             hold_window: 5.0,
+            hold_counts_env: true,
+            coordinate_any_front: true,
             lane_change_reach: 2.0,
             guard_followers: true,
             shield: true,

@@ -20,8 +20,8 @@ pub struct Peer {
     pub target_lane: Lane,
     pub target_speed: f64,
     pub task: TaskKind,
-    /// It has a same-lane front or back neighbour.
-    pub linked: bool,
+    /// It has both a same-lane front and a same-lane back neighbour.
+    pub enclosed: bool,
     /// Not heard in the last delivered beacon round: dead-reckoned from an older beacon.
     pub stale: bool,
 }
@@ -38,7 +38,7 @@ impl Peer {
             target_lane: b.target_lane,
             target_speed: b.target_speed,
             task: b.task,
-            linked: b.linked,
+            enclosed: b.enclosed,
             stale: false,
         }
     }
@@ -154,7 +154,7 @@ pub(crate) mod fixtures {
         }
     }
 
-    /// A settled, linked CAV `veh{n}` doing the avoid task at 25 m/s.
+    /// A settled, enclosed CAV `veh{n}` doing the avoid task at 25 m/s.
     pub(crate) fn peer(n: u32, x: f64, lane: Lane) -> Peer {
         Peer {
             id: VehicleId::cav(n),
@@ -165,7 +165,7 @@ pub(crate) mod fixtures {
             target_lane: lane,
             target_speed: 25.0,
             task: TaskKind::Avoid,
-            linked: true,
+            enclosed: true,
             stale: false,
         }
     }
@@ -187,7 +187,7 @@ mod tests {
             target_lane: lane,
             target_speed: 25.0,
             task: TaskKind::Avoid,
-            linked: true,
+            enclosed: true,
         }
     }
 

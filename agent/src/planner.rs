@@ -112,13 +112,15 @@ impl Planner {
             // With `guard_followers`, not with a front that is heading for another lane.
             let target_lane = self.target_lane;
             let leaving = |f: &&Peer| p.guard_followers && f.target_lane != target_lane;
-            if let Some(front) = nb.front.as_ref().filter(|f| !leaving(f)) {
+            let passes = |f: &&Peer| p.coordinate_any_front || f.task == TaskKind::Avoid;
+            if let Some(front) = nb.front.as_ref().filter(|f| !leaving(f) && passes(f)) {
                 let blended = self.target_speed + p.w_v * (front.target_speed - self.target_speed);
                 self.target_speed = bound(blended, p.min_speed, p.max_speed);
             }
         }
         // A leaving CAV with no convoy vehicle ahead or behind in its lane drives on its
-        // own (the others skip it then too); one that has left has no neighbours.
+        // own (the others skip it already once it lacks either); one that has left has
+        // no neighbours.
         let raw = if self.task == TaskKind::Leave && !nb.linked() {
             0.0
         } else {
@@ -164,7 +166,8 @@ impl Planner {
         };
         let next = i16::from(self.lane) + dir;
         let next = Lane::try_from(next).unwrap_or(self.lane);
-        if dir == 0 || next_lane_occupied(ego, next, env, peers, p.hold_window) {
+        let held_by = if p.hold_counts_env { env } else { &[] };
+        if dir == 0 || next_lane_occupied(ego, next, held_by, peers, p.hold_window) {
             return self.keep_lane(ego.y, road, p);
         }
         let half = road.lane_width / 2.0;
@@ -272,13 +275,14 @@ pub fn guard_speed(
 
 /// G before rate limiting, from the used slots' errors: front w_f·(Δx − D), back
 /// w_b·(Δx + D), adjacent fronts w·(Δx − D/2), adjacent backs w·(Δx + D/2), Δx = x_n −
-/// x_ego; their mean, their sum, or shaped ([`GraphTerm`]). Joining or leaving
-/// neighbours that are not linked are skipped. 0 with none.
+/// x_ego; their mean, their sum, or shaped ([`GraphTerm`]). A joining or leaving
+/// neighbour is skipped unless it has both a same-lane front and a same-lane back
+/// (REFERENCE, and the authors' `graph_force`). 0 with none.
 pub fn graph_term(ego_x: f64, nb: &Neighbours, p: &Params) -> f64 {
     let d = p.d_safe;
     let (sum, weights, used) = nb
         .iter()
-        .filter(|(_, n)| n.linked || !matches!(n.task, TaskKind::Join | TaskKind::Leave))
+        .filter(|(_, n)| n.enclosed || !matches!(n.task, TaskKind::Join | TaskKind::Leave))
         .map(|(slot, n)| {
             let dx = n.x - ego_x;
             match slot {
@@ -350,15 +354,34 @@ mod tests {
         };
         assert!(close(graph_term(100.0, &nb, &summed), 2.5));
         assert_eq!(graph_term(100.0, &Neighbours::default(), &summed), 0.0);
-        // A joining neighbour without a same-lane link is skipped.
+        // A joining neighbour is skipped unless its beacon says it has both a same-lane
+        // front and a same-lane back ([`Neighbours::enclosed`]).
         let mut joiner = peer(9, 90.0, 2);
         joiner.task = TaskKind::Join;
-        joiner.linked = false;
+        joiner.enclosed = false;
         let nb = Neighbours {
-            back_left: Some(joiner),
+            back_left: Some(joiner.clone()),
             ..nb
         };
         assert!(close(graph_term(100.0, &nb, &p), 3.0 / 3.0));
+        // Enclosed, it counts: −0.5 again.
+        joiner.enclosed = true;
+        let with = Neighbours {
+            back_left: Some(joiner.clone()),
+            ..nb.clone()
+        };
+        assert!(close(graph_term(100.0, &with, &p), 2.5 / 4.0));
+        // A leaving one likewise; an avoiding one counts either way.
+        for (task, used) in [(TaskKind::Leave, false), (TaskKind::Avoid, true)] {
+            joiner.task = task;
+            joiner.enclosed = false;
+            let nb = Neighbours {
+                back_left: Some(joiner.clone()),
+                ..nb.clone()
+            };
+            let want = if used { 2.5 / 4.0 } else { 3.0 / 3.0 };
+            assert!(close(graph_term(100.0, &nb, &p), want), "{task:?}");
+        }
     }
 
     #[test]
@@ -604,6 +627,61 @@ mod tests {
             &p,
         );
         assert_eq!(pl.lateral_speed(), 0.0);
+    }
+
+    #[test]
+    fn the_reference_hold_waits_for_convoy_vehicles_only() {
+        let reference = Params {
+            hold_counts_env: false,
+            ..Params::default()
+        };
+        // An environment vehicle 4 m behind in lane 2 does not hold the reference's
+        // lane change; a CAV there does.
+        let (ego, mut pl, _) = setup(1);
+        pl.set_targets(2, 25.0);
+        let env = [vehicle("env1", 96.0, 2, 25.0)];
+        pl.step(&ego, &road(), &Neighbours::default(), &env, &[], &reference);
+        assert!(pl.lateral_speed() > 0.0);
+        let (ego, mut pl, _) = setup(1);
+        pl.set_targets(2, 25.0);
+        let cav = [peer(7, 96.0, 2)];
+        pl.step(&ego, &road(), &Neighbours::default(), &[], &cav, &reference);
+        assert_eq!(pl.lateral_speed(), 0.0);
+    }
+
+    #[test]
+    fn the_reference_coordinates_speed_only_towards_an_avoiding_front() {
+        let reference = Params {
+            coordinate_any_front: false,
+            ..Params::default()
+        };
+        let front = |task| {
+            let mut f = peer(7, 110.0, 1);
+            f.target_speed = 24.0;
+            f.task = task;
+            Neighbours {
+                front: Some(f),
+                ..Neighbours::default()
+            }
+        };
+        for (task, ego_task, want) in [
+            (TaskKind::Avoid, TaskKind::Avoid, 22.0),
+            (TaskKind::Escort, TaskKind::Escort, 20.0),
+            (TaskKind::Join, TaskKind::Avoid, 20.0),
+            (TaskKind::Leave, TaskKind::Avoid, 20.0),
+        ] {
+            let (ego, mut pl, p) = setup(1);
+            pl.set_task(ego_task);
+            pl.set_targets(1, 20.0);
+            pl.step(&ego, &road(), &front(task), &[], &[], &reference);
+            assert!(close(pl.target_speed(), want), "front {task:?}");
+            // Ours blends towards each of them.
+            let (ego, mut pl, _) = setup(1);
+            pl.set_task(ego_task);
+            pl.set_targets(1, 20.0);
+            pl.step(&ego, &road(), &front(task), &[], &[], &p);
+            assert!(close(pl.target_speed(), 22.0), "ours, front {task:?}");
+        }
     }
 
     #[test]

@@ -4,6 +4,7 @@
 //!
 //! # Layout
 //!
+//! - [`profile`]: `--profile default | reference` and the planner switches it sets.
 //! - [`reasoning`]: the reasoning flags (backend, model, memory, prompt logging), the
 //!   formation law, on/off switches.
 //! - [`model`]: the local model file: where it lives, the check that it is the one.
@@ -11,10 +12,12 @@
 //! - [`replay`]: replay scripts (`--llm replay`), parsed and checked whole.
 
 pub mod model;
+pub mod profile;
 pub mod reasoning;
 pub mod replay;
 pub mod v2v;
 
+pub use profile::{Profile, Switches};
 pub use reasoning::{
     FlagError, GraphTerm, Llm, LocalMode, MemorySettings, OpenAiSettings, PromptLogging,
     ReasoningArgs, Switch,

@@ -9,7 +9,7 @@ use anyhow::{Context, Result};
 use clap::builder::TypedValueParser as _;
 use convoy_config::model::check_model_file;
 use convoy_config::replay::ReplayScript;
-use convoy_config::{GraphTerm, Llm, ReasoningArgs, Switch};
+use convoy_config::{GraphTerm, Llm, Profile, ReasoningArgs, Switch};
 use convoy_node::{BusArgs, BusConfig};
 use convoy_proto::{RunId, TaskKind};
 use convoy_scenario::channel::{Burst, ChannelSettings, Cut, Partition};
@@ -98,6 +98,14 @@ pub struct RunArgs {
     /// about a third of the steps).
     #[arg(long, value_enum, default_value = "mean")]
     pub graph_term: GraphTerm,
+    /// `reference`: behave as the authors' code where ours differs — their traffic
+    /// (SUMO places it, it leaves at 700 m, tau 0.025, 10 s depart delay, CAV decel 50;
+    /// a scenario file's fields still win) and their planner switches (the lane-change
+    /// hold counts convoy vehicles only, speed coordination follows an avoiding front
+    /// only). The paper's whole setting adds `--shield off`. `summary.json` lists the
+    /// switches.
+    #[arg(long, value_enum, default_value = "default")]
+    pub profile: Profile,
     /// Real time: the bridge paces the steps to FACTOR × the wall clock (default 1),
     /// models answer beside the planning (a CAV plans on with its targets while its
     /// model thinks; a late answer is applied at the step it lands). Default: lockstep,
@@ -220,10 +228,14 @@ pub fn results_dir(name: &str) -> PathBuf {
 impl RunArgs {
     /// The scenario: the file (or text), then the flags.
     pub fn scenario(&self) -> Result<Scenario> {
+        let base = match self.profile {
+            Profile::Default => Scenario::default(),
+            Profile::Reference => Scenario::reference(),
+        };
         let mut sc = match (&self.scenario, &self.scenario_toml) {
-            (Some(path), _) => Scenario::from_file(path)?,
-            (None, Some(text)) => Scenario::from_toml(text)?,
-            (None, None) => Scenario::default(),
+            (Some(path), _) => Scenario::from_file_over(&base, path)?,
+            (None, Some(text)) => Scenario::from_toml_over(&base, text)?,
+            (None, None) => base,
         };
         if let Some(t) = self.task {
             sc.task.kind = t;
@@ -371,6 +383,7 @@ impl RunArgs {
             beacon_from: self.beacon_from,
             shield: self.shield == Switch::On,
             graph_term: self.graph_term,
+            profile: self.profile,
             sumo: self.sumo.clone(),
             progress: !self.quiet,
             memory: MemoryPlan::of(&self.memory, reasoning.memory()?.is_some()),

@@ -10,7 +10,7 @@ use crate::memory::{self, MemoryPlan};
 use crate::results::{Recorder, RunMeta, Summary, WritebackSummary};
 use crate::status::StatusLine;
 use anyhow::{Context, Result};
-use convoy_config::GraphTerm;
+use convoy_config::{GraphTerm, Profile};
 use convoy_memory_client::MemoryClient;
 use convoy_node::{bus, BusConfig, Inbox, Malformed, Shutdown};
 use convoy_proto::{caps, decode_within, encode, keys, Control, RunId, StepReport, Verdict};
@@ -68,6 +68,9 @@ pub struct EpisodeOptions {
     pub shield: bool,
     /// How the agents' graph term combines the neighbour errors (`--graph-term`).
     pub graph_term: GraphTerm,
+    /// Ours or the authors' behaviour (`--profile`): the agents' planner switches (the
+    /// scenario's preset is already in `scenario`).
+    pub profile: Profile,
     /// `--realtime`: the bridge paces steps to FACTOR × real time and the agents' models
     /// answer beside the planning; `None`: lockstep.
     pub realtime: Option<f64>,
@@ -101,6 +104,7 @@ impl EpisodeOptions {
             beacon_from: convoy_config::v2v::BeaconFrom::Plan,
             shield: true,
             graph_term: GraphTerm::Mean,
+            profile: Profile::Default,
             realtime: None,
             sumo: None,
             progress: false,
@@ -143,6 +147,8 @@ impl EpisodeOptions {
             if self.shield { "on" } else { "off" }.to_owned(),
             "--graph-term".to_owned(),
             self.graph_term.as_str().to_owned(),
+            "--profile".to_owned(),
+            self.profile.as_str().to_owned(),
             "--peer-max-age".to_owned(),
             self.peer_max_age.to_string(),
             "--beacon-from".to_owned(),
@@ -420,6 +426,15 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
         beacon_every: sc.run.beacon_every,
         shield: opts.shield,
         graph_term: opts.graph_term.as_str().to_owned(),
+        profile: opts.profile.as_str().to_owned(),
+        switches: opts
+            .profile
+            .switches()
+            .names()
+            .into_iter()
+            .map(str::to_owned)
+            .chain(sc.preset_differences())
+            .collect(),
         channel: serde_json::to_value(&sc.channel).unwrap_or_default(),
         realtime: opts.realtime,
     };

@@ -68,6 +68,14 @@ pub struct Summary {
     /// `sum` (the paper's equation); summaries from before the choice existed: `mean`.
     #[serde(default = "mean")]
     pub graph_term: String,
+    /// `default` (ours) or `reference` (the authors' code where ours differs);
+    /// summaries from before profiles: `default`.
+    #[serde(default = "default_profile")]
+    pub profile: String,
+    /// How the run differs from the default profile: the planner switches by name and
+    /// the scenario's preset fields as `field = value` (empty: the default profile).
+    #[serde(default)]
+    pub switches: Vec<String>,
     pub success: bool,
     /// `success`, `collision`, `timeout` or `aborted`.
     pub verdict: String,
@@ -159,6 +167,10 @@ fn mean() -> String {
     "mean".to_owned()
 }
 
+fn default_profile() -> String {
+    "default".to_owned()
+}
+
 /// The write-back of an episode.
 #[derive(Debug, Clone, Default, Serialize, serde::Deserialize, PartialEq, Eq)]
 pub struct WritebackSummary {
@@ -207,6 +219,8 @@ pub struct RunMeta {
     pub beacon_every: u32,
     pub shield: bool,
     pub graph_term: String,
+    pub profile: String,
+    pub switches: Vec<String>,
     /// The channel settings, as `summary.json` gives them.
     pub channel: serde_json::Value,
     /// `--realtime`: the wall-clock factor; `None` in lockstep.
@@ -477,6 +491,8 @@ impl Recorder {
             beacon_every: meta.beacon_every,
             shield: meta.shield,
             graph_term: meta.graph_term.clone(),
+            profile: meta.profile.clone(),
+            switches: meta.switches.clone(),
             success: matches!(verdict, Verdict::Success),
             verdict: name.to_owned(),
             verdict_detail: detail,

@@ -3,7 +3,7 @@
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
 
 /// Version of the wire protocol; travels in every [`Frame`].
-pub const PROTOCOL_VERSION: u16 = 9;
+pub const PROTOCOL_VERSION: u16 = 10;
 
 /// Envelope of every message on the wire: the protocol version, then the body.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

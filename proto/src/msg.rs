@@ -214,9 +214,9 @@ pub struct Beacon {
     pub target_lane: Lane,
     pub target_speed: f64,
     pub task: TaskKind,
-    /// Whether this vehicle has a same-lane front or back neighbour (the planner skips
-    /// joining or leaving neighbours that have none).
-    pub linked: bool,
+    /// Whether this vehicle has both a same-lane front and a same-lane back neighbour
+    /// (the planner skips a joining or leaving neighbour that lacks either).
+    pub enclosed: bool,
 }
 
 /// The five high-level actions, with the ids the prompts use.

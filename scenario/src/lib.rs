@@ -193,6 +193,15 @@ pub struct Traffic {
     /// suddenly next to a moving convoy; 0 drops them at once (with `eager-insert`, one
     /// refused vehicle no longer holds back the others).
     pub max_depart_delay: f64,
+    /// Who places the environment vehicles at time 0 ([`Insertion`]).
+    pub insertion: Insertion,
+    /// Where they drive to ([`EnvRoute`]).
+    pub route: EnvRoute,
+    /// Their SUMO `tau`, s (none: SUMO's default, 1 s; the reference: 0.025).
+    pub tau: Option<f64>,
+    /// SUMO's `eager-insert`: a vehicle SUMO cannot insert does not hold back the ones
+    /// after it (the reference leaves SUMO's default, off).
+    pub eager_insert: bool,
 }
 
 impl Default for Traffic {
@@ -203,6 +212,55 @@ impl Default for Traffic {
             max_speeds: vec![[20.0, 0.6], [22.0, 0.3], [25.0, 0.1]],
             min_clearance: 25.0,
             max_depart_delay: 0.0,
+            insertion: Insertion::Spaced,
+            route: EnvRoute::Road,
+            tau: None,
+            eager_insert: true,
+        }
+    }
+}
+
+/// Who places the environment vehicles at time 0.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Insertion {
+    /// Ours: lanes, positions and speed classes drawn from the seed by the bridge,
+    /// `min_clearance` from every vehicle in the lane, CAVs included.
+    #[default]
+    Spaced,
+    /// The reference's: SUMO draws each vehicle's lane and position on the first edge
+    /// (`departLane="random" departPos="random"`) and its speed class (a
+    /// `vTypeDistribution`) with its seeded generator; SUMO's insertion checks decide
+    /// what fits, and `max_depart_delay` how long a refused vehicle keeps trying.
+    Sumo,
+}
+
+impl Insertion {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Insertion::Spaced => "spaced",
+            Insertion::Sumo => "sumo",
+        }
+    }
+}
+
+/// Where the environment vehicles drive to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EnvRoute {
+    /// To the end of the road: the convoy meets them up to its goal (ours).
+    #[default]
+    Road,
+    /// The first edge only: they leave the road where it ends (the reference's
+    /// `<route edges="E0"/>`).
+    FirstEdge,
+}
+
+impl EnvRoute {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            EnvRoute::Road => "road",
+            EnvRoute::FirstEdge => "first_edge",
         }
     }
 }
@@ -340,6 +398,18 @@ impl TaskSettings {
     }
 }
 
+/// `over`'s tables merged into `into`, key by key; other values replace.
+fn merge(into: &mut toml::Table, over: toml::Table) {
+    for (key, value) in over {
+        match (into.get_mut(&key), value) {
+            (Some(toml::Value::Table(inner)), toml::Value::Table(value)) => merge(inner, value),
+            (_, value) => {
+                into.insert(key, value);
+            }
+        }
+    }
+}
+
 /// A whole scenario. Every section and field is optional in the file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields, default)]
@@ -354,6 +424,109 @@ pub struct Scenario {
 }
 
 impl Scenario {
+    /// The reference profile's scenario: the authors' environment
+    /// (`configs/convoy_*.rou_scene.xml` and `configs/convoy_*.sumocfg` of
+    /// github.com/chuduanfeng/ConvoyLLM) where ours differs; every other field is the
+    /// default's. [`Scenario::preset_differences`] names what it changes.
+    pub fn reference() -> Self {
+        let mut s = Scenario::default();
+        // `<flow … departPos="random" departLane="random">` of a `vTypeDistribution`.
+        s.traffic.insertion = Insertion::Sumo;
+        // `<route edges="E0"/>`.
+        s.traffic.route = EnvRoute::FirstEdge;
+        // `tau="0.025"` on every environment vType.
+        s.traffic.tau = Some(0.025);
+        // `<max-depart-delay value="10"/>`, and no `eager-insert`.
+        s.traffic.max_depart_delay = 10.0;
+        s.traffic.eager_insert = false;
+        // The CAV type `Car0`: `decel="50.0"` (no emergencyDecel: SUMO takes decel).
+        s.convoy.decel = 50.0;
+        s.convoy.emergency_decel = 50.0;
+        s
+    }
+
+    /// The fields [`Scenario::reference`] sets, where this scenario differs from the
+    /// default profile's, as `field = value` (for `summary.json`).
+    pub fn preset_differences(&self) -> Vec<String> {
+        let (t, d) = (&self.traffic, Traffic::default());
+        let c = Convoy::default();
+        let mut out = Vec::new();
+        if t.insertion != d.insertion {
+            out.push(format!("traffic.insertion = {}", t.insertion.as_str()));
+        }
+        if t.route != d.route {
+            out.push(format!("traffic.route = {}", t.route.as_str()));
+        }
+        if t.tau != d.tau {
+            out.push(format!(
+                "traffic.tau = {}",
+                t.tau.map_or("SUMO's default".to_owned(), |v| v.to_string())
+            ));
+        }
+        if t.max_depart_delay != d.max_depart_delay {
+            out.push(format!("traffic.max_depart_delay = {}", t.max_depart_delay));
+        }
+        if t.eager_insert != d.eager_insert {
+            out.push(format!("traffic.eager_insert = {}", t.eager_insert));
+        }
+        if self.convoy.decel != c.decel {
+            out.push(format!("convoy.decel = {}", self.convoy.decel));
+        }
+        if self.convoy.emergency_decel != c.emergency_decel {
+            out.push(format!(
+                "convoy.emergency_decel = {}",
+                self.convoy.emergency_decel
+            ));
+        }
+        out
+    }
+
+    /// TOML text over `base` (a profile's preset): the fields the text gives, `base`'s
+    /// elsewhere. Validated; errors name the text's bytes as [`Scenario::from_toml`].
+    pub fn from_toml_over(base: &Scenario, text: &str) -> Result<Self> {
+        let given = Self::parse(text)?;
+        if base == &Scenario::default() {
+            given.validate()?;
+            return Ok(given);
+        }
+        let table: toml::Table =
+            text.parse()
+                .map_err(|e: toml::de::Error| ScenarioError::Parse {
+                    path: PathBuf::from("<text>"),
+                    message: e.message().to_owned(),
+                })?;
+        let mut merged = toml::Table::try_from(base).map_err(|e| ScenarioError::Parse {
+            path: PathBuf::from("<preset>"),
+            message: e.to_string(),
+        })?;
+        merge(&mut merged, table);
+        let mut scenario: Scenario =
+            toml::Value::Table(merged)
+                .try_into()
+                .map_err(|e: toml::de::Error| ScenarioError::Parse {
+                    path: PathBuf::from("<text>"),
+                    message: e.message().to_owned(),
+                })?;
+        scenario.traffic.env_vehicles_given = given.traffic.env_vehicles_given;
+        scenario.validate()?;
+        Ok(scenario)
+    }
+
+    /// A TOML scenario file over `base` ([`Scenario::from_toml_over`]).
+    pub fn from_file_over(base: &Scenario, path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        Self::from_toml_over(base, &text).map_err(|e| match e {
+            ScenarioError::Parse { message, .. } => ScenarioError::Parse {
+                path: path.to_owned(),
+                message,
+            },
+            other => other,
+        })
+    }
+
     /// Reads a TOML scenario file.
     pub fn from_file(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Read {
@@ -371,6 +544,13 @@ impl Scenario {
 
     /// Parses TOML text and validates it.
     pub fn from_toml(text: &str) -> Result<Self> {
+        let scenario = Self::parse(text)?;
+        scenario.validate()?;
+        Ok(scenario)
+    }
+
+    /// TOML text as a scenario over the defaults, not validated.
+    fn parse(text: &str) -> Result<Self> {
         let mut scenario: Scenario = toml::from_str(text).map_err(|e| ScenarioError::Parse {
             path: PathBuf::from("<text>"),
             message: e.message().to_owned()
@@ -384,7 +564,6 @@ impl Scenario {
             .ok()
             .and_then(|t| t.get("traffic")?.get("env_vehicles").cloned())
             .is_some();
-        scenario.validate()?;
         Ok(scenario)
     }
 
@@ -554,6 +733,9 @@ impl Scenario {
             )?;
         }
         real("traffic.min_clearance", t.min_clearance, 0.0, 1_000.0, m)?;
+        if let Some(tau) = t.tau {
+            real("traffic.tau", tau, 0.001, 10.0, sec)?;
+        }
         real(
             "traffic.max_depart_delay",
             t.max_depart_delay,
@@ -582,15 +764,19 @@ impl Scenario {
         // What the road can hold: every environment vehicle needs its clearance (at
         // least a vehicle and SUMO's gap) in its lane of the first edge.
         if r.first_edge.is_finite() && (1..=8).contains(&r.lanes) {
-            let per_lane = (r.first_edge / t.min_clearance.max(MIN_ENV_PITCH)).floor();
+            // SUMO's own insertion keeps no clearance of ours.
+            let clearance = match t.insertion {
+                Insertion::Spaced => t.min_clearance.max(MIN_ENV_PITCH),
+                Insertion::Sumo => MIN_ENV_PITCH,
+            };
+            let per_lane = (r.first_edge / clearance).floor();
             let room = (per_lane * f64::from(r.lanes)) as u64;
             count("traffic.env_vehicles", u64::from(t.env_vehicles), 0, room).map_err(|_| {
                 ScenarioError::Invalid(format!(
-                    "traffic.env_vehicles = {}: use at most {room} (what a {} m first edge of {} lanes holds at {} m clearance)",
+                    "traffic.env_vehicles = {}: use at most {room} (what a {} m first edge of {} lanes holds at {clearance} m clearance)",
                     t.env_vehicles,
                     r.first_edge,
                     r.lanes,
-                    t.min_clearance.max(MIN_ENV_PITCH)
                 ))
             })?;
         }
@@ -741,6 +927,45 @@ mod tests {
         assert_eq!((slots[7].lane, slots[7].x), (0, 85.0));
         assert_eq!(s.road.info().lane_center(1), 0.0);
         assert_eq!(s.road.info().lane_center(0), -3.6);
+    }
+
+    #[test]
+    fn a_file_over_the_reference_preset_keeps_the_fields_it_does_not_give() {
+        let r = Scenario::reference();
+        r.validate().unwrap();
+        assert!(Scenario::default().preset_differences().is_empty());
+        assert_eq!(
+            r.preset_differences(),
+            [
+                "traffic.insertion = sumo",
+                "traffic.route = first_edge",
+                "traffic.tau = 0.025",
+                "traffic.max_depart_delay = 10",
+                "traffic.eager_insert = false",
+                "convoy.decel = 50",
+                "convoy.emergency_decel = 50",
+            ]
+        );
+        let s = Scenario::from_toml_over(&r, "[traffic]\nenv_vehicles = 30\ntau = 0.5\n").unwrap();
+        assert_eq!((s.traffic.env_vehicles, s.traffic.tau), (30, Some(0.5)));
+        assert!(s.traffic.env_vehicles_given);
+        assert_eq!(s.traffic.insertion, Insertion::Sumo);
+        assert_eq!(s.convoy.decel, 50.0);
+        // Over the default, the same text is the default's scenario with it.
+        let d = Scenario::from_toml_over(&Scenario::default(), "[traffic]\ntau = 0.5\n").unwrap();
+        assert_eq!(
+            (d.traffic.insertion, d.traffic.tau),
+            (Insertion::Spaced, Some(0.5))
+        );
+        // Errors are the text's.
+        let e = Scenario::from_toml_over(&r, "[traffic]\ntua = 1").unwrap_err();
+        assert!(e.to_string().contains("tua"), "{e}");
+        let e = Scenario::from_toml_over(&r, "[traffic]\ntau = -1.0").unwrap_err();
+        assert!(e.to_string().contains("traffic.tau"), "{e}");
+        // SUMO's insertion needs no clearance of ours: more vehicles fit.
+        let crowded = "[traffic]\nenv_vehicles = 150\n";
+        assert!(Scenario::from_toml(crowded).is_err());
+        assert!(Scenario::from_toml_over(&r, crowded).is_ok());
     }
 
     #[test]

@@ -5,7 +5,7 @@
 
 use crate::rng::SplitMix64;
 use convoy_proto::Lane;
-use convoy_scenario::Scenario;
+use convoy_scenario::{EnvRoute, Insertion, Scenario};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -46,7 +46,8 @@ pub struct SumoFiles {
 /// SUMO's files for a scenario.
 pub trait Generate {
     /// The environment vehicles of `seed`: lanes uniform, positions uniform on the
-    /// first edge with at least `min_clearance` to any vehicle in the same lane.
+    /// first edge with at least `min_clearance` to any vehicle in the same lane (with
+    /// `Insertion::Spaced`; with `Insertion::Sumo`, SUMO draws them and this is unused).
     fn env_vehicles(&self, seed: u64) -> Result<Vec<EnvVehicle>>;
     /// Writes the network (once per directory) and the routes and configuration of
     /// `seed` into `dir`.
@@ -154,6 +155,13 @@ impl Generate for Scenario {
                 "true",
                 "--no-turnarounds",
                 "true",
+                // No junction lanes: netconvert gives the straight-through connection
+                // at 700 m a 0.1 m internal lane of zero geometric length, and a CAV
+                // moved across it by `moveToXY` then reported a speed 4 m/s too high
+                // for one step and the excess decaying for several more (the spike of
+                // every run's speed plot). The authors' network has none either.
+                "--no-internal-links",
+                "true",
                 "--no-warnings",
                 "true",
             ])
@@ -175,11 +183,12 @@ impl Generate for Scenario {
         let config = write(
             dir.join(format!("seed{seed}.sumocfg")),
             &format!(
-                "<configuration>\n  <input>\n    <net-file value=\"{}\"/>\n    <route-files value=\"{}\"/>\n  </input>\n  <time>\n    <step-length value=\"{}\"/>\n  </time>\n  <processing>\n    <max-depart-delay value=\"{}\"/>\n    <eager-insert value=\"true\"/>\n    <collision.action value=\"none\"/>\n    <time-to-teleport value=\"-1\"/>\n    <lanechange.duration value=\"1.5\"/>\n  </processing>\n  <random_number>\n    <seed value=\"{seed}\"/>\n  </random_number>\n  <report>\n    <no-warnings value=\"true\"/>\n    <no-step-log value=\"true\"/>\n    <duration-log.disable value=\"true\"/>\n  </report>\n</configuration>\n",
+                "<configuration>\n  <input>\n    <net-file value=\"{}\"/>\n    <route-files value=\"{}\"/>\n  </input>\n  <time>\n    <step-length value=\"{}\"/>\n  </time>\n  <processing>\n    <max-depart-delay value=\"{}\"/>\n    <eager-insert value=\"{}\"/>\n    <collision.action value=\"none\"/>\n    <time-to-teleport value=\"-1\"/>\n    <lanechange.duration value=\"1.5\"/>\n  </processing>\n  <random_number>\n    <seed value=\"{seed}\"/>\n  </random_number>\n  <report>\n    <no-warnings value=\"true\"/>\n    <no-step-log value=\"true\"/>\n    <duration-log.disable value=\"true\"/>\n  </report>\n</configuration>\n",
                 file_name(&net),
                 file_name(&routes),
                 self.run.dt,
-                self.traffic.max_depart_delay
+                self.traffic.max_depart_delay,
+                self.traffic.eager_insert
             ),
         )?;
         Ok(SumoFiles {
@@ -198,13 +207,35 @@ impl Generate for Scenario {
             "  <vType id=\"cav\" length=\"{}\" width=\"{}\" maxSpeed=\"{}\" accel=\"1.0\" decel=\"{}\" emergencyDecel=\"{}\" sigma=\"0\" tau=\"0.025\" minGap=\"0\" lcKeepRight=\"0\" color=\"yellow\"/>",
             c.length, c.width, c.max_speed, c.decel, c.emergency_decel
         );
-        for [speed, _] in &self.traffic.max_speeds {
+        let t = &self.traffic;
+        let sumo_draws = t.insertion == Insertion::Sumo;
+        if sumo_draws {
+            // SUMO draws each vehicle's class from the distribution.
+            xml.push_str("  <vTypeDistribution id=\"env\">\n");
+        }
+        let tau = t.tau.map(|v| format!(" tau=\"{v}\"")).unwrap_or_default();
+        for [speed, p] in &t.max_speeds {
+            let probability = if sumo_draws {
+                format!(" probability=\"{p}\"")
+            } else {
+                String::new()
+            };
             let _ = writeln!(
                 xml,
-                "  <vType id=\"env{speed}\" carFollowModel=\"IDM\" length=\"4\" width=\"1.8\" accel=\"5\" decel=\"5\" minGap=\"5\" sigma=\"0.5\" maxSpeed=\"{speed}\" lcCooperative=\"0.2\" lcStrategic=\"0\" lcSpeedGain=\"0\" lcKeepRight=\"0\" color=\"red\"/>"
+                "  <vType id=\"env{speed}\" carFollowModel=\"IDM\" length=\"4\" width=\"1.8\" accel=\"5\" decel=\"5\" minGap=\"5\" sigma=\"0.5\" maxSpeed=\"{speed}\"{tau} lcCooperative=\"0.2\" lcStrategic=\"0\" lcSpeedGain=\"0\" lcKeepRight=\"0\" color=\"red\"{probability}/>"
             );
         }
+        if sumo_draws {
+            xml.push_str("  </vTypeDistribution>\n");
+        }
         let _ = writeln!(xml, "  <route id=\"road\" edges=\"e0 e1\"/>");
+        let env_route = match t.route {
+            EnvRoute::Road => "road",
+            EnvRoute::FirstEdge => {
+                let _ = writeln!(xml, "  <route id=\"first\" edges=\"e0\"/>");
+                "first"
+            }
+        };
         for s in self.slots() {
             let _ = writeln!(
                 xml,
@@ -212,12 +243,21 @@ impl Generate for Scenario {
                 s.id, s.x, s.lane, c.depart_speed
             );
         }
-        for v in self.env_vehicles(seed)? {
-            let _ = writeln!(
-                xml,
-                "  <vehicle id=\"{}\" type=\"env{}\" route=\"road\" depart=\"0\" departPos=\"{}\" departLane=\"{}\" departSpeed=\"max\"/>",
-                v.id, v.max_speed, v.x, v.lane
-            );
+        if sumo_draws {
+            for i in 0..t.env_vehicles {
+                let _ = writeln!(
+                    xml,
+                    "  <vehicle id=\"env{i}\" type=\"env\" route=\"{env_route}\" depart=\"0\" departPos=\"random\" departLane=\"random\" departSpeed=\"max\"/>"
+                );
+            }
+        } else {
+            for v in self.env_vehicles(seed)? {
+                let _ = writeln!(
+                    xml,
+                    "  <vehicle id=\"{}\" type=\"env{}\" route=\"{env_route}\" depart=\"0\" departPos=\"{}\" departLane=\"{}\" departSpeed=\"max\"/>",
+                    v.id, v.max_speed, v.x, v.lane
+                );
+            }
         }
         xml.push_str("</routes>\n");
         Ok(xml)
@@ -256,5 +296,25 @@ mod tests {
         }
         s.traffic.env_vehicles = 1000;
         assert!(s.env_vehicles(1).is_err());
+    }
+
+    #[test]
+    fn the_reference_routes_let_sumo_place_its_traffic_on_the_first_edge() {
+        let s = Scenario::reference();
+        let xml = s.routes_xml(1).unwrap();
+        assert!(xml.contains("<vTypeDistribution id=\"env\">"), "{xml}");
+        assert!(xml.contains("maxSpeed=\"22\" tau=\"0.025\""), "{xml}");
+        assert!(xml.contains("probability=\"0.6\""), "{xml}");
+        assert!(xml.contains("<route id=\"first\" edges=\"e0\"/>"), "{xml}");
+        let env: Vec<&str> = xml.lines().filter(|l| l.contains("type=\"env\"")).collect();
+        assert_eq!(env.len(), 20);
+        assert!(env.iter().all(|l| l.contains("route=\"first\"")
+            && l.contains("departPos=\"random\"")
+            && l.contains("departLane=\"random\"")));
+        assert!(xml.contains("decel=\"50\" emergencyDecel=\"50\""), "{xml}");
+        // The default's routes name no distribution, no tau, and one route.
+        let ours = Scenario::default().routes_xml(1).unwrap();
+        assert!(!ours.contains("vTypeDistribution") && !ours.contains("tau=\"0.025\" lc"));
+        assert!(!ours.contains("route=\"first\""));
     }
 }

@@ -598,3 +598,114 @@ mod traci {
         client.simulation_step().unwrap();
     }
 }
+
+/// The road the bridge generates, driven as the bridge drives it.
+mod generated {
+    use super::*;
+    use convoy_scenario::Scenario;
+    use convoy_sumo_bridge::generate::Generate;
+
+    /// A CAV moved by `moveToXY` at 25 m/s keeps a reported speed of 25 m/s across
+    /// the 700 m edge boundary (with netconvert's junction lane it read 29.04 m/s on the
+    /// first step past it and took more than 10 steps to come back within 0.1).
+    #[test]
+    fn a_cav_moved_across_the_edge_boundary_keeps_its_speed() {
+        let mut s = Scenario::default();
+        s.traffic.env_vehicles = 0;
+        let dir = fixture().dir.join("generated");
+        let files = s
+            .write_sumo_files(&dir, 1, &sumo_home().join("bin/netconvert"))
+            .unwrap();
+        let mut args = fixture().args(1);
+        args[1] = files.config.display().to_string();
+        let (_sumo, mut client) = start_with("generated", &args);
+        let id = s.convoy.slots()[0].id.as_str().to_owned();
+        step_until_present(&mut client, &id);
+        client.set_speed_mode(&id, 0).unwrap();
+        client.set_lane_change_mode(&id, 0).unwrap();
+        let (mut x, y) = position(&mut client, &id);
+        let boundary = s.road.first_edge;
+        let (speed, dx) = (25.0, 25.0 * STEP);
+        let mut worst = (0.0f64, 0.0);
+        let mut step = 0;
+        while x < boundary + 60.0 {
+            // One jump to 60 m before the boundary, then 25 m/s; the speed is checked
+            // from 40 m before it, after the jump's reported speed has passed.
+            x = if x < boundary - 60.0 {
+                boundary - 60.0
+            } else {
+                x + dx
+            };
+            client.move_to_xy(&MoveToXY::new(&id, x, y, 90.0)).unwrap();
+            client.simulation_step().unwrap();
+            step += 1;
+            let v = client.vehicle_speed(&id).unwrap();
+            if x > boundary - 40.0 && (v - speed).abs() > worst.0.abs() {
+                worst = (v - speed, x);
+            }
+        }
+        assert!(step > 150, "{step} steps");
+        assert!(
+            worst.0.abs() < 0.1,
+            "reported speed {:+.3} m/s off at x = {:.3} m",
+            worst.0,
+            worst.1
+        );
+    }
+
+    /// The reference profile's traffic: SUMO places it, draws its classes, gives it
+    /// tau 0.025, and it leaves the road at the end of the first edge.
+    #[test]
+    fn the_reference_traffic_is_placed_by_sumo_and_leaves_at_the_first_edge() {
+        let s = Scenario::reference();
+        let dir = fixture().dir.join("reference");
+        let files = s
+            .write_sumo_files(&dir, 3, &sumo_home().join("bin/netconvert"))
+            .unwrap();
+        let mut args = fixture().args(3);
+        args[1] = files.config.display().to_string();
+        let (_sumo, mut client) = start_with("reference", &args);
+        let cavs: Vec<String> = s
+            .convoy
+            .slots()
+            .iter()
+            .map(|c| c.id.as_str().to_owned())
+            .collect();
+        let classes: Vec<String> = s
+            .traffic
+            .max_speeds
+            .iter()
+            .map(|[v, _]| format!("env{v}"))
+            .collect();
+        let (mut seen, mut farthest) = (std::collections::BTreeSet::new(), 0.0f64);
+        for _ in 0..2400 {
+            client.simulation_step().unwrap();
+            for id in client.vehicle_ids().unwrap() {
+                if cavs.contains(&id) {
+                    continue;
+                }
+                if seen.insert(id.clone()) {
+                    let tau = client.vehicle_get(&id, vehicle_var::TAU).unwrap();
+                    assert_eq!(tau, Value::Double(0.025), "{id}");
+                    match client.vehicle_get(&id, vehicle_var::TYPE).unwrap() {
+                        Value::String(t) => assert!(classes.contains(&t), "{id}: {t}"),
+                        other => panic!("{id}: type {other:?}"),
+                    }
+                }
+                farthest = farthest.max(position(&mut client, &id).0);
+            }
+        }
+        assert!(seen.len() >= 10, "SUMO inserted only {seen:?}");
+        assert!(
+            farthest <= s.road.first_edge + 0.01,
+            "an environment vehicle reached x = {farthest}"
+        );
+        let left: Vec<String> = client
+            .vehicle_ids()
+            .unwrap()
+            .into_iter()
+            .filter(|id| !cavs.contains(id))
+            .collect();
+        assert!(left.is_empty(), "still on the road after 60 s: {left:?}");
+    }
+}

@@ -117,6 +117,8 @@ fn avoid_episode_is_deterministic_under_load() -> anyhow::Result<()> {
     let s = check_results(&a)?;
     assert_eq!(s["degraded"], false, "{s}");
     assert_eq!(s["cavs"], 8);
+    assert_eq!(s["profile"], "default");
+    assert_eq!(s["switches"], serde_json::json!([]));
     // Every child has exited.
     assert!(fleet_processes(&a).is_empty(), "children left behind");
 
@@ -180,5 +182,45 @@ fn ten_hertz_beacons_run_to_a_verdict() -> anyhow::Result<()> {
     let s = check_results(&out)?;
     assert_eq!(s["beacon_every"], 4);
     assert_eq!(s["degraded"], false, "{s}");
+    Ok(())
+}
+
+/// The paper's setting, `--profile reference --shield off`: the authors' traffic and
+/// planner switches run to a verdict, and the summary says which switches were set.
+#[test]
+fn the_reference_profile_runs_to_a_verdict_and_lists_its_switches() -> anyhow::Result<()> {
+    let out = temp_dir("reference");
+    let (code, stdout, stderr) = run_to_end(
+        &[
+            "--llm",
+            "rules",
+            "--profile",
+            "reference",
+            "--shield",
+            "off",
+            "--env-vehicles",
+            "20",
+            "--seed",
+            "1",
+        ],
+        &out,
+    )?;
+    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    let s = check_results(&out)?;
+    assert_eq!(s["profile"], "reference", "{s}");
+    let switches: Vec<&str> = s["switches"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|v| v.as_str()).collect())
+        .unwrap_or_default();
+    for want in [
+        "hold_convoy_only",
+        "coordinate_avoiding_front_only",
+        "traffic.insertion = sumo",
+        "traffic.route = first_edge",
+        "convoy.decel = 50",
+    ] {
+        assert!(switches.contains(&want), "{want} not in {switches:?}");
+    }
+    assert_eq!(s["shield"], false);
     Ok(())
 }

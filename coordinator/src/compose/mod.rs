@@ -225,6 +225,8 @@ fn environment(
         if opts.shield { "on" } else { "off" }.to_owned(),
         "--graph-term".to_owned(),
         opts.graph_term.as_str().to_owned(),
+        "--profile".to_owned(),
+        opts.profile.as_str().to_owned(),
     ]);
     coordinator.extend([
         "--peer-max-age".to_owned(),

@@ -88,6 +88,8 @@ pub mod vehicle_var {
     pub const ACCEL: u8 = 0x46;
     /// DOUBLE maximum deceleration.
     pub const DECEL: u8 = 0x47;
+    /// DOUBLE the driver's desired time headway tau, s (SUMO's `VAR_TAU`).
+    pub const TAU: u8 = 0x48;
     /// DOUBLE minimum gap, m.
     pub const MIN_GAP: u8 = 0x4C;
     /// DOUBLE width, m.

@@ -116,7 +116,7 @@ fn forge_perception(endpoint: &str, run: &str, vehicle: &str, seconds: f64) -> R
             target_lane: p.ego.lane,
             target_speed: 0.0,
             task: TaskKind::Avoid,
-            linked: false,
+            enclosed: false,
         });
         session
             .put(
