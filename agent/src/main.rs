@@ -5,7 +5,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use convoy_agent::bus::{self, ClaimOutcome};
 use convoy_agent::{params::Params, AgentConfig};
-use convoy_config::{GraphTerm, LocalMode, Profile, ReasoningArgs, Switch};
+use convoy_config::{GraphTerm, LocalMode, PlannerSwitch, Profile, ReasoningArgs, Switch};
 use convoy_node::{BusArgs, BusConfig, Shutdown};
 use convoy_proto::{RunId, VehicleId};
 use std::path::PathBuf;
@@ -74,6 +74,9 @@ struct Args {
     /// avoiding front only).
     #[arg(long, value_enum, default_value = "default")]
     profile: Profile,
+    /// With `--profile reference`: keep ours for these planner switches (ablations).
+    #[arg(long, value_enum, value_delimiter = ',')]
+    ours: Vec<PlannerSwitch>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -197,6 +200,8 @@ fn real_main() -> anyhow::Result<()> {
     } else {
         convoy_agent::cli::backend(&args.reasoning, &id)?
     };
+    args.profile.check_ours(&args.ours)?;
+    let switches = args.profile.switches_with(&args.ours);
     let config = AgentConfig {
         id,
         run,
@@ -211,8 +216,8 @@ fn real_main() -> anyhow::Result<()> {
             longitudinal_guard: args.shield == Switch::On,
             guard_followers: args.shield == Switch::On,
             graph_term: args.graph_term,
-            hold_counts_env: args.profile.switches().hold_counts_env,
-            coordinate_any_front: args.profile.switches().coordinate_any_front,
+            hold_counts_env: switches.hold_counts_env,
+            coordinate_any_front: switches.coordinate_any_front,
             ..Params::default()
         },
         log_prompts: args.reasoning.log_prompts,

@@ -17,7 +17,7 @@ pub mod reasoning;
 pub mod replay;
 pub mod v2v;
 
-pub use profile::{Profile, Switches};
+pub use profile::{PlannerSwitch, Profile, Switches};
 pub use reasoning::{
     FlagError, GraphTerm, Llm, LocalMode, MemorySettings, OpenAiSettings, PromptLogging,
     ReasoningArgs, Switch,

@@ -25,16 +25,58 @@ impl Profile {
 
     /// The agents' planner switches of this profile.
     pub fn switches(self) -> Switches {
-        match self {
-            Profile::Default => Switches {
-                hold_counts_env: true,
-                coordinate_any_front: true,
-            },
-            Profile::Reference => Switches {
-                hold_counts_env: false,
-                coordinate_any_front: false,
-            },
+        self.switches_with(&[])
+    }
+
+    /// The planner switches of this profile with `ours` kept as in the default profile
+    /// (`--ours`, for ablations of the reference profile one switch at a time).
+    pub fn switches_with(self, ours: &[PlannerSwitch]) -> Switches {
+        let reference = self == Profile::Reference;
+        let theirs = |s: PlannerSwitch| reference && !ours.contains(&s);
+        Switches {
+            hold_counts_env: !theirs(PlannerSwitch::HoldConvoyOnly),
+            coordinate_any_front: !theirs(PlannerSwitch::CoordinateAvoidingFrontOnly),
         }
+    }
+
+    /// `--ours` checked against the profile: only the reference profile has switches
+    /// to keep as ours.
+    pub fn check_ours(self, ours: &[PlannerSwitch]) -> Result<(), crate::FlagError> {
+        if self == Profile::Default && !ours.is_empty() {
+            return Err(crate::FlagError(
+                "--ours keeps our behaviour for switches of --profile reference; the default profile is ours already".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// A planner switch of the reference profile by name (`--ours NAME`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum PlannerSwitch {
+    /// [`Switches::hold_counts_env`] off.
+    #[value(name = "hold_convoy_only")]
+    HoldConvoyOnly,
+    /// [`Switches::coordinate_any_front`] off.
+    #[value(name = "coordinate_avoiding_front_only")]
+    CoordinateAvoidingFrontOnly,
+}
+
+impl PlannerSwitch {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            PlannerSwitch::HoldConvoyOnly => "hold_convoy_only",
+            PlannerSwitch::CoordinateAvoidingFrontOnly => "coordinate_avoiding_front_only",
+        }
+    }
+
+    /// `--ours a,b` again, for an agent's command line (nothing for none).
+    pub fn to_args(ours: &[PlannerSwitch]) -> Vec<String> {
+        if ours.is_empty() {
+            return Vec::new();
+        }
+        let names: Vec<&str> = ours.iter().map(|s| s.as_str()).collect();
+        vec!["--ours".to_owned(), names.join(",")]
     }
 }
 
@@ -62,10 +104,10 @@ impl Switches {
         let ours = Profile::Default.switches();
         let mut out = Vec::new();
         if self.hold_counts_env != ours.hold_counts_env {
-            out.push("hold_convoy_only");
+            out.push(PlannerSwitch::HoldConvoyOnly.as_str());
         }
         if self.coordinate_any_front != ours.coordinate_any_front {
-            out.push("coordinate_avoiding_front_only");
+            out.push(PlannerSwitch::CoordinateAvoidingFrontOnly.as_str());
         }
         out
     }
@@ -82,5 +124,24 @@ mod tests {
             Profile::Reference.switches().names(),
             ["hold_convoy_only", "coordinate_avoiding_front_only"]
         );
+        // One switch kept as ours: the other stays theirs.
+        let one = Profile::Reference.switches_with(&[PlannerSwitch::HoldConvoyOnly]);
+        assert_eq!(one.names(), ["coordinate_avoiding_front_only"]);
+        assert!(one.hold_counts_env && !one.coordinate_any_front);
+        assert!(Profile::Reference
+            .check_ours(&[PlannerSwitch::HoldConvoyOnly])
+            .is_ok());
+        let e = Profile::Default
+            .check_ours(&[PlannerSwitch::HoldConvoyOnly])
+            .unwrap_err();
+        assert!(e.0.contains("--profile reference"), "{e}");
+        assert_eq!(
+            PlannerSwitch::to_args(&[
+                PlannerSwitch::HoldConvoyOnly,
+                PlannerSwitch::CoordinateAvoidingFrontOnly
+            ]),
+            ["--ours", "hold_convoy_only,coordinate_avoiding_front_only"]
+        );
+        assert!(PlannerSwitch::to_args(&[]).is_empty());
     }
 }

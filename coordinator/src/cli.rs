@@ -9,7 +9,7 @@ use anyhow::{Context, Result};
 use clap::builder::TypedValueParser as _;
 use convoy_config::model::check_model_file;
 use convoy_config::replay::ReplayScript;
-use convoy_config::{GraphTerm, Llm, Profile, ReasoningArgs, Switch};
+use convoy_config::{GraphTerm, Llm, PlannerSwitch, Profile, ReasoningArgs, Switch};
 use convoy_node::{BusArgs, BusConfig};
 use convoy_proto::{RunId, TaskKind};
 use convoy_scenario::channel::{Burst, ChannelSettings, Cut, Partition};
@@ -106,6 +106,11 @@ pub struct RunArgs {
     /// switches.
     #[arg(long, value_enum, default_value = "default")]
     pub profile: Profile,
+    /// With `--profile reference`: keep ours for these planner switches
+    /// (`hold_convoy_only`, `coordinate_avoiding_front_only`), for ablations one switch
+    /// at a time (the scenario's switches: a scenario file over the preset).
+    #[arg(long, value_enum, value_delimiter = ',')]
+    pub ours: Vec<PlannerSwitch>,
     /// Real time: the bridge paces the steps to FACTOR × the wall clock (default 1),
     /// models answer beside the planning (a CAV plans on with its targets while its
     /// model thinks; a late answer is applied at the step it lands). Default: lockstep,
@@ -384,6 +389,10 @@ impl RunArgs {
             shield: self.shield == Switch::On,
             graph_term: self.graph_term,
             profile: self.profile,
+            ours: {
+                self.profile.check_ours(&self.ours)?;
+                self.ours.clone()
+            },
             sumo: self.sumo.clone(),
             progress: !self.quiet,
             memory: MemoryPlan::of(&self.memory, reasoning.memory()?.is_some()),

@@ -10,7 +10,7 @@ use crate::memory::{self, MemoryPlan};
 use crate::results::{Recorder, RunMeta, Summary, WritebackSummary};
 use crate::status::StatusLine;
 use anyhow::{Context, Result};
-use convoy_config::{GraphTerm, Profile};
+use convoy_config::{GraphTerm, PlannerSwitch, Profile};
 use convoy_memory_client::MemoryClient;
 use convoy_node::{bus, BusConfig, Inbox, Malformed, Shutdown};
 use convoy_proto::{caps, decode_within, encode, keys, Control, RunId, StepReport, Verdict};
@@ -71,6 +71,8 @@ pub struct EpisodeOptions {
     /// Ours or the authors' behaviour (`--profile`): the agents' planner switches (the
     /// scenario's preset is already in `scenario`).
     pub profile: Profile,
+    /// Planner switches kept as ours under the reference profile (`--ours`).
+    pub ours: Vec<PlannerSwitch>,
     /// `--realtime`: the bridge paces steps to FACTOR × real time and the agents' models
     /// answer beside the planning; `None`: lockstep.
     pub realtime: Option<f64>,
@@ -105,6 +107,7 @@ impl EpisodeOptions {
             shield: true,
             graph_term: GraphTerm::Mean,
             profile: Profile::Default,
+            ours: Vec::new(),
             realtime: None,
             sumo: None,
             progress: false,
@@ -154,6 +157,7 @@ impl EpisodeOptions {
             "--beacon-from".to_owned(),
             self.beacon_from.as_str().to_owned(),
         ];
+        args.extend(PlannerSwitch::to_args(&self.ours));
         if self.all_decide {
             args.push("--all-decide".to_owned());
         }
@@ -429,7 +433,7 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
         profile: opts.profile.as_str().to_owned(),
         switches: opts
             .profile
-            .switches()
+            .switches_with(&opts.ours)
             .names()
             .into_iter()
             .map(str::to_owned)

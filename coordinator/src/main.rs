@@ -198,6 +198,14 @@ struct EvalArgs {
     /// Environment vehicles, one evaluation row per value per task.
     #[arg(long, value_delimiter = ',', default_value = "20,30,40")]
     env_vehicles: Vec<u32>,
+    /// Every episode's profile (`convoy run --profile`): `reference` for the paper's
+    /// experiment as the authors' code runs it.
+    #[arg(long, value_enum, default_value = "default")]
+    profile: convoy_config::Profile,
+    /// Every episode's safety additions (`convoy run --shield`); the paper's setting is
+    /// `--profile reference --shield off`.
+    #[arg(long, value_enum, default_value = "on")]
+    shield: convoy_config::Switch,
     /// Seeds: `1-50`, `1,3,7`, `1-10,20-25`.
     #[arg(long, default_value = "1-50")]
     seeds: String,
@@ -224,7 +232,7 @@ struct EvalArgs {
     /// No progress bar.
     #[arg(long, short)]
     quiet: bool,
-    /// More flags for every `convoy run` (after `--`), e.g. `-- --shield off`.
+    /// More flags for every `convoy run` (after `--`), e.g. `-- --graph-term shaped`.
     #[arg(last = true)]
     run_args: Vec<String>,
 }
@@ -462,12 +470,17 @@ fn eval_cmd(args: EvalArgs, shutdown: &Shutdown) -> Result<std::process::ExitCod
         "--seed",
         "--out",
         "--quiet",
+        "--profile",
+        "--shield",
     ];
     let channels = args.grid.variants()?;
     // Every density must fit the road (the default one; a scenario given after `--`
     // is checked by its episodes).
     for &d in &args.env_vehicles {
-        let mut sc = Scenario::default();
+        let mut sc = match args.profile {
+            convoy_config::Profile::Default => Scenario::default(),
+            convoy_config::Profile::Reference => Scenario::reference(),
+        };
         sc.traffic.env_vehicles = d;
         sc.traffic.env_vehicles_given = true;
         sc.validate()
@@ -485,10 +498,20 @@ fn eval_cmd(args: EvalArgs, shutdown: &Shutdown) -> Result<std::process::ExitCod
         own.iter()
             .any(|o| a.as_str() == *o || a.starts_with(&format!("{o}=")))
     }) {
-        anyhow::bail!("{f} after `--`: convoy eval sets it for every episode itself");
+        anyhow::bail!(
+            "{f} after `--`: convoy eval sets it for every episode itself (give it to convoy eval)"
+        );
     }
     let out = args.out.unwrap_or_else(|| results_dir("eval"));
     let mut run_args = reasoning.to_args();
+    // Only what differs from `convoy run`'s defaults, so that the flag line and the
+    // folder's manifest stay as they were for a default evaluation.
+    if args.profile != convoy_config::Profile::Default {
+        run_args.extend(["--profile".to_owned(), args.profile.as_str().to_owned()]);
+    }
+    if args.shield != convoy_config::Switch::On {
+        run_args.extend(["--shield".to_owned(), args.shield.as_str().to_owned()]);
+    }
     run_args.extend(args.run_args);
     let manifest_args = {
         let mut a = run_args.clone();

@@ -89,6 +89,15 @@ pub struct Summary {
     pub sim_time_s: f64,
     pub wall_time_s: f64,
     pub mean_speed_mps: f64,
+    /// The authors' "average speed" (their Fig. 4; `sumo/mutilEnv.py`): per CAV a
+    /// running value, the first step's speed and then `round((a + speed) / 2, 2)` every
+    /// step, so mostly the last few steps' speed; here its mean over the CAVs (`null`
+    /// without rows or in summaries from before it).
+    #[serde(default)]
+    pub reference_average_speed_mps: Option<f64>,
+    /// That running value per CAV at the episode's end.
+    #[serde(default)]
+    pub reference_average_speeds: BTreeMap<String, f64>,
     pub mean_position_error_m: f64,
     pub decisions: u64,
     /// Decisions by source (`model`, `checker`, `fallback`, `skipped`, `rules`, `replay`).
@@ -167,6 +176,13 @@ fn mean() -> String {
     "mean".to_owned()
 }
 
+/// One step of the authors' running "average speed" (`sumo/mutilEnv.py`:
+/// `aver_speeds[i] = round((aver_speeds[i] + cv.speed) / 2, 2)`, started at the CAV's
+/// first speed).
+pub fn reference_running_speed(running: f64, speed: f64) -> f64 {
+    round((running + speed) / 2.0, 2)
+}
+
 fn default_profile() -> String {
     "default".to_owned()
 }
@@ -235,6 +251,8 @@ pub struct Recorder {
     decisions: BufWriter<File>,
     rows: u64,
     speed_sum: f64,
+    /// The authors' running "average speed" per CAV ([`Summary::reference_average_speed_mps`]).
+    running_speeds: BTreeMap<String, f64>,
     error_sum: f64,
     steps_seen: u64,
     last_step: Option<u64>,
@@ -281,6 +299,7 @@ impl Recorder {
             decisions: create(&dir.join("decisions.jsonl"))?,
             rows: 0,
             speed_sum: 0.0,
+            running_speeds: BTreeMap::new(),
             error_sum: 0.0,
             steps_seen: 0,
             last_step: None,
@@ -380,6 +399,9 @@ impl Recorder {
             )?;
             self.rows += 1;
             self.speed_sum += row.speed;
+            let a = self.running_speeds.entry(row.vehicle.to_string());
+            let a = a.or_insert(row.speed);
+            *a = reference_running_speed(*a, row.speed);
             self.error_sum += row.position_error;
             if row.missed {
                 *self.missed.entry(row.vehicle.to_string()).or_default() += 1;
@@ -505,6 +527,13 @@ impl Recorder {
             sim_time_s: round(self.steps_seen as f64 * dt, 3),
             wall_time_s: round(wall_time_s, 3),
             mean_speed_mps: round(self.mean_speed(), 4),
+            reference_average_speed_mps: (!self.running_speeds.is_empty()).then(|| {
+                round(
+                    self.running_speeds.values().sum::<f64>() / self.running_speeds.len() as f64,
+                    4,
+                )
+            }),
+            reference_average_speeds: self.running_speeds.clone(),
             mean_position_error_m: round(
                 if self.rows == 0 {
                     0.0
@@ -587,3 +616,20 @@ impl Recorder {
 }
 
 pub use convoy_node::stats::round;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_reference_average_speed_is_a_halving_running_value() {
+        // Started at the first speed: 20, then 21, 22.5, 23.25 (rounded to 2 decimals
+        // at each step), far from the mean of 22.
+        let mut a = 20.0;
+        for (speed, want) in [(20.0, 20.0), (22.0, 21.0), (24.0, 22.5), (24.0, 23.25)] {
+            a = reference_running_speed(a, speed);
+            assert_eq!(a, want);
+        }
+        assert_eq!(reference_running_speed(10.0, 10.013), 10.01);
+    }
+}

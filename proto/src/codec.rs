@@ -100,8 +100,8 @@ mod tests {
     #[test]
     fn round_trip_and_golden_bytes() {
         let bytes = encode(&Control::Shutdown);
-        // version 9 as a varint, then variant index 0.
-        assert_eq!(bytes, vec![0x09, 0x00]);
+        // version 10 as a varint, then variant index 0.
+        assert_eq!(bytes, vec![0x0a, 0x00]);
         assert_eq!(decode::<Control>(&bytes), Ok(Control::Shutdown));
     }
 
@@ -118,7 +118,7 @@ mod tests {
             Err(DecodeError::Version { found: 2 })
         );
         assert!(matches!(
-            decode::<Control>(&[0x09, 0x55]),
+            decode::<Control>(&[0x0a, 0x55]),
             Err(DecodeError::Malformed { .. })
         ));
         assert!(matches!(

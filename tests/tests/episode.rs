@@ -18,6 +18,7 @@ fn check_results(out: &std::path::Path) -> anyhow::Result<serde_json::Value> {
         "sim_time_s",
         "wall_time_s",
         "mean_speed_mps",
+        "reference_average_speed_mps",
         "mean_position_error_m",
         "decisions",
         "missed_commands",
@@ -222,5 +223,54 @@ fn the_reference_profile_runs_to_a_verdict_and_lists_its_switches() -> anyhow::R
         assert!(switches.contains(&want), "{want} not in {switches:?}");
     }
     assert_eq!(s["shield"], false);
+
+    // An ablation: the reference with ours for one planner switch and one scenario
+    // field (a scenario text over the preset); the others stay theirs.
+    let ablated = temp_dir("reference-ablated");
+    let (code, stdout, stderr) = run_to_end(
+        &[
+            "--llm",
+            "rules",
+            "--profile",
+            "reference",
+            "--ours",
+            "hold_convoy_only",
+            "--scenario-toml",
+            "[traffic]\ninsertion = \"spaced\"\n",
+            "--env-vehicles",
+            "20",
+            "--seed",
+            "1",
+            "--max-steps",
+            "200",
+        ],
+        &ablated,
+    )?;
+    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    let s = summary(&ablated)?;
+    let switches: Vec<&str> = s["switches"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|v| v.as_str()).collect())
+        .unwrap_or_default();
+    assert!(!switches.contains(&"hold_convoy_only"), "{switches:?}");
+    assert!(
+        !switches.contains(&"traffic.insertion = sumo"),
+        "{switches:?}"
+    );
+    assert!(
+        switches.contains(&"coordinate_avoiding_front_only"),
+        "{switches:?}"
+    );
+    assert!(
+        switches.contains(&"traffic.route = first_edge"),
+        "{switches:?}"
+    );
+    // `--ours` means nothing under the default profile: refused before anything starts.
+    let (code, _, stderr) = run_to_end(
+        &["--llm", "rules", "--ours", "hold_convoy_only"],
+        &temp_dir("ours-default"),
+    )?;
+    assert_eq!(code, 2, "{stderr}");
+    assert!(stderr.contains("--profile reference"), "{stderr}");
     Ok(())
 }

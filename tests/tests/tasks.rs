@@ -245,7 +245,7 @@ fn an_eval_with_a_crashing_episode_finishes_and_counts_it() -> anyhow::Result<()
         ])
         .args(["--llm", "rules", "--quiet", "--out"])
         .arg(&eval_dir)
-        .args(["--", "--shield", "off"])
+        .args(["--shield", "off"])
         .output()?;
     let stderr = String::from_utf8_lossy(&refused.stderr);
     assert_eq!(refused.status.code(), Some(2), "{stderr}");

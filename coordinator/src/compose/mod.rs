@@ -21,6 +21,7 @@ use crate::episode::{EpisodeOptions, Progress};
 use crate::results::Summary;
 use anyhow::{bail, Context, Result};
 use clap::ValueEnum;
+use convoy_config::PlannerSwitch;
 use convoy_node::{args::to_env, BusConfig, Inbox, Shutdown};
 use convoy_proto::{caps, decode_within, keys, Fleet, RunId, StepReport, VehicleId};
 pub use docker::{check_docker, deploy_dir, docker, Down, Project};
@@ -228,6 +229,7 @@ fn environment(
         "--profile".to_owned(),
         opts.profile.as_str().to_owned(),
     ]);
+    coordinator.extend(PlannerSwitch::to_args(&opts.ours));
     coordinator.extend([
         "--peer-max-age".to_owned(),
         opts.peer_max_age.to_string(),

@@ -100,6 +100,8 @@ pub struct EpisodeResult {
     pub outcome: String,
     pub detail: Option<String>,
     pub mean_speed_mps: Option<f64>,
+    /// The authors' running "average speed" ([`Summary::reference_average_speed_mps`]).
+    pub reference_average_speed_mps: Option<f64>,
     pub mean_position_error_m: Option<f64>,
     pub completion_step: Option<u64>,
     pub steps: u64,
@@ -128,6 +130,8 @@ pub struct Row {
     pub crashed: u32,
     /// Over the episodes that did not crash.
     pub mean_speed_mps: Option<f64>,
+    /// The authors' average-speed metric, over the same episodes.
+    pub mean_reference_average_speed_mps: Option<f64>,
     pub mean_position_error_m: Option<f64>,
     /// Over the successful join, leave and escort episodes.
     pub mean_completion_steps: Option<f64>,
@@ -224,6 +228,7 @@ fn result_of(
         outcome: "crashed".to_owned(),
         detail: failure,
         mean_speed_mps: None,
+        reference_average_speed_mps: None,
         mean_position_error_m: None,
         completion_step: None,
         steps: 0,
@@ -238,6 +243,7 @@ fn result_of(
             outcome: s.verdict.clone(),
             detail: s.verdict_detail.clone(),
             mean_speed_mps: Some(s.mean_speed_mps),
+            reference_average_speed_mps: s.reference_average_speed_mps,
             mean_position_error_m: Some(s.mean_position_error_m),
             completion_step: s.completion_step,
             steps: s.steps,
@@ -698,6 +704,7 @@ mod tests {
             outcome: outcome.to_owned(),
             detail: None,
             mean_speed_mps: speed,
+            reference_average_speed_mps: speed.map(|v| v + 1.0),
             mean_position_error_m: speed.map(|_| 0.5),
             completion_step: done,
             steps: 100,
@@ -732,6 +739,7 @@ mod tests {
         );
         assert_eq!(r.success_rate, 0.5);
         assert_eq!(r.mean_speed_mps, Some(24.0));
+        assert_eq!(r.mean_reference_average_speed_mps, Some(25.0));
         assert_eq!(r.mean_completion_steps, Some(400.0));
         assert_eq!(r.max_completion_steps, Some(500));
         assert_eq!(r.fallbacks, 4);
@@ -760,7 +768,7 @@ mod tests {
         );
         assert!(
             md.contains(
-                "| join | 0 | 4 | 50.0 % | 0 | 1 | 1 | 24.00 | 0.500 | 400.0 | 500 | 4 | 12 | 0 |"
+                "| join | 0 | 4 | 50.0 % | 0 | 1 | 1 | 24.00 | 25.00 | 0.500 | 400.0 | 500 | 4 | 12 | 0 |"
             ),
             "{md}"
         );

@@ -52,6 +52,10 @@ pub fn rows(
                     crashed: count("crashed"),
                     mean_speed_mps: mean(mine.iter().filter_map(|r| r.mean_speed_mps))
                         .map(|x| round(x, 3)),
+                    mean_reference_average_speed_mps: mean(
+                        mine.iter().filter_map(|r| r.reference_average_speed_mps),
+                    )
+                    .map(|x| round(x, 3)),
                     mean_position_error_m: mean(
                         mine.iter().filter_map(|r| r.mean_position_error_m),
                     )
@@ -85,7 +89,7 @@ pub fn markdown(r: &EvalReport) -> String {
         ("", "")
     };
     let mut s = format!(
-        "# convoy eval: {}, seeds {seeds}\n\nEvery episode: `convoy run {}`.\n\n| task | env. vehicles |{channel_head} episodes | success | collisions | timeouts | crashed | mean speed (m/s) | mean position error (m) | mean completion steps | max completion steps | fallbacks | shield vetoes | missed commands |\n|---|---:|{channel_rule}---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "# convoy eval: {}, seeds {seeds}\n\nEvery episode: `convoy run {}`.\n\n| task | env. vehicles |{channel_head} episodes | success | collisions | timeouts | crashed | mean speed (m/s) | their average speed (m/s) | mean position error (m) | mean completion steps | max completion steps | fallbacks | shield vetoes | missed commands |\n|---|---:|{channel_rule}---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
         r.backend,
         r.run_args.join(" ")
     );
@@ -96,7 +100,7 @@ pub fn markdown(r: &EvalReport) -> String {
             (None, false) => String::new(),
         };
         s.push_str(&format!(
-            "| {} | {} |{channel} {} | {:.1} % | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            "| {} | {} |{channel} {} | {:.1} % | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
             row.task,
             row.env_vehicles,
             row.episodes,
@@ -105,6 +109,7 @@ pub fn markdown(r: &EvalReport) -> String {
             row.timeouts,
             row.crashed,
             opt(row.mean_speed_mps, 2),
+            opt(row.mean_reference_average_speed_mps, 2),
             opt(row.mean_position_error_m, 3),
             opt(row.mean_completion_steps, 1),
             row.max_completion_steps
