@@ -221,6 +221,14 @@ fn channel_file(path: &std::path::Path) -> Result<ChannelSettings> {
         .with_context(|| format!("malformed channel file {}", path.display()))
 }
 
+/// The scenario a profile starts from (a scenario file is read over it).
+pub fn preset(profile: Profile) -> Scenario {
+    match profile {
+        Profile::Default => Scenario::default(),
+        Profile::Reference => Scenario::reference(),
+    }
+}
+
 /// `results/<name>-<unix time>`.
 pub fn results_dir(name: &str) -> PathBuf {
     let secs = std::time::SystemTime::now()
@@ -233,10 +241,7 @@ pub fn results_dir(name: &str) -> PathBuf {
 impl RunArgs {
     /// The scenario: the file (or text), then the flags.
     pub fn scenario(&self) -> Result<Scenario> {
-        let base = match self.profile {
-            Profile::Default => Scenario::default(),
-            Profile::Reference => Scenario::reference(),
-        };
+        let base = preset(self.profile);
         let mut sc = match (&self.scenario, &self.scenario_toml) {
             (Some(path), _) => Scenario::from_file_over(&base, path)?,
             (None, Some(text)) => Scenario::from_toml_over(&base, text)?,

@@ -477,10 +477,7 @@ fn eval_cmd(args: EvalArgs, shutdown: &Shutdown) -> Result<std::process::ExitCod
     // Every density must fit the road (the default one; a scenario given after `--`
     // is checked by its episodes).
     for &d in &args.env_vehicles {
-        let mut sc = match args.profile {
-            convoy_config::Profile::Default => Scenario::default(),
-            convoy_config::Profile::Reference => Scenario::reference(),
-        };
+        let mut sc = convoy_coordinator::cli::preset(args.profile);
         sc.traffic.env_vehicles = d;
         sc.traffic.env_vehicles_given = true;
         sc.validate()
@@ -504,8 +501,8 @@ fn eval_cmd(args: EvalArgs, shutdown: &Shutdown) -> Result<std::process::ExitCod
     }
     let out = args.out.unwrap_or_else(|| results_dir("eval"));
     let mut run_args = reasoning.to_args();
-    // Only what differs from `convoy run`'s defaults, so that the flag line and the
-    // folder's manifest stay as they were for a default evaluation.
+    // Only what differs from `convoy run`'s defaults: a default evaluation's flag line
+    // names no profile and no shield.
     if args.profile != convoy_config::Profile::Default {
         run_args.extend(["--profile".to_owned(), args.profile.as_str().to_owned()]);
     }

@@ -430,7 +430,8 @@ impl Scenario {
     /// default's. [`Scenario::preset_differences`] names what it changes.
     pub fn reference() -> Self {
         let mut s = Scenario::default();
-        // `<flow … departPos="random" departLane="random">` of a `vTypeDistribution`.
+        // `<flow … departPos="random" departLane="random">` of a `vTypeDistribution`
+        // (written as single vehicles: a flow's ids `id.N` are not valid vehicle ids).
         s.traffic.insertion = Insertion::Sumo;
         // `<route edges="E0"/>`.
         s.traffic.route = EnvRoute::FirstEdge;
