@@ -6,7 +6,7 @@ use clap::{Parser, Subcommand};
 use convoy_agent::bus::{self, ClaimOutcome};
 use convoy_agent::{params::Params, AgentConfig};
 use convoy_config::{GraphTerm, LocalMode, PlannerSwitch, Profile, ReasoningArgs, Switch};
-use convoy_node::{BusArgs, BusConfig, Shutdown};
+use convoy_node::{BusArgs, Shutdown};
 use convoy_proto::{RunId, VehicleId};
 use std::path::PathBuf;
 use std::time::Duration;
@@ -162,14 +162,23 @@ fn real_main() -> anyhow::Result<()> {
     let fleet_timeout = secs("fleet-timeout", args.fleet_timeout)?;
     let memory = args.reasoning.memory()?;
     let shutdown = Shutdown::on_signals().context("cannot install signal handlers")?;
-    // `tcp/ADDR:PORT` endpoints given as flags: where this agent joined the bus.
+    // `tcp/ADDR:PORT` or `tls/ADDR:PORT` endpoints given as flags: where this agent
+    // joined the bus.
     let joined_through: Vec<std::net::SocketAddr> = args
         .bus
         .connect
         .iter()
-        .filter_map(|e| e.strip_prefix("tcp/")?.parse().ok())
+        .filter_map(|e| convoy_node::bus::socket_addr(e))
         .collect();
-    let session = bus::connect(&BusConfig::from(args.bus))?;
+    anyhow::ensure!(
+        args.id.is_some() || args.bus.tls_dir.is_none() || args.bus.tls_name.is_some(),
+        "--claim with --tls-dir needs --tls-name: a replica has no vehicle id (nor its certificate) before it claims one"
+    );
+    let session = bus::connect(
+        &args
+            .bus
+            .config(args.id.as_ref().map_or("agent", VehicleId::as_str))?,
+    )?;
     let id = match args.id {
         Some(id) => id,
         None => {

@@ -10,7 +10,7 @@ use clap::builder::TypedValueParser as _;
 use convoy_config::model::check_model_file;
 use convoy_config::replay::ReplayScript;
 use convoy_config::{GraphTerm, Llm, PlannerSwitch, Profile, ReasoningArgs, Switch};
-use convoy_node::{BusArgs, BusConfig};
+use convoy_node::BusArgs;
 use convoy_proto::{RunId, TaskKind};
 use convoy_scenario::channel::{Burst, ChannelSettings, Cut, Partition};
 use convoy_scenario::Scenario;
@@ -147,6 +147,13 @@ pub struct RunArgs {
     /// (the compose fleet) on the bus given by the flags below; wait for them.
     #[arg(long)]
     pub deployed: bool,
+    /// Mutual TLS on every link of a local run, with a CA and a certificate per process
+    /// made for the run (`summary.json`: `"security": "mtls"`). Not yet the default:
+    /// under a run's load Zenoh's TLS links stall and the run degrades (ARCHITECTURE.md,
+    /// Identity on the bus). Without it the bus is plain TCP, open to anyone who
+    /// reaches its loopback port.
+    #[arg(long)]
+    pub secure: bool,
     /// The coordinator's bus: with --deployed, where the fleet is (`--connect`); else
     /// only `--zenoh-config`, which every child gets too.
     #[command(flatten)]
@@ -354,11 +361,15 @@ impl RunArgs {
         }
         let fleet = if self.deployed {
             anyhow::ensure!(
+                !self.secure,
+                "--secure goes with a local run: a deployed fleet's bus is the one its flags give (--tls-dir with the fleet's certificates)"
+            );
+            anyhow::ensure!(
                 !self.bus.connect.is_empty() || self.bus.zenoh_config.is_some(),
                 "--deployed needs the fleet's bus: --connect ENDPOINT or --zenoh-config FILE"
             );
             FleetMode::Deployed {
-                bus: BusConfig::from(self.bus.clone()),
+                bus: self.bus.config("coordinator")?,
             }
         } else {
             anyhow::ensure!(
@@ -404,6 +415,7 @@ impl RunArgs {
             retrieves: reasoning.memory()?.is_some(),
             episode: 0,
             fleet,
+            secure: self.secure,
             scenario: sc,
         })
     }

@@ -12,6 +12,7 @@ use crate::status::StatusLine;
 use anyhow::{Context, Result};
 use convoy_config::{GraphTerm, PlannerSwitch, Profile};
 use convoy_memory_client::MemoryClient;
+use convoy_node::pki::{self, RunCa};
 use convoy_node::{bus, BusConfig, Inbox, Malformed, Shutdown};
 use convoy_proto::{caps, decode_within, encode, keys, Control, RunId, StepReport, Verdict};
 use convoy_scenario::Scenario;
@@ -86,6 +87,10 @@ pub struct EpisodeOptions {
     /// The episode's number, recorded in the experiences it writes back.
     pub episode: u32,
     pub fleet: FleetMode,
+    /// `--secure`: every link of a local fleet is mutual TLS with a CA and certificates
+    /// made for the run ([`convoy_node::pki`]); else plain TCP, open to anyone who
+    /// reaches its loopback port.
+    pub secure: bool,
 }
 
 impl EpisodeOptions {
@@ -118,6 +123,7 @@ impl EpisodeOptions {
                 zenoh_config: None,
                 topology: Topology::Mesh,
             },
+            secure: false,
         }
     }
 
@@ -207,26 +213,34 @@ impl CoordinatorBus {
     /// the coordinator's token and the control publisher, and watches the bridge. The
     /// reports are subscribed to by [`CoordinatorBus::subscribe_reports`]: the bridge
     /// starts step 0 only once they are.
-    fn open(opts: &EpisodeOptions, infra: &mut Fleet) -> Result<Self> {
+    fn open(opts: &EpisodeOptions, ca: Option<&RunCa>, infra: &mut Fleet) -> Result<Self> {
         let (config, endpoint) = match &opts.fleet {
             FleetMode::Local {
                 zenoh_config,
                 topology,
             } => {
                 let port = bus::free_port().context("no free port for Zenoh")?;
-                let endpoint = format!("tcp/127.0.0.1:{port}");
+                let scheme = if ca.is_some() { "tls" } else { "tcp" };
+                let endpoint = format!("{scheme}/127.0.0.1:{port}");
+                let tls = ca
+                    .map(|ca| bus::identity(ca.dir(), COORDINATOR))
+                    .transpose()?;
                 let config = match topology {
                     Topology::Mesh => BusConfig {
                         mode: Some("peer".to_owned()),
                         listen: vec![endpoint.clone()],
                         connect: Vec::new(),
                         zenoh_config: zenoh_config.clone(),
+                        tls,
                     },
                     Topology::Router => {
                         let mut args =
                             vec!["router".to_owned(), "--listen".to_owned(), endpoint.clone()];
                         if let Some(file) = zenoh_config {
                             args.extend(["--zenoh-config".to_owned(), file.display().to_string()]);
+                        }
+                        if let Some(ca) = ca {
+                            args.extend(["--tls-dir".to_owned(), ca.dir().display().to_string()]);
                         }
                         let exe = std::env::current_exe()
                             .context("cannot find the running executable")?;
@@ -236,6 +250,7 @@ impl CoordinatorBus {
                             listen: Vec::new(),
                             connect: vec![endpoint.clone()],
                             zenoh_config: zenoh_config.clone(),
+                            tls,
                         }
                     }
                 };
@@ -298,11 +313,7 @@ impl CoordinatorBus {
 fn open_retrying(config: &BusConfig, within: Duration) -> Result<zenoh::Session> {
     let deadline = Instant::now() + within;
     // Quietly first: Zenoh logs every refused connection.
-    let addr = config
-        .connect
-        .first()
-        .and_then(|e| e.strip_prefix("tcp/"))
-        .and_then(|a| std::net::ToSocketAddrs::to_socket_addrs(a).ok()?.next());
+    let addr = config.connect.first().and_then(|e| bus::socket_addr(e));
     if let (Some(addr), Some("client")) = (addr, config.mode.as_deref()) {
         while std::net::TcpStream::connect_timeout(&addr, Duration::from_millis(100)).is_err()
             && Instant::now() < deadline
@@ -345,17 +356,31 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
     let mut recorder = Recorder::create(&opts.out)?;
     // The router of a router topology: started first, stopped last.
     let mut infra = Fleet::default();
-    let mut bus = CoordinatorBus::open(opts, &mut infra)?;
+    // The run's CA and every process's certificate, before anything connects; the
+    // folder goes when the run ends (`ca` drops last).
+    let ca = match (&opts.fleet, opts.secure) {
+        (FleetMode::Local { topology, .. }, true) => Some(run_ca(opts, *topology)?),
+        _ => None,
+    };
+    let mut bus = CoordinatorBus::open(opts, ca.as_ref(), &mut infra)?;
+    let security = match &opts.fleet {
+        FleetMode::Local { .. } if ca.is_some() => "mtls",
+        FleetMode::Deployed { bus } if bus.tls.is_some() => "mtls",
+        _ => "insecure",
+    };
     let run = &opts.run_id;
     if let Some(endpoint) = &bus.endpoint {
-        // Where to attach tools (or a hand-started agent) to this run's bus. A
-        // deployed fleet's command writes its own (the endpoint as seen from outside).
+        // Where to attach tools (or a hand-started agent) to this run's bus, and on a
+        // secure bus the folder of its certificates (`--tls-dir`; its path, never a
+        // key). A deployed fleet's command writes its own (the endpoint as seen from
+        // outside).
         let bus_path = opts.out.join("bus.json");
-        std::fs::write(
-            &bus_path,
-            serde_json::json!({ "run": run.as_str(), "endpoint": endpoint }).to_string() + "\n",
-        )
-        .with_context(|| format!("cannot write {}", bus_path.display()))?;
+        let mut about = serde_json::json!({ "run": run.as_str(), "endpoint": endpoint });
+        if let Some(ca) = &ca {
+            about["tls_dir"] = ca.dir().display().to_string().into();
+        }
+        std::fs::write(&bus_path, about.to_string() + "\n")
+            .with_context(|| format!("cannot write {}", bus_path.display()))?;
     }
 
     let mut fleet = Fleet::default();
@@ -441,6 +466,7 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
             .collect(),
         channel: serde_json::to_value(&sc.channel).unwrap_or_default(),
         realtime: opts.realtime,
+        security: security.to_owned(),
     };
     recorder.count_malformed(bus.malformed.get());
     let summary = recorder.finish(
@@ -508,7 +534,29 @@ fn spawn_local(
     Ok(())
 }
 
-/// `--run`, the bus (`--connect` to the coordinator, the configuration file if any).
+/// The certificate of the coordinator's own session.
+const COORDINATOR: &str = "coordinator";
+
+/// Makes the run's CA in a private folder of its own and issues the certificate of
+/// every process a local fleet of `opts` starts, each named as the process names itself.
+fn run_ca(opts: &EpisodeOptions, topology: Topology) -> Result<RunCa> {
+    let ca = RunCa::create(&pki::run_dir(opts.run_id.as_str()), opts.run_id.as_str())?;
+    let mut names = vec![COORDINATOR, "bridge"];
+    if opts.memory.is_some() {
+        names.push("memory");
+    }
+    if topology == Topology::Router {
+        names.push("router");
+    }
+    let ids = opts.scenario.convoy.ids();
+    for name in names.into_iter().chain(ids.iter().map(|id| id.as_str())) {
+        ca.issue(name)?;
+    }
+    Ok(ca)
+}
+
+/// `--run`, the bus (`--connect` to the coordinator, the configuration file and the
+/// certificate folder if any).
 fn common_args(opts: &EpisodeOptions, endpoint: &str) -> Vec<String> {
     let mut common = vec![
         "--run".to_owned(),
@@ -516,6 +564,12 @@ fn common_args(opts: &EpisodeOptions, endpoint: &str) -> Vec<String> {
         "--connect".to_owned(),
         endpoint.to_owned(),
     ];
+    if endpoint.starts_with("tls/") {
+        common.extend([
+            "--tls-dir".to_owned(),
+            pki::run_dir(opts.run_id.as_str()).display().to_string(),
+        ]);
+    }
     if let FleetMode::Local {
         zenoh_config,
         topology,

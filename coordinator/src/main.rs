@@ -116,6 +116,9 @@ enum BenchCmd {
         /// Print the figures as JSON.
         #[arg(long)]
         json: bool,
+        /// Mutual TLS on every link, as `convoy run --secure`.
+        #[arg(long)]
+        secure: bool,
         /// Where the benchmark's runs go (default: a temporary folder).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -140,6 +143,9 @@ enum BenchCmd {
         /// Print only JSON on standard output.
         #[arg(long)]
         json: bool,
+        /// Mutual TLS on every link, as `convoy run --secure`.
+        #[arg(long)]
+        secure: bool,
         /// Where the runs and the plot go (default: a temporary folder).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -285,13 +291,19 @@ fn real_main() -> Result<std::process::ExitCode> {
             Ok(std::process::ExitCode::SUCCESS)
         }
         Cmd::Bench {
-            which: BenchCmd::Loop { json, out, sumo },
+            which:
+                BenchCmd::Loop {
+                    json,
+                    secure,
+                    out,
+                    sumo,
+                },
         } => {
             let out = match out {
                 Some(o) => o,
                 None => std::env::temp_dir().join(format!("convoy-bench-{}", std::process::id())),
             };
-            let figures = bench::loop_bench(&out, sumo, &shutdown)?;
+            let figures = bench::loop_bench(&out, sumo, secure, &shutdown)?;
             if json {
                 println!("{}", serde_json::to_string(&figures)?);
             } else {
@@ -307,6 +319,7 @@ fn real_main() -> Result<std::process::ExitCode> {
                     max_steps,
                     topology,
                     json,
+                    secure,
                     out,
                     sumo,
                 },
@@ -318,7 +331,7 @@ fn real_main() -> Result<std::process::ExitCode> {
                 &cavs,
                 beacon_every,
                 max_steps,
-                topology,
+                bench::scale::Network { topology, secure },
                 &out,
                 sumo,
                 &shutdown,

@@ -76,6 +76,11 @@ pub struct Summary {
     /// the scenario's preset fields as `field = value` (empty: the default profile).
     #[serde(default)]
     pub switches: Vec<String>,
+    /// How the run's bus was secured: `mtls` (`--secure`: Zenoh's mutual TLS, a CA and
+    /// a certificate per process made for the run) or `insecure` (plain TCP, anyone who
+    /// reaches the endpoint is in; the default, and summaries from before it).
+    #[serde(default = "insecure")]
+    pub security: String,
     pub success: bool,
     /// `success`, `collision`, `timeout` or `aborted`.
     pub verdict: String,
@@ -187,6 +192,10 @@ fn default_profile() -> String {
     "default".to_owned()
 }
 
+fn insecure() -> String {
+    "insecure".to_owned()
+}
+
 /// The write-back of an episode.
 #[derive(Debug, Clone, Default, Serialize, serde::Deserialize, PartialEq, Eq)]
 pub struct WritebackSummary {
@@ -237,6 +246,8 @@ pub struct RunMeta {
     pub graph_term: String,
     pub profile: String,
     pub switches: Vec<String>,
+    /// `mtls` or `insecure`.
+    pub security: String,
     /// The channel settings, as `summary.json` gives them.
     pub channel: serde_json::Value,
     /// `--realtime`: the wall-clock factor; `None` in lockstep.
@@ -515,6 +526,7 @@ impl Recorder {
             graph_term: meta.graph_term.clone(),
             profile: meta.profile.clone(),
             switches: meta.switches.clone(),
+            security: meta.security.clone(),
             success: matches!(verdict, Verdict::Success),
             verdict: name.to_owned(),
             verdict_detail: detail,

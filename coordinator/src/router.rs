@@ -3,7 +3,7 @@
 //! link to each other (`--connect`) to join fleets on other networks or hosts.
 
 use anyhow::{Context, Result};
-use convoy_node::{BusArgs, BusConfig, Shutdown};
+use convoy_node::{BusArgs, Shutdown};
 use std::time::Duration;
 
 /// The router's flags.
@@ -17,7 +17,7 @@ pub struct RouterArgs {
 
 /// Routes until a signal.
 pub fn run(args: &RouterArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
-    let mut bus = BusConfig::from(args.bus.clone());
+    let mut bus = args.bus.config("router")?;
     bus.mode = Some("router".to_owned());
     if bus.listen.is_empty() && bus.zenoh_config.is_none() {
         bus.listen = vec!["tcp/0.0.0.0:7447".to_owned()];

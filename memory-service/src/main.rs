@@ -9,7 +9,7 @@ use clap::{Parser, Subcommand};
 use convoy_memory::embed::{self, EmbedderArgs};
 use convoy_memory::service::{self, Exit};
 use convoy_memory::Store;
-use convoy_node::{BusArgs, BusConfig, Shutdown};
+use convoy_node::{BusArgs, Shutdown};
 use convoy_proto::RunId;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -123,7 +123,7 @@ fn real_main() -> Result<std::process::ExitCode> {
     let (exit, stats) = service::serve(
         store,
         embedder,
-        &BusConfig::from(args.bus),
+        &args.bus.config("memory")?,
         &run,
         args.follow_coordinator,
         &shutdown,

@@ -2,9 +2,12 @@
 //! endpoints, multicast scouting off (gossip over the explicit links still lets peers
 //! mesh), one process listening on a known endpoint and the others connecting to it; or
 //! Zenoh's own configuration file (clients of a router in the compose fleet), with only
-//! the flags given on top of it.
+//! the flags given on top of it. With an identity ([`crate::pki`]) every link is Zenoh's
+//! mutual TLS: a process listens on `tls/…` only and opens and accepts links only with a
+//! certificate of its run's CA.
 
-use std::path::PathBuf;
+use crate::pki::Identity;
+use std::path::{Path, PathBuf};
 use zenoh::{qos::CongestionControl, Session, Wait};
 
 /// Why the bus could not be set up.
@@ -63,6 +66,8 @@ pub struct BusConfig {
     pub connect: Vec<String>,
     /// A Zenoh JSON5 configuration file handed to Zenoh as is.
     pub zenoh_config: Option<PathBuf>,
+    /// Mutual TLS with this identity on every link; `None`: plain TCP.
+    pub tls: Option<Identity>,
 }
 
 /// The bus flags every convoy process takes.
@@ -83,17 +88,57 @@ pub struct BusArgs {
     /// above override only what they set.
     #[arg(long, env = "CONVOY_ZENOH_CONFIG")]
     pub zenoh_config: Option<PathBuf>,
+    /// Mutual TLS on every link, with the run's certificate folder: `ca.pem` (the run's
+    /// CA, the only one trusted), `NAME.pem` and `NAME.key`. Without it: plain TCP.
+    #[arg(long, env = "CONVOY_TLS_DIR")]
+    pub tls_dir: Option<PathBuf>,
+    /// The certificate NAME in --tls-dir (default: the process's own name — its
+    /// vehicle id, `bridge`, `memory`, `router`, `coordinator`).
+    #[arg(long, env = "CONVOY_TLS_NAME", requires = "tls_dir")]
+    pub tls_name: Option<String>,
 }
 
-impl From<BusArgs> for BusConfig {
-    fn from(a: BusArgs) -> Self {
-        Self {
-            mode: a.mode,
-            listen: a.listen,
-            connect: a.connect,
-            zenoh_config: a.zenoh_config,
-        }
+impl BusArgs {
+    /// The bus these flags give a process whose certificate is `name` unless
+    /// `--tls-name` says otherwise.
+    pub fn config(&self, name: &str) -> Result<BusConfig> {
+        let tls = match &self.tls_dir {
+            None => None,
+            Some(dir) => {
+                let name = self.tls_name.as_deref().unwrap_or(name);
+                Some(identity(dir, name)?)
+            }
+        };
+        Ok(BusConfig {
+            mode: self.mode.clone(),
+            listen: self.listen.clone(),
+            connect: self.connect.clone(),
+            zenoh_config: self.zenoh_config.clone(),
+            tls,
+        })
     }
+}
+
+/// `name`'s identity in the certificate folder `dir`, its files checked now (Zenoh
+/// would only say that a link failed).
+pub fn identity(dir: &Path, name: &str) -> Result<Identity> {
+    let id = Identity::in_dir(dir, name).map_err(|e| BusError::Config(e.to_string()))?;
+    for file in [&id.ca, &id.cert, &id.key] {
+        std::fs::File::open(file).map_err(|e| {
+            BusError::Config(format!("--tls-dir: cannot read {}: {e}", file.display()))
+        })?;
+    }
+    Ok(id)
+}
+
+/// The address of a `tcp/HOST:PORT` or `tls/HOST:PORT` endpoint, resolved.
+pub fn socket_addr(endpoint: &str) -> Option<std::net::SocketAddr> {
+    let addr = endpoint
+        .strip_prefix("tcp/")
+        .or_else(|| endpoint.strip_prefix("tls/"))?;
+    // Zenoh's endpoint metadata and configuration (`?…`, `#…`) are not the address.
+    let addr = addr.split(['?', '#']).next()?;
+    std::net::ToSocketAddrs::to_socket_addrs(addr).ok()?.next()
 }
 
 impl BusConfig {
@@ -151,15 +196,56 @@ impl BusConfig {
                     convoy_proto::caps::ANY.to_string(),
                 )?;
                 if self.listen.is_empty() && self.mode.as_deref() != Some("client") {
+                    let scheme = if self.tls.is_some() { "tls" } else { "tcp" };
                     set(
                         &mut c,
                         "listen/endpoints",
-                        json_list(&["tcp/127.0.0.1:0".to_owned()]),
+                        json_list(&[format!("{scheme}/127.0.0.1:0")]),
                     )?;
                 }
                 c
             }
         };
+        if let Some(id) = &self.tls {
+            let path = |p: &Path| json_string(&p.display().to_string());
+            set(
+                &mut config,
+                "transport/link/tls/root_ca_certificate",
+                path(&id.ca),
+            )?;
+            set(
+                &mut config,
+                "transport/link/tls/listen_certificate",
+                path(&id.cert),
+            )?;
+            set(
+                &mut config,
+                "transport/link/tls/listen_private_key",
+                path(&id.key),
+            )?;
+            set(
+                &mut config,
+                "transport/link/tls/connect_certificate",
+                path(&id.cert),
+            )?;
+            set(
+                &mut config,
+                "transport/link/tls/connect_private_key",
+                path(&id.key),
+            )?;
+            // Both ends show a certificate of the run's CA; a client checks that the
+            // listener's names hold the address it dialled.
+            set(
+                &mut config,
+                "transport/link/tls/enable_mtls",
+                "true".to_owned(),
+            )?;
+            set(
+                &mut config,
+                "transport/link/tls/verify_name_on_connect",
+                "true".to_owned(),
+            )?;
+        }
         if let Some(mode) = &self.mode {
             set(&mut config, "mode", format!("{mode:?}"))?;
         }
@@ -172,14 +258,21 @@ impl BusConfig {
         Ok(config)
     }
 
-    /// Opens the session.
+    /// Opens the session (and logs how long that took: the connection set-up).
     pub fn open(&self) -> Result<Session> {
         let config = self.zenoh()?;
-        zenoh::open(config).wait().map_err(|e| BusError::Open {
+        let started = std::time::Instant::now();
+        let session = zenoh::open(config).wait().map_err(|e| BusError::Open {
             listen: self.listen.clone(),
             connect: self.connect.clone(),
             reason: e.to_string(),
-        })
+        })?;
+        tracing::info!(
+            ms = started.elapsed().as_secs_f64() * 1e3,
+            tls = self.tls.is_some(),
+            "zenoh session open"
+        );
+        Ok(session)
     }
 }
 
@@ -192,6 +285,10 @@ pub fn free_port() -> std::io::Result<u16> {
 
 fn json_list(items: &[String]) -> String {
     serde_json::to_string(items).unwrap_or_else(|_| "[]".to_owned())
+}
+
+fn json_string(s: &str) -> String {
+    serde_json::Value::String(s.to_owned()).to_string()
 }
 
 /// A publisher for the per-step path: reliable, blocking under congestion (a dropped

@@ -7,6 +7,7 @@
 //! - [`args`]: a command line after the arguments in `$CONVOY_ARGS` (compose services).
 //! - [`telemetry`]: the one tracing initialisation (`RUST_LOG`, EnvFilter).
 //! - [`bus`]: Zenoh session configuration and opening; publishers for the step path.
+//! - [`pki`]: the run's certificate authority and one certificate per process (mutual TLS).
 //! - [`paths`]: the cache folder of fetched models and the default memory store.
 //! - [`shutdown`]: a flag raised by SIGINT / SIGTERM or by the process itself.
 //! - [`stats`]: percentiles of measured latencies.
@@ -18,6 +19,7 @@ pub mod args;
 pub mod bus;
 pub mod inbox;
 pub mod paths;
+pub mod pki;
 pub mod retry;
 pub mod shutdown;
 pub mod stats;

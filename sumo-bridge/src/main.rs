@@ -1,7 +1,7 @@
 //! `convoy-bridge`: keeps SUMO in step with the fleet. Normally started by `convoy run`.
 
 use anyhow::Context;
-use convoy_node::{BusArgs, BusConfig, Shutdown};
+use convoy_node::{BusArgs, Shutdown};
 use convoy_proto::RunId;
 use convoy_scenario::Scenario;
 use convoy_sumo_bridge::{locate::SumoBinaries, BridgeConfig};
@@ -80,7 +80,7 @@ fn real_main() -> anyhow::Result<()> {
     };
     let config = BridgeConfig {
         run: args.run,
-        bus: BusConfig::from(args.bus),
+        bus: args.bus.config("bridge")?,
         sumo: SumoBinaries::locate(args.sumo.as_deref())?,
         scenario,
         seeds,

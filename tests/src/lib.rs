@@ -176,6 +176,17 @@ pub fn bus_of(out: &Path) -> Option<(String, String)> {
     ))
 }
 
+/// The certificate folder a secure run gives in `bus.json` (`--tls-dir` of a process
+/// started by hand), as flags; none for a run without `--secure`.
+pub fn tls_args_of(out: &Path) -> Vec<String> {
+    let text = std::fs::read_to_string(out.join("bus.json")).unwrap_or_default();
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap_or_default();
+    match v["tls_dir"].as_str() {
+        Some(dir) => vec!["--tls-dir".to_owned(), dir.to_owned()],
+        None => Vec::new(),
+    }
+}
+
 /// Every live process of the run writing to `out`: the bridge and agents (by run id)
 /// and SUMO (by its files under `out`).
 pub fn fleet_processes(out: &Path) -> Vec<(u32, String)> {

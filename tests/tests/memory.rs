@@ -123,6 +123,7 @@ fn few_shot_from_the_memory_survives_its_crash_and_is_written_back() -> anyhow::
         restarted = Some(
             Command::new(bin("convoy-memory"))
                 .args(["--run", &run_id, "--connect", &endpoint, "--store", store_s])
+                .args(tls_args_of(&out))
                 .arg("--follow-coordinator")
                 .stdin(Stdio::null())
                 .stdout(Stdio::null())

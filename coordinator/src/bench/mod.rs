@@ -24,8 +24,8 @@ use std::time::{Duration, Instant};
 /// What `convoy bench loop --json` prints.
 #[derive(Debug, Serialize)]
 pub struct LoopBench {
-    /// The bus's security mode: `insecure` (unauthenticated Zenoh) until the security
-    /// issue's mutual TLS lands.
+    /// The bus's security mode: `insecure` (plain TCP, the default) or `mtls` (Zenoh's
+    /// mutual TLS, `--secure`).
     pub security: String,
     pub cavs: u32,
     pub steps: u64,
@@ -43,7 +43,12 @@ pub fn bench_scenario() -> Scenario {
     sc
 }
 
-pub fn loop_bench(out: &Path, sumo: Option<PathBuf>, shutdown: &Shutdown) -> Result<LoopBench> {
+pub fn loop_bench(
+    out: &Path,
+    sumo: Option<PathBuf>,
+    secure: bool,
+    shutdown: &Shutdown,
+) -> Result<LoopBench> {
     let base = bench_scenario();
     let mut rates = Vec::new();
     let mut steps = 0;
@@ -52,6 +57,7 @@ pub fn loop_bench(out: &Path, sumo: Option<PathBuf>, shutdown: &Shutdown) -> Res
         sc.run.beacon_every = beacon_every;
         let opts = EpisodeOptions {
             sumo: sumo.clone(),
+            secure,
             ..EpisodeOptions::local(
                 sc,
                 "rules",
@@ -70,7 +76,7 @@ pub fn loop_bench(out: &Path, sumo: Option<PathBuf>, shutdown: &Shutdown) -> Res
     }
     let bare = bare_sumo(&base, steps, &out.join("bare-sumo"), sumo.as_deref())?;
     Ok(LoopBench {
-        security: "insecure".to_owned(),
+        security: if secure { "mtls" } else { "insecure" }.to_owned(),
         cavs: base.convoy.cavs,
         steps,
         closed_loop_steps_per_s: rates[0],

@@ -28,9 +28,6 @@ pub struct ScaleRun {
     pub verdict: String,
     pub steps: u64,
     pub steps_per_s: f64,
-    /// The same run without authentication: every run is unauthenticated until the
-    /// security issue lands, so it is `steps_per_s`.
-    pub insecure_steps_per_s: f64,
     pub step_ms_p50: f64,
     pub step_ms_p99: f64,
     pub messages_per_cav_step: f64,
@@ -188,12 +185,20 @@ fn cpu_ms() -> f64 {
         .sum()
 }
 
+/// How the benchmark's processes reach each other.
+#[derive(Debug, Clone, Copy)]
+pub struct Network {
+    pub topology: Topology,
+    /// Mutual TLS (`--secure`), else plain TCP.
+    pub secure: bool,
+}
+
 /// Runs the benchmark.
 pub fn scale_bench(
     cavs: &[u32],
     beacon_every: u32,
     max_steps: Option<u64>,
-    topology: Topology,
+    Network { topology, secure }: Network,
     out: &Path,
     sumo: Option<PathBuf>,
     shutdown: &Shutdown,
@@ -214,6 +219,7 @@ pub fn scale_bench(
                 zenoh_config: None,
                 topology,
             },
+            secure,
             ..EpisodeOptions::local(
                 sc,
                 "rules",
@@ -245,7 +251,6 @@ pub fn scale_bench(
             verdict: s.verdict.clone(),
             steps: s.steps,
             steps_per_s: s.steps_per_s,
-            insecure_steps_per_s: s.steps_per_s,
             step_ms_p50: s.step_ms_p50,
             step_ms_p99: s.step_ms_p99,
             messages_per_cav_step: s.messages_per_cav_step,
@@ -322,7 +327,9 @@ pub fn scale_bench(
         }
     };
     Ok(ScaleBench {
-        security: "insecure".to_owned(),
+        // Secure and insecure are two runs of the benchmark (`--secure`), one after the
+        // other on one machine.
+        security: if secure { "mtls" } else { "insecure" }.to_owned(),
         topology: match topology {
             Topology::Mesh => "mesh",
             Topology::Router => "router",

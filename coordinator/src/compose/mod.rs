@@ -375,6 +375,12 @@ pub fn up(a: &FleetUpArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode
         project.name,
         if part == Part::Core { 0 } else { agents }
     );
+    // Replicas cannot each carry a certificate of their own without enrolment, which
+    // is not built yet: say so rather than let the fleet look like a secure run.
+    eprintln!(
+        "fleet {}: the bus is plain TCP, open to every container on its network (summary.json: \"security\": \"insecure\"); mutual TLS (`--secure`) covers local runs only",
+        project.name
+    );
     let down_guard = Down(&project);
     let scale = format!("agent={agents}");
     let mut up = vec!["up", "--detach", "--no-build"];
@@ -616,8 +622,7 @@ fn open_retrying(bus: &BusConfig, within: Duration, shutdown: &Shutdown) -> Resu
     let addr = bus
         .connect
         .first()
-        .and_then(|e| e.strip_prefix("tcp/"))
-        .and_then(|a| std::net::ToSocketAddrs::to_socket_addrs(a).ok()?.next());
+        .and_then(|e| convoy_node::bus::socket_addr(e));
     if let Some(addr) = addr {
         while std::net::TcpStream::connect_timeout(&addr, Duration::from_millis(200)).is_err() {
             if Instant::now() >= deadline || shutdown.is_triggered() {

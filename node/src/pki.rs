@@ -1,0 +1,225 @@
+//! Identity on the bus: a private certificate authority per run and one certificate per
+//! process, for Zenoh's own mutual TLS (every link, both ends authenticated).
+//!
+//! The CA's key is made in the coordinator and never leaves its memory: once the run's
+//! coordinator is gone nothing more can be signed for the run, and a process trusts no
+//! CA but its run's (`ca.pem`), so a certificate of one run opens no link of another. A
+//! process's certificate names it in its common name — the vehicle id (`veh3`), or
+//! `bridge`, `coordinator`, `memory`, `router` — which is what Zenoh's access control
+//! would match (`cert_common_names`; not built yet). Its names for the TLS handshake are `localhost` and
+//! 127.0.0.1 (a local run listens on loopback only), and it may serve and connect, as
+//! every peer of a mesh does both.
+//!
+//! The folder holding the files is made for the run, readable by its owner only, as is
+//! every key file in it; it is removed when the run's [`RunCa`] is dropped. It is never
+//! under a results folder.
+
+use rcgen::{
+    BasicConstraints, Certificate, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa,
+    KeyPair, KeyUsagePurpose, SanType,
+};
+use std::io::Write;
+use std::net::{IpAddr, Ipv4Addr};
+use std::os::unix::fs::{DirBuilderExt, OpenOptionsExt};
+use std::path::{Path, PathBuf};
+
+/// The run CA's certificate in a certificate folder.
+pub const CA_FILE: &str = "ca.pem";
+
+/// Why a run's certificates could not be made.
+#[derive(Debug, thiserror::Error)]
+pub enum PkiError {
+    #[error("cannot make the run's certificates: {0}")]
+    Cert(#[from] rcgen::Error),
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("invalid certificate name {0:?}: use 1 to 32 characters from A-Z a-z 0-9 _ -")]
+    Name(String),
+}
+
+pub type Result<T> = std::result::Result<T, PkiError>;
+
+/// One process's files for Zenoh's TLS: the CA it trusts, its certificate, its key.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Identity {
+    pub ca: PathBuf,
+    pub cert: PathBuf,
+    pub key: PathBuf,
+}
+
+impl Identity {
+    /// `name`'s files in the certificate folder `dir`: `ca.pem`, `NAME.pem`, `NAME.key`.
+    pub fn in_dir(dir: &Path, name: &str) -> Result<Self> {
+        check_name(name)?;
+        Ok(Self {
+            ca: dir.join(CA_FILE),
+            cert: dir.join(format!("{name}.pem")),
+            key: dir.join(format!("{name}.key")),
+        })
+    }
+}
+
+/// Names become file names and common names: the id alphabet only.
+fn check_name(name: &str) -> Result<()> {
+    let ok = !name.is_empty()
+        && name.len() <= 32
+        && name
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-');
+    if ok {
+        Ok(())
+    } else {
+        Err(PkiError::Name(name.chars().take(64).collect()))
+    }
+}
+
+/// A run's certificate authority and the folder of the certificates it issued.
+pub struct RunCa {
+    dir: PathBuf,
+    cert: Certificate,
+    key: KeyPair,
+}
+
+impl std::fmt::Debug for RunCa {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RunCa")
+            .field("dir", &self.dir)
+            .finish_non_exhaustive()
+    }
+}
+
+impl RunCa {
+    /// Makes the run's CA and its folder `dir`, which must not exist yet (mode 0700; a
+    /// folder someone else made first is refused, not used).
+    pub fn create(dir: &Path, run: &str) -> Result<Self> {
+        let io = |source| PkiError::Io {
+            path: dir.to_path_buf(),
+            source,
+        };
+        std::fs::DirBuilder::new()
+            .mode(0o700)
+            .create(dir)
+            .map_err(io)?;
+        let key = KeyPair::generate()?;
+        let mut params = CertificateParams::new(Vec::<String>::new())?;
+        params.distinguished_name = rcgen::DistinguishedName::new();
+        params
+            .distinguished_name
+            .push(DnType::CommonName, format!("convoy run {run} CA"));
+        params.is_ca = IsCa::Ca(BasicConstraints::Constrained(0));
+        params.key_usages = vec![
+            KeyUsagePurpose::KeyCertSign,
+            KeyUsagePurpose::CrlSign,
+            KeyUsagePurpose::DigitalSignature,
+        ];
+        let cert = params.self_signed(&key)?;
+        let ca = Self {
+            dir: dir.to_path_buf(),
+            cert,
+            key,
+        };
+        write_private(&dir.join(CA_FILE), ca.cert.pem().as_bytes())?;
+        Ok(ca)
+    }
+
+    /// The certificate folder (`--tls-dir` of the run's processes).
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Issues `name`'s certificate and key into the folder.
+    pub fn issue(&self, name: &str) -> Result<Identity> {
+        let id = Identity::in_dir(&self.dir, name)?;
+        let key = KeyPair::generate()?;
+        let mut params = CertificateParams::new(vec!["localhost".to_owned()])?;
+        params
+            .subject_alt_names
+            .push(SanType::IpAddress(IpAddr::V4(Ipv4Addr::LOCALHOST)));
+        params.distinguished_name = rcgen::DistinguishedName::new();
+        params.distinguished_name.push(DnType::CommonName, name);
+        params.key_usages = vec![KeyUsagePurpose::DigitalSignature];
+        params.extended_key_usages = vec![
+            ExtendedKeyUsagePurpose::ServerAuth,
+            ExtendedKeyUsagePurpose::ClientAuth,
+        ];
+        params.use_authority_key_identifier_extension = true;
+        let cert = params.signed_by(&key, &self.cert, &self.key)?;
+        write_private(&id.key, key.serialize_pem().as_bytes())?;
+        write_private(&id.cert, cert.pem().as_bytes())?;
+        Ok(id)
+    }
+}
+
+impl Drop for RunCa {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+/// Writes a new file readable and writable by its owner only.
+fn write_private(path: &Path, bytes: &[u8]) -> Result<()> {
+    let io = |source| PkiError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let mut file = std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .mode(0o600)
+        .open(path)
+        .map_err(io)?;
+    file.write_all(bytes).map_err(io)?;
+    file.sync_all().map_err(io)
+}
+
+/// A fresh certificate folder path for run `run` under the system's temporary folder
+/// (the process id keeps two coordinators of one run id apart).
+pub fn run_dir(run: &str) -> PathBuf {
+    std::env::temp_dir().join(format!("convoy-tls-{run}-{}", std::process::id()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::os::unix::fs::PermissionsExt;
+
+    #[test]
+    fn the_folder_and_every_file_are_the_owners_only_and_go_with_the_ca() {
+        let dir = run_dir("pki-unit");
+        let ca = RunCa::create(&dir, "pki-unit").unwrap();
+        let id = ca.issue("veh3").unwrap();
+        assert_eq!(id, Identity::in_dir(&dir, "veh3").unwrap());
+        let mode = |p: &Path| std::fs::metadata(p).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode(&dir), 0o700);
+        for f in [&id.ca, &id.cert, &id.key] {
+            assert_eq!(mode(f), 0o600, "{}", f.display());
+        }
+        let key = std::fs::read_to_string(&id.key).unwrap();
+        assert!(key.starts_with("-----BEGIN PRIVATE KEY-----"));
+        assert!(std::fs::read_to_string(&id.cert)
+            .unwrap()
+            .starts_with("-----BEGIN CERTIFICATE-----"));
+        // The CA's key is never written.
+        let files: Vec<_> = std::fs::read_dir(&dir).unwrap().flatten().collect();
+        assert_eq!(files.len(), 3);
+        // Issued twice is refused, not overwritten.
+        assert!(ca.issue("veh3").is_err());
+        // A folder that exists already is refused.
+        assert!(RunCa::create(&dir, "pki-unit").is_err());
+        drop(ca);
+        assert!(!dir.exists());
+    }
+
+    #[test]
+    fn names_outside_the_id_alphabet_are_refused() {
+        for bad in ["", "../ca", "veh 1", "a/b", &"x".repeat(33)] {
+            assert!(matches!(
+                Identity::in_dir(Path::new("/x"), bad),
+                Err(PkiError::Name(_))
+            ));
+        }
+    }
+}

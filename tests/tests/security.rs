@@ -1,0 +1,203 @@
+//! A secure run's bus keeps strangers out (issue 14, identity): with `--secure` every
+//! link of a run is Zenoh's mutual TLS with a CA and certificates made for the run. A
+//! rogue process on the same machine tries every listener of a live run — the
+//! coordinator's, the bridge's, every agent's — as plain TCP, as TLS without a
+//! certificate, and with a certificate of another CA: no link opens. The run's own
+//! certificate does (so the probe can fail). Keys stay out of the results and go with
+//! the run.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
+use convoy_e2e::*;
+use convoy_node::bus::BusConfig;
+use convoy_node::pki::{self, Identity, RunCa};
+use std::os::unix::fs::PermissionsExt;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+use zenoh::Wait;
+
+/// The TCP ports the processes `pids` listen on (`ss`), by process name.
+fn listeners(pids: &[(u32, String)]) -> Vec<(String, u16)> {
+    let out = std::process::Command::new("ss")
+        .args(["-Hltnp"])
+        .output()
+        .expect("ss");
+    let text = String::from_utf8_lossy(&out.stdout);
+    let mut found = Vec::new();
+    for line in text.lines() {
+        let Some((pid, name)) = pids
+            .iter()
+            .find(|(pid, _)| line.contains(&format!("pid={pid},")))
+        else {
+            continue;
+        };
+        let local = line.split_whitespace().nth(3).unwrap_or("");
+        if let Some(port) = local.rsplit(':').next().and_then(|p| p.parse().ok()) {
+            found.push((format!("{name} (pid {pid})"), port));
+        }
+    }
+    found
+}
+
+/// Opens a client session to `endpoint` that gives up after a second.
+fn probe(
+    config: BusConfig,
+    endpoint: &str,
+    extra: &[(&str, String)],
+) -> zenoh::Result<zenoh::Session> {
+    let mut z = BusConfig {
+        mode: Some("client".to_owned()),
+        connect: vec![endpoint.to_owned()],
+        ..config
+    }
+    .zenoh()
+    .unwrap();
+    z.insert_json5("connect/timeout_ms", "1000").unwrap();
+    for (key, value) in extra {
+        z.insert_json5(key, value).unwrap();
+    }
+    zenoh::open(z).wait()
+}
+
+fn tls_dir_of(out: &Path) -> PathBuf {
+    let text = std::fs::read_to_string(out.join("bus.json")).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    PathBuf::from(
+        v["tls_dir"]
+            .as_str()
+            .expect("bus.json names the certificate folder"),
+    )
+}
+
+/// Every file under `dir`, recursively.
+fn files_under(dir: &Path) -> Vec<PathBuf> {
+    let mut files = Vec::new();
+    for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+        let path = e.path();
+        if path.is_dir() {
+            files.extend(files_under(&path));
+        } else {
+            files.push(path);
+        }
+    }
+    files
+}
+
+#[test]
+fn no_stranger_opens_a_link_to_a_secure_run() -> anyhow::Result<()> {
+    let out = temp_dir("secure-probe");
+    // Paced to real time, so that the run outlives the probe.
+    let child = spawn_run(
+        &[
+            "--llm",
+            "rules",
+            "--env-vehicles",
+            "20",
+            "--seed",
+            "9",
+            "--max-steps",
+            "600",
+            "--realtime",
+            "1",
+            "--secure",
+        ],
+        &out,
+    )?;
+    let (_, endpoint) = poll(Duration::from_secs(30), "bus.json", || bus_of(&out))?;
+    assert!(endpoint.starts_with("tls/127.0.0.1:"), "{endpoint}");
+    let dir = tls_dir_of(&out);
+    poll(Duration::from_secs(60), "the run to get going", || {
+        (csv_lines(&out) > 8 * 20).then_some(())
+    })?;
+    let mode = |p: &Path| std::fs::metadata(p).map(|m| m.permissions().mode() & 0o777);
+    assert_eq!(mode(&dir)?, 0o700);
+    for f in files_under(&dir) {
+        assert_eq!(mode(&f)?, 0o600, "{}", f.display());
+    }
+    // The coordinator, the bridge and eight agents listen; SUMO's TraCI port is not
+    // the bus.
+    let procs: Vec<_> = fleet_processes(&out)
+        .into_iter()
+        .filter(|(_, name)| name != "sumo")
+        .collect();
+    let ports = listeners(&procs);
+    assert!(ports.len() >= 10, "listeners of the run: {ports:?}");
+
+    let stranger_ca = RunCa::create(&pki::run_dir("stranger"), "stranger")?;
+    let stranger = stranger_ca.issue("veh2")?;
+    let run_ca = dir.join(pki::CA_FILE);
+    let probes: Vec<_> = ports
+        .iter()
+        .cloned()
+        .map(|(name, port)| {
+            let (stranger, run_ca) = (stranger.clone(), run_ca.clone());
+            std::thread::spawn(move || {
+                let tls = format!("tls/127.0.0.1:{port}");
+                let mut opened = Vec::new();
+                if probe(BusConfig::default(), &format!("tcp/127.0.0.1:{port}"), &[]).is_ok() {
+                    opened.push("plain TCP");
+                }
+                let trusted = serde_json::Value::String(run_ca.display().to_string());
+                let no_cert = [(
+                    "transport/link/tls/root_ca_certificate",
+                    trusted.to_string(),
+                )];
+                if probe(BusConfig::default(), &tls, &no_cert).is_ok() {
+                    opened.push("TLS without a certificate");
+                }
+                let foreign = BusConfig {
+                    tls: Some(stranger.clone()),
+                    ..BusConfig::default()
+                };
+                if probe(foreign, &tls, &[]).is_ok() {
+                    opened.push("another CA's certificate");
+                }
+                let forged = BusConfig {
+                    tls: Some(Identity {
+                        ca: run_ca,
+                        ..stranger
+                    }),
+                    ..BusConfig::default()
+                };
+                if probe(forged, &tls, &[]).is_ok() {
+                    opened.push("another CA's certificate, trusting the run's CA");
+                }
+                (name, port, opened)
+            })
+        })
+        .collect();
+    for p in probes {
+        let (name, port, opened) = p.join().unwrap();
+        assert!(
+            opened.is_empty(),
+            "{name} on port {port} admitted {opened:?}"
+        );
+    }
+    // The control: a certificate of the run opens a link to the same listener.
+    let own = BusConfig {
+        tls: Some(Identity::in_dir(&dir, "bridge")?),
+        ..BusConfig::default()
+    };
+    let session = probe(own, &endpoint, &[])
+        .map_err(|e| anyhow::anyhow!("the run's own certificate opened no link: {e}"))?;
+    let _ = session.close().wait();
+
+    let (code, stdout, stderr) = wait_with_timeout(child, Duration::from_secs(180))?;
+    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    let s = summary(&out)?;
+    assert_eq!(s["security"], "mtls", "{s}");
+    // Zenoh's TLS links stall under a run's load (ARCHITECTURE.md): a secure run may
+    // be degraded, it still ends with a verdict.
+    assert!(s["verdict"].as_str().is_some_and(|v| !v.is_empty()), "{s}");
+    assert!(
+        !dir.exists(),
+        "the certificates outlived the run: {}",
+        dir.display()
+    );
+    for f in files_under(&out) {
+        let bytes = std::fs::read(&f).unwrap_or_default();
+        let text = String::from_utf8_lossy(&bytes);
+        assert!(!text.contains("PRIVATE KEY"), "a key in {}", f.display());
+    }
+    let _ = std::fs::remove_dir_all(&out);
+    Ok(())
+}
