@@ -162,13 +162,18 @@ fn real_main() -> anyhow::Result<()> {
     let fleet_timeout = secs("fleet-timeout", args.fleet_timeout)?;
     let memory = args.reasoning.memory()?;
     let shutdown = Shutdown::on_signals().context("cannot install signal handlers")?;
-    // `tcp/ADDR:PORT` or `tls/ADDR:PORT` endpoints given as flags: where this agent
-    // joined the bus.
+    // `tcp/ADDR:PORT` or `tls/ADDR:PORT` endpoints given as flags (addresses, not host
+    // names): where this agent joined the bus.
     let joined_through: Vec<std::net::SocketAddr> = args
         .bus
         .connect
         .iter()
-        .filter_map(|e| convoy_node::bus::socket_addr(e))
+        .filter_map(|e| {
+            e.strip_prefix("tcp/")
+                .or_else(|| e.strip_prefix("tls/"))?
+                .parse()
+                .ok()
+        })
         .collect();
     anyhow::ensure!(
         args.id.is_some() || args.bus.tls_dir.is_none() || args.bus.tls_name.is_some(),

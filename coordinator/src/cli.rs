@@ -376,6 +376,14 @@ impl RunArgs {
                 self.bus.connect.is_empty() && self.bus.listen.is_empty() && self.bus.mode.is_none(),
                 "--connect, --listen and --mode go with --deployed: a local run listens on a loopback port of its own"
             );
+            anyhow::ensure!(
+                self.bus.tls_dir.is_none() && self.bus.tls_name.is_none(),
+                "--tls-dir and --tls-name go with --deployed: a local run with --secure makes its own certificates"
+            );
+            anyhow::ensure!(
+                !(self.secure && self.bus.zenoh_config.is_some()),
+                "--secure and --zenoh-config: a configuration file may open listeners that are not TLS; use one or the other"
+            );
             FleetMode::Local {
                 zenoh_config: self.bus.zenoh_config.clone(),
                 topology: self.topology.unwrap_or(if sc.convoy.total() > 16 {

@@ -197,11 +197,18 @@ struct CoordinatorBus {
     session: zenoh::Session,
     inbox: Inbox<Event>,
     malformed: Malformed,
-    /// The endpoint a local fleet connects to.
-    endpoint: Option<String>,
+    /// Where a local fleet joins the bus.
+    join: Option<Joining>,
     control: zenoh::pubsub::Publisher<'static>,
     _token: zenoh::liveliness::LivelinessToken,
     _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
+}
+
+/// Where a local fleet's processes join the run's bus: the coordinator's endpoint and,
+/// on a secure bus, the run's certificate folder.
+struct Joining {
+    endpoint: String,
+    tls_dir: Option<PathBuf>,
 }
 
 fn zerr(e: impl std::fmt::Display) -> anyhow::Error {
@@ -214,7 +221,7 @@ impl CoordinatorBus {
     /// reports are subscribed to by [`CoordinatorBus::subscribe_reports`]: the bridge
     /// starts step 0 only once they are.
     fn open(opts: &EpisodeOptions, ca: Option<&RunCa>, infra: &mut Fleet) -> Result<Self> {
-        let (config, endpoint) = match &opts.fleet {
+        let (config, join) = match &opts.fleet {
             FleetMode::Local {
                 zenoh_config,
                 topology,
@@ -254,7 +261,8 @@ impl CoordinatorBus {
                         }
                     }
                 };
-                (config, Some(endpoint))
+                let tls_dir = ca.map(|ca| ca.dir().to_path_buf());
+                (config, Some(Joining { endpoint, tls_dir }))
             }
             FleetMode::Deployed { bus } => (bus.clone(), None),
         };
@@ -281,7 +289,7 @@ impl CoordinatorBus {
             session,
             inbox,
             malformed: Malformed::default(),
-            endpoint,
+            join,
             control,
             _token: token,
             _subscribers: vec![bridge],
@@ -357,7 +365,8 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
     // The router of a router topology: started first, stopped last.
     let mut infra = Fleet::default();
     // The run's CA and every process's certificate, before anything connects; the
-    // folder goes when the run ends (`ca` drops last).
+    // folder goes when `ca` drops, at the end of the run (a child started later by
+    // hand must join while the run lasts).
     let ca = match (&opts.fleet, opts.secure) {
         (FleetMode::Local { topology, .. }, true) => Some(run_ca(opts, *topology)?),
         _ => None,
@@ -369,15 +378,15 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
         _ => "insecure",
     };
     let run = &opts.run_id;
-    if let Some(endpoint) = &bus.endpoint {
+    if let Some(join) = &bus.join {
         // Where to attach tools (or a hand-started agent) to this run's bus, and on a
         // secure bus the folder of its certificates (`--tls-dir`; its path, never a
         // key). A deployed fleet's command writes its own (the endpoint as seen from
         // outside).
         let bus_path = opts.out.join("bus.json");
-        let mut about = serde_json::json!({ "run": run.as_str(), "endpoint": endpoint });
-        if let Some(ca) = &ca {
-            about["tls_dir"] = ca.dir().display().to_string().into();
+        let mut about = serde_json::json!({ "run": run.as_str(), "endpoint": join.endpoint });
+        if let Some(dir) = &join.tls_dir {
+            about["tls_dir"] = dir.display().to_string().into();
         }
         std::fs::write(&bus_path, about.to_string() + "\n")
             .with_context(|| format!("cannot write {}", bus_path.display()))?;
@@ -390,8 +399,8 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
     let memory_client = match &opts.memory {
         None => None,
         Some(plan) => {
-            if let Some(endpoint) = &bus.endpoint {
-                spawn_memory(plan, opts, endpoint, &mut memory_fleet)?;
+            if let Some(join) = &bus.join {
+                spawn_memory(plan, opts, join, &mut memory_fleet)?;
             }
             Some(wait_for_memory(
                 plan,
@@ -403,8 +412,8 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
         }
     };
     bus.subscribe_reports(run)?;
-    if let (Some(endpoint), Some(sumo)) = (&bus.endpoint, &sumo) {
-        spawn_local(opts, endpoint, &scenario_path, sumo, &mut fleet)?;
+    if let (Some(join), Some(sumo)) = (&bus.join, &sumo) {
+        spawn_local(opts, join, &scenario_path, sumo, &mut fleet)?;
     }
     let watched = watch(
         opts,
@@ -496,17 +505,17 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
     })
 }
 
-/// Starts the bridge and one agent per CAV, connected to `endpoint`.
+/// Starts the bridge and one agent per CAV, joining the bus at `join`.
 fn spawn_local(
     opts: &EpisodeOptions,
-    endpoint: &str,
+    join: &Joining,
     scenario: &Path,
     sumo: &SumoBinaries,
     fleet: &mut Fleet,
 ) -> Result<()> {
     let bins = fleet::bin_dir()?;
     let logs = opts.out.join("logs");
-    let common = common_args(opts, endpoint);
+    let common = common_args(opts, join);
     let mut bridge_args = common.clone();
     bridge_args.extend([
         "--scenario".to_owned(),
@@ -557,18 +566,15 @@ fn run_ca(opts: &EpisodeOptions, topology: Topology) -> Result<RunCa> {
 
 /// `--run`, the bus (`--connect` to the coordinator, the configuration file and the
 /// certificate folder if any).
-fn common_args(opts: &EpisodeOptions, endpoint: &str) -> Vec<String> {
+fn common_args(opts: &EpisodeOptions, join: &Joining) -> Vec<String> {
     let mut common = vec![
         "--run".to_owned(),
         opts.run_id.to_string(),
         "--connect".to_owned(),
-        endpoint.to_owned(),
+        join.endpoint.clone(),
     ];
-    if endpoint.starts_with("tls/") {
-        common.extend([
-            "--tls-dir".to_owned(),
-            pki::run_dir(opts.run_id.as_str()).display().to_string(),
-        ]);
+    if let Some(dir) = &join.tls_dir {
+        common.extend(["--tls-dir".to_owned(), dir.display().to_string()]);
     }
     if let FleetMode::Local {
         zenoh_config,
@@ -780,17 +786,17 @@ pub fn plot_info(sc: &Scenario, s: &Summary) -> crate::plots::RunInfo {
     }
 }
 
-/// Starts the run's memory service, connected to `endpoint`.
+/// Starts the run's memory service, joining the bus at `join`.
 fn spawn_memory(
     plan: &MemoryPlan,
     opts: &EpisodeOptions,
-    endpoint: &str,
+    join: &Joining,
     memory_fleet: &mut Fleet,
 ) -> Result<()> {
     if let Some(dir) = plan.store.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
-    let mut args = common_args(opts, endpoint);
+    let mut args = common_args(opts, join);
     args.extend([
         "--store".to_owned(),
         std::path::absolute(&plan.store)?.display().to_string(),

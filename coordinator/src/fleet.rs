@@ -101,8 +101,11 @@ impl Fleet {
         let err = File::create(&log).with_context(|| format!("cannot create {}", log.display()))?;
         let child = Command::new(program)
             .args(args)
-            // A child gets its settings from its command line, not from ours.
+            // A child gets its settings from its command line, not from ours (nor
+            // another process's certificate from our environment).
             .env_remove(convoy_node::args::ENV)
+            .env_remove("CONVOY_TLS_DIR")
+            .env_remove("CONVOY_TLS_NAME")
             .stdin(Stdio::null())
             .stdout(Stdio::null())
             .stderr(err)

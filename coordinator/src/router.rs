@@ -20,7 +20,8 @@ pub fn run(args: &RouterArgs, shutdown: &Shutdown) -> Result<std::process::ExitC
     let mut bus = args.bus.config("router")?;
     bus.mode = Some("router".to_owned());
     if bus.listen.is_empty() && bus.zenoh_config.is_none() {
-        bus.listen = vec!["tcp/0.0.0.0:7447".to_owned()];
+        let scheme = if bus.tls.is_some() { "tls" } else { "tcp" };
+        bus.listen = vec![format!("{scheme}/0.0.0.0:7447")];
     }
     let session = bus.open().context("cannot start the router")?;
     tracing::info!(

@@ -151,8 +151,21 @@ impl BusConfig {
         }
     }
 
-    /// The Zenoh configuration this describes.
+    /// The Zenoh configuration this describes. With an identity, every endpoint given
+    /// must be `tls/…`: a plain one would open a link nobody authenticates.
     pub fn zenoh(&self) -> Result<zenoh::Config> {
+        if self.tls.is_some() {
+            if let Some(e) = self
+                .listen
+                .iter()
+                .chain(&self.connect)
+                .find(|e| !e.starts_with("tls/"))
+            {
+                return Err(BusError::Config(format!(
+                    "{e}: with a certificate (--tls-dir) every endpoint is tls/HOST:PORT"
+                )));
+            }
+        }
         let set = |config: &mut zenoh::Config, key: &str, value: String| {
             config
                 .insert_json5(key, &value)

@@ -2,8 +2,12 @@
 //! process, for Zenoh's own mutual TLS (every link, both ends authenticated).
 //!
 //! The CA's key is made in the coordinator and never leaves its memory: once the run's
-//! coordinator is gone nothing more can be signed for the run, and a process trusts no
-//! CA but its run's (`ca.pem`), so a certificate of one run opens no link of another. A
+//! coordinator is gone nothing more can be signed for the run. A listener admits only
+//! certificates of its run's CA (`ca.pem`), so a certificate of one run opens no link
+//! of another; a connecting process trusts `ca.pem` on top of the public roots Zenoh
+//! loads (zenoh-link-tls), which issue nothing for the loopback names a local run
+//! dials. Certificates keep rcgen's default validity (no expiry to speak of): the run's
+//! CA dies with the run, and nothing but the run trusts it. A
 //! process's certificate names it in its common name — the vehicle id (`veh3`), or
 //! `bridge`, `coordinator`, `memory`, `router` — which is what Zenoh's access control
 //! would match (`cert_common_names`; not built yet). Its names for the TLS handshake are `localhost` and
@@ -62,17 +66,11 @@ impl Identity {
     }
 }
 
-/// Names become file names and common names: the id alphabet only.
+/// Names become file names and common names: the id alphabet only (as a vehicle id).
 fn check_name(name: &str) -> Result<()> {
-    let ok = !name.is_empty()
-        && name.len() <= 32
-        && name
-            .bytes()
-            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-');
-    if ok {
-        Ok(())
-    } else {
-        Err(PkiError::Name(name.chars().take(64).collect()))
+    match name.parse::<convoy_proto::VehicleId>() {
+        Ok(_) => Ok(()),
+        Err(_) => Err(PkiError::Name(name.chars().take(64).collect())),
     }
 }
 
@@ -103,6 +101,13 @@ impl RunCa {
             .mode(0o700)
             .create(dir)
             .map_err(io)?;
+        // Nothing of a CA that could not be made stays behind.
+        Self::make(dir, run).inspect_err(|_| {
+            let _ = std::fs::remove_dir_all(dir);
+        })
+    }
+
+    fn make(dir: &Path, run: &str) -> Result<Self> {
         let key = KeyPair::generate()?;
         let mut params = CertificateParams::new(Vec::<String>::new())?;
         params.distinguished_name = rcgen::DistinguishedName::new();

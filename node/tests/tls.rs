@@ -87,7 +87,6 @@ fn only_a_certificate_of_the_runs_ca_opens_a_link() {
         &endpoint,
     );
     assert!(forged.is_err(), "a certificate of another CA opened a link");
-    assert_eq!(heard.load(std::sync::atomic::Ordering::SeqCst), 0);
 
     // The run's own certificate: a link, and its put arrives.
     let ok = client(

@@ -75,6 +75,16 @@ fn flags_with_bad_numbers_are_refused_by_name() {
         (vec!["--step-deadline=-1"], "--step-deadline"),
         (vec!["--decision-deadline", "inf"], "--decision-deadline"),
         (vec!["--cut", "veh99@1+1"], "veh99"),
+        // Bus flags that would leave a secure run with a plain link, or be ignored.
+        (
+            vec!["--secure", "--zenoh-config", channel.as_str()],
+            "--secure and --zenoh-config",
+        ),
+        (vec!["--tls-dir", "/nonexistent"], "--tls-dir"),
+        (
+            vec!["--secure", "--deployed", "--connect", "tcp/127.0.0.1:1"],
+            "--secure goes with a local run",
+        ),
     ] {
         let mut args = vec!["run", "--out", out.as_str()];
         args.extend(flags);

@@ -172,14 +172,24 @@ fn no_stranger_opens_a_link_to_a_secure_run() -> anyhow::Result<()> {
             "{name} on port {port} admitted {opened:?}"
         );
     }
-    // The control: a certificate of the run opens a link to the same listener.
-    let own = BusConfig {
-        tls: Some(Identity::in_dir(&dir, "bridge")?),
-        ..BusConfig::default()
-    };
-    let session = probe(own, &endpoint, &[])
-        .map_err(|e| anyhow::anyhow!("the run's own certificate opened no link: {e}"))?;
-    let _ = session.close().wait();
+    // The control: a certificate of the run opens a link to every one of them, so a
+    // probe above failed because it was refused, not because nothing answered.
+    for (name, port) in &ports {
+        let own = BusConfig {
+            tls: Some(Identity::in_dir(&dir, "bridge")?),
+            ..BusConfig::default()
+        };
+        let session = probe(own, &format!("tls/127.0.0.1:{port}"), &[]).map_err(|e| {
+            anyhow::anyhow!("the run's own certificate opened no link to {name}: {e}")
+        })?;
+        let _ = session.close().wait();
+    }
+    assert!(
+        ports
+            .iter()
+            .any(|(_, p)| endpoint.ends_with(&format!(":{p}"))),
+        "the coordinator's endpoint {endpoint} is among the probed listeners {ports:?}"
+    );
 
     let (code, stdout, stderr) = wait_with_timeout(child, Duration::from_secs(180))?;
     assert_eq!(code, 0, "{stdout}\n{stderr}");

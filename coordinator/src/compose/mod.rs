@@ -294,6 +294,10 @@ pub fn up(a: &FleetUpArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode
         !a.run.deployed,
         "--deployed is what the fleet's coordinator runs with; `convoy fleet up` takes the flags of `convoy run`"
     );
+    anyhow::ensure!(
+        !a.run.secure,
+        "--secure covers local runs only: the compose fleet's replicas would need enrolment, which is not built, so its bus is plain TCP"
+    );
     let started = Instant::now();
     let mut opts = a.run.episode()?;
     let part = a.only;
