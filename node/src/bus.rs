@@ -3,8 +3,8 @@
 //! mesh), one process listening on a known endpoint and the others connecting to it; or
 //! Zenoh's own configuration file (clients of a router in the compose fleet), with only
 //! the flags given on top of it. With an identity ([`crate::pki`]) every link is Zenoh's
-//! mutual TLS: a process listens on `tls/…` only and opens and accepts links only with a
-//! certificate of its run's CA.
+//! mutual TLS: a process listens on `tls/…` only, accepts links only from certificates
+//! of its run's CA, and shows its own on every link it opens.
 
 use crate::pki::Identity;
 use std::path::{Path, PathBuf};
@@ -89,7 +89,7 @@ pub struct BusArgs {
     #[arg(long, env = "CONVOY_ZENOH_CONFIG")]
     pub zenoh_config: Option<PathBuf>,
     /// Mutual TLS on every link, with the run's certificate folder: `ca.pem` (the run's
-    /// CA, the only one trusted), `NAME.pem` and `NAME.key`. Without it: plain TCP.
+    /// CA), `NAME.pem` and `NAME.key`. Without it: plain TCP.
     #[arg(long, env = "CONVOY_TLS_DIR")]
     pub tls_dir: Option<PathBuf>,
     /// The certificate NAME in --tls-dir (default: the process's own name — its
