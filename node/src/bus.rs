@@ -220,32 +220,19 @@ impl BusConfig {
             }
         };
         if let Some(id) = &self.tls {
-            let path = |p: &Path| json_string(&p.display().to_string());
-            set(
-                &mut config,
-                "transport/link/tls/root_ca_certificate",
-                path(&id.ca),
-            )?;
-            set(
-                &mut config,
-                "transport/link/tls/listen_certificate",
-                path(&id.cert),
-            )?;
-            set(
-                &mut config,
-                "transport/link/tls/listen_private_key",
-                path(&id.key),
-            )?;
-            set(
-                &mut config,
-                "transport/link/tls/connect_certificate",
-                path(&id.cert),
-            )?;
-            set(
-                &mut config,
-                "transport/link/tls/connect_private_key",
-                path(&id.key),
-            )?;
+            for (key, file) in [
+                ("root_ca_certificate", &id.ca),
+                ("listen_certificate", &id.cert),
+                ("listen_private_key", &id.key),
+                ("connect_certificate", &id.cert),
+                ("connect_private_key", &id.key),
+            ] {
+                set(
+                    &mut config,
+                    &format!("transport/link/tls/{key}"),
+                    json_string(&file.display().to_string()),
+                )?;
+            }
             // Both ends show a certificate of the run's CA; a client checks that the
             // listener's names hold the address it dialled.
             set(

@@ -211,3 +211,37 @@ fn no_stranger_opens_a_link_to_a_secure_run() -> anyhow::Result<()> {
     let _ = std::fs::remove_dir_all(&out);
     Ok(())
 }
+
+/// The same run over mutual TLS and over plain TCP: the same `steps.csv`, byte for byte,
+/// and the secure one neither missed a beacon nor degraded. (With zenoh-link-tls as
+/// published, a link's reading and writing tasks shared one TLS state: such a run missed
+/// a beacon for the 1.5 s timeout every 50 steps or so, and its trajectories parted.)
+#[test]
+fn a_secure_run_steps_as_an_insecure_one() -> anyhow::Result<()> {
+    let args = [
+        "--llm",
+        "rules",
+        "--env-vehicles",
+        "20",
+        "--seed",
+        "4",
+        "--max-steps",
+        "600",
+    ];
+    let (plain, secure) = (temp_dir("steps-plain"), temp_dir("steps-mtls"));
+    let (code, _, err) = run_to_end(&args, &plain)?;
+    assert_eq!(code, 0, "{err}");
+    let (code, _, err) = run_to_end(&[&args[..], &["--secure"]].concat(), &secure)?;
+    assert_eq!(code, 0, "{err}");
+    let (p, s) = (summary(&plain)?, summary(&secure)?);
+    assert_eq!(p["security"], "insecure");
+    assert_eq!(s["security"], "mtls");
+    assert_eq!(s["beacons_missed"], 0, "{s}");
+    assert_eq!(s["degraded"], false, "{s}");
+    let steps = |d: &Path| std::fs::read(d.join("steps.csv")).unwrap();
+    assert!(
+        steps(&plain) == steps(&secure),
+        "steps.csv differs between the secure and the plain run"
+    );
+    Ok(())
+}
