@@ -561,6 +561,7 @@ fn run_ca(opts: &EpisodeOptions, topology: Topology) -> Result<RunCa> {
     for name in names.into_iter().chain(ids.iter().map(|id| id.as_str())) {
         ca.issue(name)?;
     }
+    ca.write_policy(&convoy_node::acl::policy(&opts.run_id, &ids))?;
     Ok(ca)
 }
 

@@ -233,6 +233,16 @@ impl BusConfig {
                     json_string(&file.display().to_string()),
                 )?;
             }
+            if let Some(file) = &id.acl {
+                let policy = std::fs::read_to_string(file).map_err(|e| {
+                    BusError::Config(format!("--tls-dir: cannot read {}: {e}", file.display()))
+                })?;
+                config
+                    .insert_json5("access_control", &policy)
+                    .map_err(|e| {
+                        BusError::Config(format!("{}: not an access control: {e}", file.display()))
+                    })?;
+            }
             // Both ends show a certificate of the run's CA; a client checks that the
             // listener's names hold the address it dialled.
             set(
@@ -270,6 +280,7 @@ impl BusConfig {
         tracing::info!(
             ms = started.elapsed().as_secs_f64() * 1e3,
             tls = self.tls.is_some(),
+            access_control = self.tls.as_ref().is_some_and(|id| id.acl.is_some()),
             "zenoh session open"
         );
         Ok(session)

@@ -8,6 +8,7 @@
 //! - [`telemetry`]: the one tracing initialisation (`RUST_LOG`, EnvFilter).
 //! - [`bus`]: Zenoh session configuration and opening; publishers for the step path.
 //! - [`pki`]: the run's certificate authority and one certificate per process (mutual TLS).
+//! - [`acl`]: the run's access control: what each certificate may do on the bus.
 //! - [`paths`]: the cache folder of fetched models and the default memory store.
 //! - [`shutdown`]: a flag raised by SIGINT / SIGTERM or by the process itself.
 //! - [`stats`]: percentiles of measured latencies.
@@ -15,6 +16,7 @@
 //!   what does not decode.
 //! - [`retry`]: the worst case of a client that retries with exponential backoff.
 
+pub mod acl;
 pub mod args;
 pub mod bus;
 pub mod inbox;

@@ -10,7 +10,7 @@
 //! CA dies with the run, and nothing but the run trusts it. A
 //! process's certificate names it in its common name — the vehicle id (`veh3`), or
 //! `bridge`, `coordinator`, `memory`, `router` — which is what Zenoh's access control
-//! would match (`cert_common_names`; not built yet). Its names for the TLS handshake are `localhost` and
+//! matches (`cert_common_names`, [`crate::acl`]). Its names for the TLS handshake are `localhost` and
 //! 127.0.0.1 (a local run listens on loopback only), and it may serve and connect, as
 //! every peer of a mesh does both.
 //!
@@ -46,12 +46,14 @@ pub enum PkiError {
 
 pub type Result<T> = std::result::Result<T, PkiError>;
 
-/// One process's files for Zenoh's TLS: the CA it trusts, its certificate, its key.
+/// One process's files for Zenoh's TLS: the CA it trusts, its certificate, its key,
+/// and the run's access control if its folder has one ([`crate::acl`]).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Identity {
     pub ca: PathBuf,
     pub cert: PathBuf,
     pub key: PathBuf,
+    pub acl: Option<PathBuf>,
 }
 
 impl Identity {
@@ -62,6 +64,7 @@ impl Identity {
             ca: dir.join(CA_FILE),
             cert: dir.join(format!("{name}.pem")),
             key: dir.join(format!("{name}.key")),
+            acl: Some(dir.join(crate::acl::FILE)).filter(|f| f.exists()),
         })
     }
 }
@@ -155,6 +158,17 @@ impl RunCa {
         write_private(&id.key, key.serialize_pem().as_bytes())?;
         write_private(&id.cert, cert.pem().as_bytes())?;
         Ok(id)
+    }
+}
+
+impl RunCa {
+    /// Writes the run's access control ([`crate::acl::policy`]) into the folder: every
+    /// process that takes its identity from the folder afterwards enforces it.
+    pub fn write_policy(&self, policy: &serde_json::Value) -> Result<()> {
+        write_private(
+            &self.dir.join(crate::acl::FILE),
+            policy.to_string().as_bytes(),
+        )
     }
 }
 

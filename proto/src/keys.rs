@@ -115,6 +115,33 @@ pub fn memory_alive(run: &RunId) -> String {
     format!("convoy/{run}/alive/memory")
 }
 
+/// Every key of run `run` (for access control: what a router may forward).
+pub fn everything(run: &RunId) -> String {
+    format!("convoy/{run}/**")
+}
+
+/// One CAV's [`crate::V2v`] in every road cell (for access control: what it may put).
+pub fn beacons_of(run: &RunId, vehicle: &VehicleId) -> String {
+    format!("convoy/{run}/v2v/*/{vehicle}")
+}
+
+/// Every CAV's [`crate::V2v`] in every road cell (for access control: what a CAV may
+/// hear).
+pub fn all_beacons(run: &RunId) -> String {
+    format!("convoy/{run}/v2v/**")
+}
+
+/// Every CAV's [`crate::Perception`] (for access control: what the bridge may put).
+pub fn perceptions(run: &RunId) -> String {
+    format!("convoy/{run}/perception/*")
+}
+
+/// Every liveliness token of the run (the agents', the bridge's, the coordinator's, the
+/// memory's).
+pub fn all_alive(run: &RunId) -> String {
+    format!("convoy/{run}/alive/**")
+}
+
 /// The vehicle id at the end of a per-vehicle key (`convoy/r/command/veh3` → `veh3`).
 pub fn vehicle_of(key: &str) -> Option<VehicleId> {
     key.rsplit('/').next()?.parse().ok()

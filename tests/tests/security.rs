@@ -12,6 +12,8 @@ use convoy_node::bus::BusConfig;
 use convoy_node::pki::{self, Identity, RunCa};
 use std::os::unix::fs::PermissionsExt;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 use zenoh::Wait;
 
@@ -195,9 +197,8 @@ fn no_stranger_opens_a_link_to_a_secure_run() -> anyhow::Result<()> {
     assert_eq!(code, 0, "{stdout}\n{stderr}");
     let s = summary(&out)?;
     assert_eq!(s["security"], "mtls", "{s}");
-    // Zenoh's TLS links stall under a run's load (ARCHITECTURE.md): a secure run may
-    // be degraded, it still ends with a verdict.
     assert!(s["verdict"].as_str().is_some_and(|v| !v.is_empty()), "{s}");
+    assert_eq!(s["degraded"], false, "the probes disturbed the run: {s}");
     assert!(
         !dir.exists(),
         "the certificates outlived the run: {}",
@@ -243,5 +244,262 @@ fn a_secure_run_steps_as_an_insecure_one() -> anyhow::Result<()> {
         steps(&plain) == steps(&secure),
         "steps.csv differs between the secure and the plain run"
     );
+    Ok(())
+}
+
+/// What a rogue process heard of veh1's and of veh2's perceptions.
+#[derive(Debug, Default)]
+struct Heard {
+    veh1: Arc<AtomicUsize>,
+    veh2: Arc<AtomicUsize>,
+}
+
+/// A rogue peer on `endpoint` (with `tls`, a certificate of the run, or none): until
+/// `stop`, it forges veh1's commands, beacons and ready messages, step reports and
+/// control messages, answers `fleet` and memory retrievals, and listens to veh1's and
+/// veh2's perceptions. Every payload is garbage, so whatever a process of the run
+/// receives of it shows as a malformed message in `summary.json`.
+fn attack(run: &str, endpoint: &str, tls: Option<Identity>, stop: Arc<AtomicBool>) -> Heard {
+    let session = BusConfig {
+        connect: vec![endpoint.to_owned()],
+        listen: vec![format!(
+            "{}/127.0.0.1:0",
+            if tls.is_some() { "tls" } else { "tcp" }
+        )],
+        tls,
+        ..BusConfig::default()
+    }
+    .open()
+    .expect("the rogue joins the bus");
+    let heard = Heard::default();
+    let mut subscribers = Vec::new();
+    for (vehicle, count) in [("veh1", &heard.veh1), ("veh2", &heard.veh2)] {
+        let count = count.clone();
+        subscribers.push(
+            session
+                .declare_subscriber(format!("convoy/{run}/perception/{vehicle}"))
+                .callback(move |_| {
+                    count.fetch_add(1, Ordering::SeqCst);
+                })
+                .wait()
+                .unwrap(),
+        );
+    }
+    let mut queryables = Vec::new();
+    for key in ["memory/retrieve", "fleet"] {
+        queryables.push(
+            session
+                .declare_queryable(format!("convoy/{run}/{key}"))
+                .callback(|query| {
+                    let _ = query
+                        .reply(query.key_expr().clone(), b"forged".to_vec())
+                        .wait();
+                })
+                .wait()
+                .unwrap(),
+        );
+    }
+    let mut keys: Vec<String> = ["command/veh1", "ready/veh1", "report", "control"]
+        .iter()
+        .map(|k| format!("convoy/{run}/{k}"))
+        .collect();
+    keys.extend((-1..20).map(|cell| format!("convoy/{run}/v2v/c{cell}/veh1")));
+    while !stop.load(Ordering::SeqCst) {
+        for key in &keys {
+            let _ = session.put(key, b"forged".to_vec()).wait();
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    drop((subscribers, queryables));
+    let _ = session.close().wait();
+    heard
+}
+
+/// A run under attack from a process holding veh2's certificate: Zenoh's access control
+/// (generated per run, every process enforcing it) lets none of veh2's forgeries for
+/// keys it does not own through, and hides veh1's perception from it. The oracle: the
+/// attacked run's `steps.csv` is byte for byte the undisturbed run's, and no process
+/// counted a malformed message. The control: the same attack on a plain run is counted.
+#[test]
+fn a_vehicles_certificate_does_only_what_that_vehicle_may() -> anyhow::Result<()> {
+    let args = [
+        "--llm",
+        "rules",
+        "--env-vehicles",
+        "20",
+        "--seed",
+        "4",
+        "--max-steps",
+        "2400",
+    ];
+    let calm = temp_dir("acl-calm");
+    let (code, _, err) = run_to_end(&[&args[..], &["--secure"]].concat(), &calm)?;
+    assert_eq!(code, 0, "{err}");
+
+    let attacked_run = |secure: bool| -> anyhow::Result<(PathBuf, Heard)> {
+        let out = temp_dir(if secure {
+            "acl-attacked"
+        } else {
+            "plain-attacked"
+        });
+        let extra: &[&str] = if secure { &["--secure"] } else { &[] };
+        let child = spawn_run(&[&args[..], extra].concat(), &out)?;
+        let (run, endpoint) = poll(Duration::from_secs(30), "bus.json", || bus_of(&out))?;
+        let tls = secure
+            .then(|| Identity::in_dir(&tls_dir_of(&out), "veh2"))
+            .transpose()?;
+        let stop = Arc::new(AtomicBool::new(false));
+        let rogue = {
+            let stop = stop.clone();
+            std::thread::spawn(move || attack(&run, &endpoint, tls, stop))
+        };
+        let ended = wait_with_timeout(child, Duration::from_secs(180));
+        stop.store(true, Ordering::SeqCst);
+        let heard = rogue.join().unwrap();
+        let (code, _, err) = ended?;
+        assert_eq!(code, 0, "{err}");
+        Ok((out, heard))
+    };
+
+    let (attacked, heard) = attacked_run(true)?;
+    let s = summary(&attacked)?;
+    assert_eq!(s["security"], "mtls");
+    assert_eq!(s["malformed_messages"], 0, "a forgery got through: {s}");
+    assert_eq!(
+        heard.veh1.load(Ordering::SeqCst),
+        0,
+        "veh2 heard veh1's perception"
+    );
+    assert!(
+        heard.veh2.load(Ordering::SeqCst) > 0,
+        "the rogue heard not even its own vehicle's perception: it was not on the bus"
+    );
+    let steps = |d: &Path| std::fs::read(d.join("steps.csv")).unwrap();
+    assert!(
+        steps(&calm) == steps(&attacked),
+        "the attack changed the run's steps.csv"
+    );
+
+    // The control: on a plain bus the same forgeries arrive (and are counted).
+    let (plain, heard) = attacked_run(false)?;
+    let s = summary(&plain)?;
+    assert!(
+        s["malformed_messages"].as_u64().unwrap_or(0) > 0,
+        "the forgeries never reached a plain run: the attack proves nothing: {s}"
+    );
+    assert!(heard.veh1.load(Ordering::SeqCst) > 0);
+    for d in [calm, attacked, plain] {
+        let _ = std::fs::remove_dir_all(d);
+    }
+    Ok(())
+}
+
+/// Replies to `key` with a payload, for the session `session` (a query that nobody may
+/// answer for it gets none: Zenoh ends it when the timeout is up).
+fn answers(session: &zenoh::Session, key: &str) -> usize {
+    let Ok(replies) = session
+        .get(key)
+        .payload(b"forged".to_vec())
+        .timeout(Duration::from_millis(500))
+        .wait()
+    else {
+        return 0;
+    };
+    let mut n = 0;
+    while let Ok(reply) = replies.recv() {
+        n += usize::from(reply.result().is_ok());
+    }
+    n
+}
+
+/// The memory on a secure bus: with veh2's certificate a process can neither add to
+/// the memory nor read its counts, and its queryable for retrievals is never asked (the
+/// agents' retrievals get the memory's answers only); the coordinator's certificate gets
+/// its answers, and the run writes back.
+#[test]
+fn only_the_memory_answers_and_only_the_coordinator_adds() -> anyhow::Result<()> {
+    let dir = temp_dir("acl-memory");
+    let store = dir.join("memory.redb");
+    let (mut server, url) = fake_llm(&["--good", "--delay-ms", "20"])?;
+    let out = dir.join("run");
+    let child = spawn_run(
+        &[
+            "--llm",
+            "openai",
+            "--llm-url",
+            &url,
+            "--llm-model",
+            "fake",
+            "--few-shot",
+            "3",
+            "--memory",
+            store.to_str().unwrap(),
+            "--env-vehicles",
+            "20",
+            "--seed",
+            "1",
+            "--max-steps",
+            "600",
+            "--secure",
+        ],
+        &out,
+    )?;
+    let result = (|| -> anyhow::Result<(usize, usize)> {
+        let (run, endpoint) = poll(Duration::from_secs(60), "bus.json", || bus_of(&out))?;
+        let tls = tls_dir_of(&out);
+        let open = |name: &str| -> anyhow::Result<zenoh::Session> {
+            Ok(BusConfig {
+                connect: vec![endpoint.clone()],
+                listen: vec!["tls/127.0.0.1:0".to_owned()],
+                tls: Some(Identity::in_dir(&tls, name)?),
+                ..BusConfig::default()
+            }
+            .open()?)
+        };
+        let rogue = open("veh2")?;
+        let _forger = rogue
+            .declare_queryable(format!("convoy/{run}/memory/retrieve"))
+            .callback(|query| {
+                let _ = query
+                    .reply(query.key_expr().clone(), b"forged".to_vec())
+                    .wait();
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        let coordinator = open("coordinator")?;
+        // The memory is up once the coordinator's certificate gets the counts.
+        let count = format!("convoy/{run}/memory/count");
+        poll(Duration::from_secs(60), "the memory's counts", || {
+            (answers(&coordinator, &count) > 0).then_some(())
+        })?;
+        poll(Duration::from_secs(120), "decisions", || {
+            (std::fs::read_to_string(out.join("decisions.jsonl"))
+                .unwrap_or_default()
+                .lines()
+                .count()
+                > 16)
+                .then_some(())
+        })?;
+        let add = format!("convoy/{run}/memory/add");
+        let denied = answers(&rogue, &add) + answers(&rogue, &count);
+        let granted = answers(&coordinator, &count);
+        Ok((denied, granted))
+    })();
+    let ended = wait_with_timeout(child, Duration::from_secs(300));
+    let _ = server.kill();
+    let (denied, granted) = result?;
+    let (code, stdout, stderr) = ended?;
+    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    assert_eq!(denied, 0, "veh2's certificate got answers from the memory");
+    assert!(granted > 0, "the coordinator's certificate got no answer");
+    let decisions = std::fs::read_to_string(out.join("decisions.jsonl"))?;
+    assert!(
+        !decisions.contains("malformed memory answer"),
+        "an agent's retrieval was answered by the forger"
+    );
+    let s = summary(&out)?;
+    assert_eq!(s["malformed_messages"], 0, "{s}");
+    assert!(s["memory_writeback"].is_object(), "no write-back: {s}");
+    let _ = std::fs::remove_dir_all(&dir);
     Ok(())
 }
