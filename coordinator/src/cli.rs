@@ -148,12 +148,16 @@ pub struct RunArgs {
     #[arg(long)]
     pub deployed: bool,
     /// Mutual TLS on every link of a local run, with a CA and a certificate per process
-    /// made for the run (`summary.json`: `"security": "mtls"`). Not yet the default:
-    /// under a run's load Zenoh's TLS links stall and the run degrades (ARCHITECTURE.md,
-    /// Identity on the bus). Without it the bus is plain TCP, open to anyone who
-    /// reaches its loopback port.
+    /// made for the run, and Zenoh's access control per certificate (`summary.json`:
+    /// `"security": "mtls"`). The default for a local run; the flag says so explicitly.
     #[arg(long)]
     pub secure: bool,
+    /// A plain TCP bus, open to anyone who reaches its loopback port, without
+    /// certificates or permissions (`summary.json`: `"security": "insecure"`): for
+    /// attaching plain tools, or for testing convoy's own checks without the access
+    /// control masking them.
+    #[arg(long)]
+    pub insecure: bool,
     /// The coordinator's bus: with --deployed, where the fleet is (`--connect`); else
     /// only `--zenoh-config`, which every child gets too.
     #[command(flatten)]
@@ -359,10 +363,14 @@ impl RunArgs {
                 "--realtime {f}: use a finite factor of real time from 0.01 to 100"
             );
         }
+        anyhow::ensure!(
+            !(self.secure && self.insecure),
+            "--secure and --insecure: choose one (a local run is secure unless --insecure)"
+        );
         let fleet = if self.deployed {
             anyhow::ensure!(
-                !self.secure,
-                "--secure goes with a local run: a deployed fleet's bus is the one its flags give (--tls-dir with the fleet's certificates)"
+                !self.secure && !self.insecure,
+                "--secure and --insecure go with a local run: a deployed fleet's bus is the one its flags give (--tls-dir with the fleet's certificates)"
             );
             anyhow::ensure!(
                 !self.bus.connect.is_empty() || self.bus.zenoh_config.is_some(),
@@ -384,6 +392,11 @@ impl RunArgs {
                 !(self.secure && self.bus.zenoh_config.is_some()),
                 "--secure and --zenoh-config: a configuration file may open listeners that are not TLS; use one or the other"
             );
+            if self.bus.zenoh_config.is_some() && !self.insecure {
+                eprintln!(
+                    "convoy: --zenoh-config: the bus is what the file says, without the run's certificates (summary.json: \"security\": \"insecure\")"
+                );
+            }
             FleetMode::Local {
                 zenoh_config: self.bus.zenoh_config.clone(),
                 topology: self.topology.unwrap_or(if sc.convoy.total() > 16 {
@@ -423,7 +436,7 @@ impl RunArgs {
             retrieves: reasoning.memory()?.is_some(),
             episode: 0,
             fleet,
-            secure: self.secure,
+            secure: !self.insecure && !self.deployed && self.bus.zenoh_config.is_none(),
             scenario: sc,
         })
     }

@@ -87,9 +87,10 @@ pub struct EpisodeOptions {
     /// The episode's number, recorded in the experiences it writes back.
     pub episode: u32,
     pub fleet: FleetMode,
-    /// `--secure`: every link of a local fleet is mutual TLS with a CA and certificates
-    /// made for the run ([`convoy_node::pki`]); else plain TCP, open to anyone who
-    /// reaches its loopback port.
+    /// Every link of a local fleet is mutual TLS with a CA and certificates made for the
+    /// run ([`convoy_node::pki`]) and Zenoh's access control per certificate
+    /// ([`convoy_node::acl`]): the default. Without (`--insecure`, `--zenoh-config`,
+    /// a deployed fleet) plain TCP, open to anyone who reaches its port.
     pub secure: bool,
 }
 
@@ -123,7 +124,7 @@ impl EpisodeOptions {
                 zenoh_config: None,
                 topology: Topology::Mesh,
             },
-            secure: false,
+            secure: true,
         }
     }
 

@@ -116,9 +116,10 @@ enum BenchCmd {
         /// Print the figures as JSON.
         #[arg(long)]
         json: bool,
-        /// Mutual TLS on every link, as `convoy run --secure`.
+        /// A plain TCP bus, as `convoy run --insecure` (default: mutual TLS and access
+        /// control, as `convoy run`).
         #[arg(long)]
-        secure: bool,
+        insecure: bool,
         /// Where the benchmark's runs go (default: a temporary folder).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -143,9 +144,10 @@ enum BenchCmd {
         /// Print only JSON on standard output.
         #[arg(long)]
         json: bool,
-        /// Mutual TLS on every link, as `convoy run --secure`.
+        /// A plain TCP bus, as `convoy run --insecure` (default: mutual TLS and access
+        /// control, as `convoy run`).
         #[arg(long)]
-        secure: bool,
+        insecure: bool,
         /// Where the runs and the plot go (default: a temporary folder).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -294,7 +296,7 @@ fn real_main() -> Result<std::process::ExitCode> {
             which:
                 BenchCmd::Loop {
                     json,
-                    secure,
+                    insecure,
                     out,
                     sumo,
                 },
@@ -303,7 +305,7 @@ fn real_main() -> Result<std::process::ExitCode> {
                 Some(o) => o,
                 None => std::env::temp_dir().join(format!("convoy-bench-{}", std::process::id())),
             };
-            let figures = bench::loop_bench(&out, sumo, secure, &shutdown)?;
+            let figures = bench::loop_bench(&out, sumo, !insecure, &shutdown)?;
             if json {
                 println!("{}", serde_json::to_string(&figures)?);
             } else {
@@ -319,7 +321,7 @@ fn real_main() -> Result<std::process::ExitCode> {
                     max_steps,
                     topology,
                     json,
-                    secure,
+                    insecure,
                     out,
                     sumo,
                 },
@@ -331,7 +333,10 @@ fn real_main() -> Result<std::process::ExitCode> {
                 &cavs,
                 beacon_every,
                 max_steps,
-                bench::scale::Network { topology, secure },
+                bench::scale::Network {
+                    topology,
+                    secure: !insecure,
+                },
                 &out,
                 sumo,
                 &shutdown,

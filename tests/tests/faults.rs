@@ -114,7 +114,16 @@ fn interrupt_stops_everything() -> anyhow::Result<()> {
 fn malformed_payloads_and_unknown_ids_are_refused() -> anyhow::Result<()> {
     let out = temp_dir("garbage");
     let child = spawn_run(
-        &["--llm", "rules", "--env-vehicles", "20", "--seed", "6"],
+        // Our own checks, without the access control that would keep the garbage out.
+        &[
+            "--llm",
+            "rules",
+            "--env-vehicles",
+            "20",
+            "--seed",
+            "6",
+            "--insecure",
+        ],
         &out,
     )?;
     let (run, endpoint) = poll(Duration::from_secs(30), "bus.json", || bus_of(&out))?;
@@ -161,6 +170,8 @@ fn forged_commands_are_refused_and_change_nothing() -> anyhow::Result<()> {
         "7",
         "--max-steps",
         "1200",
+        // Our own checks, without the access control that would keep the forger out.
+        "--insecure",
     ];
     let clean = temp_dir("forge-clean");
     let (code, stdout, stderr) = run_to_end(&args, &clean)?;
@@ -221,6 +232,8 @@ fn forged_perceptions_and_beacons_out_of_window_are_refused() -> anyhow::Result<
             "8",
             "--max-steps",
             "800",
+            // Our own checks, without the access control that would keep the forger out.
+            "--insecure",
         ],
         &out,
     )?;

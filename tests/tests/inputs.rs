@@ -83,8 +83,9 @@ fn flags_with_bad_numbers_are_refused_by_name() {
         (vec!["--tls-dir", "/nonexistent"], "--tls-dir"),
         (
             vec!["--secure", "--deployed", "--connect", "tcp/127.0.0.1:1"],
-            "--secure goes with a local run",
+            "--secure and --insecure go with a local run",
         ),
+        (vec!["--secure", "--insecure"], "--secure and --insecure"),
     ] {
         let mut args = vec!["run", "--out", out.as_str()];
         args.extend(flags);

@@ -24,8 +24,8 @@ use std::time::{Duration, Instant};
 /// What `convoy bench loop --json` prints.
 #[derive(Debug, Serialize)]
 pub struct LoopBench {
-    /// The bus's security mode: `insecure` (plain TCP, the default) or `mtls` (Zenoh's
-    /// mutual TLS, `--secure`).
+    /// The bus's security mode: `mtls` (Zenoh's mutual TLS and access control, the
+    /// default) or `insecure` (plain TCP, `--insecure`).
     pub security: String,
     pub cavs: u32,
     pub steps: u64,

@@ -189,7 +189,7 @@ fn cpu_ms() -> f64 {
 #[derive(Debug, Clone, Copy)]
 pub struct Network {
     pub topology: Topology,
-    /// Mutual TLS (`--secure`), else plain TCP.
+    /// Mutual TLS and access control (the default), else plain TCP (`--insecure`).
     pub secure: bool,
 }
 
@@ -327,7 +327,7 @@ pub fn scale_bench(
         }
     };
     Ok(ScaleBench {
-        // Secure and insecure are two runs of the benchmark (`--secure`), one after the
+        // Secure and insecure are two runs of the benchmark (`--insecure`), one after the
         // other on one machine.
         security: if secure { "mtls" } else { "insecure" }.to_owned(),
         topology: match topology {

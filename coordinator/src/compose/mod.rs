@@ -300,6 +300,8 @@ pub fn up(a: &FleetUpArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode
     );
     let started = Instant::now();
     let mut opts = a.run.episode()?;
+    // The fleet's bus is plain TCP (no enrolment yet): it says so when it starts.
+    opts.secure = false;
     let part = a.only;
     if part == Part::Agents {
         anyhow::ensure!(
@@ -382,7 +384,7 @@ pub fn up(a: &FleetUpArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode
     // Replicas cannot each carry a certificate of their own without enrolment, which
     // is not built yet: say so rather than let the fleet look like a secure run.
     eprintln!(
-        "fleet {}: the bus is plain TCP, open to every container on its network (summary.json: \"security\": \"insecure\"); mutual TLS (`--secure`) covers local runs only",
+        "fleet {}: the bus is plain TCP, open to every container on its network (summary.json: \"security\": \"insecure\"); mutual TLS (a local run's default) covers local runs only",
         project.name
     );
     let down_guard = Down(&project);
