@@ -1,7 +1,7 @@
 //! The agent's Zenoh adapter: its perception, every V2V key, control and liveliness
 //! feed one inbox; beacon, command and readiness publishers.
 
-use convoy_node::{bus, BusConfig, BusError, Inbox, Malformed};
+use convoy_node::{bus, sign::Signing, BusConfig, BusError, Inbox, Malformed};
 use convoy_proto::{
     caps, decode_within, encode, keys, Claim, ClaimReply, Command, Control, Fleet, Perception,
     Ready, RunId, V2v, VehicleId,
@@ -54,6 +54,8 @@ pub struct AgentBus {
     pub malformed: Malformed,
     token: Option<zenoh::liveliness::LivelinessToken>,
     id: VehicleId,
+    /// `--sign-beacons`: sign what this CAV sends, check what it hears.
+    signing: Option<Signing>,
     _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
 }
 
@@ -132,7 +134,13 @@ pub fn claim(
 
 impl AgentBus {
     /// Declares vehicle `id`'s subscribers and publishers on `session`.
-    pub fn open(session: Session, run: &RunId, id: &VehicleId) -> Result<Self, BusError> {
+    /// With `signing`, every beacon sent is signed and every one heard checked.
+    pub fn open(
+        session: Session,
+        run: &RunId,
+        id: &VehicleId,
+        signing: Option<Signing>,
+    ) -> Result<Self, BusError> {
         let inbox = Inbox::new();
         let malformed = Malformed::default();
         let samples = Arc::new(AtomicU64::new(0));
@@ -207,6 +215,7 @@ impl AgentBus {
             malformed,
             token: None,
             id: id.clone(),
+            signing,
             _subscribers: subs,
         })
     }
@@ -332,11 +341,12 @@ impl AgentBus {
             if self.cells.contains_key(&cell) {
                 continue;
             }
-            let (tx, bad, me, n) = (
+            let (tx, bad, me, n, signing) = (
                 self.v2v_tx.clone(),
                 self.malformed.clone(),
                 self.id.clone(),
                 self.samples.clone(),
+                self.signing.clone(),
             );
             let sub = self
                 .session
@@ -351,7 +361,18 @@ impl AgentBus {
                     if sender == me {
                         return;
                     }
-                    match decode_within::<V2v>(&s.payload().to_bytes(), caps::BEACON) {
+                    let payload = s.payload().to_bytes();
+                    let message = match &signing {
+                        None => &payload[..],
+                        Some(signing) => match signing.open(&sender, &payload) {
+                            Ok(message) => message,
+                            Err(reason) => {
+                                bad.count(key, &reason);
+                                return;
+                            }
+                        },
+                    };
+                    match decode_within::<V2v>(message, caps::BEACON) {
                         Ok(v) => {
                             let from = match &v {
                                 V2v::Hello(id) => id,
@@ -381,7 +402,13 @@ impl AgentBus {
             self.cell_publishers.insert(cell, p);
         }
         match self.cell_publishers.get(&cell) {
-            Some(p) => bus::put(p, encode(v)),
+            Some(p) => bus::put(
+                p,
+                match &self.signing {
+                    Some(signing) => signing.seal(encode(v)),
+                    None => encode(v),
+                },
+            ),
             None => Ok(()),
         }
     }

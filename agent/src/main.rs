@@ -60,6 +60,10 @@ struct Args {
     /// an answer is applied at the step it lands (the bridge paces the steps).
     #[arg(long)]
     realtime: bool,
+    /// Sign every beacon with this vehicle's Ed25519 key and check every beacon heard
+    /// against its sender's (the keys are in the run's certificate folder, --tls-dir).
+    #[arg(long)]
+    sign_beacons: bool,
     /// Safety additions beyond the paper: the action shield over every backend, the
     /// per-step longitudinal guard and exposed followers deciding. `off` reproduces the
     /// paper's setting.
@@ -216,6 +220,13 @@ fn real_main() -> anyhow::Result<()> {
     };
     args.profile.check_ours(&args.ours)?;
     let switches = args.profile.switches_with(&args.ours);
+    let signing = match (&args.bus.tls_dir, args.sign_beacons) {
+        (_, false) => None,
+        (Some(dir), true) => Some(convoy_node::sign::Signing::load(dir, &id)?),
+        (None, true) => anyhow::bail!(
+            "--sign-beacons needs --tls-dir: the signing keys are in the run's certificate folder"
+        ),
+    };
     let config = AgentConfig {
         id,
         run,
@@ -237,6 +248,7 @@ fn real_main() -> anyhow::Result<()> {
         log_prompts: args.reasoning.log_prompts,
         memory,
         joined_through,
+        signing,
     };
     let exit = convoy_agent::run(session, config, backend.as_mut(), shutdown)?;
     tracing::info!(?exit, "agent done");

@@ -49,6 +49,8 @@ pub struct AgentConfig {
     /// The TCP endpoints this agent joined the bus through (`--connect`); empty when a
     /// configuration file names them.
     pub joined_through: Vec<std::net::SocketAddr>,
+    /// `--sign-beacons`: this vehicle's signing key and the run's public keys.
+    pub signing: Option<convoy_node::sign::Signing>,
 }
 
 pub use convoy_config::{MemorySettings, PromptLogging};
@@ -137,7 +139,7 @@ pub fn run(
     backend: &mut dyn Backend,
     shutdown: Shutdown,
 ) -> Result<Exit, AgentError> {
-    let mut bus = AgentBus::open(session, &cfg.run, &cfg.id)?;
+    let mut bus = AgentBus::open(session, &cfg.run, &cfg.id, cfg.signing.clone())?;
     let fleet = bus
         .fleet(cfg.fleet_timeout)?
         .ok_or_else(|| AgentError::NoBridge {

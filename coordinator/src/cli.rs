@@ -158,6 +158,11 @@ pub struct RunArgs {
     /// control masking them.
     #[arg(long)]
     pub insecure: bool,
+    /// Every agent signs its beacons with an Ed25519 key of its own and checks every
+    /// beacon it hears against its sender's key (as V2X security does): a process that
+    /// may put on a vehicle's V2V key still cannot forge its beacons. A secure run only.
+    #[arg(long)]
+    pub sign_beacons: bool,
     /// The coordinator's bus: with --deployed, where the fleet is (`--connect`); else
     /// only `--zenoh-config`, which every child gets too.
     #[command(flatten)]
@@ -437,6 +442,14 @@ impl RunArgs {
             episode: 0,
             fleet,
             secure: !self.insecure && !self.deployed && self.bus.zenoh_config.is_none(),
+            sign_beacons: {
+                anyhow::ensure!(
+                    !self.sign_beacons
+                        || !(self.insecure || self.deployed || self.bus.zenoh_config.is_some()),
+                    "--sign-beacons goes with a secure local run: its keys are made with the run's certificates (not with --insecure, --zenoh-config or --deployed)"
+                );
+                self.sign_beacons
+            },
             scenario: sc,
         })
     }

@@ -92,6 +92,9 @@ pub struct EpisodeOptions {
     /// ([`convoy_node::acl`]): the default. Without (`--insecure`, `--zenoh-config`,
     /// a deployed fleet) plain TCP, open to anyone who reaches its port.
     pub secure: bool,
+    /// `--sign-beacons` (a secure run only): every agent signs its beacons with a key
+    /// of its own and checks every beacon it hears ([`convoy_node::sign`]).
+    pub sign_beacons: bool,
 }
 
 impl EpisodeOptions {
@@ -125,6 +128,7 @@ impl EpisodeOptions {
                 topology: Topology::Mesh,
             },
             secure: true,
+            sign_beacons: false,
         }
     }
 
@@ -170,6 +174,9 @@ impl EpisodeOptions {
         }
         if self.realtime.is_some() {
             args.push("--realtime".to_owned());
+        }
+        if self.sign_beacons {
+            args.push("--sign-beacons".to_owned());
         }
         args.extend(self.agent_args.iter().cloned());
         args
@@ -477,6 +484,7 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
         channel: serde_json::to_value(&sc.channel).unwrap_or_default(),
         realtime: opts.realtime,
         security: security.to_owned(),
+        signed_beacons: opts.sign_beacons && security == "mtls",
     };
     recorder.count_malformed(bus.malformed.get());
     let summary = recorder.finish(
@@ -563,6 +571,9 @@ fn run_ca(opts: &EpisodeOptions, topology: Topology) -> Result<RunCa> {
         ca.issue(name)?;
     }
     ca.write_policy(&convoy_node::acl::policy(&opts.run_id, &ids))?;
+    if opts.sign_beacons {
+        convoy_node::sign::generate(ca.dir(), &ids)?;
+    }
     Ok(ca)
 }
 

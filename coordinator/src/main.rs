@@ -120,6 +120,9 @@ enum BenchCmd {
         /// control, as `convoy run`).
         #[arg(long)]
         insecure: bool,
+        /// Signed beacons, as `convoy run --sign-beacons`.
+        #[arg(long, conflicts_with = "insecure")]
+        sign_beacons: bool,
         /// Where the benchmark's runs go (default: a temporary folder).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -297,6 +300,7 @@ fn real_main() -> Result<std::process::ExitCode> {
                 BenchCmd::Loop {
                     json,
                     insecure,
+                    sign_beacons,
                     out,
                     sumo,
                 },
@@ -305,7 +309,7 @@ fn real_main() -> Result<std::process::ExitCode> {
                 Some(o) => o,
                 None => std::env::temp_dir().join(format!("convoy-bench-{}", std::process::id())),
             };
-            let figures = bench::loop_bench(&out, sumo, !insecure, &shutdown)?;
+            let figures = bench::loop_bench(&out, sumo, !insecure, sign_beacons, &shutdown)?;
             if json {
                 println!("{}", serde_json::to_string(&figures)?);
             } else {

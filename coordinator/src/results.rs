@@ -76,11 +76,16 @@ pub struct Summary {
     /// the scenario's preset fields as `field = value` (empty: the default profile).
     #[serde(default)]
     pub switches: Vec<String>,
-    /// How the run's bus was secured: `mtls` (`--secure`: Zenoh's mutual TLS, a CA and
-    /// a certificate per process made for the run) or `insecure` (plain TCP, anyone who
-    /// reaches the endpoint is in; the default, and summaries from before it).
+    /// How the run's bus was secured: `mtls` (the default: Zenoh's mutual TLS, a CA and
+    /// a certificate per process made for the run, access control per certificate) or
+    /// `insecure` (plain TCP, anyone who reaches the endpoint is in: `--insecure`, and
+    /// summaries from before it).
     #[serde(default = "insecure")]
     pub security: String,
+    /// Whether every beacon was signed by its vehicle and checked by its receivers
+    /// (`--sign-beacons`).
+    #[serde(default)]
+    pub signed_beacons: bool,
     pub success: bool,
     /// `success`, `collision`, `timeout` or `aborted`.
     pub verdict: String,
@@ -248,6 +253,7 @@ pub struct RunMeta {
     pub switches: Vec<String>,
     /// `mtls` or `insecure`.
     pub security: String,
+    pub signed_beacons: bool,
     /// The channel settings, as `summary.json` gives them.
     pub channel: serde_json::Value,
     /// `--realtime`: the wall-clock factor; `None` in lockstep.
@@ -527,6 +533,7 @@ impl Recorder {
             profile: meta.profile.clone(),
             switches: meta.switches.clone(),
             security: meta.security.clone(),
+            signed_beacons: meta.signed_beacons,
             success: matches!(verdict, Verdict::Success),
             verdict: name.to_owned(),
             verdict_detail: detail,

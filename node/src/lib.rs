@@ -9,6 +9,8 @@
 //! - [`bus`]: Zenoh session configuration and opening; publishers for the step path.
 //! - [`pki`]: the run's certificate authority and one certificate per process (mutual TLS).
 //! - [`acl`]: the run's access control: what each certificate may do on the bus.
+//! - [`sign`]: signed beacons (`--sign-beacons`): a key per vehicle, checked by every
+//!   receiver.
 //! - [`paths`]: the cache folder of fetched models and the default memory store.
 //! - [`shutdown`]: a flag raised by SIGINT / SIGTERM or by the process itself.
 //! - [`stats`]: percentiles of measured latencies.
@@ -24,6 +26,7 @@ pub mod paths;
 pub mod pki;
 pub mod retry;
 pub mod shutdown;
+pub mod sign;
 pub mod stats;
 pub mod telemetry;
 

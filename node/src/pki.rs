@@ -179,7 +179,7 @@ impl Drop for RunCa {
 }
 
 /// Writes a new file readable and writable by its owner only.
-fn write_private(path: &Path, bytes: &[u8]) -> Result<()> {
+pub(crate) fn write_private(path: &Path, bytes: &[u8]) -> Result<()> {
     let io = |source| PkiError::Io {
         path: path.to_path_buf(),
         source,

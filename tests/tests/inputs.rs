@@ -86,6 +86,10 @@ fn flags_with_bad_numbers_are_refused_by_name() {
             "--secure and --insecure go with a local run",
         ),
         (vec!["--secure", "--insecure"], "--secure and --insecure"),
+        (
+            vec!["--sign-beacons", "--insecure"],
+            "--sign-beacons goes with a secure local run",
+        ),
     ] {
         let mut args = vec!["run", "--out", out.as_str()];
         args.extend(flags);

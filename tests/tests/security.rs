@@ -509,3 +509,105 @@ fn only_the_memory_answers_and_only_the_coordinator_adds() -> anyhow::Result<()>
     let _ = std::fs::remove_dir_all(&dir);
     Ok(())
 }
+
+/// A process holding veh1's TLS certificate but not its signing key (the access control
+/// lets it put on veh1's V2V keys) tampers with veh1's beacons: it hears each one,
+/// changes one byte inside the message and puts it again on veh1's key. With `--sign-beacons` every
+/// receiver refuses the changed beacon (counted) and the run's `steps.csv` is the
+/// untouched signed run's; without, the changed beacons reach the agents.
+#[test]
+fn signed_beacons_refuse_what_a_relay_changed() -> anyhow::Result<()> {
+    let args = [
+        "--llm",
+        "rules",
+        "--env-vehicles",
+        "20",
+        "--seed",
+        "4",
+        "--max-steps",
+        "1200",
+    ];
+    let calm = temp_dir("signed-calm");
+    let (code, _, err) = run_to_end(&[&args[..], &["--sign-beacons"]].concat(), &calm)?;
+    assert_eq!(code, 0, "{err}");
+    assert_eq!(summary(&calm)?["signed_beacons"], true);
+
+    let tampered_run = |signed: bool| -> anyhow::Result<(PathBuf, usize)> {
+        let out = temp_dir(if signed {
+            "signed-tampered"
+        } else {
+            "unsigned-tampered"
+        });
+        let extra: &[&str] = if signed { &["--sign-beacons"] } else { &[] };
+        let child = spawn_run(&[&args[..], extra].concat(), &out)?;
+        let (run, endpoint) = poll(Duration::from_secs(30), "bus.json", || bus_of(&out))?;
+        let relay = BusConfig {
+            connect: vec![endpoint],
+            listen: vec!["tls/127.0.0.1:0".to_owned()],
+            tls: Some(Identity::in_dir(&tls_dir_of(&out), "veh1")?),
+            ..BusConfig::default()
+        }
+        .open()?;
+        let (tx, rx) = std::sync::mpsc::channel::<(String, Vec<u8>)>();
+        let _hears = relay
+            .declare_subscriber(format!("convoy/{run}/v2v/**"))
+            // Not its own puts: each beacon of veh1's is changed once.
+            .allowed_origin(zenoh::sample::Locality::Remote)
+            .callback(move |s| {
+                let key = s.key_expr().as_str().to_owned();
+                if key.ends_with("/veh1") {
+                    let _ = tx.send((key, s.payload().to_bytes().into_owned()));
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        let changed = std::thread::spawn(move || {
+            let mut n = 0;
+            while let Ok((key, mut bytes)) = rx.recv() {
+                // A byte of the message itself (before the signature, if any).
+                let tail = if signed { 64 + 12 } else { 12 };
+                if let Some(i) = bytes.len().checked_sub(tail) {
+                    bytes[i] ^= 0x10;
+                    if relay.put(&key, bytes).wait().is_ok() {
+                        n += 1;
+                    }
+                }
+            }
+            n
+        });
+        let ended = wait_with_timeout(child, Duration::from_secs(180));
+        let (code, _, err) = ended?;
+        assert_eq!(code, 0, "{err}");
+        drop(_hears);
+        Ok((out, changed.join().unwrap()))
+    };
+
+    let (signed, changed) = tampered_run(true)?;
+    assert!(changed > 100, "the relay changed only {changed} beacons");
+    let s = summary(&signed)?;
+    assert!(
+        s["malformed_messages"].as_u64().unwrap_or(0) > 0,
+        "no receiver refused a changed beacon: {s}"
+    );
+    let steps = |d: &Path| std::fs::read(d.join("steps.csv")).unwrap();
+    assert!(
+        steps(&calm) == steps(&signed),
+        "the changed beacons changed the signed run"
+    );
+
+    // The control: unsigned, the same changes reach the agents (they decode to other
+    // values, or fail to decode and are counted).
+    let (unsigned, _) = tampered_run(false)?;
+    let s = summary(&unsigned)?;
+    let untouched = temp_dir("unsigned-calm");
+    let (code, _, err) = run_to_end(&args, &untouched)?;
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        s["malformed_messages"].as_u64().unwrap_or(0) > 0 || steps(&untouched) != steps(&unsigned),
+        "the relay's changes never reached an unsigned run: the test proves nothing"
+    );
+    for d in [calm, signed, unsigned, untouched] {
+        let _ = std::fs::remove_dir_all(d);
+    }
+    Ok(())
+}

@@ -27,6 +27,8 @@ pub struct LoopBench {
     /// The bus's security mode: `mtls` (Zenoh's mutual TLS and access control, the
     /// default) or `insecure` (plain TCP, `--insecure`).
     pub security: String,
+    /// `--sign-beacons`.
+    pub signed_beacons: bool,
     pub cavs: u32,
     pub steps: u64,
     pub closed_loop_steps_per_s: f64,
@@ -47,6 +49,7 @@ pub fn loop_bench(
     out: &Path,
     sumo: Option<PathBuf>,
     secure: bool,
+    sign_beacons: bool,
     shutdown: &Shutdown,
 ) -> Result<LoopBench> {
     let base = bench_scenario();
@@ -58,6 +61,7 @@ pub fn loop_bench(
         let opts = EpisodeOptions {
             sumo: sumo.clone(),
             secure,
+            sign_beacons,
             ..EpisodeOptions::local(
                 sc,
                 "rules",
@@ -77,6 +81,7 @@ pub fn loop_bench(
     let bare = bare_sumo(&base, steps, &out.join("bare-sumo"), sumo.as_deref())?;
     Ok(LoopBench {
         security: if secure { "mtls" } else { "insecure" }.to_owned(),
+        signed_beacons: sign_beacons,
         cavs: base.convoy.cavs,
         steps,
         closed_loop_steps_per_s: rates[0],
