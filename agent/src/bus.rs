@@ -362,6 +362,10 @@ impl AgentBus {
                         return;
                     }
                     let payload = s.payload().to_bytes();
+                    if payload.len() > caps::BEACON + convoy_node::sign::SIGNATURE_LEN {
+                        bad.count(key, &format!("a {} B beacon", payload.len()));
+                        return;
+                    }
                     let message = match &signing {
                         None => &payload[..],
                         Some(signing) => match signing.open(&sender, &payload) {

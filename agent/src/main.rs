@@ -195,6 +195,12 @@ fn real_main() -> anyhow::Result<()> {
             match bus::claim(&session, &run, &claimant, fleet_timeout)? {
                 ClaimOutcome::Granted(id) => {
                     tracing::info!(vehicle = %id, %claimant, "claimed");
+                    if let Some(name) = &args.bus.tls_name {
+                        anyhow::ensure!(
+                            name == id.as_str(),
+                            "claimed {id}, but this replica's certificate is {name}'s (--tls-name): the bus would refuse every message it sends as {id}"
+                        );
+                    }
                     id
                 }
                 ClaimOutcome::NoneLeft(cavs) => anyhow::bail!(

@@ -391,7 +391,7 @@ impl RunArgs {
             );
             anyhow::ensure!(
                 self.bus.tls_dir.is_none() && self.bus.tls_name.is_none(),
-                "--tls-dir and --tls-name go with --deployed: a local run with --secure makes its own certificates"
+                "--tls-dir and --tls-name go with --deployed: a secure local run makes its own certificates"
             );
             anyhow::ensure!(
                 !(self.secure && self.bus.zenoh_config.is_some()),

@@ -120,6 +120,9 @@ enum BenchCmd {
         /// control, as `convoy run`).
         #[arg(long)]
         insecure: bool,
+        /// The default (mutual TLS); accepted so that older commands still run.
+        #[arg(long, hide = true, conflicts_with = "insecure")]
+        secure: bool,
         /// Signed beacons, as `convoy run --sign-beacons`.
         #[arg(long, conflicts_with = "insecure")]
         sign_beacons: bool,
@@ -151,6 +154,9 @@ enum BenchCmd {
         /// control, as `convoy run`).
         #[arg(long)]
         insecure: bool,
+        /// The default (mutual TLS); accepted so that older commands still run.
+        #[arg(long, hide = true, conflicts_with = "insecure")]
+        secure: bool,
         /// Where the runs and the plot go (default: a temporary folder).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -300,6 +306,7 @@ fn real_main() -> Result<std::process::ExitCode> {
                 BenchCmd::Loop {
                     json,
                     insecure,
+                    secure: _,
                     sign_beacons,
                     out,
                     sumo,
@@ -326,6 +333,7 @@ fn real_main() -> Result<std::process::ExitCode> {
                     topology,
                     json,
                     insecure,
+                    secure: _,
                     out,
                     sumo,
                 },

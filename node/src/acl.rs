@@ -245,10 +245,22 @@ mod tests {
             .map(|r| r["id"].clone())
             .collect();
         assert_eq!(control_putters, vec![json!("coordinator-puts")]);
-        // Zenoh accepts it as its access_control section.
+        // Zenoh takes it as its access_control section, and a session opens with it
+        // (where Zenoh checks the rules, subjects and policies against each other).
         let mut config = zenoh::Config::default();
-        config
-            .insert_json5("access_control", &p.to_string())
-            .unwrap_or_else(|e| panic!("zenoh refused the policy: {e}"));
+        for (key, value) in [
+            ("access_control", p.to_string()),
+            ("scouting/multicast/enabled", "false".to_owned()),
+            ("listen/endpoints", "[]".to_owned()),
+        ] {
+            config
+                .insert_json5(key, &value)
+                .unwrap_or_else(|e| panic!("zenoh refused {key}: {e}"));
+        }
+        use zenoh::Wait;
+        let session = zenoh::open(config)
+            .wait()
+            .unwrap_or_else(|e| panic!("no session with the policy: {e}"));
+        let _ = session.close().wait();
     }
 }

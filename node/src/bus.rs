@@ -89,7 +89,8 @@ pub struct BusArgs {
     #[arg(long, env = "CONVOY_ZENOH_CONFIG")]
     pub zenoh_config: Option<PathBuf>,
     /// Mutual TLS on every link, with the run's certificate folder: `ca.pem` (the run's
-    /// CA), `NAME.pem` and `NAME.key`. Without it: plain TCP.
+    /// CA), `NAME.pem` and `NAME.key`, and the run's access control (`acl.json`) if the
+    /// folder has it. Without it: plain TCP.
     #[arg(long, env = "CONVOY_TLS_DIR")]
     pub tls_dir: Option<PathBuf>,
     /// The certificate NAME in --tls-dir (default: the process's own name — its
@@ -232,6 +233,12 @@ impl BusConfig {
                     &format!("transport/link/tls/{key}"),
                     json_string(&file.display().to_string()),
                 )?;
+            }
+            if id.acl.is_none() {
+                tracing::warn!(
+                    ca = %id.ca.display(),
+                    "no access control beside the certificates (acl.json): every certificate of this CA may do anything on the bus"
+                );
             }
             if let Some(file) = &id.acl {
                 let policy = std::fs::read_to_string(file).map_err(|e| {

@@ -1,8 +1,11 @@
 //! Signed beacons (`--sign-beacons`): as V2X security (IEEE 1609.2) signs every
 //! broadcast, each beacon carries its vehicle's Ed25519 signature and every receiver
-//! checks it against the sender's public key, so that a process that can relay or put on
-//! a vehicle's V2V key (a compromised router, a peer let through) still cannot forge
-//! what that vehicle says.
+//! checks it against the sender's public key, so that a process that may put on a
+//! vehicle's V2V key without holding its signing key (one with that vehicle's TLS
+//! certificate, or the router's) still cannot forge what the vehicle says. In a local
+//! run every process reads the one certificate folder, which holds every key: this
+//! guards against a holder of a stolen certificate, not against a compromised process
+//! of the run (a folder per process is not built).
 //!
 //! The run's coordinator makes one key pair per vehicle into the run's certificate
 //! folder: `NAME.sign` (the private key, PKCS#8, owner-only) and `signers.json` (every
@@ -133,13 +136,15 @@ fn hex(bytes: &[u8]) -> String {
 }
 
 fn unhex(s: &str) -> Option<Vec<u8>> {
-    if !s.len().is_multiple_of(2) {
+    let digits: Option<Vec<u8>> = s
+        .chars()
+        .map(|c| c.to_digit(16).and_then(|d| u8::try_from(d).ok()))
+        .collect();
+    let digits = digits?;
+    if !digits.len().is_multiple_of(2) {
         return None;
     }
-    (0..s.len())
-        .step_by(2)
-        .map(|i| u8::from_str_radix(s.get(i..i + 2)?, 16).ok())
-        .collect()
+    Some(digits.chunks(2).map(|p| p[0] << 4 | p[1]).collect())
 }
 
 #[cfg(test)]

@@ -177,7 +177,7 @@ pub fn bus_of(out: &Path) -> Option<(String, String)> {
 }
 
 /// The certificate folder a secure run gives in `bus.json` (`--tls-dir` of a process
-/// started by hand), as flags; none for a run without `--secure`.
+/// started by hand), as flags; none for an `--insecure` run.
 pub fn tls_args_of(out: &Path) -> Vec<String> {
     let text = std::fs::read_to_string(out.join("bus.json")).unwrap_or_default();
     let v: serde_json::Value = serde_json::from_str(&text).unwrap_or_default();

@@ -1,4 +1,4 @@
-//! A secure run's bus keeps strangers out (issue 14): by default (`--secure`) every
+//! A secure run's bus keeps strangers out (issue 14): by default (or with `--secure`) every
 //! link of a run is Zenoh's mutual TLS with a CA and certificates made for the run. A
 //! rogue process on the same machine tries every listener of a live run — the
 //! coordinator's, the bridge's, every agent's — as plain TCP, as TLS without a
@@ -68,6 +68,14 @@ fn tls_dir_of(out: &Path) -> PathBuf {
             .as_str()
             .expect("bus.json names the certificate folder"),
     )
+}
+
+/// The tests below that compare `steps.csv` byte for byte take turns: each runs several
+/// episodes of 8 agents, and a step must not wait out a beacon timeout because the
+/// machine is busy with another test's episodes.
+fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    static TURN: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    TURN.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 /// Every file under `dir`, recursively.
@@ -220,6 +228,7 @@ fn no_stranger_opens_a_link_to_a_secure_run() -> anyhow::Result<()> {
 /// a beacon for the 1.5 s timeout every 50 steps or so, and its trajectories parted.)
 #[test]
 fn a_secure_run_steps_as_an_insecure_one() -> anyhow::Result<()> {
+    let _turn = one_at_a_time();
     let args = [
         "--llm",
         "rules",
@@ -324,6 +333,7 @@ fn attack(run: &str, endpoint: &str, tls: Option<Identity>, stop: Arc<AtomicBool
 /// counted a malformed message. The control: the same attack on a plain run is counted.
 #[test]
 fn a_vehicles_certificate_does_only_what_that_vehicle_may() -> anyhow::Result<()> {
+    let _turn = one_at_a_time();
     let args = [
         "--llm",
         "rules",
@@ -517,6 +527,7 @@ fn only_the_memory_answers_and_only_the_coordinator_adds() -> anyhow::Result<()>
 /// untouched signed run's; without, the changed beacons reach the agents.
 #[test]
 fn signed_beacons_refuse_what_a_relay_changed() -> anyhow::Result<()> {
+    let _turn = one_at_a_time();
     let args = [
         "--llm",
         "rules",

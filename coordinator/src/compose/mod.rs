@@ -298,6 +298,10 @@ pub fn up(a: &FleetUpArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode
         !a.run.secure,
         "--secure covers local runs only: the compose fleet's replicas would need enrolment, which is not built, so its bus is plain TCP"
     );
+    anyhow::ensure!(
+        !a.run.sign_beacons,
+        "--sign-beacons covers local runs only: the compose fleet's replicas would need their keys by enrolment, which is not built"
+    );
     let started = Instant::now();
     let mut opts = a.run.episode()?;
     // The fleet's bus is plain TCP (no enrolment yet): it says so when it starts.
