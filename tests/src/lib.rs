@@ -166,10 +166,15 @@ pub fn summary(out: &Path) -> Result<serde_json::Value> {
     serde_json::from_str(&text).context("summary.json does not parse")
 }
 
+/// `bus.json` of a run, parsed (`None` until it is written).
+fn bus_json(out: &Path) -> Option<serde_json::Value> {
+    let text = std::fs::read_to_string(out.join("bus.json")).ok()?;
+    serde_json::from_str(&text).ok()
+}
+
 /// The run id and Zenoh endpoint a run writes to `bus.json`.
 pub fn bus_of(out: &Path) -> Option<(String, String)> {
-    let text = std::fs::read_to_string(out.join("bus.json")).ok()?;
-    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    let v = bus_json(out)?;
     Some((
         v["run"].as_str()?.to_owned(),
         v["endpoint"].as_str()?.to_owned(),
@@ -177,12 +182,15 @@ pub fn bus_of(out: &Path) -> Option<(String, String)> {
 }
 
 /// The certificate folder a secure run gives in `bus.json` (`--tls-dir` of a process
-/// started by hand), as flags; none for an `--insecure` run.
+/// started by hand); none for an `--insecure` run.
+pub fn tls_dir_of(out: &Path) -> Option<PathBuf> {
+    Some(PathBuf::from(bus_json(out)?["tls_dir"].as_str()?))
+}
+
+/// [`tls_dir_of`] as flags.
 pub fn tls_args_of(out: &Path) -> Vec<String> {
-    let text = std::fs::read_to_string(out.join("bus.json")).unwrap_or_default();
-    let v: serde_json::Value = serde_json::from_str(&text).unwrap_or_default();
-    match v["tls_dir"].as_str() {
-        Some(dir) => vec!["--tls-dir".to_owned(), dir.to_owned()],
+    match tls_dir_of(out) {
+        Some(dir) => vec!["--tls-dir".to_owned(), dir.display().to_string()],
         None => Vec::new(),
     }
 }

@@ -60,14 +60,9 @@ fn probe(
     zenoh::open(z).wait()
 }
 
-fn tls_dir_of(out: &Path) -> PathBuf {
-    let text = std::fs::read_to_string(out.join("bus.json")).unwrap();
-    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
-    PathBuf::from(
-        v["tls_dir"]
-            .as_str()
-            .expect("bus.json names the certificate folder"),
-    )
+/// The certificate folder of a secure run (its `bus.json` names it).
+fn tls_dir(out: &Path) -> PathBuf {
+    convoy_e2e::tls_dir_of(out).expect("bus.json names the certificate folder")
 }
 
 /// The tests below that compare `steps.csv` byte for byte take turns: each runs several
@@ -114,7 +109,7 @@ fn no_stranger_opens_a_link_to_a_secure_run() -> anyhow::Result<()> {
     )?;
     let (_, endpoint) = poll(Duration::from_secs(30), "bus.json", || bus_of(&out))?;
     assert!(endpoint.starts_with("tls/127.0.0.1:"), "{endpoint}");
-    let dir = tls_dir_of(&out);
+    let dir = tls_dir(&out);
     poll(Duration::from_secs(60), "the run to get going", || {
         (csv_lines(&out) > 8 * 20).then_some(())
     })?;
@@ -362,7 +357,7 @@ fn a_vehicles_certificate_does_only_what_that_vehicle_may() -> anyhow::Result<()
         let child = spawn_run(&[&args[..], extra].concat(), &out)?;
         let (run, endpoint) = poll(Duration::from_secs(30), "bus.json", || bus_of(&out))?;
         let tls = secure
-            .then(|| Identity::in_dir(&tls_dir_of(&out), "veh2"))
+            .then(|| Identity::in_dir(&tls_dir(&out), "veh2"))
             .transpose()?;
         let stop = Arc::new(AtomicBool::new(false));
         let rogue = {
@@ -462,7 +457,7 @@ fn only_the_memory_answers_and_only_the_coordinator_adds() -> anyhow::Result<()>
     )?;
     let result = (|| -> anyhow::Result<(usize, usize)> {
         let (run, endpoint) = poll(Duration::from_secs(60), "bus.json", || bus_of(&out))?;
-        let tls = tls_dir_of(&out);
+        let tls = tls_dir(&out);
         let open = |name: &str| -> anyhow::Result<zenoh::Session> {
             Ok(BusConfig {
                 connect: vec![endpoint.clone()],
@@ -555,7 +550,7 @@ fn signed_beacons_refuse_what_a_relay_changed() -> anyhow::Result<()> {
         let relay = BusConfig {
             connect: vec![endpoint],
             listen: vec!["tls/127.0.0.1:0".to_owned()],
-            tls: Some(Identity::in_dir(&tls_dir_of(&out), "veh1")?),
+            tls: Some(Identity::in_dir(&tls_dir(&out), "veh1")?),
             ..BusConfig::default()
         }
         .open()?;
