@@ -11,6 +11,9 @@ x-process: &process
   restart: "no"
   stop_grace_period: 3s
   depends_on: [router]
+  # uid 10001 (the images' user) when the fleet command runs as root, else its user:
+  # the one who can read the service's certificate share (mode 0600) mounted at /tls.
+  user: "${CONVOY_SERVICE_USER}"
 
 services:
   # Zenoh's own router (a router-mode session of `convoy router`): every other service
@@ -18,8 +21,11 @@ services:
   # agents on another host, with --router-address 0.0.0.0).
   router:
     image: convoy-coordinator:latest
+    user: "${CONVOY_SERVICE_USER}"
     environment:
       CONVOY_ARGS: ${CONVOY_ROUTER_ARGS}
+    volumes:
+      - "${CONVOY_TLS_ROUTER}:/tls:ro"
     ports:
       - "${CONVOY_ROUTER_ADDRESS}:${CONVOY_ROUTER_PORT}:7447"
     restart: "no"
@@ -31,6 +37,8 @@ services:
     image: convoy-bridge:latest
     environment:
       CONVOY_ARGS: ${CONVOY_BRIDGE_ARGS}
+    volumes:
+      - "${CONVOY_TLS_BRIDGE}:/tls:ro"
 
   # The shared memory, its store on a named volume, seeded once from the host's.
   memory:
@@ -41,6 +49,7 @@ services:
     volumes:
       - memory:/store
       - "${CONVOY_MEMORY_SEED}:/seed/memory.redb:ro"
+      - "${CONVOY_TLS_MEMORY}:/tls:ro"
 
   # `convoy run --deployed`: starts nothing, waits for the fleet on the bus, records
   # the run into the bind-mounted results folder (as the invoking user).
@@ -53,9 +62,11 @@ services:
     volumes:
       - "${CONVOY_OUT}:/results"
       - "${CONVOY_REPLAY}:/inputs/replay.jsonl:ro"
+      - "${CONVOY_TLS_COORDINATOR}:/tls:ro"
 
   # One CAV per replica (`--scale agent=N`): identical replicas, each claiming a free
-  # CAV id of the run from the bridge. A model endpoint on the host is reachable as
+  # CAV id of the run from the bridge (on a secure fleet with the enrolment
+  # certificate, answered with the vehicle's, with which it reconnects). A model endpoint on the host is reachable as
   # host.docker.internal.
   agent:
     <<: *process
@@ -67,6 +78,7 @@ services:
       - "host.docker.internal:host-gateway"
     volumes:
       - "${CONVOY_REPLAY}:/inputs/replay.jsonl:ro"
+      - "${CONVOY_TLS_AGENT}:/tls:ro"
 
 volumes:
   memory:

@@ -1,10 +1,11 @@
 //! The agent's Zenoh adapter: its perception, every V2V key, control and liveliness
 //! feed one inbox; beacon, command and readiness publishers.
 
+use convoy_node::subscribe::{subscribe, subscribe_opened, Counters};
 use convoy_node::{bus, sign::Signing, BusConfig, BusError, Inbox, Malformed};
 use convoy_proto::{
-    caps, decode_within, encode, keys, Claim, ClaimReply, Command, Control, Fleet, Perception,
-    Ready, RunId, V2v, VehicleId,
+    caps, decode_within, encode, keys, Claim, ClaimReply, Command, Control, Credentials, Fleet,
+    Perception, Ready, RunId, V2v, VehicleId,
 };
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -71,7 +72,8 @@ pub fn connect(config: &BusConfig) -> Result<Session, BusError> {
 /// How a claim ended.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum ClaimOutcome {
-    Granted(VehicleId),
+    /// The id, and its certificate and key when the bridge enrols (a secure fleet).
+    Granted(VehicleId, Option<Credentials>),
     /// Every CAV of the run is held.
     NoneLeft(Vec<VehicleId>),
     /// No bridge answered in time.
@@ -122,7 +124,11 @@ pub fn claim(
                         said_wait = true;
                     }
                 }
-                Ok(ClaimReply::Granted(id)) => return Ok(ClaimOutcome::Granted(id)),
+                Ok(ClaimReply::Granted(id)) => return Ok(ClaimOutcome::Granted(id, None)),
+                Ok(ClaimReply::Enrolled {
+                    vehicle,
+                    credentials,
+                }) => return Ok(ClaimOutcome::Granted(vehicle, Some(credentials))),
                 Ok(ClaimReply::NoneLeft { cavs }) => return Ok(ClaimOutcome::NoneLeft(cavs)),
                 Err(e) => tracing::warn!(%e, "malformed claim reply"),
             }
@@ -146,38 +152,32 @@ impl AgentBus {
         let samples = Arc::new(AtomicU64::new(0));
         let mut subs = Vec::new();
 
-        let (tx, bad, n) = (inbox.sender(), malformed.clone(), samples.clone());
-        subs.push(
-            session
-                .declare_subscriber(keys::perception(run, id))
-                .callback(move |s| {
-                    n.fetch_add(1, Ordering::Relaxed);
-                    match decode_within::<Perception>(&s.payload().to_bytes(), caps::PERCEPTION) {
-                        Ok(p) => {
-                            let _ = tx.send(Event::Perception(Box::new(p)));
-                        }
-                        Err(e) => bad.count(s.key_expr().as_str(), &e),
-                    }
-                })
-                .wait()
-                .map_err(zerr)?,
-        );
-        let (tx, bad, n) = (inbox.sender(), malformed.clone(), samples.clone());
-        subs.push(
-            session
-                .declare_subscriber(keys::control(run))
-                .callback(move |s| {
-                    n.fetch_add(1, Ordering::Relaxed);
-                    match decode_within::<Control>(&s.payload().to_bytes(), caps::CONTROL) {
-                        Ok(c) => {
-                            let _ = tx.send(Event::Control(c));
-                        }
-                        Err(e) => bad.count(s.key_expr().as_str(), &e),
-                    }
-                })
-                .wait()
-                .map_err(zerr)?,
-        );
+        let counters = Counters {
+            malformed: malformed.clone(),
+            samples: Some(samples.clone()),
+        };
+        let tx = inbox.sender();
+        subs.push(subscribe(
+            &session,
+            keys::perception(run, id),
+            caps::PERCEPTION,
+            &counters,
+            move |_, p: Perception| {
+                let _ = tx.send(Event::Perception(Box::new(p)));
+                Ok(())
+            },
+        )?);
+        let tx = inbox.sender();
+        subs.push(subscribe(
+            &session,
+            keys::control(run),
+            caps::CONTROL,
+            &counters,
+            move |_, c: Control| {
+                let _ = tx.send(Event::Control(c));
+                Ok(())
+            },
+        )?);
         let tx = inbox.sender();
         subs.push(
             session
@@ -341,58 +341,46 @@ impl AgentBus {
             if self.cells.contains_key(&cell) {
                 continue;
             }
-            let (tx, bad, me, n, signing) = (
-                self.v2v_tx.clone(),
-                self.malformed.clone(),
-                self.id.clone(),
-                self.samples.clone(),
-                self.signing.clone(),
-            );
-            let sub = self
-                .session
-                .declare_subscriber(keys::beacons_in(&self.run, cell))
-                .callback(move |s| {
-                    n.fetch_add(1, Ordering::Relaxed);
-                    let key = s.key_expr().as_str();
-                    let Some(sender) = keys::vehicle_of(key) else {
-                        bad.count(key, &"not a vehicle's key");
-                        return;
-                    };
-                    if sender == me {
-                        return;
+            let (tx, me, signing) = (self.v2v_tx.clone(), self.id.clone(), self.signing.clone());
+            let counters = Counters {
+                malformed: self.malformed.clone(),
+                samples: Some(self.samples.clone()),
+            };
+            // The sender is the key's last chunk; a signed beacon is its message and
+            // the signature after it, checked before the message is decoded.
+            let open = move |key: &str, payload: &[u8]| {
+                let sender = keys::vehicle_of(key).ok_or("not a vehicle's key")?;
+                if sender == me {
+                    return Ok(None);
+                }
+                match &signing {
+                    None if payload.len() > caps::BEACON => {
+                        Err(format!("a {} B beacon", payload.len()))
                     }
-                    let payload = s.payload().to_bytes();
-                    if payload.len() > caps::BEACON + convoy_node::sign::SIGNATURE_LEN {
-                        bad.count(key, &format!("a {} B beacon", payload.len()));
-                        return;
-                    }
-                    let message = match &signing {
-                        None => &payload[..],
-                        Some(signing) => match signing.open(&sender, &payload) {
-                            Ok(message) => message,
-                            Err(reason) => {
-                                bad.count(key, &reason);
-                                return;
-                            }
-                        },
-                    };
-                    match decode_within::<V2v>(message, caps::BEACON) {
-                        Ok(v) => {
-                            let from = match &v {
-                                V2v::Hello(id) => id,
-                                V2v::Beacon(b) => &b.id,
-                            };
-                            if *from == sender {
-                                let _ = tx.send(Event::V2v(v));
-                            } else {
-                                bad.count(key, &format!("{from} speaking on {sender}'s key"));
-                            }
-                        }
-                        Err(e) => bad.count(key, &e),
-                    }
-                })
-                .wait()
-                .map_err(zerr)?;
+                    None => Ok(Some(payload.len())),
+                    Some(signing) => signing.open(&sender, payload).map(|m| Some(m.len())),
+                }
+            };
+            let deliver = move |key: &str, v: V2v| {
+                let sender = keys::vehicle_of(key).ok_or("not a vehicle's key")?;
+                let from = match &v {
+                    V2v::Hello(id) => id,
+                    V2v::Beacon(b) => &b.id,
+                };
+                if *from != sender {
+                    return Err(format!("{from} speaking on {sender}'s key"));
+                }
+                let _ = tx.send(Event::V2v(v));
+                Ok(())
+            };
+            let sub = subscribe_opened(
+                &self.session,
+                keys::beacons_in(&self.run, cell),
+                caps::BEACON + convoy_node::sign::SIGNATURE_LEN,
+                &counters,
+                open,
+                deliver,
+            )?;
             self.cells.insert(cell, sub);
         }
         Ok(())

@@ -179,26 +179,45 @@ fn real_main() -> anyhow::Result<()> {
                 .ok()
         })
         .collect();
-    anyhow::ensure!(
-        args.id.is_some() || args.bus.tls_dir.is_none() || args.bus.tls_name.is_some(),
-        "--claim with --tls-dir needs --tls-name: a replica has no vehicle id (nor its certificate) before it claims one"
-    );
-    let session = bus::connect(
-        &args
-            .bus
-            .config(args.id.as_ref().map_or("agent", VehicleId::as_str))?,
+    // A replica claiming its id over a secure bus starts with the run's enrolment
+    // certificate (unless --tls-name names another), which may only claim.
+    let bus_config = args.bus.config(
+        args.id
+            .as_ref()
+            .map_or(convoy_node::acl::ENROL, VehicleId::as_str),
     )?;
+    let mut session = bus::connect(&bus_config)?;
     let id = match args.id {
         Some(id) => id,
         None => {
             let claimant = bus::claimant();
             match bus::claim(&session, &run, &claimant, fleet_timeout)? {
-                ClaimOutcome::Granted(id) => {
+                ClaimOutcome::Granted(id, Some(credentials)) => {
+                    let dir = args
+                        .bus
+                        .tls_dir
+                        .as_deref()
+                        .context("the bridge enrolled this replica, but it has no --tls-dir to trust the run's CA from")?;
+                    tracing::info!(vehicle = %id, %claimant, "claimed and enrolled: reconnecting with the vehicle's certificate");
+                    let _ = zenoh::Wait::wait(session.close());
+                    let enrolled = convoy_node::BusConfig {
+                        tls: Some(convoy_node::pki::Identity::enrolled(dir, &credentials)),
+                        ..bus_config
+                    };
+                    session = bus::connect(&enrolled)?;
+                    id
+                }
+                ClaimOutcome::Granted(id, None) => {
                     tracing::info!(vehicle = %id, %claimant, "claimed");
-                    if let Some(name) = &args.bus.tls_name {
+                    if args.bus.tls_dir.is_some() {
+                        let name = args
+                            .bus
+                            .tls_name
+                            .as_deref()
+                            .unwrap_or(convoy_node::acl::ENROL);
                         anyhow::ensure!(
                             name == id.as_str(),
-                            "claimed {id}, but this replica's certificate is {name}'s (--tls-name): the bus would refuse every message it sends as {id}"
+                            "claimed {id} without its certificate (the bridge does not enrol: --enrol), and this replica's is {name}'s (--tls-name): the bus would refuse every message it sends as {id}"
                         );
                     }
                     id

@@ -14,10 +14,11 @@ use convoy_config::{GraphTerm, PlannerSwitch, Profile};
 use convoy_memory_client::MemoryClient;
 use convoy_node::pki::{self, RunCa};
 use convoy_node::{bus, BusConfig, Inbox, Malformed, Shutdown};
-use convoy_proto::{caps, decode_within, encode, keys, Control, RunId, StepReport, Verdict};
+use convoy_proto::{caps, encode, keys, Control, RunId, StepReport, Verdict};
 use convoy_scenario::Scenario;
 use convoy_sumo_bridge::locate::SumoBinaries;
 use convoy_sumo_bridge::tasks::task_vehicle;
+use std::os::unix::fs::DirBuilderExt;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 use zenoh::{sample::SampleKind, Wait};
@@ -255,7 +256,8 @@ impl CoordinatorBus {
                             args.extend(["--zenoh-config".to_owned(), file.display().to_string()]);
                         }
                         if let Some(ca) = ca {
-                            args.extend(["--tls-dir".to_owned(), ca.dir().display().to_string()]);
+                            let share = share_of(ca.dir(), "router");
+                            args.extend(["--tls-dir".to_owned(), share.display().to_string()]);
                         }
                         let exe = std::env::current_exe()
                             .context("cannot find the running executable")?;
@@ -305,20 +307,21 @@ impl CoordinatorBus {
     }
 
     fn subscribe_reports(&mut self, run: &RunId) -> Result<()> {
-        let (tx, bad) = (self.inbox.sender(), self.malformed.clone());
-        let reports = self
-            .session
-            .declare_subscriber(keys::report(run))
-            .callback(move |s| {
-                match decode_within::<StepReport>(&s.payload().to_bytes(), caps::REPORT) {
-                    Ok(r) => {
-                        let _ = tx.send(Event::Report(Box::new(r)));
-                    }
-                    Err(e) => bad.count(s.key_expr().as_str(), &e),
-                }
-            })
-            .wait()
-            .map_err(zerr)?;
+        let tx = self.inbox.sender();
+        let counters = convoy_node::subscribe::Counters {
+            malformed: self.malformed.clone(),
+            samples: None,
+        };
+        let reports = convoy_node::subscribe::subscribe(
+            &self.session,
+            keys::report(run),
+            caps::REPORT,
+            &counters,
+            move |_, r: StepReport| {
+                let _ = tx.send(Event::Report(Box::new(r)));
+                Ok(())
+            },
+        )?;
         self._subscribers.push(reports);
         Ok(())
     }
@@ -524,8 +527,7 @@ fn spawn_local(
 ) -> Result<()> {
     let bins = fleet::bin_dir()?;
     let logs = opts.out.join("logs");
-    let common = common_args(opts, join);
-    let mut bridge_args = common.clone();
+    let mut bridge_args = common_args(opts, join, Some("bridge"));
     bridge_args.extend([
         "--scenario".to_owned(),
         scenario.display().to_string(),
@@ -538,13 +540,13 @@ fn spawn_local(
     fleet.spawn("bridge", &bins.join("convoy-bridge"), &bridge_args, &logs)?;
     // Every agent's flags but its id, for one started again by hand:
     // `CONVOY_ARGS="$(cat DIR/agent-args.json)" convoy-agent --id veh3`.
-    let mut shared = common.clone();
+    let mut shared = common_args(opts, join, None);
     shared.extend(opts.agent_args());
     let file = opts.out.join("agent-args.json");
     std::fs::write(&file, convoy_node::args::to_env(&shared) + "\n")
         .with_context(|| format!("cannot write {}", file.display()))?;
     for id in opts.scenario.convoy.ids() {
-        let mut args = common.clone();
+        let mut args = common_args(opts, join, Some(id.as_str()));
         args.extend(["--id".to_owned(), id.to_string()]);
         args.extend(opts.agent_args());
         fleet.spawn(id.as_str(), &bins.join("convoy-agent"), &args, &logs)?;
@@ -567,19 +569,49 @@ fn run_ca(opts: &EpisodeOptions, topology: Topology) -> Result<RunCa> {
         names.push("router");
     }
     let ids = opts.scenario.convoy.ids();
-    for name in names.into_iter().chain(ids.iter().map(|id| id.as_str())) {
+    for name in names
+        .iter()
+        .copied()
+        .chain(ids.iter().map(|id| id.as_str()))
+    {
         ca.issue(name)?;
     }
     ca.write_policy(&convoy_node::acl::policy(&opts.run_id, &ids))?;
     if opts.sign_beacons {
         convoy_node::sign::generate(ca.dir(), &ids)?;
     }
+    // Each child process gets a share of its own: the public files and its own keys,
+    // none of the others' ([`share_of`]).
+    let shares = ca.dir().join(SHARES);
+    std::fs::DirBuilder::new()
+        .mode(0o700)
+        .create(&shares)
+        .with_context(|| format!("cannot create {}", shares.display()))?;
+    for name in names
+        .iter()
+        .copied()
+        .chain(ids.iter().map(|id| id.as_str()))
+    {
+        if name != COORDINATOR {
+            ca.export(&[name], &shares.join(name))?;
+        }
+    }
     Ok(ca)
 }
 
+/// The subfolder of a local run's certificate folder with one share per child process.
+const SHARES: &str = "by-process";
+
+/// Process `name`'s own certificate folder in the run's folder `dir` (made by
+/// [`run_ca`]).
+fn share_of(dir: &Path, name: &str) -> PathBuf {
+    dir.join(SHARES).join(name)
+}
+
 /// `--run`, the bus (`--connect` to the coordinator, the configuration file and the
-/// certificate folder if any).
-fn common_args(opts: &EpisodeOptions, join: &Joining) -> Vec<String> {
+/// certificate folder if any: process `name`'s own share, or with `None` the run's
+/// whole folder, for a process started by hand with `--tls-name`).
+fn common_args(opts: &EpisodeOptions, join: &Joining, name: Option<&str>) -> Vec<String> {
     let mut common = vec![
         "--run".to_owned(),
         opts.run_id.to_string(),
@@ -587,6 +619,10 @@ fn common_args(opts: &EpisodeOptions, join: &Joining) -> Vec<String> {
         join.endpoint.clone(),
     ];
     if let Some(dir) = &join.tls_dir {
+        let dir = match name {
+            Some(name) => share_of(dir, name),
+            None => dir.clone(),
+        };
         common.extend(["--tls-dir".to_owned(), dir.display().to_string()]);
     }
     if let FleetMode::Local {
@@ -809,7 +845,7 @@ fn spawn_memory(
     if let Some(dir) = plan.store.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
-    let mut args = common_args(opts, join);
+    let mut args = common_args(opts, join, Some("memory"));
     args.extend([
         "--store".to_owned(),
         std::path::absolute(&plan.store)?.display().to_string(),

@@ -106,6 +106,10 @@ enum MemoryCmd {
         /// The `sumo` binary (default: $SUMO_HOME/bin/sumo).
         #[arg(long, env = "CONVOY_SUMO")]
         sumo: Option<PathBuf>,
+        /// Run the seeding episodes on the plain TCP bus, without certificates (a local
+        /// run's default is mutual TLS with access control).
+        #[arg(long)]
+        insecure: bool,
     },
 }
 
@@ -385,14 +389,18 @@ fn real_main() -> Result<std::process::ExitCode> {
                     if_empty,
                     out,
                     sumo,
+                    insecure,
                 },
         } => seed(
             &memory,
-            episodes,
-            env_vehicles,
-            if_empty,
-            out,
-            sumo,
+            Seeding {
+                episodes,
+                env_vehicles,
+                if_empty,
+                out,
+                sumo,
+                secure: !insecure,
+            },
             &shutdown,
         ),
         Cmd::Fleet {
@@ -405,16 +413,26 @@ fn real_main() -> Result<std::process::ExitCode> {
     }
 }
 
-/// `convoy memory seed`.
-fn seed(
-    margs: &MemoryArgs,
+/// The flags of `convoy memory seed` beside the memory's.
+struct Seeding {
     episodes: u32,
     env_vehicles: u32,
     if_empty: bool,
     out: Option<PathBuf>,
     sumo: Option<PathBuf>,
-    shutdown: &Shutdown,
-) -> Result<std::process::ExitCode> {
+    secure: bool,
+}
+
+/// `convoy memory seed`.
+fn seed(margs: &MemoryArgs, s: Seeding, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
+    let Seeding {
+        episodes,
+        env_vehicles,
+        if_empty,
+        out,
+        sumo,
+        secure,
+    } = s;
     let path = margs.store();
     if if_empty {
         if let Some(n) = memory::stored_experiences(&path)?.filter(|n| *n > 0) {
@@ -452,6 +470,7 @@ fn seed(
                 sumo: sumo.clone(),
                 memory: Some(plan.clone()),
                 episode: seed,
+                secure,
                 ..EpisodeOptions::local(
                     sc,
                     "rules",

@@ -23,7 +23,10 @@
 //! - the coordinator: put `control`; query the memory (adds, counts, retrievals) and
 //!   `fleet`; hear the step reports; hold its token;
 //! - the memory service: declare and answer its three queryables; hold its token;
-//! - every subject: watch and query the run's liveliness tokens.
+//! - a fleet's observer (`convoy fleet up` on the host): hear the step reports, query
+//!   `fleet`;
+//! - a fleet's enrolment certificate ([`ENROL`]): query `claim`, and nothing else;
+//! - every subject but the enrolment's: watch and query the run's liveliness tokens.
 
 use convoy_proto::{keys, RunId, VehicleId};
 use serde_json::{json, Value};
@@ -43,6 +46,14 @@ const ALL_MESSAGES: [&str; 9] = [
     "declare_liveliness_subscriber",
     "liveliness_query",
 ];
+
+/// The common name of a fleet's enrolment certificate: every agent replica starts
+/// with it, and it may only claim a vehicle (the answer carries that vehicle's
+/// certificate).
+pub const ENROL: &str = "enrol";
+
+/// The common name of the certificate `convoy fleet up` follows its fleet with.
+pub const OBSERVER: &str = "observer";
 
 /// The run's access control (Zenoh's `access_control` section) for the vehicles
 /// `vehicles`, the bridge, the coordinator, the memory service and a router.
@@ -169,6 +180,24 @@ pub fn policy(run: &RunId, vehicles: &[VehicleId]) -> Value {
         ),
     ];
     roles.push(("memory".to_owned(), memory));
+    // Watching a fleet from its host (`convoy fleet up`): the reports and the claims.
+    roles.push((
+        OBSERVER.to_owned(),
+        vec![
+            rule(
+                "observer-hears",
+                &["declare_subscriber"],
+                vec![keys::report(run)],
+            ),
+            rule("observer-asks", &["query"], vec![keys::fleet(run)]),
+            alive.clone(),
+        ],
+    ));
+    // A fleet replica before it has a vehicle: it may ask for one, nothing else.
+    roles.push((
+        ENROL.to_owned(),
+        vec![rule("enrol-claims", &["query"], vec![keys::claim(run)])],
+    ));
     roles.push((
         "router".to_owned(),
         vec![rule(
@@ -185,7 +214,9 @@ pub fn policy(run: &RunId, vehicles: &[VehicleId]) -> Value {
         "key_exprs": [keys::everything(run)],
     }));
     for (name, mut granted) in roles {
-        granted.push(alive.clone());
+        if name != ENROL && !granted.contains(&alive) {
+            granted.push(alive.clone());
+        }
         granted.push("anyone-receives".to_owned());
         subjects.push(json!({ "id": name, "cert_common_names": [name] }));
         policies.push(json!({ "id": name, "rules": granted, "subjects": [name] }));
@@ -215,7 +246,16 @@ mod tests {
                 .filter_map(|r| r["id"].as_str().map(str::to_owned))
                 .collect()
         };
-        for name in ["veh1", "veh2", "bridge", "coordinator", "memory", "router"] {
+        for name in [
+            "veh1",
+            "veh2",
+            "bridge",
+            "coordinator",
+            "memory",
+            "router",
+            ENROL,
+            OBSERVER,
+        ] {
             assert!(ids("subjects").contains(&name.to_owned()), "{name}");
             assert!(ids("policies").contains(&name.to_owned()), "{name}");
         }
@@ -245,6 +285,18 @@ mod tests {
             .map(|r| r["id"].clone())
             .collect();
         assert_eq!(control_putters, vec![json!("coordinator-puts")]);
+        // The enrolment certificate may ask for a vehicle and receive the answer only.
+        let enrol = p["policies"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .find(|p| p["id"] == ENROL)
+            .map(|p| p["rules"].clone());
+        assert_eq!(enrol, Some(json!(["enrol-claims", "anyone-receives"])));
+        assert_eq!(
+            rule("enrol-claims")["key_exprs"],
+            json!(["convoy/r1/claim"])
+        );
         // Zenoh takes it as its access_control section, and a session opens with it
         // (where Zenoh checks the rules, subjects and policies against each other).
         let mut config = zenoh::Config::default();

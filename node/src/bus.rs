@@ -6,7 +6,7 @@
 //! mutual TLS: a process listens on `tls/…` only, accepts links only from certificates
 //! of its run's CA, and shows its own on every link it opens.
 
-use crate::pki::Identity;
+use crate::pki::{Identity, Pem};
 use std::path::{Path, PathBuf};
 use zenoh::{qos::CongestionControl, Session, Wait};
 
@@ -124,7 +124,10 @@ impl BusArgs {
 /// would only say that a link failed).
 pub fn identity(dir: &Path, name: &str) -> Result<Identity> {
     let id = Identity::in_dir(dir, name).map_err(|e| BusError::Config(e.to_string()))?;
-    for file in [&id.ca, &id.cert, &id.key] {
+    for file in [Some(id.ca.as_path()), id.cert.file(), id.key.file()]
+        .into_iter()
+        .flatten()
+    {
         std::fs::File::open(file).map_err(|e| {
             BusError::Config(format!("--tls-dir: cannot read {}: {e}", file.display()))
         })?;
@@ -221,18 +224,29 @@ impl BusConfig {
             }
         };
         if let Some(id) = &self.tls {
-            for (key, file) in [
-                ("root_ca_certificate", &id.ca),
+            set(
+                &mut config,
+                "transport/link/tls/root_ca_certificate",
+                json_string(&id.ca.display().to_string()),
+            )?;
+            for (key, pem) in [
                 ("listen_certificate", &id.cert),
                 ("listen_private_key", &id.key),
                 ("connect_certificate", &id.cert),
                 ("connect_private_key", &id.key),
             ] {
-                set(
-                    &mut config,
-                    &format!("transport/link/tls/{key}"),
-                    json_string(&file.display().to_string()),
-                )?;
+                // A file by its path; PEM text held in memory as Zenoh's `…_base64`.
+                let (key, value) = match pem {
+                    Pem::File(file) => (key.to_owned(), file.display().to_string()),
+                    Pem::Text(text) => {
+                        use base64::Engine;
+                        let b64 = base64::engine::general_purpose::STANDARD.encode(text);
+                        (format!("{key}_base64"), b64)
+                    }
+                };
+                config
+                    .insert_json5(&format!("transport/link/tls/{key}"), &json_string(&value))
+                    .map_err(|e| BusError::Config(format!("transport/link/tls/{key}: {e}")))?;
             }
             if id.acl.is_none() {
                 tracing::warn!(

@@ -28,6 +28,7 @@ pub mod retry;
 pub mod shutdown;
 pub mod sign;
 pub mod stats;
+pub mod subscribe;
 pub mod telemetry;
 
 pub use bus::{BusArgs, BusConfig, BusError};

@@ -51,9 +51,36 @@ pub type Result<T> = std::result::Result<T, PkiError>;
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Identity {
     pub ca: PathBuf,
-    pub cert: PathBuf,
-    pub key: PathBuf,
+    pub cert: Pem,
+    pub key: Pem,
     pub acl: Option<PathBuf>,
+}
+
+/// A certificate or a private key: a file, or PEM text held in memory only (what an
+/// enrolled fleet replica was handed; never written anywhere). `Debug` shows no text.
+#[derive(Clone, PartialEq, Eq)]
+pub enum Pem {
+    File(PathBuf),
+    Text(String),
+}
+
+impl std::fmt::Debug for Pem {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Pem::File(p) => write!(f, "{}", p.display()),
+            Pem::Text(_) => f.write_str("<in memory>"),
+        }
+    }
+}
+
+impl Pem {
+    /// The file, if it is one.
+    pub fn file(&self) -> Option<&Path> {
+        match self {
+            Pem::File(p) => Some(p),
+            Pem::Text(_) => None,
+        }
+    }
 }
 
 impl Identity {
@@ -62,10 +89,21 @@ impl Identity {
         check_name(name)?;
         Ok(Self {
             ca: dir.join(CA_FILE),
-            cert: dir.join(format!("{name}.pem")),
-            key: dir.join(format!("{name}.key")),
+            cert: Pem::File(dir.join(format!("{name}.pem"))),
+            key: Pem::File(dir.join(format!("{name}.key"))),
             acl: Some(dir.join(crate::acl::FILE)).filter(|f| f.exists()),
         })
+    }
+
+    /// The identity an enrolled replica was handed (`credentials`, held in memory), with
+    /// the CA and the access control of the folder `dir` it enrolled from.
+    pub fn enrolled(dir: &Path, credentials: &convoy_proto::Credentials) -> Self {
+        Self {
+            ca: dir.join(CA_FILE),
+            cert: Pem::Text(credentials.cert_pem.clone()),
+            key: Pem::Text(credentials.key_pem.clone()),
+            acl: Some(dir.join(crate::acl::FILE)).filter(|f| f.exists()),
+        }
     }
 }
 
@@ -140,12 +178,28 @@ impl RunCa {
 
     /// Issues `name`'s certificate and key into the folder.
     pub fn issue(&self, name: &str) -> Result<Identity> {
+        self.issue_for(name, &[])
+    }
+
+    /// Issues `name`'s certificate and key into the folder, valid for the TLS names
+    /// `localhost`, 127.0.0.1 and `names` (host names or addresses others dial to reach
+    /// this process: a fleet router's service and container names).
+    pub fn issue_for(&self, name: &str, names: &[String]) -> Result<Identity> {
         let id = Identity::in_dir(&self.dir, name)?;
         let key = KeyPair::generate()?;
         let mut params = CertificateParams::new(vec!["localhost".to_owned()])?;
         params
             .subject_alt_names
             .push(SanType::IpAddress(IpAddr::V4(Ipv4Addr::LOCALHOST)));
+        for n in names {
+            let san = match n.parse::<IpAddr>() {
+                Ok(ip) => SanType::IpAddress(ip),
+                Err(_) => SanType::DnsName(n.as_str().try_into()?),
+            };
+            if !params.subject_alt_names.contains(&san) {
+                params.subject_alt_names.push(san);
+            }
+        }
         params.distinguished_name = rcgen::DistinguishedName::new();
         params.distinguished_name.push(DnType::CommonName, name);
         params.key_usages = vec![KeyUsagePurpose::DigitalSignature];
@@ -155,10 +209,56 @@ impl RunCa {
         ];
         params.use_authority_key_identifier_extension = true;
         let cert = params.signed_by(&key, &self.cert, &self.key)?;
-        write_private(&id.key, key.serialize_pem().as_bytes())?;
-        write_private(&id.cert, cert.pem().as_bytes())?;
+        write_private(
+            &self.dir.join(format!("{name}.key")),
+            key.serialize_pem().as_bytes(),
+        )?;
+        write_private(&self.dir.join(format!("{name}.pem")), cert.pem().as_bytes())?;
         Ok(id)
     }
+
+    /// Copies the CA's certificate, the access control (if written) and the files of
+    /// `names` into a new folder `to` (mode 0700, every file 0600): one process's share
+    /// of the run's certificates, without the others' keys.
+    pub fn export(&self, names: &[&str], to: &Path) -> Result<()> {
+        share(&self.dir, names, to)
+    }
+}
+
+/// Copies the public files of the certificate folder `from` (`ca.pem`, and `acl.json`
+/// and `signers.json` if there) and the files of `names` (`NAME.pem`, `NAME.key`, and
+/// `NAME.sign` if there) into a new folder `to` (mode 0700, every file 0600).
+pub fn share(from: &Path, names: &[&str], to: &Path) -> Result<()> {
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| PkiError::Io { path, source }
+    };
+    for n in names {
+        check_name(n)?;
+    }
+    std::fs::DirBuilder::new()
+        .mode(0o700)
+        .create(to)
+        .map_err(io(to))?;
+    let mut files = vec![CA_FILE.to_owned()];
+    for public in [crate::acl::FILE, crate::sign::SIGNERS_FILE] {
+        if from.join(public).exists() {
+            files.push(public.to_owned());
+        }
+    }
+    for n in names {
+        files.extend([format!("{n}.pem"), format!("{n}.key")]);
+        let sign = format!("{n}.sign");
+        if from.join(&sign).exists() {
+            files.push(sign);
+        }
+    }
+    for f in files {
+        let from = from.join(&f);
+        let bytes = std::fs::read(&from).map_err(io(&from))?;
+        write_private(&to.join(&f), &bytes)?;
+    }
+    Ok(())
 }
 
 impl RunCa {
@@ -213,12 +313,13 @@ mod tests {
         assert_eq!(id, Identity::in_dir(&dir, "veh3").unwrap());
         let mode = |p: &Path| std::fs::metadata(p).unwrap().permissions().mode() & 0o777;
         assert_eq!(mode(&dir), 0o700);
-        for f in [&id.ca, &id.cert, &id.key] {
+        let (cert, key) = (id.cert.file().unwrap(), id.key.file().unwrap());
+        for f in [id.ca.as_path(), cert, key] {
             assert_eq!(mode(f), 0o600, "{}", f.display());
         }
-        let key = std::fs::read_to_string(&id.key).unwrap();
+        let key = std::fs::read_to_string(key).unwrap();
         assert!(key.starts_with("-----BEGIN PRIVATE KEY-----"));
-        assert!(std::fs::read_to_string(&id.cert)
+        assert!(std::fs::read_to_string(cert)
             .unwrap()
             .starts_with("-----BEGIN CERTIFICATE-----"));
         // The CA's key is never written.
@@ -230,6 +331,34 @@ mod tests {
         assert!(RunCa::create(&dir, "pki-unit").is_err());
         drop(ca);
         assert!(!dir.exists());
+    }
+
+    #[test]
+    fn a_share_holds_the_ca_and_its_own_files_only() {
+        let dir = run_dir("pki-share");
+        let ca = RunCa::create(&dir, "pki-share").unwrap();
+        ca.issue_for("router", &["router".to_owned(), "10.1.2.3".to_owned()])
+            .unwrap();
+        ca.issue("veh1").unwrap();
+        ca.write_policy(&serde_json::json!({"enabled": true}))
+            .unwrap();
+        let share = dir.with_extension("share");
+        ca.export(&["router"], &share).unwrap();
+        let mut names: Vec<String> = std::fs::read_dir(&share)
+            .unwrap()
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .collect();
+        names.sort();
+        assert_eq!(names, ["acl.json", "ca.pem", "router.key", "router.pem"]);
+        let mode = |p: &Path| std::fs::metadata(p).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode(&share), 0o700);
+        assert_eq!(mode(&share.join("router.key")), 0o600);
+        // A share is made once; a name outside the alphabet is refused.
+        assert!(ca.export(&["router"], &share).is_err());
+        assert!(ca.export(&["../veh1"], &dir.with_extension("bad")).is_err());
+        assert!(!dir.with_extension("bad").exists());
+        std::fs::remove_dir_all(&share).unwrap();
     }
 
     #[test]

@@ -50,7 +50,8 @@ pub mod caps {
     const KIB: usize = 1024;
     pub const BEACON: usize = 4 * KIB;
     pub const CONTROL: usize = 4 * KIB;
-    pub const CLAIM: usize = 4 * KIB;
+    /// A claim's answer may carry a certificate and its key (an enrolment).
+    pub const CLAIM: usize = 16 * KIB;
     pub const PERCEPTION: usize = 256 * KIB;
     pub const READY: usize = 256 * KIB;
     pub const FLEET: usize = 1024 * KIB;

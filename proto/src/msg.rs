@@ -591,6 +591,30 @@ pub enum ClaimReply {
     Wait(String),
     /// Every CAV of the run is held.
     NoneLeft { cavs: Vec<VehicleId> },
+    /// Granted, with the vehicle's certificate and key (a secure fleet's enrolment): the
+    /// replica asked with the run's enrolment certificate, which may do nothing else, and
+    /// reconnects as `vehicle`.
+    Enrolled {
+        vehicle: VehicleId,
+        credentials: Credentials,
+    },
+}
+
+/// A vehicle's certificate and private key (PEM), signed by the run's CA, handed to the
+/// replica that claimed it. Its `Debug` never shows the key.
+#[derive(Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Credentials {
+    pub cert_pem: String,
+    pub key_pem: String,
+}
+
+impl std::fmt::Debug for Credentials {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Credentials")
+            .field("cert_pem", &format_args!("<{} bytes>", self.cert_pem.len()))
+            .field("key_pem", &format_args!("<redacted>"))
+            .finish()
+    }
 }
 
 #[cfg(test)]
@@ -691,5 +715,25 @@ mod tests {
             off.check_reachable(&beside, 0.025, &reach, &r),
             Err(refusal::OFF_ROAD)
         );
+    }
+
+    #[test]
+    fn an_enrolment_answer_round_trips_and_its_debug_hides_the_key() {
+        let reply = ClaimReply::Enrolled {
+            vehicle: VehicleId::cav(3),
+            credentials: Credentials {
+                cert_pem: "-----BEGIN CERTIFICATE-----".to_owned(),
+                key_pem: "-----BEGIN PRIVATE KEY-----secret".to_owned(),
+            },
+        };
+        let back: ClaimReply =
+            crate::decode_within(&crate::encode(&reply), crate::caps::CLAIM).unwrap();
+        assert_eq!(back, reply);
+        let shown = format!("{reply:?}");
+        assert!(
+            !shown.contains("secret") && !shown.contains("PRIVATE"),
+            "{shown}"
+        );
+        assert!(shown.contains("veh3"), "{shown}");
     }
 }

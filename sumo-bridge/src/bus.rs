@@ -2,12 +2,14 @@
 //! and one inbox fed by the command, readiness, liveliness and control callbacks.
 
 use crate::claims::ClaimBook;
+use convoy_node::subscribe::{subscribe, Counters};
 use convoy_node::{bus, BusConfig, BusError, Inbox, Malformed};
 use convoy_proto::{
-    caps, decode_within, encode, keys, Claim, Command, Control, Fleet, Perception, Ready, RunId,
-    StepReport, VehicleId,
+    caps, decode_within, encode, keys, Claim, ClaimReply, Command, Control, Credentials, Fleet,
+    Perception, Ready, RunId, StepReport, VehicleId,
 };
 use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, PoisonError};
 use std::time::Instant;
 use zenoh::{pubsub::Publisher, sample::SampleKind, Session, Wait};
@@ -38,6 +40,27 @@ pub struct BridgeBus {
     _queryables: Vec<zenoh::query::Queryable<()>>,
 }
 
+/// Every CAV's certificate and key from the enrolment folder `dir`, read once at start
+/// (a missing one is an error now, not a replica that cannot connect later).
+fn load_credentials(
+    dir: &Path,
+    cavs: &[VehicleId],
+) -> Result<BTreeMap<VehicleId, Credentials>, BusError> {
+    let read = |file: PathBuf| {
+        std::fs::read_to_string(&file)
+            .map_err(|e| BusError::Config(format!("--enrol: cannot read {}: {e}", file.display())))
+    };
+    cavs.iter()
+        .map(|id| {
+            let credentials = Credentials {
+                cert_pem: read(dir.join(format!("{id}.pem")))?,
+                key_pem: read(dir.join(format!("{id}.key")))?,
+            };
+            Ok((id.clone(), credentials))
+        })
+        .collect()
+}
+
 /// Answers a query off Zenoh's callback thread: a blocking reply inside the callback
 /// would wait for the very runtime thread it holds (a process has one, `RUNTIME`).
 fn reply_later(q: zenoh::query::Query, key: String, payload: Vec<u8>) {
@@ -66,66 +89,60 @@ impl BridgeBus {
         slots: &[(VehicleId, f64)],
         comm_range: f64,
         convoy_cavs: u32,
+        enrol: Option<&Path>,
     ) -> Result<Self, BusError> {
         let cavs: Vec<VehicleId> = slots.iter().map(|(id, _)| id.clone()).collect();
         let cavs = cavs.as_slice();
+        let credentials = match enrol {
+            Some(dir) => Some(Arc::new(load_credentials(dir, cavs)?)),
+            None => None,
+        };
         let start_x: Vec<f64> = slots.iter().map(|(_, x)| *x).collect();
         let session = config.open()?;
         let inbox = Inbox::new();
         let malformed = Malformed::default();
         let mut subscribers = Vec::new();
 
-        let (tx, bad) = (inbox.sender(), malformed.clone());
-        subscribers.push(
-            session
-                .declare_subscriber(keys::commands(run))
-                .callback(move |s| {
-                    match decode_within::<Command>(&s.payload().to_bytes(), caps::COMMAND) {
-                        Ok(c)
-                            if keys::vehicle_of(s.key_expr().as_str()).as_ref() == Some(&c.id) =>
-                        {
-                            let _ = tx.send(Event::Command(Box::new(c)));
-                        }
-                        Ok(c) => bad.count(
-                            s.key_expr().as_str(),
-                            &format!("command of {} on another vehicle's key", c.id),
-                        ),
-                        Err(e) => bad.count(s.key_expr().as_str(), &e),
-                    }
-                })
-                .wait()
-                .map_err(zerr)?,
-        );
-        let (tx, bad) = (inbox.sender(), malformed.clone());
-        subscribers.push(
-            session
-                .declare_subscriber(keys::readies(run))
-                .callback(move |s| {
-                    match decode_within::<Ready>(&s.payload().to_bytes(), caps::READY) {
-                        Ok(r) => {
-                            let _ = tx.send(Event::Ready(r));
-                        }
-                        Err(e) => bad.count(s.key_expr().as_str(), &e),
-                    }
-                })
-                .wait()
-                .map_err(zerr)?,
-        );
-        let (tx, bad) = (inbox.sender(), malformed.clone());
-        subscribers.push(
-            session
-                .declare_subscriber(keys::control(run))
-                .callback(move |s| {
-                    match decode_within::<Control>(&s.payload().to_bytes(), caps::CONTROL) {
-                        Ok(c) => {
-                            let _ = tx.send(Event::Control(c));
-                        }
-                        Err(e) => bad.count(s.key_expr().as_str(), &e),
-                    }
-                })
-                .wait()
-                .map_err(zerr)?,
-        );
+        let counters = Counters {
+            malformed: malformed.clone(),
+            samples: None,
+        };
+        let tx = inbox.sender();
+        subscribers.push(subscribe(
+            &session,
+            keys::commands(run),
+            caps::COMMAND,
+            &counters,
+            move |key, c: Command| {
+                if keys::vehicle_of(key).as_ref() != Some(&c.id) {
+                    return Err(format!("command of {} on another vehicle's key", c.id));
+                }
+                let _ = tx.send(Event::Command(Box::new(c)));
+                Ok(())
+            },
+        )?);
+        let tx = inbox.sender();
+        subscribers.push(subscribe(
+            &session,
+            keys::readies(run),
+            caps::READY,
+            &counters,
+            move |_, r: Ready| {
+                let _ = tx.send(Event::Ready(r));
+                Ok(())
+            },
+        )?);
+        let tx = inbox.sender();
+        subscribers.push(subscribe(
+            &session,
+            keys::control(run),
+            caps::CONTROL,
+            &counters,
+            move |_, c: Control| {
+                let _ = tx.send(Event::Control(c));
+                Ok(())
+            },
+        )?);
         let claims = Arc::new(Mutex::new(ClaimBook::new(cavs.to_vec())));
         let (tx, book) = (inbox.sender(), claims.clone());
         subscribers.push(
@@ -193,7 +210,19 @@ impl BridgeBus {
                             .lock()
                             .unwrap_or_else(PoisonError::into_inner)
                             .claim(&c.claimant, Instant::now());
+                        // Logged before the credentials join it (their Debug hides the
+                        // key; the log does not need to see them at all).
                         tracing::info!(claimant = %c.claimant, ?reply, "claim");
+                        let reply = match (reply, &credentials) {
+                            (ClaimReply::Granted(vehicle), Some(all)) => match all.get(&vehicle) {
+                                Some(credentials) => ClaimReply::Enrolled {
+                                    vehicle,
+                                    credentials: credentials.clone(),
+                                },
+                                None => ClaimReply::Granted(vehicle),
+                            },
+                            (reply, _) => reply,
+                        };
                         reply_later(q, claim_key.clone(), encode(&reply));
                     }
                     Ok(None) => bad.count(&claim_key, &"a claim without a payload"),

@@ -45,6 +45,9 @@ pub struct BridgeConfig {
     pub realtime: Option<f64>,
     /// Wait for a coordinator to subscribe to the reports, and exit when it is gone.
     pub expect_coordinator: bool,
+    /// Enrolment (a secure fleet): every claim granted is answered with the vehicle's
+    /// certificate and key from this folder (`vehN.pem`, `vehN.key`).
+    pub enrol: Option<PathBuf>,
 }
 
 /// Why the bridge stopped.
@@ -109,6 +112,7 @@ pub fn run(cfg: BridgeConfig, shutdown: Shutdown) -> Result<Vec<Verdict>, Bridge
         &slots,
         cfg.scenario.run.comm_range,
         cfg.scenario.convoy.cavs,
+        cfg.enrol.as_deref(),
     )?;
     let mut bridge = Bridge {
         cfg,

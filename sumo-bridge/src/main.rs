@@ -48,6 +48,11 @@ struct Args {
     /// Do not wait for a coordinator.
     #[arg(long)]
     standalone: bool,
+    /// Enrol the fleet's replicas: answer each claim granted with the vehicle's
+    /// certificate and key, from --tls-dir (which then holds every CAV's; a secure
+    /// compose fleet's bridge).
+    #[arg(long, requires = "tls_dir")]
+    enrol: bool,
 }
 
 fn secs(name: &str, s: f64) -> anyhow::Result<Duration> {
@@ -95,6 +100,7 @@ fn real_main() -> anyhow::Result<()> {
             f => f,
         },
         expect_coordinator: !args.standalone,
+        enrol: args.enrol.then(|| args.bus.tls_dir.clone()).flatten(),
     };
     let shutdown = Shutdown::on_signals().context("cannot install signal handlers")?;
     let verdicts = convoy_sumo_bridge::run(config, shutdown)?;

@@ -140,19 +140,126 @@ const EPISODE: [&str; 8] = [
     "1",
 ];
 
+/// What a stranger and a holder of the fleet's enrolment certificate got from a
+/// running secure fleet, beside what its observer heard (the control).
+#[derive(Debug, Default)]
+struct Probed {
+    plain_link: bool,
+    enrol_heard: usize,
+    observer_reports: usize,
+}
+
+/// Probes a secure fleet from the host while it runs: a client without a certificate
+/// dials the router's published port; one with the enrolment certificate (every
+/// replica's, before it claims) subscribes to all of the run's keys and puts a real
+/// `Control::Shutdown`; one with the observer's certificate hears the reports.
+fn probe_fleet(out: &Path) -> Result<Probed> {
+    use convoy_node::{pki::Identity, BusConfig};
+    use zenoh::Wait;
+    let z = |e: zenoh::Error| anyhow::anyhow!("zenoh: {e}");
+    let (run, endpoint) = poll(Duration::from_secs(60), "the fleet's bus.json", || {
+        bus_of(out)
+    })?;
+    let tls = tls_dir_of(out).context("a secure fleet's bus.json names its certificates")?;
+    let client = |tls: Option<Identity>, endpoint: &str| -> zenoh::Result<zenoh::Session> {
+        let mut z = BusConfig {
+            mode: Some("client".to_owned()),
+            connect: vec![endpoint.to_owned()],
+            tls,
+            ..BusConfig::default()
+        }
+        .zenoh()
+        .map_err(|e| e.to_string())?;
+        z.insert_json5("connect/timeout_ms", "2000")?;
+        zenoh::open(z).wait()
+    };
+    let observer = Identity::in_dir(&tls.join("observer"), "observer")?;
+    let watch = poll(Duration::from_secs(60), "the router's TLS port", || {
+        client(Some(observer.clone()), &endpoint).ok()
+    })?;
+    let mut probed = Probed {
+        plain_link: client(None, &endpoint.replacen("tls/", "tcp/", 1)).is_ok(),
+        ..Probed::default()
+    };
+    let reports = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let heard = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let r = reports.clone();
+    let _reports = watch
+        .declare_subscriber(format!("convoy/{run}/report"))
+        .callback(move |_| {
+            r.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        })
+        .wait()
+        .map_err(z)?;
+    // The attack starts once the run steps, and the observer goes on counting.
+    poll(Duration::from_secs(120), "the fleet's first report", || {
+        (reports.load(std::sync::atomic::Ordering::SeqCst) > 0).then_some(())
+    })?;
+    reports.store(0, std::sync::atomic::Ordering::SeqCst);
+    // One session listens, another puts (a session hears its own puts locally).
+    let enrol = Identity::in_dir(&tls.join("agent"), "enrol")?;
+    let listener = client(Some(enrol.clone()), &endpoint).map_err(z)?;
+    let enrol = client(Some(enrol), &endpoint).map_err(z)?;
+    let h = heard.clone();
+    let _all = listener
+        .declare_subscriber(format!("convoy/{run}/**"))
+        .callback(move |_| {
+            h.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        })
+        .wait()
+        .map_err(z)?;
+    let shutdown = convoy_proto::encode(&convoy_proto::Control::Shutdown);
+    for _ in 0..30 {
+        let _ = enrol
+            .put(format!("convoy/{run}/control"), shutdown.clone())
+            .wait();
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    probed.enrol_heard = heard.load(std::sync::atomic::Ordering::SeqCst);
+    probed.observer_reports = reports.load(std::sync::atomic::Ordering::SeqCst);
+    let _ = enrol.close().wait();
+    let _ = listener.close().wait();
+    let _ = watch.close().wait();
+    Ok(probed)
+}
+
 /// The fleet runs the same lockstep episode as `convoy run`: the same `steps.csv`, a
 /// container per CAV, each claimed once, the results of a run, nothing left running.
+/// It is secure by default: no link without a certificate of the run, and the
+/// enrolment certificate every replica starts with hears nothing and its `Shutdown`
+/// stops nothing (the run ends `success`, its `steps.csv` the local run's).
 #[test]
 fn the_fleet_runs_the_episode_convoy_run_runs() -> Result<()> {
     let _one = fleet_lock()?;
     let project = name("same");
     let (fleet_out, local_out) = (temp_dir("fleet-same"), temp_dir("fleet-same-local"));
     let child = fleet_cmd(&EPISODE, &fleet_out, &project)?.spawn()?;
+    let probed = probe_fleet(&fleet_out);
     let (code, stdout, stderr) = wait_with_timeout(child, Duration::from_secs(300))?;
     let left = leftovers(&project);
     assert_eq!(code, 0, "{stdout}\n{stderr}");
     assert!(stdout.contains("verdict: success"), "{stdout}");
     assert!(left.is_empty(), "left behind: {left:?}");
+    let probed = probed?;
+    assert!(
+        !probed.plain_link,
+        "a client without a certificate reached the router"
+    );
+    assert_eq!(
+        probed.enrol_heard, 0,
+        "the enrolment certificate heard the run"
+    );
+    assert!(
+        probed.observer_reports > 0,
+        "the observer heard no report during the attack: the probe saw no running fleet"
+    );
+    assert_eq!(summary(&fleet_out)?["security"], "mtls");
+    let tls = tls_dir_of(&fleet_out).context("bus.json names the certificates")?;
+    assert!(
+        !tls.exists(),
+        "the fleet's certificates outlived it: {}",
+        tls.display()
+    );
     let c = containers(&fleet_out)?;
     let mut vehicles: Vec<String> = c
         .iter()
@@ -221,7 +328,13 @@ fn a_fleet_split_over_two_networks_runs_the_same_episode() -> Result<()> {
     poll(Duration::from_secs(60), "the core's network", || {
         docker(&["network", "inspect", &network]).ok()
     })?;
-    let router = format!("tcp/{core}_router_1:7447");
+    // The core's certificates for the agents' side: its `edge` share, named by the
+    // core's bus.json (written before its containers start).
+    let certs = tls_dir_of(&core_out)
+        .context("the secure core's bus.json names its certificates")?
+        .join("edge");
+    let certs = certs.display().to_string();
+    let router = format!("tls/{core}_router_1:7447");
     let mut edge_args = EPISODE.to_vec();
     edge_args.extend([
         "--run",
@@ -232,6 +345,8 @@ fn a_fleet_split_over_two_networks_runs_the_same_episode() -> Result<()> {
         &network,
         "--router-connect",
         &router,
+        "--certs",
+        &certs,
     ]);
     let edge_child = fleet_cmd(&edge_args, &edge_out, &edge)?.spawn()?;
     let (code, stdout, stderr) = wait_with_timeout(core_child, Duration::from_secs(300))?;
@@ -241,7 +356,10 @@ fn a_fleet_split_over_two_networks_runs_the_same_episode() -> Result<()> {
         .into_iter()
         .chain(leftovers(&core))
         .collect();
-    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    assert_eq!(
+        code, 0,
+        "{stdout}\n{stderr}\nthe agents' side:\n{edge_stdout}\n{edge_stderr}"
+    );
     assert_eq!(edge_code, 0, "{edge_stdout}\n{edge_stderr}");
     assert!(stdout.contains("verdict: success"), "{stdout}");
     assert!(left.is_empty(), "left behind: {left:?}");
@@ -331,7 +449,11 @@ fn a_killed_agent_container_degrades_the_run_and_rejoins_when_restarted() -> Res
     );
     // The restarted container claimed veh3 again: its log shows two claims of it.
     let log = std::fs::read_to_string(out.join("logs/veh3.log"))?;
-    assert_eq!(log.matches("claimed vehicle=veh3").count(), 2, "{log}");
+    let claims = log
+        .lines()
+        .filter(|l| l.contains("claimed") && l.contains("vehicle=veh3"))
+        .count();
+    assert_eq!(claims, 2, "{log}");
     Ok(())
 }
 
@@ -404,6 +526,31 @@ fn fleet_flags_are_checked_before_anything_starts() -> Result<()> {
     assert_eq!(output.status.code(), Some(2));
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(stderr.contains("--router-connect"), "{stderr}");
+    // A secure fleet's agents need the core's certificates, and link over TLS.
+    for (extra, expect) in [
+        (&["--router-connect", "tls/core:7447"][..], "--certs"),
+        (
+            &[
+                "--router-connect",
+                "tcp/core:7447",
+                "--certs",
+                "/nonexistent",
+            ][..],
+            "tls/HOST:PORT",
+        ),
+    ] {
+        let output = convoy()?
+            .args(["fleet", "up", "--deploy"])
+            .arg(deploy())
+            .args(["--only", "agents", "--run", "r1", "--llm", "rules"])
+            .args(extra)
+            .arg("--out")
+            .arg(&out)
+            .output()?;
+        assert_eq!(output.status.code(), Some(2), "{extra:?}");
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(stderr.contains(expect), "{extra:?}: {stderr}");
+    }
     Ok(())
 }
 

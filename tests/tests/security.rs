@@ -126,6 +126,39 @@ fn no_stranger_opens_a_link_to_a_secure_run() -> anyhow::Result<()> {
         .collect();
     let ports = listeners(&procs);
     assert!(ports.len() >= 10, "listeners of the run: {ports:?}");
+    // Each child holds its own key only: its --tls-dir is its share of the folder.
+    let mut shares = 0;
+    for (pid, _) in &procs {
+        let Ok(cmd) = std::fs::read(format!("/proc/{pid}/cmdline")) else {
+            continue;
+        };
+        let argv: Vec<String> = String::from_utf8_lossy(&cmd)
+            .split('\0')
+            .map(str::to_owned)
+            .collect();
+        let flag = |f: &str| {
+            argv.iter()
+                .position(|a| a == f)
+                .and_then(|i| argv.get(i + 1))
+        };
+        let Some(share) = flag("--tls-dir") else {
+            continue;
+        };
+        let own = match flag("--id") {
+            Some(id) => id.clone(),
+            None if argv[0].ends_with("convoy-bridge") => "bridge".to_owned(),
+            None => continue,
+        };
+        let mut keys: Vec<String> = std::fs::read_dir(share)?
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| n.ends_with(".key"))
+            .collect();
+        keys.sort();
+        assert_eq!(keys, [format!("{own}.key")], "{share} of {own}");
+        shares += 1;
+    }
+    assert_eq!(shares, 9, "the bridge's and eight agents' shares");
 
     let stranger_ca = RunCa::create(&pki::run_dir("stranger"), "stranger")?;
     let stranger = stranger_ca.issue("veh2")?;

@@ -15,6 +15,7 @@
 
 mod docker;
 mod faults;
+mod tls;
 
 use crate::cli::RunArgs;
 use crate::episode::{EpisodeOptions, Progress};
@@ -73,6 +74,15 @@ pub struct FleetUpArgs {
     /// The host port the router is published on (default: a free one).
     #[arg(long)]
     pub router_port: Option<u16>,
+    /// Another name the router's certificate holds (a host name or address others
+    /// dial to reach it, e.g. the core's host in a fleet split over two hosts); it
+    /// always holds `router`, its container's name, localhost and 127.0.0.1.
+    #[arg(long, value_name = "NAME")]
+    pub router_name: Vec<String>,
+    /// The core's certificates for `--only agents` of a secure fleet: the folder
+    /// `convoy fleet up --only core` printed (its `edge` share).
+    #[arg(long, value_name = "DIR")]
+    pub certs: Option<PathBuf>,
     /// The named volume holding the memory store (seeded once, when empty, from the
     /// host's store, which `convoy memory seed --if-empty` fills).
     #[arg(long, default_value = "convoy-memory")]
@@ -114,6 +124,10 @@ const REPLAY: &str = "/inputs/replay.jsonl";
 const STORE: &str = "/store/memory.redb";
 const SEED: &str = "/seed/memory.redb";
 const SUMO_WORK: &str = "/work/sumo";
+/// A service's share of a secure fleet's certificates ([`tls`]).
+const TLS: &str = "/tls";
+/// The router, as its clients dial it on a secure fleet.
+const ROUTER_TLS: &str = "tls/router:7447";
 
 /// The images each part needs.
 fn images(part: Part, memory: bool) -> Vec<&'static str> {
@@ -156,9 +170,18 @@ fn environment(
     opts: &EpisodeOptions,
     out: &Path,
     port: u16,
-    part: Part,
+    tls: Option<&tls::FleetTls>,
+    work: &Path,
 ) -> Result<BTreeMap<String, String>> {
     let run = opts.run_id.to_string();
+    // A secure fleet: every process shows the certificate of its share (`/tls`) on a
+    // TLS link to the router, the router listens on TLS only.
+    let secure: Vec<String> = match tls {
+        Some(_) => ["--tls-dir", TLS, "--connect", ROUTER_TLS]
+            .map(str::to_owned)
+            .to_vec(),
+        None => Vec::new(),
+    };
     let client = |mut v: Vec<String>| {
         let mut c = vec![
             "--run".to_owned(),
@@ -166,6 +189,7 @@ fn environment(
             "--zenoh-config".to_owned(),
             ZENOH_CLIENT.to_owned(),
         ];
+        c.extend(secure.iter().cloned());
         c.append(&mut v);
         c
     };
@@ -174,6 +198,9 @@ fn environment(
         "--zenoh-config".to_owned(),
         ZENOH_ROUTER.to_owned(),
     ];
+    if tls.is_some() {
+        router.extend(["--tls-dir", TLS, "--listen", "tls/0.0.0.0:7447"].map(str::to_owned));
+    }
     if !a.router_connect.is_empty() {
         router.extend(["--connect".to_owned(), a.router_connect.join(",")]);
     }
@@ -185,6 +212,11 @@ fn environment(
         SUMO_WORK.to_owned(),
     ];
     bridge.extend(opts.bridge_args());
+    if tls.is_some() {
+        // The bridge answers each claim with the vehicle's certificate (its share
+        // holds every CAV's): the replicas' enrolment.
+        bridge.push("--enrol".to_owned());
+    }
     let mut agent = opts.agent_args();
     let mut replay = "/dev/null".to_owned();
     if let Some(i) = agent.iter().position(|x| x == "--replay") {
@@ -215,6 +247,7 @@ fn environment(
         "--scenario-toml".to_owned(),
         scenario,
     ];
+    coordinator.extend(secure.iter().cloned());
     coordinator.extend(opts.agent_args.iter().cloned());
     if let Some(i) = coordinator.iter().position(|x| x == "--replay") {
         if let Some(path) = coordinator.get_mut(i + 1) {
@@ -258,8 +291,22 @@ fn environment(
         }
     }
     let agents = a.agents.unwrap_or(opts.scenario.convoy.total());
+    // Every service mounts its share; an insecure fleet's is an empty folder.
+    let share = |name: &str| match tls {
+        Some(t) => t.share(name).display().to_string(),
+        None => work.join("no-certificates").display().to_string(),
+    };
     let env = [
         ("CONVOY_USER", user()),
+        (
+            "CONVOY_SERVICE_USER",
+            tls.map_or_else(user, |t| t.service_user.clone()),
+        ),
+        ("CONVOY_TLS_ROUTER", share("router")),
+        ("CONVOY_TLS_BRIDGE", share("bridge")),
+        ("CONVOY_TLS_MEMORY", share("memory")),
+        ("CONVOY_TLS_COORDINATOR", share("coordinator")),
+        ("CONVOY_TLS_AGENT", share("agent")),
         ("CONVOY_OUT", out.display().to_string()),
         ("CONVOY_ROUTER_ADDRESS", a.router_address.clone()),
         ("CONVOY_ROUTER_PORT", port.to_string()),
@@ -273,7 +320,6 @@ fn environment(
         ("CONVOY_MEMORY_VOLUME", a.memory_volume.clone()),
         ("CONVOY_AGENTS", agents.to_string()),
     ];
-    let _ = part;
     Ok(env.into_iter().map(|(k, v)| (k.to_owned(), v)).collect())
 }
 
@@ -295,18 +341,31 @@ pub fn up(a: &FleetUpArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode
         "--deployed is what the fleet's coordinator runs with; `convoy fleet up` takes the flags of `convoy run`"
     );
     anyhow::ensure!(
-        !a.run.secure,
-        "--secure covers local runs only: the compose fleet's replicas would need enrolment, which is not built, so its bus is plain TCP"
+        !a.run.sign_beacons,
+        "--sign-beacons covers local runs only: a fleet's replicas are enrolled with their certificates, not yet with their signing keys"
     );
     anyhow::ensure!(
-        !a.run.sign_beacons,
-        "--sign-beacons covers local runs only: the compose fleet's replicas would need their keys by enrolment, which is not built"
+        a.run.bus.zenoh_config.is_none(),
+        "--zenoh-config: a fleet's processes take the deploy folder's Zenoh files (deploy/zenoh)"
     );
     let started = Instant::now();
     let mut opts = a.run.episode()?;
-    // The fleet's bus is plain TCP (no enrolment yet): it says so when it starts.
-    opts.secure = false;
+    // Secure unless --insecure: mutual TLS and access control on every link of the
+    // fleet, the replicas enrolled ([`tls`]).
+    let secure = !a.run.insecure;
+    opts.secure = secure;
     let part = a.only;
+    anyhow::ensure!(
+        a.certs.is_none() || (part == Part::Agents && secure),
+        "--certs goes with --only agents of a secure fleet"
+    );
+    if let Some(e) = a
+        .router_connect
+        .iter()
+        .find(|e| secure && !e.starts_with("tls/"))
+    {
+        bail!("--router-connect {e}: a secure fleet's routers link over TLS (tls/HOST:PORT), or give --insecure on both sides");
+    }
     if part == Part::Agents {
         anyhow::ensure!(
             !a.router_connect.is_empty() || a.router_network.is_some(),
@@ -315,6 +374,10 @@ pub fn up(a: &FleetUpArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode
         anyhow::ensure!(
             a.run.run.is_some(),
             "--only agents needs the core's run id: --run RUN (as `convoy fleet up --only core` printed it)"
+        );
+        anyhow::ensure!(
+            !secure || a.certs.is_some(),
+            "--only agents of a secure fleet needs the core's certificates: --certs DIR (the folder `convoy fleet up --only core` printed), or --insecure on both sides"
         );
     }
     let memory = opts.memory.is_some() && part != Part::Agents;
@@ -337,40 +400,62 @@ pub fn up(a: &FleetUpArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode
         None => convoy_node::bus::free_port().context("no free port for the router")?,
     };
     let run = opts.run_id.clone();
+    let host_address = if a.router_address == "0.0.0.0" {
+        "127.0.0.1"
+    } else {
+        a.router_address.as_str()
+    };
     let host_endpoint = format!(
-        "tcp/{}:{port}",
-        if a.router_address == "0.0.0.0" {
-            "127.0.0.1"
-        } else {
-            a.router_address.as_str()
-        }
+        "{}/{host_address}:{port}",
+        if secure { "tls" } else { "tcp" }
     );
-    if part != Part::Agents {
-        std::fs::write(
-            out.join("bus.json"),
-            serde_json::json!({ "run": run.as_str(), "endpoint": host_endpoint }).to_string()
-                + "\n",
-        )?;
-    }
+    let project_name = a
+        .project
+        .clone()
+        .unwrap_or_else(|| format!("convoy-{}", run.as_str().to_lowercase()));
+    anyhow::ensure!(
+        project_name.starts_with("convoy"),
+        "--project {project_name}: fleet projects are named convoy…"
+    );
     let mut files = vec![deploy.join("compose.yml")];
     let work = std::env::temp_dir().join(format!("convoy-fleet-{}", std::process::id()));
-    std::fs::create_dir_all(&work)?;
+    std::fs::create_dir_all(work.join("no-certificates"))?;
+    // Removed however this command ends: it holds the fleet's keys.
+    let _work_guard = RemoveOnDrop(work.clone());
     if let Some(net) = &a.router_network {
         files.push(router_network_file(&work, net)?);
     }
-    let project = Project {
-        name: a
-            .project
-            .clone()
-            .unwrap_or_else(|| format!("convoy-{}", run.as_str().to_lowercase())),
-        files,
-        env: environment(a, &opts, &out, port, part)?,
+    let tls = if secure {
+        let mut names = vec![
+            "router".to_owned(),
+            format!("{project_name}_router_1"),
+            host_address.to_owned(),
+        ];
+        names.extend(a.router_name.iter().cloned());
+        let cavs = opts.scenario.convoy.ids();
+        Some(tls::FleetTls::make(
+            &work.join("tls"),
+            &run,
+            &cavs,
+            &names,
+            part,
+            a.certs.as_deref(),
+        )?)
+    } else {
+        None
     };
-    anyhow::ensure!(
-        project.name.starts_with("convoy"),
-        "--project {}: fleet projects are named convoy…",
-        project.name
-    );
+    if part != Part::Agents {
+        let mut about = serde_json::json!({ "run": run.as_str(), "endpoint": host_endpoint });
+        if let Some(t) = &tls {
+            about["tls_dir"] = t.root().display().to_string().into();
+        }
+        std::fs::write(out.join("bus.json"), about.to_string() + "\n")?;
+    }
+    let project = Project {
+        name: project_name,
+        files,
+        env: environment(a, &opts, &out, port, tls.as_ref(), &work)?,
+    };
     // A bad fault file stops the fleet before it starts.
     let faults = match &a.faults {
         Some(file) => Some(faults::Schedule::load(
@@ -385,12 +470,26 @@ pub fn up(a: &FleetUpArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode
         project.name,
         if part == Part::Core { 0 } else { agents }
     );
-    // Replicas cannot each carry a certificate of their own without enrolment, which
-    // is not built yet: say so rather than let the fleet look like a secure run.
-    eprintln!(
-        "fleet {}: the bus is plain TCP, open to every container on its network (summary.json: \"security\": \"insecure\"); mutual TLS (a local run's default) covers local runs only",
-        project.name
-    );
+    match &tls {
+        Some(t) => {
+            eprintln!(
+                "fleet {}: mutual TLS and access control on every link, the replicas enrolled (certificates in {}, removed when the fleet is down)",
+                project.name,
+                t.root().display()
+            );
+            if part == Part::Core {
+                eprintln!(
+                    "fleet {}: the agents' side takes --certs {}",
+                    project.name,
+                    t.share("edge").display()
+                );
+            }
+        }
+        None => eprintln!(
+            "fleet {}: --insecure: the bus is plain TCP, open to every container on its network (summary.json: \"security\": \"insecure\")",
+            project.name
+        ),
+    }
     let down_guard = Down(&project);
     let scale = format!("agent={agents}");
     let mut up = vec!["up", "--detach", "--no-build"];
@@ -403,6 +502,13 @@ pub fn up(a: &FleetUpArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode
     let bus = BusConfig {
         mode: Some("client".to_owned()),
         connect: vec![host_endpoint.clone()],
+        tls: match &tls {
+            Some(t) => Some(convoy_node::bus::identity(
+                &t.share("observer"),
+                convoy_node::acl::OBSERVER,
+            )?),
+            None => None,
+        },
         ..BusConfig::default()
     };
     let mut w = Watch {
@@ -418,7 +524,6 @@ pub fn up(a: &FleetUpArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode
     let watch = follow(&mut w, shutdown)?;
     collect(&project, &out, &watch.claims)?;
     drop(down_guard);
-    let _ = std::fs::remove_dir_all(&work);
     if shutdown.is_triggered() {
         eprintln!("interrupted: the fleet is taken down");
         return Ok(std::process::ExitCode::from(130));
@@ -461,6 +566,15 @@ pub fn up(a: &FleetUpArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode
     } else {
         std::process::ExitCode::SUCCESS
     })
+}
+
+/// Removes a folder when dropped (the fleet's working folder, with its keys).
+struct RemoveOnDrop(PathBuf);
+
+impl Drop for RemoveOnDrop {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
 }
 
 /// The verdict a summary records, as far as the outcome text needs it.
@@ -535,15 +649,17 @@ fn follow(w: &mut Watch<'_>, shutdown: &Shutdown) -> Result<Followed> {
     let session = open_retrying(&w.bus, Duration::from_secs(30), shutdown)?;
     let inbox: Inbox<StepReport> = Inbox::new();
     let tx = inbox.sender();
-    let _reports = session
-        .declare_subscriber(keys::report(&w.run))
-        .callback(move |s| {
-            if let Ok(r) = decode_within::<StepReport>(&s.payload().to_bytes(), caps::REPORT) {
-                let _ = tx.send(r);
-            }
-        })
-        .wait()
-        .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+    // What does not decode is dropped (this command only draws the progress line).
+    let _reports = convoy_node::subscribe::subscribe(
+        &session,
+        keys::report(&w.run),
+        caps::REPORT,
+        &convoy_node::subscribe::Counters::default(),
+        move |_, r: StepReport| {
+            let _ = tx.send(r);
+            Ok(())
+        },
+    )?;
     let mut progress = Progress::new(true);
     let mut followed = Followed {
         claims: BTreeMap::new(),
@@ -819,6 +935,12 @@ fn placeholder_env() -> BTreeMap<String, String> {
         "CONVOY_MEMORY_SEED",
         "CONVOY_MEMORY_VOLUME",
         "CONVOY_AGENTS",
+        "CONVOY_SERVICE_USER",
+        "CONVOY_TLS_ROUTER",
+        "CONVOY_TLS_BRIDGE",
+        "CONVOY_TLS_MEMORY",
+        "CONVOY_TLS_COORDINATOR",
+        "CONVOY_TLS_AGENT",
     ]
     .into_iter()
     .map(|k| {
@@ -826,8 +948,9 @@ fn placeholder_env() -> BTreeMap<String, String> {
             "CONVOY_ROUTER_PORT" => "7447",
             "CONVOY_ROUTER_ADDRESS" => "127.0.0.1",
             "CONVOY_MEMORY_VOLUME" => "convoy-memory",
-            "CONVOY_USER" => "0:0",
+            "CONVOY_USER" | "CONVOY_SERVICE_USER" => "0:0",
             "CONVOY_OUT" | "CONVOY_REPLAY" | "CONVOY_MEMORY_SEED" => "/dev/null",
+            k if k.starts_with("CONVOY_TLS_") => "/dev/null",
             _ => "[]",
         };
         (k.to_owned(), v.to_owned())
