@@ -1,6 +1,7 @@
 //! The agent's Zenoh adapter: its perception, every V2V key, control and liveliness
 //! feed one inbox; beacon, command and readiness publishers.
 
+use convoy_node::inbox::Why;
 use convoy_node::subscribe::{subscribe, subscribe_opened, Counters};
 use convoy_node::{bus, sign::Signing, BusConfig, BusError, Inbox, Malformed};
 use convoy_proto::{
@@ -348,27 +349,34 @@ impl AgentBus {
             };
             // The sender is the key's last chunk; a signed beacon is its message and
             // the signature after it, checked before the message is decoded.
+            let not_a_vehicle = || (Why::WrongSender, "not a vehicle's key".to_owned());
             let open = move |key: &str, payload: &[u8]| {
-                let sender = keys::vehicle_of(key).ok_or("not a vehicle's key")?;
+                let sender = keys::vehicle_of(key).ok_or_else(not_a_vehicle)?;
                 if sender == me {
                     return Ok(None);
                 }
                 match &signing {
                     None if payload.len() > caps::BEACON => {
-                        Err(format!("a {} B beacon", payload.len()))
+                        Err((Why::TooLarge, format!("a {} B beacon", payload.len())))
                     }
                     None => Ok(Some(payload.len())),
-                    Some(signing) => signing.open(&sender, payload).map(|m| Some(m.len())),
+                    Some(signing) => signing
+                        .open(&sender, payload)
+                        .map(|m| Some(m.len()))
+                        .map_err(|reason| (Why::BadSignature, reason)),
                 }
             };
             let deliver = move |key: &str, v: V2v| {
-                let sender = keys::vehicle_of(key).ok_or("not a vehicle's key")?;
+                let sender = keys::vehicle_of(key).ok_or_else(not_a_vehicle)?;
                 let from = match &v {
                     V2v::Hello(id) => id,
                     V2v::Beacon(b) => &b.id,
                 };
                 if *from != sender {
-                    return Err(format!("{from} speaking on {sender}'s key"));
+                    return Err((
+                        Why::WrongSender,
+                        format!("{from} speaking on {sender}'s key"),
+                    ));
                 }
                 let _ = tx.send(Event::V2v(v));
                 Ok(())

@@ -187,6 +187,8 @@ fn real_main() -> anyhow::Result<()> {
             .map_or(convoy_node::acl::ENROL, VehicleId::as_str),
     )?;
     let mut session = bus::connect(&bus_config)?;
+    // An enrolled replica's signing key (hex), from its claim's answer.
+    let mut enrolled_sign_key: Option<String> = None;
     let id = match args.id {
         Some(id) => id,
         None => {
@@ -205,6 +207,7 @@ fn real_main() -> anyhow::Result<()> {
                         ..bus_config
                     };
                     session = bus::connect(&enrolled)?;
+                    enrolled_sign_key = credentials.sign_key;
                     id
                 }
                 ClaimOutcome::Granted(id, None) => {
@@ -247,7 +250,16 @@ fn real_main() -> anyhow::Result<()> {
     let switches = args.profile.switches_with(&args.ours);
     let signing = match (&args.bus.tls_dir, args.sign_beacons) {
         (_, false) => None,
-        (Some(dir), true) => Some(convoy_node::sign::Signing::load(dir, &id)?),
+        (Some(dir), true) => Some(match &enrolled_sign_key {
+            // The key from the enrolment (held in memory), the public keys from the share.
+            Some(hex) => {
+                let pkcs8 = convoy_node::sign::unhex(hex)
+                    .context("the enrolment's signing key is not hex")?;
+                let origin = std::path::Path::new("the enrolment answer");
+                convoy_node::sign::Signing::with_key(&pkcs8, origin, dir)?
+            }
+            None => convoy_node::sign::Signing::load(dir, &id)?,
+        }),
         (None, true) => anyhow::bail!(
             "--sign-beacons needs --tls-dir: the signing keys are in the run's certificate folder"
         ),

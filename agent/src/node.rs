@@ -304,6 +304,30 @@ impl Agent {
         })
     }
 
+    /// Whether `q` has this agent's own beacon period (`--beacon-every`; any without it).
+    fn own_period(&self, q: &Perception) -> bool {
+        self.cfg
+            .beacon_every
+            .is_none_or(|ours| ours == q.timing.beacon_every)
+    }
+
+    /// Whether `later`, queued behind `p`, may take its place: it agrees with the run's
+    /// constants. Before the first perception fixed them, it agrees with `p`'s — unless
+    /// `p` has another beacon period than this agent's (then `later` must have ours).
+    /// Without this, a forged first-step perception queued behind the real one pushed
+    /// it aside, was then refused, and the CAV answered nothing until the decision
+    /// deadline.
+    fn may_replace(&self, p: &Perception, later: &Perception) -> bool {
+        if self.constants.is_some() {
+            return self.consistent(later);
+        }
+        if self.own_period(p) {
+            later.timing == p.timing && later.road == p.road && later.ego.id == p.ego.id
+        } else {
+            self.own_period(later) && later.ego.id == self.cfg.id
+        }
+    }
+
     /// A beacon that arrived: into the peer table if the radio delivered it.
     fn offer(&mut self, b: Beacon) {
         if let Some(b) = self.gate.offer(b) {
@@ -317,9 +341,15 @@ impl Agent {
     fn newest(&mut self, mut p: Box<Perception>) -> Result<(Box<Perception>, Flow), AgentError> {
         while let Some(event) = self.bus.inbox.try_recv() {
             match event {
-                Event::Perception(later) if !self.consistent(&later) => {
+                Event::Perception(later) if !self.may_replace(&p, &later) => {
                     // Refused where it arrives: it cannot push a real one aside.
                     self.health.perceptions_refused += 1;
+                }
+                Event::Perception(later) if !self.own_period(&p) => {
+                    // `p` disagrees with this agent's beacon period and `later` does
+                    // not: `p` is the forgery (it arrived first), whatever the steps.
+                    self.health.perceptions_refused += 1;
+                    p = later;
                 }
                 Event::Perception(later) if (later.episode, later.step) > (p.episode, p.step) => {
                     tracing::debug!(vehicle = %self.cfg.id, skipped = p.step, "catching up");
@@ -668,7 +698,8 @@ impl Agent {
                 age_steps: t.age_steps,
             }
         });
-        self.health.malformed_dropped = self.bus.malformed.get();
+        self.health.malformed = self.bus.malformed.counts();
+        self.health.malformed_dropped = self.health.malformed.total();
         self.health.beacons_discarded = self.gate.discarded();
         self.health.beacons_out_of_window = self.gate.out_of_window();
         self.health.samples = self.bus.samples();

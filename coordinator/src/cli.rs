@@ -443,10 +443,12 @@ impl RunArgs {
             fleet,
             secure: !self.insecure && !self.deployed && self.bus.zenoh_config.is_none(),
             sign_beacons: {
+                let local_secure =
+                    !(self.insecure || self.deployed || self.bus.zenoh_config.is_some());
+                let deployed_secure = self.deployed && self.bus.tls_dir.is_some();
                 anyhow::ensure!(
-                    !self.sign_beacons
-                        || !(self.insecure || self.deployed || self.bus.zenoh_config.is_some()),
-                    "--sign-beacons goes with a secure local run: its keys are made with the run's certificates (not with --insecure, --zenoh-config or --deployed)"
+                    !self.sign_beacons || local_secure || deployed_secure,
+                    "--sign-beacons goes with a secure run: its keys are made with the run's certificates (not with --insecure, --zenoh-config, or --deployed without --tls-dir)"
                 );
                 self.sign_beacons
             },

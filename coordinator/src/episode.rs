@@ -489,7 +489,7 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
         security: security.to_owned(),
         signed_beacons: opts.sign_beacons && security == "mtls",
     };
-    recorder.count_malformed(bus.malformed.get());
+    recorder.count_malformed(bus.malformed.counts());
     let summary = recorder.finish(
         &meta,
         &verdict,

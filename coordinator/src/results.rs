@@ -151,6 +151,11 @@ pub struct Summary {
     pub missed_commands: u64,
     pub missed_commands_by_vehicle: BTreeMap<String, u64>,
     pub malformed_messages: u64,
+    /// Those, by reason (`too_large`, `undecodable`, `wrong_sender`, `bad_signature`;
+    /// reasons with none left out), summed over the bridge, the agents and this
+    /// coordinator.
+    #[serde(default)]
+    pub malformed_by_reason: BTreeMap<String, u64>,
     pub beacons_missed: u64,
     /// The radio channel's faults the run had (`{}`-like defaults: range only).
     #[serde(default)]
@@ -285,6 +290,8 @@ pub struct Recorder {
     missed: BTreeMap<String, u64>,
     malformed: u64,
     own_malformed: u64,
+    malformed_kinds: convoy_proto::MalformedCounts,
+    own_malformed_kinds: convoy_proto::MalformedCounts,
     beacons_missed: u64,
     beacons: Vec<convoy_proto::BeaconCount>,
     convoys: Vec<convoy_proto::ConvoyResult>,
@@ -332,6 +339,8 @@ impl Recorder {
             missed: BTreeMap::new(),
             malformed: 0,
             own_malformed: 0,
+            malformed_kinds: Default::default(),
+            own_malformed_kinds: Default::default(),
             beacons_missed: 0,
             refused: BTreeMap::new(),
             shield_vetoes: 0,
@@ -371,13 +380,15 @@ impl Recorder {
     }
 
     /// Counts payloads the coordinator itself dropped (bad reports).
-    pub fn count_malformed(&mut self, n: u64) {
-        self.own_malformed = n;
+    pub fn count_malformed(&mut self, counts: convoy_proto::MalformedCounts) {
+        self.own_malformed = counts.total();
+        self.own_malformed_kinds = counts;
     }
 
     /// Appends one step report.
     pub fn record(&mut self, r: &StepReport) -> Result<()> {
         self.malformed = self.malformed.max(r.malformed_dropped);
+        self.malformed_kinds = self.malformed_kinds.max(r.malformed);
         self.beacons_missed = self.beacons_missed.max(r.beacons_missed);
         if !r.beacons.is_empty() {
             self.beacons.clone_from(&r.beacons);
@@ -579,6 +590,13 @@ impl Recorder {
             missed_commands: missed,
             missed_commands_by_vehicle: self.missed,
             malformed_messages: self.malformed + self.own_malformed,
+            malformed_by_reason: self
+                .malformed_kinds
+                .plus(self.own_malformed_kinds)
+                .by_reason()
+                .into_iter()
+                .map(|(why, n)| (why.to_owned(), n))
+                .collect(),
             refused: self.refused,
             beacons_missed: self.beacons_missed,
             channel: meta.channel.clone(),

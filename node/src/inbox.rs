@@ -8,21 +8,60 @@ use std::sync::{
 };
 use std::time::Instant;
 
-/// Counter of payloads that did not decode, shared by every callback of a process.
+/// Why a message was dropped before use ([`convoy_proto::MalformedCounts`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Why {
+    TooLarge,
+    Undecodable,
+    WrongSender,
+    BadSignature,
+}
+
+impl Why {
+    fn as_str(self) -> &'static str {
+        match self {
+            Why::TooLarge => "too_large",
+            Why::Undecodable => "undecodable",
+            Why::WrongSender => "wrong_sender",
+            Why::BadSignature => "bad_signature",
+        }
+    }
+}
+
+/// Counter of payloads dropped before use, by reason, shared by every callback of a
+/// process.
 #[derive(Debug, Clone, Default)]
-pub struct Malformed(Arc<AtomicU64>);
+pub struct Malformed(Arc<[AtomicU64; 4]>);
 
 impl Malformed {
-    /// Counts one bad payload on `key`; logs the first and then every 100th.
+    /// Counts one payload on `key` that did not decode.
     pub fn count(&self, key: &str, error: &dyn std::fmt::Display) {
-        let n = self.0.fetch_add(1, Ordering::Relaxed) + 1;
+        self.refuse(Why::Undecodable, key, error);
+    }
+
+    /// Counts one payload on `key` dropped for `why`; logs the first of each reason,
+    /// then every 100th.
+    pub fn refuse(&self, why: Why, key: &str, detail: &dyn std::fmt::Display) {
+        let n = self.0[why as usize].fetch_add(1, Ordering::Relaxed) + 1;
         if n == 1 || n.is_multiple_of(100) {
-            tracing::warn!(key, %error, dropped = n, "dropped a malformed payload");
+            tracing::warn!(key, reason = why.as_str(), %detail, dropped = n, "dropped a message");
         }
     }
 
+    /// Every payload dropped so far.
     pub fn get(&self) -> u64 {
-        self.0.load(Ordering::Relaxed)
+        self.counts().total()
+    }
+
+    /// Those, by reason.
+    pub fn counts(&self) -> convoy_proto::MalformedCounts {
+        let n = |w: Why| self.0[w as usize].load(Ordering::Relaxed);
+        convoy_proto::MalformedCounts {
+            too_large: n(Why::TooLarge),
+            undecodable: n(Why::Undecodable),
+            wrong_sender: n(Why::WrongSender),
+            bad_signature: n(Why::BadSignature),
+        }
     }
 }
 

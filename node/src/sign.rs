@@ -2,10 +2,9 @@
 //! broadcast, each beacon carries its vehicle's Ed25519 signature and every receiver
 //! checks it against the sender's public key, so that a process that may put on a
 //! vehicle's V2V key without holding its signing key (one with that vehicle's TLS
-//! certificate, or the router's) still cannot forge what the vehicle says. In a local
-//! run every process reads the one certificate folder, which holds every key: this
-//! guards against a holder of a stolen certificate, not against a compromised process
-//! of the run (a folder per process is not built).
+//! certificate, or the router's) still cannot forge what the vehicle says. Each agent
+//! holds its own signing key only (a local run's share of the certificate folder, a
+//! fleet replica's enrolment answer).
 //!
 //! The run's coordinator makes one key pair per vehicle into the run's certificate
 //! folder: `NAME.sign` (the private key, PKCS#8, owner-only) and `signers.json` (every
@@ -81,13 +80,22 @@ impl Signing {
     /// `me`'s key and the run's public keys from the certificate folder `dir`.
     pub fn load(dir: &Path, me: &VehicleId) -> Result<Self, SignError> {
         let path = key_file(dir, me);
+        let pkcs8 = std::fs::read(&path).map_err(|e| SignError::File {
+            path: path.clone(),
+            reason: e.to_string(),
+        })?;
+        Self::with_key(&pkcs8, &path, dir)
+    }
+
+    /// The key `pkcs8` (from `origin`, for errors: a file, an enrolment) and the run's
+    /// public keys from the certificate folder `dir`.
+    pub fn with_key(pkcs8: &[u8], origin: &Path, dir: &Path) -> Result<Self, SignError> {
         let err = |path: &Path, reason: String| SignError::File {
             path: path.to_path_buf(),
             reason,
         };
-        let pkcs8 = std::fs::read(&path).map_err(|e| err(&path, e.to_string()))?;
-        let key = Ed25519KeyPair::from_pkcs8(&pkcs8)
-            .map_err(|e| err(&path, format!("not an Ed25519 key: {e}")))?;
+        let key = Ed25519KeyPair::from_pkcs8(pkcs8)
+            .map_err(|e| err(origin, format!("not an Ed25519 key: {e}")))?;
         let path = dir.join(SIGNERS_FILE);
         let text = std::fs::read_to_string(&path).map_err(|e| err(&path, e.to_string()))?;
         let listed: BTreeMap<String, String> =
@@ -131,11 +139,13 @@ impl Signing {
     }
 }
 
-fn hex(bytes: &[u8]) -> String {
+/// Bytes as lower-case hex (a signing key in an enrolment answer, a public key).
+pub fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
-fn unhex(s: &str) -> Option<Vec<u8>> {
+/// Hex back to bytes; `None` unless every character is a hex digit and they pair up.
+pub fn unhex(s: &str) -> Option<Vec<u8>> {
     let digits: Option<Vec<u8>> = s
         .chars()
         .map(|c| c.to_digit(16).and_then(|d| u8::try_from(d).ok()))

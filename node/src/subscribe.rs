@@ -5,6 +5,7 @@
 //! Nothing a peer sends can panic a callback or reach a process half-checked.
 
 use crate::bus::{BusError, Result};
+use crate::inbox::Why;
 use crate::Malformed;
 use serde::de::DeserializeOwned;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -19,9 +20,12 @@ pub struct Counters {
     pub samples: Option<Arc<AtomicU64>>,
 }
 
+/// Why a receiver refuses a message, and what it saw (for the log).
+pub type Refusal = (Why, String);
+
 /// Declares a subscriber on `key` for messages of type `T` of at most `cap` bytes.
 /// `deliver` gets each decoded message with the key it arrived on and may refuse it
-/// (`Err(reason)`, counted).
+/// (`Err(refusal)`, counted by its reason).
 pub fn subscribe<T, F>(
     session: &Session,
     key: String,
@@ -31,7 +35,7 @@ pub fn subscribe<T, F>(
 ) -> Result<Subscriber<()>>
 where
     T: DeserializeOwned,
-    F: Fn(&str, T) -> std::result::Result<(), String> + Send + Sync + 'static,
+    F: Fn(&str, T) -> std::result::Result<(), Refusal> + Send + Sync + 'static,
 {
     subscribe_opened(
         session,
@@ -57,8 +61,8 @@ pub fn subscribe_opened<T, O, F>(
 ) -> Result<Subscriber<()>>
 where
     T: DeserializeOwned,
-    O: Fn(&str, &[u8]) -> std::result::Result<Option<usize>, String> + Send + Sync + 'static,
-    F: Fn(&str, T) -> std::result::Result<(), String> + Send + Sync + 'static,
+    O: Fn(&str, &[u8]) -> std::result::Result<Option<usize>, Refusal> + Send + Sync + 'static,
+    F: Fn(&str, T) -> std::result::Result<(), Refusal> + Send + Sync + 'static,
 {
     let counters = counters.clone();
     session
@@ -68,26 +72,31 @@ where
                 n.fetch_add(1, Ordering::Relaxed);
             }
             let key = s.key_expr().as_str();
-            let bad = |reason: &dyn std::fmt::Display| counters.malformed.count(key, reason);
+            let bad = |(why, detail): Refusal| counters.malformed.refuse(why, key, &detail);
             // The cap before the bytes are even gathered into one buffer.
             let len = s.payload().len();
             if len > cap {
-                bad(&format!("a {len} B message (at most {cap} B on this key)"));
-                return;
+                return bad((
+                    Why::TooLarge,
+                    format!("{len} B (at most {cap} B on this key)"),
+                ));
             }
             let bytes = s.payload().to_bytes();
             let end = match open(key, &bytes) {
                 Ok(Some(end)) => end.min(bytes.len()),
                 Ok(None) => return,
-                Err(reason) => return bad(&reason),
+                Err(refusal) => return bad(refusal),
             };
             match convoy_proto::decode_within::<T>(&bytes[..end], cap) {
                 Ok(message) => {
-                    if let Err(reason) = deliver(key, message) {
-                        bad(&reason);
+                    if let Err(refusal) = deliver(key, message) {
+                        bad(refusal);
                     }
                 }
-                Err(e) => bad(&e),
+                Err(e @ convoy_proto::DecodeError::TooLarge { .. }) => {
+                    bad((Why::TooLarge, e.to_string()))
+                }
+                Err(e) => bad((Why::Undecodable, e.to_string())),
             }
         })
         .wait()
@@ -126,7 +135,7 @@ mod tests {
             &counters,
             move |key, _c| {
                 if key.ends_with("refused") {
-                    return Err("not this one".to_owned());
+                    return Err((Why::WrongSender, "not this one".to_owned()));
                 }
                 d.fetch_add(1, Ordering::SeqCst);
                 Ok(())
@@ -160,6 +169,16 @@ mod tests {
         // In order on one session: the three bad ones came before the last good one.
         assert!(delivered.load(Ordering::SeqCst) > good, "the last good one");
         assert_eq!(counters.malformed.get(), 3, "too large, garbage, refused");
+        let by = counters.malformed.counts();
+        assert_eq!(
+            (
+                by.too_large,
+                by.undecodable,
+                by.wrong_sender,
+                by.bad_signature
+            ),
+            (1, 1, 1, 0)
+        );
         let samples = counters.samples.as_ref().unwrap().load(Ordering::SeqCst);
         assert!(samples >= 5, "every sample is counted: {samples}");
         let _ = talker.close().wait();

@@ -421,11 +421,66 @@ impl Command {
     }
 }
 
+/// Messages a process dropped before using them, by reason (cumulative).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct MalformedCounts {
+    /// Larger than its key's cap.
+    pub too_large: u64,
+    /// Not a message of its key's kind.
+    pub undecodable: u64,
+    /// Speaking for another vehicle than the one its key names, or on a key that
+    /// names none.
+    pub wrong_sender: u64,
+    /// A beacon without a valid signature of its sender (`--sign-beacons`).
+    pub bad_signature: u64,
+}
+
+impl MalformedCounts {
+    pub fn total(&self) -> u64 {
+        self.too_large + self.undecodable + self.wrong_sender + self.bad_signature
+    }
+
+    /// Field by field, `self + other`.
+    pub fn plus(self, o: Self) -> Self {
+        Self {
+            too_large: self.too_large + o.too_large,
+            undecodable: self.undecodable + o.undecodable,
+            wrong_sender: self.wrong_sender + o.wrong_sender,
+            bad_signature: self.bad_signature + o.bad_signature,
+        }
+    }
+
+    /// Field by field, the larger (cumulative counts seen twice).
+    pub fn max(self, o: Self) -> Self {
+        Self {
+            too_large: self.too_large.max(o.too_large),
+            undecodable: self.undecodable.max(o.undecodable),
+            wrong_sender: self.wrong_sender.max(o.wrong_sender),
+            bad_signature: self.bad_signature.max(o.bad_signature),
+        }
+    }
+
+    /// The reasons with a count, by name (for `summary.json`).
+    pub fn by_reason(&self) -> Vec<(&'static str, u64)> {
+        [
+            ("too_large", self.too_large),
+            ("undecodable", self.undecodable),
+            ("wrong_sender", self.wrong_sender),
+            ("bad_signature", self.bad_signature),
+        ]
+        .into_iter()
+        .filter(|(_, n)| *n > 0)
+        .collect()
+    }
+}
+
 /// Cumulative counters an agent reports with every command.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub struct AgentHealth {
-    /// Payloads this agent dropped because they did not decode.
+    /// Payloads this agent dropped before using them (the sum of `malformed`).
     pub malformed_dropped: u64,
+    /// The same, by reason.
+    pub malformed: MalformedCounts,
     /// Beacons on a roster that did not arrive before the agent's wait ran out.
     pub beacons_missed: u64,
     /// Beacons that arrived but were on no roster (dropped by the channel): discarded
@@ -485,6 +540,8 @@ pub struct StepReport {
     pub decisions: Vec<DecisionRecord>,
     /// Cumulative counters of the bridge and every agent.
     pub malformed_dropped: u64,
+    /// The same, by reason.
+    pub malformed: MalformedCounts,
     pub beacons_missed: u64,
     /// Set on the last report of an episode.
     pub verdict: Option<Verdict>,
@@ -606,6 +663,8 @@ pub enum ClaimReply {
 pub struct Credentials {
     pub cert_pem: String,
     pub key_pem: String,
+    /// Its beacon-signing key (PKCS#8, hex) when the run signs beacons.
+    pub sign_key: Option<String>,
 }
 
 impl std::fmt::Debug for Credentials {
@@ -613,6 +672,7 @@ impl std::fmt::Debug for Credentials {
         f.debug_struct("Credentials")
             .field("cert_pem", &format_args!("<{} bytes>", self.cert_pem.len()))
             .field("key_pem", &format_args!("<redacted>"))
+            .field("sign_key", &self.sign_key.as_ref().map(|_| "<redacted>"))
             .finish()
     }
 }
@@ -724,6 +784,7 @@ mod tests {
             credentials: Credentials {
                 cert_pem: "-----BEGIN CERTIFICATE-----".to_owned(),
                 key_pem: "-----BEGIN PRIVATE KEY-----secret".to_owned(),
+                sign_key: Some("5ec7e7".to_owned()),
             },
         };
         let back: ClaimReply =
@@ -731,7 +792,7 @@ mod tests {
         assert_eq!(back, reply);
         let shown = format!("{reply:?}");
         assert!(
-            !shown.contains("secret") && !shown.contains("PRIVATE"),
+            !shown.contains("secret") && !shown.contains("PRIVATE") && !shown.contains("5ec7e7"),
             "{shown}"
         );
         assert!(shown.contains("veh3"), "{shown}");

@@ -52,9 +52,22 @@ fn load_credentials(
     };
     cavs.iter()
         .map(|id| {
+            // A signing key goes along when the run signs beacons (the folder has it).
+            let sign = convoy_node::sign::key_file(dir, id);
+            let sign_key = match std::fs::read(&sign) {
+                Ok(bytes) => Some(convoy_node::sign::hex(&bytes)),
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+                Err(e) => {
+                    return Err(BusError::Config(format!(
+                        "--enrol: cannot read {}: {e}",
+                        sign.display()
+                    )))
+                }
+            };
             let credentials = Credentials {
                 cert_pem: read(dir.join(format!("{id}.pem")))?,
                 key_pem: read(dir.join(format!("{id}.key")))?,
+                sign_key,
             };
             Ok((id.clone(), credentials))
         })
@@ -115,7 +128,10 @@ impl BridgeBus {
             &counters,
             move |key, c: Command| {
                 if keys::vehicle_of(key).as_ref() != Some(&c.id) {
-                    return Err(format!("command of {} on another vehicle's key", c.id));
+                    return Err((
+                        convoy_node::inbox::Why::WrongSender,
+                        format!("command of {} on another vehicle's key", c.id),
+                    ));
                 }
                 let _ = tx.send(Event::Command(Box::new(c)));
                 Ok(())

@@ -225,6 +225,7 @@ impl Bridge {
             rows: Vec::new(),
             decisions: Vec::new(),
             malformed_dropped: self.bus.malformed.get(),
+            malformed: self.bus.malformed.counts(),
             beacons_missed: 0,
             verdict: Some(verdict),
             beacons: Vec::new(),
@@ -664,6 +665,9 @@ impl Bridge {
                         .values()
                         .map(|m| m.health.malformed_dropped)
                         .sum::<u64>(),
+                malformed: memory.values().fold(self.bus.malformed.counts(), |all, m| {
+                    all.plus(m.health.malformed)
+                }),
                 beacons_missed: memory.values().map(|m| m.health.beacons_missed).sum(),
                 samples: memory.values().map(|m| m.health.samples).sum(),
                 refused: {

@@ -150,6 +150,16 @@ fn malformed_payloads_and_unknown_ids_are_refused() -> anyhow::Result<()> {
     assert_eq!(code, 0, "{stdout}\n{stderr}");
     let s = summary(&out)?;
     assert!(s["malformed_messages"].as_u64().unwrap_or(0) >= 30, "{s}");
+    // Counted by reason: garbage does not decode, and the reasons add up.
+    let by = &s["malformed_by_reason"];
+    assert!(by["undecodable"].as_u64().unwrap_or(0) >= 30, "{s}");
+    let sum: u64 = by
+        .as_object()
+        .into_iter()
+        .flatten()
+        .filter_map(|(_, n)| n.as_u64())
+        .sum();
+    assert_eq!(Some(sum), s["malformed_messages"].as_u64(), "{s}");
     assert!(!s["verdict"].as_str().unwrap_or("").is_empty());
     Ok(())
 }

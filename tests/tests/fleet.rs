@@ -309,7 +309,9 @@ fn the_fleet_runs_the_episode_convoy_run_runs() -> Result<()> {
 
 /// Two compose projects on two networks, joined only through their routers: the
 /// core (router, bridge, coordinator) and the agents (their own router, linked to the
-/// core's). Same `steps.csv` as one fleet.
+/// core's over TLS, with the core's certificates), beacons signed with the keys the
+/// replicas were enrolled with. Same `steps.csv` as one fleet (signing changes no
+/// step).
 #[test]
 fn a_fleet_split_over_two_networks_runs_the_same_episode() -> Result<()> {
     let _one = fleet_lock()?;
@@ -321,7 +323,7 @@ fn a_fleet_split_over_two_networks_runs_the_same_episode() -> Result<()> {
         temp_dir("fleet-split-local"),
     );
     let mut core_args = EPISODE.to_vec();
-    core_args.extend(["--run", &run, "--only", "core"]);
+    core_args.extend(["--run", &run, "--only", "core", "--sign-beacons"]);
     let core_child = fleet_cmd(&core_args, &core_out, &core)?.spawn()?;
     // The core's network exists once its containers do.
     let network = format!("{core}_default");
@@ -347,6 +349,7 @@ fn a_fleet_split_over_two_networks_runs_the_same_episode() -> Result<()> {
         &router,
         "--certs",
         &certs,
+        "--sign-beacons",
     ]);
     let edge_child = fleet_cmd(&edge_args, &edge_out, &edge)?.spawn()?;
     let (code, stdout, stderr) = wait_with_timeout(core_child, Duration::from_secs(300))?;
@@ -363,6 +366,10 @@ fn a_fleet_split_over_two_networks_runs_the_same_episode() -> Result<()> {
     assert_eq!(edge_code, 0, "{edge_stdout}\n{edge_stderr}");
     assert!(stdout.contains("verdict: success"), "{stdout}");
     assert!(left.is_empty(), "left behind: {left:?}");
+    let s = summary(&core_out)?;
+    assert_eq!(s["signed_beacons"], true, "{s}");
+    assert_eq!(s["security"], "mtls", "{s}");
+    assert_eq!(s["malformed_messages"], 0, "no beacon refused: {s}");
     // The agents ran on the edge, not the core.
     assert!(containers(&core_out)?.iter().all(|(_, s, _)| s != "agent"));
     assert_eq!(

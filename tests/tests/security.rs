@@ -628,6 +628,11 @@ fn signed_beacons_refuse_what_a_relay_changed() -> anyhow::Result<()> {
         s["malformed_messages"].as_u64().unwrap_or(0) > 0,
         "no receiver refused a changed beacon: {s}"
     );
+    // Refused for its signature, and for nothing else.
+    assert_eq!(
+        s["malformed_by_reason"]["bad_signature"], s["malformed_messages"],
+        "{s}"
+    );
     let steps = |d: &Path| std::fs::read(d.join("steps.csv")).unwrap();
     assert!(
         steps(&calm) == steps(&signed),

@@ -248,6 +248,10 @@ fn environment(
         scenario,
     ];
     coordinator.extend(secure.iter().cloned());
+    if opts.sign_beacons {
+        // The keys are made with the fleet's certificates; the summary says so.
+        coordinator.push("--sign-beacons".to_owned());
+    }
     coordinator.extend(opts.agent_args.iter().cloned());
     if let Some(i) = coordinator.iter().position(|x| x == "--replay") {
         if let Some(path) = coordinator.get_mut(i + 1) {
@@ -339,10 +343,6 @@ pub fn up(a: &FleetUpArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode
     anyhow::ensure!(
         !a.run.deployed,
         "--deployed is what the fleet's coordinator runs with; `convoy fleet up` takes the flags of `convoy run`"
-    );
-    anyhow::ensure!(
-        !a.run.sign_beacons,
-        "--sign-beacons covers local runs only: a fleet's replicas are enrolled with their certificates, not yet with their signing keys"
     );
     anyhow::ensure!(
         a.run.bus.zenoh_config.is_none(),
@@ -440,6 +440,7 @@ pub fn up(a: &FleetUpArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode
             &names,
             part,
             a.certs.as_deref(),
+            opts.sign_beacons,
         )?)
     } else {
         None

@@ -5,7 +5,7 @@
 //! | share | certificates (with `ca.pem` and `acl.json`) |
 //! |---|---|
 //! | `router` | `router` (its names: `router`, its container's, the published address) |
-//! | `bridge` | `bridge`, and every CAV's, which it hands to the replica that claims it |
+//! | `bridge` | `bridge`, and every CAV's (and signing key, `--sign-beacons`), which it hands to the replica that claims it |
 //! | `memory`, `coordinator` | their own |
 //! | `agent` | `enrol`: it may only claim a vehicle ([`convoy_node::acl::ENROL`]) |
 //! | `observer` | `observer`: this command's own session on the published port |
@@ -64,6 +64,7 @@ impl FleetTls {
         router_names: &[String],
         part: Part,
         edge: Option<&Path>,
+        sign_beacons: bool,
     ) -> Result<Self> {
         std::fs::DirBuilder::new()
             .mode(0o700)
@@ -95,6 +96,11 @@ impl FleetTls {
                     ca.issue(v.as_str())?;
                 }
                 ca.write_policy(&convoy_node::acl::policy(run, cavs))?;
+                if sign_beacons {
+                    // Every share gets the public keys; the bridge's the private ones,
+                    // which go to each replica with its certificate.
+                    convoy_node::sign::generate(ca.dir(), cavs)?;
+                }
                 let vehicles: Vec<&str> = cavs.iter().map(VehicleId::as_str).collect();
                 let bridge: Vec<&str> = std::iter::once("bridge").chain(vehicles).collect();
                 for (share, names) in [
