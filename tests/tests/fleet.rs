@@ -260,6 +260,16 @@ fn the_fleet_runs_the_episode_convoy_run_runs() -> Result<()> {
         "the fleet's certificates outlived it: {}",
         tls.display()
     );
+    // No key in the results, the containers' logs included (the enrolment answers
+    // carried eight of them).
+    for file in files_under(&fleet_out) {
+        let text = String::from_utf8_lossy(&std::fs::read(&file)?).into_owned();
+        assert!(
+            !text.contains("PRIVATE KEY"),
+            "a key in the results: {}",
+            file.display()
+        );
+    }
     let c = containers(&fleet_out)?;
     let mut vehicles: Vec<String> = c
         .iter()
