@@ -180,7 +180,12 @@ fn real_main() -> anyhow::Result<()> {
         })
         .collect();
     // A replica claiming its id over a secure bus starts with the run's enrolment
-    // certificate (unless --tls-name names another), which may only claim.
+    // certificate, which may only claim (a vehicle's certificate may not).
+    anyhow::ensure!(
+        args.id.is_some() || args.bus.tls_name.is_none(),
+        "--tls-name goes with --id: a replica that claims its id (--claim) starts with the run's enrolment certificate ({}) and is handed its vehicle's",
+        convoy_node::acl::ENROL
+    );
     let bus_config = args.bus.config(
         args.id
             .as_ref()
@@ -212,17 +217,10 @@ fn real_main() -> anyhow::Result<()> {
                 }
                 ClaimOutcome::Granted(id, None) => {
                     tracing::info!(vehicle = %id, %claimant, "claimed");
-                    if args.bus.tls_dir.is_some() {
-                        let name = args
-                            .bus
-                            .tls_name
-                            .as_deref()
-                            .unwrap_or(convoy_node::acl::ENROL);
-                        anyhow::ensure!(
-                            name == id.as_str(),
-                            "claimed {id} without its certificate (the bridge does not enrol: --enrol), and this replica's is {name}'s (--tls-name): the bus would refuse every message it sends as {id}"
-                        );
-                    }
+                    anyhow::ensure!(
+                        args.bus.tls_dir.is_none(),
+                        "claimed {id} without its certificate (the bridge does not enrol: --enrol): with the enrolment certificate the bus would refuse every message this replica sends as {id}"
+                    );
                     id
                 }
                 ClaimOutcome::NoneLeft(cavs) => anyhow::bail!(

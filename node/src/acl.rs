@@ -17,7 +17,7 @@
 //! What each role may do (its ingress rules; "hear" is declaring a subscriber):
 //! - a vehicle `vehN`: put its own beacons (`v2v/*/vehN`), command and ready message;
 //!   hold its own liveliness token; hear its own perception, every beacon and
-//!   `control`; query `fleet`, `claim` and the memory's retrieval;
+//!   `control`; query `fleet` and the memory's retrieval;
 //! - the bridge: put perceptions and step reports; declare and answer `fleet` and
 //!   `claim`; hear commands, ready messages and `control`; hold its token;
 //! - the coordinator: put `control`; query the memory (adds, counts, retrievals) and
@@ -81,14 +81,12 @@ pub fn policy(run: &RunId, vehicles: &[VehicleId]) -> Value {
         &["declare_subscriber"],
         vec![keys::all_beacons(run), keys::control(run)],
     );
+    // Not `claim`: a vehicle has its id; a fleet replica claims before it is one, with
+    // the enrolment certificate ([`ENROL`]).
     let asks = rule(
         "vehicle-asks",
         &["query"],
-        vec![
-            keys::fleet(run),
-            keys::claim(run),
-            keys::memory_retrieve(run),
-        ],
+        vec![keys::fleet(run), keys::memory_retrieve(run)],
     );
     let mut roles: Vec<(String, Vec<String>)> = Vec::new();
     for v in vehicles {
@@ -285,6 +283,18 @@ mod tests {
             .map(|r| r["id"].clone())
             .collect();
         assert_eq!(control_putters, vec![json!("coordinator-puts")]);
+        // Only the enrolment certificate claims a vehicle.
+        let claimers: Vec<_> = p["rules"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter(|r| {
+                r["messages"].to_string().contains("\"query\"")
+                    && r["key_exprs"].to_string().contains("convoy/r1/claim")
+            })
+            .map(|r| r["id"].clone())
+            .collect();
+        assert_eq!(claimers, vec![json!("enrol-claims")]);
         // The enrolment certificate may ask for a vehicle and receive the answer only.
         let enrol = p["policies"]
             .as_array()

@@ -88,7 +88,7 @@ fn flags_with_bad_numbers_are_refused_by_name() {
         (vec!["--secure", "--insecure"], "--secure and --insecure"),
         (
             vec!["--sign-beacons", "--insecure"],
-            "--sign-beacons goes with a secure local run",
+            "--sign-beacons goes with a secure run",
         ),
     ] {
         let mut args = vec!["run", "--out", out.as_str()];
