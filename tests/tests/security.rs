@@ -502,6 +502,12 @@ fn only_the_memory_answers_and_only_the_coordinator_adds() -> anyhow::Result<()>
         poll(Duration::from_secs(60), "the memory's counts", || {
             (answers(&coordinator, &count) > 0).then_some(())
         })?;
+        // While the memory is known to be up (the run may end any time after the
+        // decisions below, and the memory with it): veh2 asks, then the coordinator.
+        let add = format!("convoy/{run}/memory/add");
+        let denied = answers(&rogue, &add) + answers(&rogue, &count);
+        let granted = answers(&coordinator, &count);
+        // The forger stays up while the agents retrieve.
         poll(Duration::from_secs(120), "decisions", || {
             (std::fs::read_to_string(out.join("decisions.jsonl"))
                 .unwrap_or_default()
@@ -510,9 +516,6 @@ fn only_the_memory_answers_and_only_the_coordinator_adds() -> anyhow::Result<()>
                 > 16)
                 .then_some(())
         })?;
-        let add = format!("convoy/{run}/memory/add");
-        let denied = answers(&rogue, &add) + answers(&rogue, &count);
-        let granted = answers(&coordinator, &count);
         Ok((denied, granted))
     })();
     let ended = wait_with_timeout(child, Duration::from_secs(300));
