@@ -699,7 +699,6 @@ impl Agent {
             }
         });
         self.health.malformed = self.bus.malformed.counts();
-        self.health.malformed_dropped = self.health.malformed.total();
         self.health.beacons_discarded = self.gate.discarded();
         self.health.beacons_out_of_window = self.gate.out_of_window();
         self.health.samples = self.bus.samples();

@@ -288,10 +288,8 @@ pub struct Recorder {
     memory_misses: u64,
     candidates: Vec<Candidate>,
     missed: BTreeMap<String, u64>,
-    malformed: u64,
-    own_malformed: u64,
-    malformed_kinds: convoy_proto::MalformedCounts,
-    own_malformed_kinds: convoy_proto::MalformedCounts,
+    malformed: convoy_proto::MalformedCounts,
+    own_malformed: convoy_proto::MalformedCounts,
     beacons_missed: u64,
     beacons: Vec<convoy_proto::BeaconCount>,
     convoys: Vec<convoy_proto::ConvoyResult>,
@@ -337,10 +335,8 @@ impl Recorder {
             memory_misses: 0,
             candidates: Vec::new(),
             missed: BTreeMap::new(),
-            malformed: 0,
-            own_malformed: 0,
-            malformed_kinds: Default::default(),
-            own_malformed_kinds: Default::default(),
+            malformed: Default::default(),
+            own_malformed: Default::default(),
             beacons_missed: 0,
             refused: BTreeMap::new(),
             shield_vetoes: 0,
@@ -381,14 +377,12 @@ impl Recorder {
 
     /// Counts payloads the coordinator itself dropped (bad reports).
     pub fn count_malformed(&mut self, counts: convoy_proto::MalformedCounts) {
-        self.own_malformed = counts.total();
-        self.own_malformed_kinds = counts;
+        self.own_malformed = counts;
     }
 
     /// Appends one step report.
     pub fn record(&mut self, r: &StepReport) -> Result<()> {
-        self.malformed = self.malformed.max(r.malformed_dropped);
-        self.malformed_kinds = self.malformed_kinds.max(r.malformed);
+        self.malformed = self.malformed.max(r.malformed);
         self.beacons_missed = self.beacons_missed.max(r.beacons_missed);
         if !r.beacons.is_empty() {
             self.beacons.clone_from(&r.beacons);
@@ -589,10 +583,10 @@ impl Recorder {
             memory_writeback,
             missed_commands: missed,
             missed_commands_by_vehicle: self.missed,
-            malformed_messages: self.malformed + self.own_malformed,
+            malformed_messages: self.malformed.plus(self.own_malformed).total(),
             malformed_by_reason: self
-                .malformed_kinds
-                .plus(self.own_malformed_kinds)
+                .malformed
+                .plus(self.own_malformed)
                 .by_reason()
                 .into_iter()
                 .map(|(why, n)| (why.to_owned(), n))

@@ -271,30 +271,30 @@ mod tests {
         assert!(puts.contains("convoy/r1/command/veh2"), "{puts}");
         assert!(puts.contains("convoy/r1/v2v/*/veh2"), "{puts}");
         assert!(!puts.contains("veh1"), "{puts}");
-        // Only the coordinator puts control.
-        let control_putters: Vec<_> = p["rules"]
-            .as_array()
-            .into_iter()
-            .flatten()
-            .filter(|r| {
-                r["messages"].to_string().contains("\"put\"")
-                    && r["key_exprs"].to_string().contains("convoy/r1/control")
-            })
-            .map(|r| r["id"].clone())
-            .collect();
-        assert_eq!(control_putters, vec![json!("coordinator-puts")]);
-        // Only the enrolment certificate claims a vehicle.
-        let claimers: Vec<_> = p["rules"]
-            .as_array()
-            .into_iter()
-            .flatten()
-            .filter(|r| {
-                r["messages"].to_string().contains("\"query\"")
-                    && r["key_exprs"].to_string().contains("convoy/r1/claim")
-            })
-            .map(|r| r["id"].clone())
-            .collect();
-        assert_eq!(claimers, vec![json!("enrol-claims")]);
+        // The rules that allow `message` on a key expression containing `key`.
+        let allowing = |message: &str, key: &str| -> Vec<Value> {
+            p["rules"]
+                .as_array()
+                .into_iter()
+                .flatten()
+                .filter(|r| {
+                    r["messages"]
+                        .to_string()
+                        .contains(&format!("\"{message}\""))
+                        && r["key_exprs"].to_string().contains(key)
+                })
+                .map(|r| r["id"].clone())
+                .collect()
+        };
+        // Only the coordinator puts control; only the enrolment certificate claims.
+        assert_eq!(
+            allowing("put", "convoy/r1/control"),
+            vec![json!("coordinator-puts")]
+        );
+        assert_eq!(
+            allowing("query", "convoy/r1/claim"),
+            vec![json!("enrol-claims")]
+        );
         // The enrolment certificate may ask for a vehicle and receive the answer only.
         let enrol = p["policies"]
             .as_array()

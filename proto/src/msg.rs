@@ -477,9 +477,7 @@ impl MalformedCounts {
 /// Cumulative counters an agent reports with every command.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub struct AgentHealth {
-    /// Payloads this agent dropped before using them (the sum of `malformed`).
-    pub malformed_dropped: u64,
-    /// The same, by reason.
+    /// Payloads this agent dropped before using them, by reason.
     pub malformed: MalformedCounts,
     /// Beacons on a roster that did not arrive before the agent's wait ran out.
     pub beacons_missed: u64,
@@ -539,8 +537,6 @@ pub struct StepReport {
     pub rows: Vec<StepRow>,
     pub decisions: Vec<DecisionRecord>,
     /// Cumulative counters of the bridge and every agent.
-    pub malformed_dropped: u64,
-    /// The same, by reason.
     pub malformed: MalformedCounts,
     pub beacons_missed: u64,
     /// Set on the last report of an episode.

@@ -224,7 +224,6 @@ impl Bridge {
             time_s: 0.0,
             rows: Vec::new(),
             decisions: Vec::new(),
-            malformed_dropped: self.bus.malformed.get(),
             malformed: self.bus.malformed.counts(),
             beacons_missed: 0,
             verdict: Some(verdict),
@@ -660,11 +659,6 @@ impl Bridge {
                 time_s,
                 rows: std::mem::take(&mut rows),
                 decisions,
-                malformed_dropped: self.bus.malformed.get()
-                    + memory
-                        .values()
-                        .map(|m| m.health.malformed_dropped)
-                        .sum::<u64>(),
                 malformed: memory.values().fold(self.bus.malformed.counts(), |all, m| {
                     all.plus(m.health.malformed)
                 }),

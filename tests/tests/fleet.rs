@@ -181,16 +181,20 @@ fn probe_fleet(out: &Path) -> Result<Probed> {
         plain_link: client(None, &endpoint.replacen("tls/", "tcp/", 1)).is_ok(),
         ..Probed::default()
     };
-    let reports = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
-    let heard = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
-    let r = reports.clone();
-    let _reports = watch
-        .declare_subscriber(format!("convoy/{run}/report"))
-        .callback(move |_| {
-            r.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
-        })
-        .wait()
-        .map_err(z)?;
+    // A subscriber on `key` that counts what it hears.
+    let counting = |session: &zenoh::Session, key: String| {
+        let n = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let m = n.clone();
+        let sub = session
+            .declare_subscriber(key)
+            .callback(move |_| {
+                m.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            })
+            .wait()
+            .map_err(z)?;
+        anyhow::Ok((sub, n))
+    };
+    let (_reports, reports) = counting(&watch, format!("convoy/{run}/report"))?;
     // The attack starts once the run steps, and the observer goes on counting.
     poll(Duration::from_secs(120), "the fleet's first report", || {
         (reports.load(std::sync::atomic::Ordering::SeqCst) > 0).then_some(())
@@ -200,14 +204,7 @@ fn probe_fleet(out: &Path) -> Result<Probed> {
     let enrol = Identity::in_dir(&tls.join("agent"), "enrol")?;
     let listener = client(Some(enrol.clone()), &endpoint).map_err(z)?;
     let enrol = client(Some(enrol), &endpoint).map_err(z)?;
-    let h = heard.clone();
-    let _all = listener
-        .declare_subscriber(format!("convoy/{run}/**"))
-        .callback(move |_| {
-            h.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
-        })
-        .wait()
-        .map_err(z)?;
+    let (_all, heard) = counting(&listener, format!("convoy/{run}/**"))?;
     let shutdown = convoy_proto::encode(&convoy_proto::Control::Shutdown);
     for _ in 0..30 {
         let _ = enrol
