@@ -314,7 +314,7 @@ impl Brain {
             target_lane: planner.target_lane(),
             target_speed: planner.target_speed(),
             neighbours: nb.ids(),
-            position_error: nb.position_error(ego.x, p.d_safe),
+            position_error: nb.position_error(ego.x, p.d_safe, p.exact_position_error),
             enclosed: nb.enclosed(),
             decision,
         };

@@ -278,6 +278,7 @@ fn real_main() -> anyhow::Result<()> {
             graph_term: args.graph_term,
             hold_counts_env: switches.hold_counts_env,
             coordinate_any_front: switches.coordinate_any_front,
+            exact_position_error: switches.exact_position_error,
             ..Params::default()
         },
         log_prompts: args.reasoning.log_prompts,

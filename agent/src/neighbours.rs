@@ -211,8 +211,10 @@ impl Neighbours {
     }
 
     /// SPEC §4's position error: Σ over filled slots of | |x_n − x_ego| − d_desired |, with
-    /// d_desired = `d_safe` for the same-lane slots and `d_safe / 2` for the others.
-    pub fn position_error(&self, ego_x: f64, d_safe: f64) -> f64 {
+    /// d_desired = `d_safe` for the same-lane slots and `d_safe / 2` for the others;
+    /// unless `exact`, each term rounded to the centimetre first (the reference's value,
+    /// `sumo/mutilEnv.py:199-201`).
+    pub fn position_error(&self, ego_x: f64, d_safe: f64, exact: bool) -> f64 {
         self.iter()
             .map(|(slot, n)| {
                 let desired = if slot.same_lane() {
@@ -220,7 +222,12 @@ impl Neighbours {
                 } else {
                     d_safe / 2.0
                 };
-                ((n.x - ego_x).abs() - desired).abs()
+                let e = ((n.x - ego_x).abs() - desired).abs();
+                if exact {
+                    e
+                } else {
+                    (e * 100.0).round() / 100.0
+                }
             })
             .sum()
     }
@@ -395,8 +402,16 @@ mod tests {
         ];
         let nb = find(&ego(70.0, 1, 1), &peers, &[]);
         assert_eq!(nb.iter().count(), 4);
-        let e = nb.position_error(70.0, 10.0);
+        let e = nb.position_error(70.0, 10.0, true);
         assert!((e - 7.0).abs() < 1e-12, "{e}");
-        assert_eq!(Neighbours::default().position_error(70.0, 10.0), 0.0);
+        assert_eq!(Neighbours::default().position_error(70.0, 10.0, true), 0.0);
+        // The reference's value: each term to the centimetre (front 12.004 m ahead:
+        // 2.004 → 2.00; back 9.006 m behind: 0.994 → 0.99).
+        let near = [peer(7, 82.004, 1), peer(3, 60.994, 1)];
+        let nb = find(&ego(70.0, 1, 1), &near, &[]);
+        let exact = nb.position_error(70.0, 10.0, true);
+        assert!((exact - 2.998).abs() < 1e-9, "{exact}");
+        let theirs = nb.position_error(70.0, 10.0, false);
+        assert!((theirs - 2.99).abs() < 1e-9, "{theirs}");
     }
 }

@@ -70,6 +70,9 @@ pub struct Params {
     /// Speed coordination blends towards any same-lane front (`false`: only towards a
     /// front whose task is avoid, the reference profile; [`convoy_config::Switches`]).
     pub coordinate_any_front: bool,
+    /// The logged position error sums its terms as measured (`false`: each rounded to
+    /// the centimetre first, the reference profile; [`convoy_config::Switches`]).
+    pub exact_position_error: bool,
     /// Lane-change lateral speed is `w_y * (lane_change_reach - d_line)`, m (REFERENCE:
     /// 2.0, so a vehicle at its lane centre starts at 1.8 · 0.2 m/s on a 3.6 m lane).
     pub lane_change_reach: f64,
@@ -129,6 +132,7 @@ impl Default for Params {
             hold_window: 5.0,
             hold_counts_env: true,
             coordinate_any_front: true,
+            exact_position_error: true,
             lane_change_reach: 2.0,
             guard_followers: true,
             shield: true,

@@ -36,6 +36,7 @@ impl Profile {
         Switches {
             hold_counts_env: !theirs(PlannerSwitch::HoldConvoyOnly),
             coordinate_any_front: !theirs(PlannerSwitch::CoordinateAvoidingFrontOnly),
+            exact_position_error: !theirs(PlannerSwitch::PositionErrorCentimetres),
         }
     }
 
@@ -60,6 +61,10 @@ pub enum PlannerSwitch {
     /// [`Switches::coordinate_any_front`] off.
     #[value(name = "coordinate_avoiding_front_only")]
     CoordinateAvoidingFrontOnly,
+    /// [`Switches::exact_position_error`] off; the referee's position error with it
+    /// (the scenario's `referee.position_error`).
+    #[value(name = "position_error_centimetres")]
+    PositionErrorCentimetres,
 }
 
 impl PlannerSwitch {
@@ -67,6 +72,7 @@ impl PlannerSwitch {
         match self {
             PlannerSwitch::HoldConvoyOnly => "hold_convoy_only",
             PlannerSwitch::CoordinateAvoidingFrontOnly => "coordinate_avoiding_front_only",
+            PlannerSwitch::PositionErrorCentimetres => "position_error_centimetres",
         }
     }
 
@@ -96,6 +102,10 @@ pub struct Switches {
     /// and is never true, so only a front whose task is avoid passes; in escort every
     /// CAV's state is 3 and the blend never acts, nor towards a joining or leaving front.
     pub coordinate_any_front: bool,
+    /// The position error each CAV logs (`steps.csv`) sums its terms as measured (ours).
+    /// Theirs rounds each term to the centimetre first (`sumo/mutilEnv.py:199-201`) and
+    /// logs that; the referee's criterion follows the same switch.
+    pub exact_position_error: bool,
 }
 
 impl Switches {
@@ -108,6 +118,9 @@ impl Switches {
         }
         if self.coordinate_any_front != ours.coordinate_any_front {
             out.push(PlannerSwitch::CoordinateAvoidingFrontOnly.as_str());
+        }
+        if self.exact_position_error != ours.exact_position_error {
+            out.push(PlannerSwitch::PositionErrorCentimetres.as_str());
         }
         out
     }
@@ -122,11 +135,21 @@ mod tests {
         assert!(Profile::Default.switches().names().is_empty());
         assert_eq!(
             Profile::Reference.switches().names(),
-            ["hold_convoy_only", "coordinate_avoiding_front_only"]
+            [
+                "hold_convoy_only",
+                "coordinate_avoiding_front_only",
+                "position_error_centimetres"
+            ]
         );
-        // One switch kept as ours: the other stays theirs.
+        // One switch kept as ours: the others stay theirs.
         let one = Profile::Reference.switches_with(&[PlannerSwitch::HoldConvoyOnly]);
-        assert_eq!(one.names(), ["coordinate_avoiding_front_only"]);
+        assert_eq!(
+            one.names(),
+            [
+                "coordinate_avoiding_front_only",
+                "position_error_centimetres"
+            ]
+        );
         assert!(one.hold_counts_env && !one.coordinate_any_front);
         assert!(Profile::Reference
             .check_ours(&[PlannerSwitch::HoldConvoyOnly])

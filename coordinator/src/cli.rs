@@ -87,6 +87,10 @@ pub struct RunArgs {
     /// Every CAV decides on decision steps, not only lane leaders.
     #[arg(long)]
     pub all_decide: bool,
+    /// Also draw the road from above: `plots/road.gif` (10 frames per simulated
+    /// second) and stills of the task's key steps (`convoy plot --animate DIR` later).
+    #[arg(long)]
+    pub animate: bool,
     /// Safety additions beyond the paper (the action shield over every backend, the
     /// per-step longitudinal guard, exposed followers deciding); `off` reproduces the
     /// paper's setting.
@@ -237,11 +241,18 @@ fn channel_file(path: &std::path::Path) -> Result<ChannelSettings> {
         .with_context(|| format!("malformed channel file {}", path.display()))
 }
 
-/// The scenario a profile starts from (a scenario file is read over it).
-pub fn preset(profile: Profile) -> Scenario {
+/// The scenario a profile starts from (a scenario file is read over it), with the
+/// referee's half of the switches kept as ours in `ours`.
+pub fn preset(profile: Profile, ours: &[PlannerSwitch]) -> Scenario {
     match profile {
         Profile::Default => Scenario::default(),
-        Profile::Reference => Scenario::reference(),
+        Profile::Reference => {
+            let mut sc = Scenario::reference();
+            if ours.contains(&PlannerSwitch::PositionErrorCentimetres) {
+                sc.referee.position_error = convoy_scenario::ErrorTerms::Exact;
+            }
+            sc
+        }
     }
 }
 
@@ -257,7 +268,7 @@ pub fn results_dir(name: &str) -> PathBuf {
 impl RunArgs {
     /// The scenario: the file (or text), then the flags.
     pub fn scenario(&self) -> Result<Scenario> {
-        let base = preset(self.profile);
+        let base = preset(self.profile, &self.ours);
         let mut sc = match (&self.scenario, &self.scenario_toml) {
             (Some(path), _) => Scenario::from_file_over(&base, path)?,
             (None, Some(text)) => Scenario::from_toml_over(&base, text)?,
@@ -426,6 +437,7 @@ impl RunArgs {
             realtime: self.realtime,
             ready_timeout: self.ready_timeout,
             all_decide: self.all_decide,
+            animate: self.animate,
             peer_max_age: self.peer_max_age,
             beacon_from: self.beacon_from,
             shield: self.shield == Switch::On,

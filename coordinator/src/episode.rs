@@ -62,6 +62,8 @@ pub struct EpisodeOptions {
     pub decision_deadline: f64,
     pub ready_timeout: f64,
     pub all_decide: bool,
+    /// Draw `plots/road.gif` and the road stills after the run.
+    pub animate: bool,
     /// How long agents dead-reckon a peer they no longer hear, seconds.
     pub peer_max_age: f64,
     /// What the agents' beacons say (`--beacon-from`).
@@ -112,6 +114,7 @@ impl EpisodeOptions {
             decision_deadline: 120.0,
             ready_timeout: 60.0,
             all_decide: false,
+            animate: false,
             peer_max_age: 0.5,
             beacon_from: convoy_config::v2v::BeaconFrom::Plan,
             shield: true,
@@ -502,13 +505,20 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
     let _ = bus.session.close().wait();
     infra.terminate(Duration::from_secs(3));
     // The plots are a view of steps.csv: a failure is reported, the results stand.
-    let plots = match crate::plots::run_plots(&opts.out, &plot_info(sc, &summary)) {
+    let info = plot_info(sc, &summary);
+    let mut plots = match crate::plots::run_plots(&opts.out, &info) {
         Ok(files) => files,
         Err(e) => {
             tracing::warn!(error = %format!("{e:#}"), "cannot draw the plots");
             Vec::new()
         }
     };
+    if opts.animate {
+        match crate::animation::animate(&opts.out, &info) {
+            Ok(files) => plots.extend(files),
+            Err(e) => tracing::warn!(error = %format!("{e:#}"), "cannot draw the road"),
+        }
+    }
     Ok(EpisodeOutcome {
         summary,
         verdict,
@@ -832,6 +842,10 @@ pub fn plot_info(sc: &Scenario, s: &Summary) -> crate::plots::RunInfo {
         lanes: sc.road.lanes,
         task_vehicle: s.task_vehicle.clone(),
         completion_step: s.completion_step,
+        lane_width: sc.road.lane_width,
+        lane0_y: sc.road.info().lane0_y,
+        cav_length: sc.convoy.length,
+        cav_width: sc.convoy.width,
     }
 }
 

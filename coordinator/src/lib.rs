@@ -13,11 +13,13 @@
 //! - [`results`]: `steps.csv`, `decisions.jsonl`, `summary.json`.
 //! - [`memory`]: the memory flags, the write-back policy, `convoy memory seed`.
 //! - [`plots`]: the plots of a run and of an evaluation (PNG and SVG).
+//! - [`animation`]: the road from above, `plots/road.gif` and its stills.
 //! - [`grid`]: the channel grid of an evaluation (`--loss 0,0.1,0.3`).
 //! - [`eval`]: `convoy eval`: many episodes in parallel, the table, the distributions.
 //! - [`status`]: the live status line of a run and of an evaluation.
 //! - [`bench`]: `convoy bench loop`.
 
+pub mod animation;
 pub mod bench;
 pub mod cli;
 pub mod compose;

@@ -33,6 +33,9 @@ enum Cmd {
     Plot {
         /// The results folder of a `convoy run`.
         dir: PathBuf,
+        /// Also draw the road from above (`plots/road.gif` and its stills).
+        #[arg(long)]
+        animate: bool,
     },
     /// Benchmarks.
     Bench {
@@ -288,7 +291,7 @@ fn real_main() -> Result<std::process::ExitCode> {
             }
             None => eval_cmd(cmd.args, &shutdown),
         },
-        Cmd::Plot { dir } => {
+        Cmd::Plot { dir, animate } => {
             let summary: convoy_coordinator::results::Summary = serde_json::from_str(
                 &std::fs::read_to_string(dir.join("summary.json")).with_context(|| {
                     format!("cannot read {}", dir.join("summary.json").display())
@@ -296,8 +299,12 @@ fn real_main() -> Result<std::process::ExitCode> {
             )
             .with_context(|| format!("malformed {}", dir.join("summary.json").display()))?;
             let sc = Scenario::from_file(&dir.join("scenario.toml"))?;
-            let files =
-                convoy_coordinator::plots::run_plots(&dir, &episode::plot_info(&sc, &summary))?;
+            let info = episode::plot_info(&sc, &summary);
+            let mut files = convoy_coordinator::plots::run_plots(&dir, &info)?;
+            if animate {
+                eprintln!("drawing the road from above (plots/road.gif) …");
+                files.extend(convoy_coordinator::animation::animate(&dir, &info)?);
+            }
             println!(
                 "plots: {} files in {}",
                 files.len(),
@@ -526,7 +533,7 @@ fn eval_cmd(args: EvalArgs, shutdown: &Shutdown) -> Result<std::process::ExitCod
     // Every density must fit the road (the default one; a scenario given after `--`
     // is checked by its episodes).
     for &d in &args.env_vehicles {
-        let mut sc = convoy_coordinator::cli::preset(args.profile);
+        let mut sc = convoy_coordinator::cli::preset(args.profile, &[]);
         sc.traffic.env_vehicles = d;
         sc.traffic.env_vehicles_given = true;
         sc.validate()

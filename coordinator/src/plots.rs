@@ -16,7 +16,7 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 const SIZE: (u32, u32) = (1200, 675);
-const FONT: &str = "sans-serif";
+pub(crate) const FONT: &str = "sans-serif";
 
 /// One line of a figure.
 #[derive(Debug, Clone)]
@@ -44,7 +44,7 @@ pub struct Figure {
     pub integer_y: bool,
 }
 
-fn font() -> Result<()> {
+pub(crate) fn font() -> Result<()> {
     static REGISTERED: OnceLock<bool> = OnceLock::new();
     let ok = *REGISTERED.get_or_init(|| {
         plotters::style::register_font(FONT, FontStyle::Normal, dejavu::sans::regular()).is_ok()
@@ -251,10 +251,15 @@ pub struct RunInfo {
     pub lanes: u8,
     pub task_vehicle: Option<String>,
     pub completion_step: Option<u64>,
+    /// The road's lanes (`convoy_proto::RoadInfo`) and the CAVs' size, for the road view.
+    pub lane_width: f64,
+    pub lane0_y: f64,
+    pub cav_length: f64,
+    pub cav_width: f64,
 }
 
 /// Vehicles in the order people read them: veh2 before veh10.
-fn natural(a: &str) -> (String, u64) {
+pub(crate) fn natural(a: &str) -> (String, u64) {
     let digits = a.trim_start_matches(|c: char| !c.is_ascii_digit());
     (
         a[..a.len() - digits.len()].to_owned(),
@@ -571,6 +576,10 @@ mod tests {
                 lanes: 3,
                 task_vehicle: Some("veh1".to_owned()),
                 completion_step: Some(150),
+                lane_width: 3.6,
+                lane0_y: -3.6,
+                cav_length: 4.0,
+                cav_width: 1.8,
             },
         )
         .unwrap();

@@ -13,6 +13,10 @@ use std::path::{Path, PathBuf};
 /// The header of `steps.csv`.
 pub const STEPS_HEADER: &str =
     "step,vehicle,x,y,lane,speed,planned_speed,target_lane,target_speed,position_error,task";
+/// `road.csv`: the environment vehicles of every road frame (10 per simulated second).
+pub const ROAD_HEADER: &str = "step,vehicle,x,y,lane,length";
+/// `links.csv`: the V2V links of every road frame.
+pub const LINKS_HEADER: &str = "step,a,b";
 
 /// A collision as `summary.json` gives it.
 #[derive(Debug, Clone, Serialize, serde::Deserialize, PartialEq)]
@@ -271,6 +275,10 @@ pub struct Recorder {
     dir: PathBuf,
     steps: BufWriter<File>,
     decisions: BufWriter<File>,
+    /// The environment vehicles of the road frames (`road.csv`) and their links
+    /// (`links.csv`), for the road animation.
+    road: BufWriter<File>,
+    links: BufWriter<File>,
     rows: u64,
     speed_sum: f64,
     /// The authors' running "average speed" per CAV ([`Summary::reference_average_speed_mps`]).
@@ -315,10 +323,16 @@ impl Recorder {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
         let mut steps = create(&dir.join("steps.csv"))?;
         writeln!(steps, "{STEPS_HEADER}")?;
+        let mut road = create(&dir.join("road.csv"))?;
+        writeln!(road, "{ROAD_HEADER}")?;
+        let mut links = create(&dir.join("links.csv"))?;
+        writeln!(links, "{LINKS_HEADER}")?;
         Ok(Self {
             dir: dir.to_owned(),
             steps,
             decisions: create(&dir.join("decisions.jsonl"))?,
+            road,
+            links,
             rows: 0,
             speed_sum: 0.0,
             running_speeds: BTreeMap::new(),
@@ -402,6 +416,18 @@ impl Recorder {
         }
         self.steps_seen += 1;
         self.last_step = Some(r.step);
+        if let Some(frame) = &r.road {
+            for v in &frame.env {
+                writeln!(
+                    self.road,
+                    "{},{},{:.4},{:.4},{},{:.2}",
+                    r.step, v.vehicle, v.x, v.y, v.lane, v.length
+                )?;
+            }
+            for (a, b) in &frame.links {
+                writeln!(self.links, "{},{a},{b}", r.step)?;
+            }
+        }
         self.arrivals.push(std::time::Instant::now());
         for row in &r.rows {
             writeln!(
@@ -512,6 +538,8 @@ impl Recorder {
         memory_writeback: Option<WritebackSummary>,
     ) -> Result<Summary> {
         self.steps.flush().context("cannot write steps.csv")?;
+        self.road.flush().context("cannot write road.csv")?;
+        self.links.flush().context("cannot write links.csv")?;
         self.decisions
             .flush()
             .context("cannot write decisions.jsonl")?;

@@ -556,6 +556,39 @@ pub struct StepReport {
     pub decision_overruns: u64,
     /// Cumulative, real time: steps the bridge finished after their wall-clock slot.
     pub late_steps: u64,
+    /// On every [`RoadFrame::every`]-th step: the rest of the road, for the road
+    /// animation (`plots/road.gif`).
+    pub road: Option<RoadFrame>,
+}
+
+/// What a step's rows do not say about the road: the environment vehicles and the V2V
+/// links (each pair of CAVs one of whose commands names the other as a neighbour), as
+/// they were when the step's commands were made.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct RoadFrame {
+    pub env: Vec<EnvPose>,
+    /// Each link once, the smaller id first.
+    pub links: Vec<(VehicleId, VehicleId)>,
+}
+
+impl RoadFrame {
+    /// Frames per simulated second of the road animation.
+    pub const PER_SECOND: f64 = 10.0;
+
+    /// Every how many steps of `dt` seconds a frame is taken.
+    pub fn every(dt: f64) -> u64 {
+        ((1.0 / (Self::PER_SECOND * dt)).round() as u64).max(1)
+    }
+}
+
+/// An environment vehicle's place (front bumper, as SUMO reports it).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EnvPose {
+    pub vehicle: VehicleId,
+    pub x: f64,
+    pub y: f64,
+    pub lane: Lane,
+    pub length: f64,
 }
 
 /// How one convoy of a run ended.

@@ -265,6 +265,86 @@ impl EnvRoute {
     }
 }
 
+/// How the referee judges a step where ours and the authors' code differ (the
+/// reference profile's preset sets theirs; `docs/ARCHITECTURE.md`, Profiles).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Referee {
+    /// Join and escort: how a CAV's position error is summed ([`ErrorTerms`]).
+    pub position_error: ErrorTerms,
+    /// Leave: when the leaver has left ([`LeaveTest`]).
+    pub leave: LeaveTest,
+    /// Which pairs the collision test compares ([`CollisionTest`]).
+    pub collisions: CollisionTest,
+}
+
+/// How the terms of a position error are summed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ErrorTerms {
+    /// Ours: each term as measured.
+    #[default]
+    Exact,
+    /// Theirs: each term rounded to the centimetre before the sum
+    /// (`sumo/mutilEnv.py:199-201`, `round(abs(dis - d), 2)`), so a term under 5 mm
+    /// counts as none.
+    Centimetres,
+}
+
+/// When a leaving CAV has left the convoy.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LeaveTest {
+    /// Ours: no member of the convoy within communication range, in any lane.
+    #[default]
+    OutOfRange,
+    /// Theirs: none of its six neighbour slots filled (`sumo/mutilEnv.py:176`): no member
+    /// within communication range whose target lane is within one of the leaver's
+    /// (`sumo/convoyVehicle.py:57`), so a CAV two lanes away no longer counts.
+    NoNeighbour,
+}
+
+/// Which pairs of vehicles the collision test compares.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CollisionTest {
+    /// Ours: every CAV against every vehicle within reach, the CAVs that have left
+    /// included.
+    #[default]
+    All,
+    /// Theirs (`sumo/mutilEnv.py:136-150`): a CAV against the CAVs its command names as
+    /// neighbours (either way round) and the ten environment vehicles nearest to it
+    /// along the road within 150 m (`sumo/convoyVehicle.py:119`, `find_surround_evs`).
+    Neighbours,
+}
+
+impl ErrorTerms {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ErrorTerms::Exact => "exact",
+            ErrorTerms::Centimetres => "centimetres",
+        }
+    }
+}
+
+impl LeaveTest {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            LeaveTest::OutOfRange => "out_of_range",
+            LeaveTest::NoNeighbour => "no_neighbour",
+        }
+    }
+}
+
+impl CollisionTest {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            CollisionTest::All => "all",
+            CollisionTest::Neighbours => "neighbours",
+        }
+    }
+}
+
 /// Timing and ending of a run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -421,6 +501,8 @@ pub struct Scenario {
     pub task: TaskSettings,
     /// The radio channel's faults (range only by default).
     pub channel: crate::channel::ChannelSettings,
+    /// How the referee judges ([`Referee`]).
+    pub referee: Referee,
 }
 
 impl Scenario {
@@ -443,6 +525,12 @@ impl Scenario {
         // The CAV type `Car0`: `decel="50.0"` (no emergencyDecel: SUMO takes decel).
         s.convoy.decel = 50.0;
         s.convoy.emergency_decel = 50.0;
+        // Their referee (`sumo/mutilEnv.py`, `get_reward` and `get_position_error`).
+        s.referee = Referee {
+            position_error: ErrorTerms::Centimetres,
+            leave: LeaveTest::NoNeighbour,
+            collisions: CollisionTest::Neighbours,
+        };
         s
     }
 
@@ -478,6 +566,19 @@ impl Scenario {
                 "convoy.emergency_decel = {}",
                 self.convoy.emergency_decel
             ));
+        }
+        let (r, ours) = (&self.referee, Referee::default());
+        if r.position_error != ours.position_error {
+            out.push(format!(
+                "referee.position_error = {}",
+                r.position_error.as_str()
+            ));
+        }
+        if r.leave != ours.leave {
+            out.push(format!("referee.leave = {}", r.leave.as_str()));
+        }
+        if r.collisions != ours.collisions {
+            out.push(format!("referee.collisions = {}", r.collisions.as_str()));
         }
         out
     }
@@ -945,8 +1046,17 @@ mod tests {
                 "traffic.eager_insert = false",
                 "convoy.decel = 50",
                 "convoy.emergency_decel = 50",
+                "referee.position_error = centimetres",
+                "referee.leave = no_neighbour",
+                "referee.collisions = neighbours",
             ]
         );
+        // A referee switch set back to ours over the preset (an ablation).
+        let s = Scenario::from_toml_over(&r, "[referee]\ncollisions = \"all\"\n").unwrap();
+        assert_eq!(s.referee.collisions, CollisionTest::All);
+        assert_eq!(s.referee.leave, LeaveTest::NoNeighbour);
+        let e = Scenario::from_toml_over(&r, "[referee]\nleave = \"never\"\n").unwrap_err();
+        assert!(e.to_string().contains("never"), "{e}");
         let s = Scenario::from_toml_over(&r, "[traffic]\nenv_vehicles = 30\ntau = 0.5\n").unwrap();
         assert_eq!((s.traffic.env_vehicles, s.traffic.tau), (30, Some(0.5)));
         assert!(s.traffic.env_vehicles_given);
@@ -988,6 +1098,9 @@ mod tests {
         s.traffic.env_vehicles_given = true;
         s.run.seed = 9;
         assert_eq!(Scenario::from_toml(&s.to_toml()).unwrap(), s);
+        let mut r = Scenario::reference();
+        r.traffic.env_vehicles_given = true;
+        assert_eq!(Scenario::from_toml(&r.to_toml()).unwrap(), r);
     }
 
     #[test]

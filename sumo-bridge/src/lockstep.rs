@@ -14,8 +14,8 @@ use crate::traci::{self, constants, Client, MoveToXY, SumoProcess};
 use crate::world::{World, VEHICLE_VARS};
 use convoy_node::{BusConfig, BusError, Shutdown};
 use convoy_proto::{
-    refusal, AgentHealth, Assignment, Command, Control, Perception, Reach, Ready, RunId,
-    StepReport, StepRow, TaskKind, VehicleId, VehicleState, Verdict,
+    refusal, AgentHealth, Assignment, Command, Control, EnvPose, Perception, Reach, Ready,
+    RoadFrame, RunId, StepReport, StepRow, TaskKind, VehicleId, VehicleState, Verdict,
 };
 use convoy_scenario::Scenario;
 use std::collections::{BTreeMap, BTreeSet};
@@ -233,6 +233,7 @@ impl Bridge {
             refused: Vec::new(),
             decision_overruns: 0,
             late_steps: 0,
+            road: None,
         };
         if let Err(e) = self.bus.send_report(&report) {
             warn!(%e, "cannot send the final report");
@@ -467,6 +468,7 @@ impl Bridge {
             .map(|f| Duration::from_secs_f64(timing.dt / f));
         let started = Instant::now();
         let mut late_steps = 0u64;
+        let frame_every = RoadFrame::every(timing.dt);
         for step in 0..sc.run.max_steps {
             let slot_end = slot.map(|s| started + s.mul_f64((step + 1) as f64));
             let time_s = step as f64 * timing.dt;
@@ -641,6 +643,10 @@ impl Bridge {
                 moves.push(mv);
                 rows.push(row);
             }
+            // The road as the commands saw it, for the animation.
+            let road_frame = step
+                .is_multiple_of(frame_every)
+                .then(|| road_frame(&world, &answers));
             // 4. Step SUMO and read the new state.
             let results = client.step_with(&moves)?;
             self.absorb(client, &mut world, results)?;
@@ -648,7 +654,7 @@ impl Bridge {
             let verdict = judge.step(step, &sc, &plan, &world, &answers, &assigned);
             // A CAV told to leave that is out of range has left: nobody's neighbour.
             for (id, a) in &assigned {
-                if a.task == TaskKind::Leave && plan.has_left(id, &world.cavs, &assigned) {
+                if a.task == TaskKind::Leave && plan.has_left(id, &world, &answers, &assigned) {
                     info!(step, vehicle = %id, "out of range of the convoy: left");
                     referee_assigns.push((id.clone(), Assignment::plain(TaskKind::Left)));
                 }
@@ -689,6 +695,7 @@ impl Bridge {
                 },
                 decision_overruns: memory.values().map(|m| m.health.decision_overruns).sum(),
                 late_steps,
+                road: road_frame,
                 verdict: verdict.clone(),
                 convoys: match &verdict {
                     Some(v) => judge.results(v, step),
@@ -722,6 +729,32 @@ impl Bridge {
         Ok(Verdict::Timeout {
             reason: "no steps".to_owned(),
         })
+    }
+}
+
+/// The environment vehicles on the road and the links the step's commands name.
+fn road_frame(world: &World, answers: &BTreeMap<VehicleId, Answer>) -> RoadFrame {
+    let links: BTreeSet<(VehicleId, VehicleId)> = answers
+        .iter()
+        .flat_map(|(id, a)| {
+            a.named()
+                .filter(move |n| *n != id)
+                .map(move |n| (id.min(n).clone(), id.max(n).clone()))
+        })
+        .collect();
+    RoadFrame {
+        env: world
+            .env
+            .values()
+            .map(|v| EnvPose {
+                vehicle: v.id.clone(),
+                x: v.x,
+                y: v.y,
+                lane: v.lane,
+                length: v.length,
+            })
+            .collect(),
+        links: links.into_iter().collect(),
     }
 }
 

@@ -3,7 +3,7 @@
 use crate::tasks::{task_of, Answer, Assigned, TaskPlan};
 use crate::world::{ByX, World, WINDOW_SLACK};
 use convoy_proto::{ConvoyResult, TaskKind, VehicleId, VehicleState, Verdict};
-use convoy_scenario::Scenario;
+use convoy_scenario::{CollisionTest, Scenario};
 use nalgebra::{Point2, Vector2};
 use std::collections::BTreeMap;
 
@@ -58,6 +58,38 @@ pub fn collisions<'a>(
     hit
 }
 
+/// Their collision test (`sumo/mutilEnv.py:136-150`, [`CollisionTest::Neighbours`]):
+/// each CAV against the CAVs its command names as neighbours (or that name it) and the
+/// environment vehicles it perceives (`find_surround_evs`: the `max` nearest within
+/// `range`), not against every vehicle near it. Sorted; empty when no CAV collides.
+pub fn neighbour_collisions(
+    world: &World,
+    answers: &BTreeMap<VehicleId, Answer>,
+    (range, max): (f64, usize),
+) -> Vec<VehicleId> {
+    let mut hit = Vec::new();
+    let mut pair = |a: &VehicleState, b: &VehicleState| {
+        if overlaps(a, b) {
+            hit.push(a.id.clone());
+            hit.push(b.id.clone());
+        }
+    };
+    for a in world.cavs.values() {
+        let named = answers.get(&a.id).into_iter().flat_map(Answer::named);
+        for b in named.filter_map(|n| world.cavs.get(n)) {
+            if b.id != a.id {
+                pair(a, b);
+            }
+        }
+        for e in world.perceived(a, range, max) {
+            pair(a, &e);
+        }
+    }
+    hit.sort();
+    hit.dedup();
+    hit
+}
+
 /// The referee's memory across the steps of an episode: when each convoy arrived.
 #[derive(Debug, Clone)]
 pub struct Judge {
@@ -88,7 +120,14 @@ impl Judge {
         answers: &BTreeMap<VehicleId, Answer>,
         assigned: &Assigned,
     ) -> Option<Verdict> {
-        let hit = collisions(world.cavs.values(), world.env.values());
+        let hit = match sc.referee.collisions {
+            CollisionTest::All => collisions(world.cavs.values(), world.env.values()),
+            CollisionTest::Neighbours => neighbour_collisions(
+                world,
+                answers,
+                (sc.run.perception_range, sc.run.perception_max),
+            ),
+        };
         // Each convoy's lead, in one pass over the CAVs: those that have left are not
         // the convoy.
         let mut lead_x: BTreeMap<u32, f64> = BTreeMap::new();
@@ -116,7 +155,7 @@ impl Judge {
         }
         let at_goal = self.arrived.contains_key(&0);
         if self.convoys == 1 {
-            let done = plan.holds(&world.cavs, answers, assigned);
+            let done = plan.holds(world, answers, assigned);
             if done && !at_goal {
                 return Some(Verdict::Success);
             }
@@ -296,5 +335,58 @@ mod tests {
             found > 100,
             "the scenes must collide often enough to test: {found}"
         );
+    }
+
+    #[test]
+    fn their_collision_test_compares_a_cav_with_its_neighbours_and_ten_nearest() {
+        use crate::tasks::tests::world;
+        let cavs: BTreeMap<_, _> = [vehicle("veh1", 100.0, 0.0), vehicle("veh2", 103.0, 0.0)]
+            .into_iter()
+            .map(|v| (v.id.clone(), v))
+            .collect();
+        let answer = |front: Option<&str>| Answer {
+            neighbours: convoy_proto::NeighbourIds {
+                front: front.map(|f| f.parse().unwrap()),
+                ..Default::default()
+            },
+            target_lane: 0,
+        };
+        let perception = (150.0, 10);
+        let road = world(&cavs, &[]);
+        // Overlapping CAVs that do not name each other: ours collide, theirs not.
+        let silent: BTreeMap<_, _> = [
+            (VehicleId::cav(1), answer(None)),
+            (VehicleId::cav(2), answer(None)),
+        ]
+        .into_iter()
+        .collect();
+        assert_eq!(collisions(road.cavs.values(), road.env.values()).len(), 2);
+        assert!(neighbour_collisions(&road, &silent, perception).is_empty());
+        // One naming the other is enough.
+        let mut named = silent.clone();
+        named.insert(VehicleId::cav(1), answer(Some("veh2")));
+        assert_eq!(
+            neighbour_collisions(&road, &named, perception),
+            [VehicleId::cav(1), VehicleId::cav(2)]
+        );
+        // An environment vehicle on veh1's box: found while among its ten nearest ...
+        let lone: BTreeMap<_, _> = [vehicle("veh1", 100.0, 0.0)]
+            .into_iter()
+            .map(|v| (v.id.clone(), v))
+            .collect();
+        let bump = vehicle("env0", 103.9, 0.5);
+        let road = world(&lone, &[(bump.id.clone(), bump.clone())]);
+        assert_eq!(neighbour_collisions(&road, &silent, perception).len(), 2);
+        // ... missed when ten others, in lanes far away, are nearer along the road.
+        let mut env: Vec<(VehicleId, VehicleState)> = (1..=10)
+            .map(|i| {
+                let v = vehicle(&format!("env{i}"), 100.0, 7.2 + f64::from(i) * 3.6);
+                (v.id.clone(), v)
+            })
+            .collect();
+        env.push((bump.id.clone(), bump));
+        let road = world(&lone, &env);
+        assert!(neighbour_collisions(&road, &silent, perception).is_empty());
+        assert_eq!(collisions(road.cavs.values(), road.env.values()).len(), 2);
     }
 }

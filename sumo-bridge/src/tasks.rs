@@ -3,8 +3,9 @@
 //! on the positions SUMO reports.
 
 use crate::rng::SplitMix64;
+use crate::world::World;
 use convoy_proto::{Assignment, Lane, NeighbourIds, TaskKind, VehicleId, VehicleState};
-use convoy_scenario::Scenario;
+use convoy_scenario::{ErrorTerms, LeaveTest, Referee, Scenario};
 use std::collections::BTreeMap;
 
 /// The escort slots of the paper's formation around `veh4` (REFERENCE, Prompts).
@@ -34,6 +35,28 @@ pub struct Answer {
     pub target_lane: Lane,
 }
 
+impl Answer {
+    /// The neighbours the command names, in slot order.
+    pub fn named(&self) -> impl Iterator<Item = &VehicleId> {
+        let n = &self.neighbours;
+        [
+            &n.front_right,
+            &n.back_right,
+            &n.front,
+            &n.back,
+            &n.front_left,
+            &n.back_left,
+        ]
+        .into_iter()
+        .flatten()
+    }
+}
+
+/// The lane a CAV is heading for: its command's target, else the lane it is in.
+fn target_lane(answers: &BTreeMap<VehicleId, Answer>, v: &VehicleState) -> Lane {
+    answers.get(&v.id).map_or(v.lane, |a| a.target_lane)
+}
+
 /// An episode's assignments and criterion.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TaskPlan {
@@ -45,6 +68,9 @@ pub struct TaskPlan {
     tolerance: f64,
     d_safe: f64,
     comm_range: f64,
+    referee: Referee,
+    /// What a CAV perceives (`run.perception_range`, `run.perception_max`).
+    perception: (f64, usize),
 }
 
 /// The step that starts at or after `at_s`.
@@ -137,6 +163,8 @@ impl TaskPlan {
             tolerance: t.position_tolerance,
             d_safe: t.d_safe,
             comm_range: sc.run.comm_range,
+            referee: sc.referee,
+            perception: (sc.run.perception_range, sc.run.perception_max),
         }
     }
 
@@ -147,7 +175,8 @@ impl TaskPlan {
 
     /// SPEC §4's position error of `id`: over the neighbours its command named, the sum
     /// of | |x_n − x| − d |, d = D_safe in the same lane and D_safe / 2 in an adjacent
-    /// one. Infinite when a neighbour is not on the road.
+    /// one; with [`ErrorTerms::Centimetres`] each term rounded to the centimetre first.
+    /// Infinite when a neighbour is not on the road.
     pub fn position_error(
         &self,
         id: &VehicleId,
@@ -165,31 +194,78 @@ impl TaskPlan {
             (&nb.front_left, 0.5),
             (&nb.back_left, 0.5),
         ];
+        let term = |e: f64| match self.referee.position_error {
+            ErrorTerms::Exact => e,
+            ErrorTerms::Centimetres => (e * 100.0).round() / 100.0,
+        };
         slots
             .iter()
             .filter_map(|(n, f)| n.as_ref().map(|n| (n, f)))
             .map(|(n, f)| {
                 cavs.get(n).map_or(f64::INFINITY, |v| {
-                    ((v.x - ego.x).abs() - f * self.d_safe).abs()
+                    term(((v.x - ego.x).abs() - f * self.d_safe).abs())
                 })
             })
             .sum()
     }
 
-    /// Whether `leaver` is out of communication range of every other CAV on the road
-    /// that has not left.
+    /// Whether `leaver` has left the convoy ([`LeaveTest`]): no other CAV on the road
+    /// that has not left is within communication range of it, or (theirs) none would
+    /// fill one of its six neighbour slots.
     pub fn has_left(
         &self,
         leaver: &VehicleId,
-        cavs: &BTreeMap<VehicleId, VehicleState>,
+        world: &World,
+        answers: &BTreeMap<VehicleId, Answer>,
         assigned: &Assigned,
     ) -> bool {
-        let Some(me) = cavs.get(leaver) else {
+        let Some(me) = world.cavs.get(leaver) else {
             return false;
         };
-        cavs.values()
-            .filter(|v| v.id != *leaver && task_of(assigned, &v.id) != TaskKind::Left)
-            .all(|v| (v.x - me.x).abs() > self.comm_range)
+        let mut members = world
+            .cavs
+            .values()
+            .filter(|v| v.id != *leaver && task_of(assigned, &v.id) != TaskKind::Left);
+        match self.referee.leave {
+            LeaveTest::OutOfRange => members.all(|v| (v.x - me.x).abs() > self.comm_range),
+            LeaveTest::NoNeighbour => {
+                let mine = target_lane(answers, me);
+                let (ahead, behind) = self.slot_reach(me, mine, world);
+                !members.any(|v| {
+                    let theirs = target_lane(answers, v);
+                    // `sumo/convoyVehicle.py:57-66`: lanes within one; a CAV changing
+                    // lanes only into the same-lane slots, and only when it leaves or
+                    // enters the leaver's target lane.
+                    let lanes = (i16::from(theirs) - i16::from(mine)).abs() <= 1
+                        && (theirs == v.lane || theirs == mine || v.lane == mine);
+                    let dx = v.x - me.x;
+                    lanes && ((0.0..=ahead).contains(&dx) || (-behind..0.0).contains(&dx))
+                })
+            }
+        }
+    }
+
+    /// How far ahead and behind their neighbour search reaches from `me` heading for
+    /// `lane` (`sumo/convoyVehicle.py:70-83`): to the nearest environment vehicle it
+    /// perceives ahead (behind) in its lane or target lane, else the communication range
+    /// — further than the range when that vehicle is further.
+    fn slot_reach(&self, me: &VehicleState, lane: Lane, world: &World) -> (f64, f64) {
+        let (mut ahead, mut behind) = (None::<f64>, None::<f64>);
+        for e in world.perceived(me, self.perception.0, self.perception.1) {
+            if e.lane != lane && e.lane != me.lane {
+                continue;
+            }
+            let dx = e.x - me.x;
+            if dx > 0.0 {
+                ahead = Some(ahead.map_or(dx, |a| a.min(dx)));
+            } else if dx < 0.0 {
+                behind = Some(behind.map_or(-dx, |b| b.min(-dx)));
+            }
+        }
+        (
+            ahead.unwrap_or(self.comm_range),
+            behind.unwrap_or(self.comm_range),
+        )
     }
 
     /// Whether the task's criterion holds after a step: `cavs` as SUMO reports them,
@@ -198,10 +274,11 @@ impl TaskPlan {
     /// here (its goal is the road's end).
     pub fn holds(
         &self,
-        cavs: &BTreeMap<VehicleId, VehicleState>,
+        world: &World,
         answers: &BTreeMap<VehicleId, Answer>,
         assigned: &Assigned,
     ) -> bool {
+        let cavs = &world.cavs;
         let Some(vehicle) = &self.vehicle else {
             return false;
         };
@@ -245,7 +322,7 @@ impl TaskPlan {
                     .is_some_and(|a| a.neighbours.front.is_some() || a.neighbours.back.is_some());
                 linked && cavs.contains_key(vehicle) && members().all(in_formation)
             }
-            TaskKind::Leave => self.has_left(vehicle, cavs, assigned),
+            TaskKind::Leave => self.has_left(vehicle, world, answers, assigned),
             TaskKind::Escort => members().all(|id| {
                 let lane = assigned.get(id).and_then(|a| a.desired_lane);
                 let settled = lane.is_some()
@@ -258,11 +335,22 @@ impl TaskPlan {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::world::tests::vehicle;
 
-    fn at(id: &str, x: f64, lane: Lane) -> (VehicleId, VehicleState) {
+    /// A road of these CAVs and environment vehicles (unindexed: queries scan).
+    pub(crate) fn world(
+        cavs: &BTreeMap<VehicleId, VehicleState>,
+        env: &[(VehicleId, VehicleState)],
+    ) -> World {
+        let mut w = World::new(cavs.keys().cloned());
+        w.cavs = cavs.clone();
+        w.env = env.iter().cloned().collect();
+        w
+    }
+
+    pub(crate) fn at(id: &str, x: f64, lane: Lane) -> (VehicleId, VehicleState) {
         let mut v = vehicle(id, x, 0.0);
         v.lane = lane;
         (v.id.clone(), v)
@@ -344,26 +432,26 @@ mod tests {
         answers.insert(VehicleId::cav(3), answer(ids(Some("veh5"), Some("veh1"))));
         answers.insert(VehicleId::cav(5), answer(ids(None, Some("veh3"))));
         assert!(
-            !plan.holds(&cavs, &answers, &none),
+            !plan.holds(&world(&cavs, &[]), &answers, &none),
             "not before veh1 is told to join"
         );
-        assert!(plan.holds(&cavs, &answers, &tasks));
+        assert!(plan.holds(&world(&cavs, &[]), &answers, &tasks));
         // 2 cm out.
         let mut off = cavs.clone();
         off.get_mut(&VehicleId::cav(1)).unwrap().x = 79.98;
-        assert!(!plan.holds(&off, &answers, &tasks));
+        assert!(!plan.holds(&world(&off, &[]), &answers, &tasks));
         // Not linked.
         let mut alone = answers.clone();
         alone.insert(VehicleId::cav(1), answer(ids(None, None)));
-        assert!(!plan.holds(&cavs, &alone, &tasks));
+        assert!(!plan.holds(&world(&cavs, &[]), &alone, &tasks));
         // A CAV that names no neighbour with others in range.
         let mut nobody = answers.clone();
         nobody.insert(VehicleId::cav(5), answer(ids(None, None)));
-        assert!(!plan.holds(&cavs, &nobody, &tasks));
+        assert!(!plan.holds(&world(&cavs, &[]), &nobody, &tasks));
         // A CAV without a command this step.
         let mut missing = answers.clone();
         missing.remove(&VehicleId::cav(5));
-        assert!(!plan.holds(&cavs, &missing, &tasks));
+        assert!(!plan.holds(&world(&cavs, &[]), &missing, &tasks));
     }
 
     #[test]
@@ -382,15 +470,18 @@ mod tests {
             .into_iter()
             .collect();
         let none = BTreeMap::new();
-        assert!(plan.has_left(&VehicleId::cav(4), &cavs, &tasks));
-        assert!(plan.holds(&cavs, &none, &tasks));
+        assert!(plan.has_left(&VehicleId::cav(4), &world(&cavs, &[]), &none, &tasks));
+        assert!(plan.holds(&world(&cavs, &[]), &none, &tasks));
         cavs.get_mut(&VehicleId::cav(1)).unwrap().x = 140.0;
         assert!(
-            !plan.holds(&cavs, &none, &tasks),
+            !plan.holds(&world(&cavs, &[]), &none, &tasks),
             "exactly 60 m is in range"
         );
         tasks.insert(VehicleId::cav(1), Assignment::plain(TaskKind::Left));
-        assert!(plan.holds(&cavs, &none, &tasks), "veh1 has left itself");
+        assert!(
+            plan.holds(&world(&cavs, &[]), &none, &tasks),
+            "veh1 has left itself"
+        );
     }
 
     #[test]
@@ -421,18 +512,147 @@ mod tests {
                 target_lane: 1,
             },
         );
-        assert!(plan.holds(&cavs, &answers, &desired));
+        assert!(plan.holds(&world(&cavs, &[]), &answers, &desired));
         let mut moving = answers.clone();
         moving.get_mut(&VehicleId::cav(4)).unwrap().target_lane = 2;
         assert!(
-            !plan.holds(&cavs, &moving, &desired),
+            !plan.holds(&world(&cavs, &[]), &moving, &desired),
             "still changing lanes"
         );
         let mut elsewhere = desired.clone();
         elsewhere.insert(VehicleId::cav(4), lane(0));
         assert!(
-            !plan.holds(&cavs, &answers, &elsewhere),
+            !plan.holds(&world(&cavs, &[]), &answers, &elsewhere),
             "not in its desired lane"
         );
+    }
+
+    fn reference(kind: TaskKind) -> Scenario {
+        let mut sc = Scenario::reference();
+        sc.task.kind = kind;
+        sc.validate().unwrap();
+        sc
+    }
+
+    #[test]
+    fn their_error_terms_are_rounded_to_the_centimetre_before_the_sum() {
+        let ours = TaskPlan::of(&scenario(TaskKind::Join), 1);
+        let theirs = TaskPlan::of(&reference(TaskKind::Join), 1);
+        // veh3 between veh1 and veh5, each term 4 mm out: 12 mm in all.
+        let cavs: BTreeMap<_, _> = [
+            at("veh1", 80.004, 1),
+            at("veh3", 90.0, 1),
+            at("veh5", 99.996, 1),
+        ]
+        .into_iter()
+        .collect();
+        let nb = ids(Some("veh5"), Some("veh1"));
+        let id = VehicleId::cav(3);
+        let road = world(&cavs, &[]);
+        assert!((ours.position_error(&id, &nb, &road.cavs) - 0.008).abs() < 1e-9);
+        assert_eq!(theirs.position_error(&id, &nb, &road.cavs), 0.0);
+        let tasks: Assigned = [(VehicleId::cav(1), Assignment::plain(TaskKind::Join))]
+            .into_iter()
+            .collect();
+        let answer = |nb| Answer {
+            neighbours: nb,
+            target_lane: 1,
+        };
+        let answers: BTreeMap<_, _> = [
+            (VehicleId::cav(1), answer(ids(Some("veh3"), None))),
+            (id.clone(), answer(nb.clone())),
+            (VehicleId::cav(5), answer(ids(None, Some("veh3")))),
+        ]
+        .into_iter()
+        .collect();
+        // veh3's 8 mm sum passes ours, and every rounded term theirs.
+        assert!(ours.holds(&road, &answers, &tasks));
+        assert!(theirs.holds(&road, &answers, &tasks));
+        // 6 mm at one link: within our 1 cm for the sum, a whole centimetre theirs.
+        let mut off = cavs.clone();
+        off.get_mut(&VehicleId::cav(1)).unwrap().x = 80.0;
+        off.get_mut(&VehicleId::cav(5)).unwrap().x = 100.006;
+        let road = world(&off, &[]);
+        assert!(ours.holds(&road, &answers, &tasks));
+        assert!(!theirs.holds(&road, &answers, &tasks));
+        assert_eq!(theirs.position_error(&id, &nb, &road.cavs), 0.01);
+        // A third link of 4 mm (veh7 ahead on the left): 12 mm for ours, still none
+        // theirs.
+        let mut three = cavs.clone();
+        three.extend([at("veh7", 95.004, 2)]);
+        let mut linked = answers.clone();
+        let nb3 = NeighbourIds {
+            front_left: Some(VehicleId::cav(7)),
+            ..nb.clone()
+        };
+        linked.insert(id.clone(), answer(nb3));
+        linked.insert(
+            VehicleId::cav(7),
+            answer(NeighbourIds {
+                back_right: Some(id.clone()),
+                ..NeighbourIds::default()
+            }),
+        );
+        let road = world(&three, &[]);
+        assert!(!ours.holds(&road, &linked, &tasks));
+        assert!(theirs.holds(&road, &linked, &tasks));
+    }
+
+    #[test]
+    fn their_leaver_has_left_when_no_member_would_fill_one_of_its_slots() {
+        let ours = TaskPlan::of(&scenario(TaskKind::Leave), 1);
+        let theirs = TaskPlan::of(&reference(TaskKind::Leave), 1);
+        let leaver = VehicleId::cav(4);
+        let tasks: Assigned = [(leaver.clone(), Assignment::plain(TaskKind::Leave))]
+            .into_iter()
+            .collect();
+        let none = BTreeMap::new();
+        let left = |plan: &TaskPlan,
+                    cavs: &[(VehicleId, VehicleState)],
+                    env: &[(VehicleId, VehicleState)]| {
+            let cavs: BTreeMap<_, _> = cavs.iter().cloned().collect();
+            plan.has_left(&leaver, &world(&cavs, env), &none, &tasks)
+        };
+        let me = at("veh4", 200.0, 2);
+        // Two lanes away, 20 m behind: in range (ours), in no slot (theirs).
+        let two_lanes = [me.clone(), at("veh1", 180.0, 0)];
+        assert!(!left(&ours, &two_lanes, &[]));
+        assert!(left(&theirs, &two_lanes, &[]));
+        // One lane away, 50 m ahead: a neighbour in both.
+        let beside = [me.clone(), at("veh1", 250.0, 1)];
+        assert!(!left(&ours, &beside, &[]) && !left(&theirs, &beside, &[]));
+        // An environment vehicle in the leaver's lane 20 m ahead hides the member 50 m
+        // ahead from their search; not from our range.
+        let ahead_env = [at("env0", 220.0, 2)];
+        assert!(!left(&ours, &beside, &ahead_env));
+        assert!(left(&theirs, &beside, &ahead_env));
+        // One 100 m ahead stretches their search past the 60 m range: a member 80 m
+        // ahead is still a neighbour (ours: out of range, left).
+        let far = [me.clone(), at("veh1", 280.0, 1)];
+        let far_env = [at("env0", 300.0, 2)];
+        assert!(left(&ours, &far, &far_env));
+        assert!(
+            !left(&theirs, &far, &far_env),
+            "their reach follows the vehicle ahead"
+        );
+        // An environment vehicle in a lane neither drives in limits nothing.
+        let other_lane = [at("env0", 220.0, 0)];
+        assert!(!left(&theirs, &beside, &other_lane));
+        // A member heading for the leaver's lane from two lanes away fills its
+        // same-lane slot (their lane-change rule): target lanes come from the commands.
+        let changing = [me.clone(), at("veh1", 230.0, 1)];
+        let cavs: BTreeMap<_, _> = changing.iter().cloned().collect();
+        let heading: BTreeMap<_, _> = [(
+            VehicleId::cav(1),
+            Answer {
+                neighbours: NeighbourIds::default(),
+                target_lane: 0,
+            },
+        )]
+        .into_iter()
+        .collect();
+        // veh1 in lane 1 heading for lane 0: its target is two from the leaver's lane 2.
+        assert!(theirs.has_left(&leaver, &world(&cavs, &[]), &heading, &tasks));
+        assert!(!theirs.has_left(&leaver, &world(&cavs, &[]), &none, &tasks));
     }
 }

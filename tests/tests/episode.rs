@@ -219,10 +219,31 @@ fn the_reference_profile_runs_to_a_verdict_and_lists_its_switches() -> anyhow::R
         "traffic.insertion = sumo",
         "traffic.route = first_edge",
         "convoy.decel = 50",
+        "position_error_centimetres",
+        "referee.position_error = centimetres",
+        "referee.leave = no_neighbour",
+        "referee.collisions = neighbours",
     ] {
         assert!(switches.contains(&want), "{want} not in {switches:?}");
     }
     assert_eq!(s["shield"], false);
+    // The position error in steps.csv is theirs: whole centimetres.
+    let csv = std::fs::read_to_string(out.join("steps.csv"))?;
+    let header: Vec<&str> = csv.lines().next().unwrap_or("").split(',').collect();
+    let col = header
+        .iter()
+        .position(|h| *h == "position_error")
+        .ok_or_else(|| anyhow::anyhow!("no position_error column in {header:?}"))?;
+    let mut nonzero = 0;
+    for line in csv.lines().skip(1) {
+        let e: f64 = line.split(',').nth(col).unwrap_or("").parse()?;
+        assert!(
+            ((e * 100.0).round() - e * 100.0).abs() < 1e-6,
+            "{e} is not whole centimetres: {line}"
+        );
+        nonzero += usize::from(e > 0.0);
+    }
+    assert!(nonzero > 0, "every position error was 0");
 
     // An ablation: the reference with ours for one planner switch and one scenario
     // field (a scenario text over the preset); the others stay theirs.
@@ -234,7 +255,7 @@ fn the_reference_profile_runs_to_a_verdict_and_lists_its_switches() -> anyhow::R
             "--profile",
             "reference",
             "--ours",
-            "hold_convoy_only",
+            "hold_convoy_only,position_error_centimetres",
             "--scenario-toml",
             "[traffic]\ninsertion = \"spaced\"\n",
             "--env-vehicles",
@@ -243,16 +264,55 @@ fn the_reference_profile_runs_to_a_verdict_and_lists_its_switches() -> anyhow::R
             "1",
             "--max-steps",
             "200",
+            "--animate",
         ],
         &ablated,
     )?;
     assert_eq!(code, 0, "{stdout}\n{stderr}");
     let s = summary(&ablated)?;
+    // The road from above: 50 frames of 0.1 s, the environment and links recorded.
+    for f in [
+        "road.gif",
+        "road-given.png",
+        "road-halfway.png",
+        "road-completed.png",
+    ] {
+        let path = ablated.join("plots").join(f);
+        assert!(
+            path.metadata().is_ok_and(|m| m.len() > 1000),
+            "{}",
+            path.display()
+        );
+    }
+    let road = std::fs::read_to_string(ablated.join("road.csv"))?;
+    let frames: std::collections::BTreeSet<&str> = road
+        .lines()
+        .skip(1)
+        .filter_map(|l| l.split(',').next())
+        .collect();
+    assert_eq!(frames.len(), 50, "one frame every 4 steps of 200");
+    assert!(
+        std::fs::read_to_string(ablated.join("links.csv"))?
+            .lines()
+            .count()
+            > 50
+    );
     let switches: Vec<&str> = s["switches"]
         .as_array()
         .map(|a| a.iter().filter_map(|v| v.as_str()).collect())
         .unwrap_or_default();
     assert!(!switches.contains(&"hold_convoy_only"), "{switches:?}");
+    // One name sets both halves of the position error back to ours.
+    for ours in [
+        "position_error_centimetres",
+        "referee.position_error = centimetres",
+    ] {
+        assert!(!switches.contains(&ours), "{switches:?}");
+    }
+    assert!(
+        switches.contains(&"referee.leave = no_neighbour"),
+        "{switches:?}"
+    );
     assert!(
         !switches.contains(&"traffic.insertion = sumo"),
         "{switches:?}"
