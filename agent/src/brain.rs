@@ -173,6 +173,14 @@ impl Brain {
     pub fn assign(&mut self, assignment: Assignment) {
         if let Some(pl) = &mut self.planner {
             pl.set_task(assignment.task);
+            // The reference's joiner heads for its desired lane from the start.
+            if let (true, TaskKind::Join, Some(lane)) = (
+                self.params.join_heads_for_its_lane,
+                assignment.task,
+                assignment.desired_lane,
+            ) {
+                pl.set_targets(lane, pl.target_speed());
+            }
         }
         self.assignment = assignment;
     }
@@ -255,9 +263,12 @@ impl Brain {
             target_lane: planner.target_lane(),
             task,
         };
-        let nb = Neighbours::find(&view, peers, &perception.env, p);
-
         let every = u64::from(perception.timing.decision_every.max(1));
+        let mut nb = Neighbours::find(&view, peers, &perception.env, p);
+        if p.search_again_on_decisions && perception.step.is_multiple_of(every) {
+            nb = nb.search_again(&view, peers, &perception.env, p);
+        }
+
         let deciding = decides(task, &nb, all_decide)
             || (p.guard_followers && exposed(&nb, planner.target_lane(), planner.changing_lanes()));
         let scripted = backend.scripted(perception.step);
@@ -298,6 +309,7 @@ impl Brain {
                     planner.lane(),
                     planner.target_lane(),
                     planner.target_speed(),
+                    ego.speed,
                     &perception.road,
                     p,
                 );
@@ -463,6 +475,33 @@ mod tests {
             false,
         );
         assert!(out.enclosed && b.beacon_state().enclosed);
+    }
+
+    #[test]
+    fn the_reference_joiner_heads_for_its_desired_lane_when_told_to_join() {
+        let ego = vehicle("veh1", 50.0, 2, 25.0);
+        let join = Assignment {
+            desired_lane: Some(1),
+            ..Assignment::plain(TaskKind::Join)
+        };
+        let mut ours = brain(&ego);
+        ours.assign(join.clone());
+        assert_eq!(
+            ours.beacon_state().target_lane,
+            2,
+            "ours waits for a decision"
+        );
+        let mut theirs = Brain::new(
+            ego.id.clone(),
+            Params {
+                join_heads_for_its_lane: true,
+                ..Params::default()
+            },
+        );
+        theirs.reset(&ego);
+        theirs.assign(join);
+        // Before its first step: its first beacon says so already.
+        assert_eq!(theirs.beacon_state().target_lane, 1);
     }
 
     #[test]

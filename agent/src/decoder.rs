@@ -21,21 +21,48 @@ pub struct Decoded {
 ///   way goes on);
 /// - left from the leftmost lane, right from the rightmost, decelerate at a target speed
 ///   ≤ `min_speed` and accelerate at ≥ `max_speed` are impossible and become IDLE;
-/// - the target speed is kept in `[min_speed, max_speed]`.
+/// - the target speed is kept in `[min_speed, max_speed]`;
+/// - with [`Params::gate_on_sumo_speed`] (the reference, `sumo/mutilEnv.py:216-223`),
+///   accelerate is impossible only at a SUMO speed `ego_speed` ≥ `max_speed` and
+///   decelerate at ≤ `min_speed`, and the target speed is kept in `[0, speed limit]`
+///   only: their target speed has no bound of its own.
 pub fn decode(
     action: Action,
     lane: Lane,
     target_lane: Lane,
     target_speed: f64,
+    ego_speed: f64,
     road: &RoadInfo,
     p: &Params,
 ) -> Decoded {
+    let (lo, hi) = p.target_speed_range(road);
     let keep = |applied| Decoded {
         applied,
         target_lane,
-        target_speed: bound(target_speed, p.min_speed, p.max_speed),
+        target_speed: bound(target_speed, lo, hi),
     };
     let leftmost = road.lanes.saturating_sub(1);
+    if p.gate_on_sumo_speed {
+        return match action {
+            Action::Left if lane < leftmost => Decoded {
+                target_lane: lane + 1,
+                ..keep(Action::Left)
+            },
+            Action::Right if lane > 0 => Decoded {
+                target_lane: lane - 1,
+                ..keep(Action::Right)
+            },
+            Action::Accelerate if ego_speed < p.max_speed => Decoded {
+                target_speed: bound(target_speed + p.accel_step, lo, hi),
+                ..keep(Action::Accelerate)
+            },
+            Action::Decelerate if ego_speed > p.min_speed => Decoded {
+                target_speed: bound(target_speed - p.decel_step, lo, hi),
+                ..keep(Action::Decelerate)
+            },
+            _ => keep(Action::Idle),
+        };
+    }
     match action {
         Action::Left if lane < leftmost => Decoded {
             target_lane: lane + 1,
@@ -67,6 +94,7 @@ mod tests {
             action,
             lane,
             target_lane,
+            speed,
             speed,
             &road(),
             &Params::default(),
@@ -100,6 +128,25 @@ mod tests {
         );
         let d = dec(Action::Accelerate, 1, 2, 25.0);
         assert_eq!((d.target_lane, d.target_speed), (2, 26.0));
+    }
+
+    #[test]
+    fn the_reference_gates_speed_actions_on_sumos_speed_and_bounds_no_target() {
+        let theirs = Params {
+            gate_on_sumo_speed: true,
+            ..Params::default()
+        };
+        let d = |a, target: f64, sumo: f64| decode(a, 1, 1, target, sumo, &road(), &theirs);
+        // A target of 30 at a SUMO speed of 28.6 m/s: accelerate goes to 31.
+        let a = d(Action::Accelerate, 30.0, 28.6);
+        assert_eq!((a.applied, a.target_speed), (Action::Accelerate, 31.0));
+        // At a SUMO speed of 30 it is refused, whatever the target.
+        assert_eq!(d(Action::Accelerate, 25.0, 30.0).applied, Action::Idle);
+        // Decelerate at SUMO's 1 m/s is refused; above it a target may go below 1.
+        assert_eq!(d(Action::Decelerate, 5.0, 1.0).applied, Action::Idle);
+        assert_eq!(d(Action::Decelerate, 1.5, 2.0).target_speed, 0.0);
+        // The road's speed limit (35) stays a bound.
+        assert_eq!(d(Action::Accelerate, 34.5, 29.0).target_speed, 35.0);
     }
 
     #[test]

@@ -71,8 +71,9 @@ struct Args {
     shield: Switch,
     /// How the graph term combines the neighbour errors: `mean` as the authors' code,
     /// `sum` as the paper's equation, `shaped` ours (no overshoot, settles soonest).
-    #[arg(long, value_enum, default_value = "mean")]
-    graph_term: GraphTerm,
+    /// Default: the profile's (`shaped`; `mean` for `--profile reference`).
+    #[arg(long, value_enum)]
+    graph_term: Option<GraphTerm>,
     /// `reference`: the planner behaves as the authors' code where ours differs (the
     /// lane-change hold counts convoy vehicles only; speed coordination follows an
     /// avoiding front only).
@@ -275,10 +276,16 @@ fn real_main() -> anyhow::Result<()> {
             shield: args.shield == Switch::On,
             longitudinal_guard: args.shield == Switch::On,
             guard_followers: args.shield == Switch::On,
-            graph_term: args.graph_term,
+            graph_term: args.graph_term.unwrap_or(args.profile.graph_term()),
             hold_counts_env: switches.hold_counts_env,
             coordinate_any_front: switches.coordinate_any_front,
             exact_position_error: switches.exact_position_error,
+            stale_later_ids: switches.stale_later_ids,
+            search_again_on_decisions: switches.search_again_on_decisions,
+            join_heads_for_its_lane: switches.join_heads_for_its_lane,
+            leaver_drives_alone: switches.leaver_drives_alone,
+            gate_on_sumo_speed: switches.gate_on_sumo_speed,
+            held_change_moves_at_centre: switches.held_change_moves_at_centre,
             ..Params::default()
         },
         log_prompts: args.reasoning.log_prompts,

@@ -98,6 +98,45 @@ impl Neighbours {
     /// - a same-lane front nearer than an adjacent-lane front clears the latter (likewise
     ///   behind).
     pub fn find(ego: &EgoView, peers: &[Peer], env: &[VehicleState], p: &Params) -> Self {
+        Self::search(ego, peers, env, p, Neighbours::default(), p.stale_later_ids)
+    }
+
+    /// The reference's second search of a decision step
+    /// ([`Params::search_again_on_decisions`]): the same rules over every peer's fresh
+    /// pose, starting from these slots (their occupants at their fresh poses): a nearer
+    /// candidate replaces an occupant; an occupant no candidate beats stays, even one
+    /// the first search would not take now.
+    pub fn search_again(
+        self,
+        ego: &EgoView,
+        peers: &[Peer],
+        env: &[VehicleState],
+        p: &Params,
+    ) -> Self {
+        let fresh =
+            |o: Option<Peer>| o.map(|o| peers.iter().find(|q| q.id == o.id).cloned().unwrap_or(o));
+        let seed = Neighbours {
+            front_right: fresh(self.front_right),
+            back_right: fresh(self.back_right),
+            front: fresh(self.front),
+            back: fresh(self.back),
+            front_left: fresh(self.front_left),
+            back_left: fresh(self.back_left),
+        };
+        Self::search(ego, peers, env, p, seed, false)
+    }
+
+    /// The search into `nb`'s slots; with `stale`, a peer later in the convoy's order
+    /// than the ego is placed where its beacon of the step before put it
+    /// ([`Params::stale_later_ids`]).
+    fn search(
+        ego: &EgoView,
+        peers: &[Peer],
+        env: &[VehicleState],
+        p: &Params,
+        mut nb: Neighbours,
+        stale: bool,
+    ) -> Self {
         let blocks = |v: &&VehicleState| v.lane == ego.lane || v.lane == ego.target_lane;
         let env_dx = env.iter().filter(blocks).map(|v| v.x - ego.x);
         let env_ahead = env_dx
@@ -109,26 +148,33 @@ impl Neighbours {
             .map(f64::abs)
             .fold(f64::INFINITY, f64::min);
 
-        let mut nb = Neighbours::default();
         if ego.task == TaskKind::Left {
-            return nb;
+            return Neighbours::default();
         }
+        let ego_n = ego.id.cav_number();
+        let pose = |q: &Peer| -> (f64, Lane) {
+            match (q.before, q.id.cav_number(), ego_n) {
+                (Some(before), Some(n), Some(e)) if stale && n > e => before,
+                _ => (q.x, q.lane),
+            }
+        };
         for peer in peers {
             if peer.id == ego.id || peer.task == TaskKind::Left {
                 continue;
             }
+            let (x, lane) = pose(peer);
             let diff = i16::from(peer.target_lane) - i16::from(ego.target_lane);
             if diff.abs() > 1 {
                 continue;
             }
-            let row = if !peer.changing_lanes() {
+            let row = if peer.target_lane == lane {
                 diff
-            } else if peer.target_lane == ego.target_lane || peer.lane == ego.target_lane {
+            } else if peer.target_lane == ego.target_lane || lane == ego.target_lane {
                 0
             } else {
                 continue;
             };
-            let dx = peer.x - ego.x;
+            let dx = x - ego.x;
             let ahead = dx >= 0.0;
             let dist = dx.abs();
             let env_limit = if ahead { env_ahead } else { env_behind };
@@ -139,7 +185,7 @@ impl Neighbours {
             let nearer = match slot {
                 None => true,
                 Some(old) => {
-                    let old_dist = (old.x - ego.x).abs();
+                    let old_dist = (pose(old).0 - ego.x).abs();
                     dist < old_dist || (dist == old_dist && peer.id < old.id)
                 }
             };
@@ -147,12 +193,12 @@ impl Neighbours {
                 *slot = Some(peer.clone());
             }
         }
-        nb.clear_farther_adjacent(ego.x);
+        nb.clear_farther_adjacent(|q| (pose(q).0 - ego.x).abs());
         nb
     }
 
-    fn clear_farther_adjacent(&mut self, ego_x: f64) {
-        let dist = |p: &Option<Peer>| p.as_ref().map(|p| (p.x - ego_x).abs());
+    fn clear_farther_adjacent(&mut self, dist: impl Fn(&Peer) -> f64) {
+        let dist = |p: &Option<Peer>| p.as_ref().map(&dist);
         if let Some(front) = dist(&self.front) {
             for adj in [&mut self.front_right, &mut self.front_left] {
                 if dist(adj).is_some_and(|d| front < d) {
@@ -413,5 +459,54 @@ mod tests {
         assert!((exact - 2.998).abs() < 1e-9, "{exact}");
         let theirs = nb.position_error(70.0, 10.0, false);
         assert!((theirs - 2.99).abs() < 1e-9, "{theirs}");
+    }
+
+    #[test]
+    fn their_search_sees_later_cavs_where_the_step_before_left_them() {
+        let theirs = Params {
+            stale_later_ids: true,
+            ..Params::default()
+        };
+        // veh7 (later than the ego veh5) has just crossed into lane 2 (target 2); its
+        // beacon of the step before had it in lane 1, changing lanes: then it was the
+        // same-lane front (`cv.lane == self.target_lane`), now it is the front-left.
+        let mut veh7 = peer(7, 80.0, 2);
+        veh7.before = Some((79.4, 1));
+        let ours = find(&ego(70.0, 1, 1), std::slice::from_ref(&veh7), &[]);
+        assert_eq!(id(&ours.front_left), Some("veh7"));
+        assert!(ours.front.is_none());
+        let nb = Neighbours::find(&ego(70.0, 1, 1), std::slice::from_ref(&veh7), &[], &theirs);
+        assert_eq!(id(&nb.front), Some("veh7"));
+        assert_eq!(
+            nb.front.as_ref().map(|p| p.x),
+            Some(80.0),
+            "the fresh pose is kept"
+        );
+        // An earlier CAV (veh3) is seen where it is now.
+        let mut veh3 = peer(3, 80.0, 2);
+        veh3.before = Some((79.4, 1));
+        let nb = Neighbours::find(&ego(70.0, 1, 1), &[veh3], &[], &theirs);
+        assert_eq!(id(&nb.front_left), Some("veh3"));
+        // Out of range the step before, in range now: not found (60.3 m then).
+        let mut far = peer(8, 129.9, 1);
+        far.before = Some((130.3, 1));
+        assert!(Neighbours::find(&ego(70.0, 1, 1), &[far], &[], &theirs).is_empty());
+    }
+
+    #[test]
+    fn the_second_search_of_a_decision_step_only_adds_nearer_candidates() {
+        let p = Params::default();
+        let view = ego(70.0, 1, 1);
+        // First search: veh7 the front at 12 m.
+        let first = find(&view, &[peer(7, 82.0, 1)], &[]);
+        assert_eq!(id(&first.front), Some("veh7"));
+        // Fresh poses: veh7 now out of range, veh6 in lane 1 nearer: veh6 replaces it.
+        let fresh = [peer(7, 131.0, 1), peer(6, 75.0, 1)];
+        let again = first.clone().search_again(&view, &fresh, &[], &p);
+        assert_eq!(id(&again.front), Some("veh6"));
+        // No nearer candidate: the occupant stays at its fresh pose, out of range or not.
+        let again = first.search_again(&view, &[peer(7, 131.0, 1)], &[], &p);
+        assert_eq!(id(&again.front), Some("veh7"));
+        assert_eq!(again.front.as_ref().map(|p| p.x), Some(131.0));
     }
 }

@@ -24,6 +24,10 @@ pub struct Peer {
     pub enclosed: bool,
     /// Not heard in the last delivered beacon round: dead-reckoned from an older beacon.
     pub stale: bool,
+    /// Where its beacon of the step before said it was (x, lane), when that beacon was
+    /// heard: the reference's neighbour search sees a CAV later in the convoy's order
+    /// there ([`crate::params::Params::stale_later_ids`]).
+    pub before: Option<(f64, Lane)>,
 }
 
 impl Peer {
@@ -39,6 +43,7 @@ impl Peer {
             target_speed: b.target_speed,
             task: b.task,
             enclosed: b.enclosed,
+            before: None,
             stale: false,
         }
     }
@@ -53,6 +58,8 @@ impl Peer {
 #[derive(Debug, Clone, Default)]
 pub struct PeerTable {
     latest: BTreeMap<VehicleId, Beacon>,
+    /// The beacon each latest one replaced.
+    previous: BTreeMap<VehicleId, Beacon>,
     /// The episode the stored beacons belong to.
     episode: Option<u32>,
 }
@@ -68,7 +75,10 @@ impl PeerTable {
     pub fn on_beacon(&mut self, b: &Beacon) -> bool {
         match self.episode {
             Some(e) if b.episode < e => return false,
-            Some(e) if b.episode > e => self.latest.clear(),
+            Some(e) if b.episode > e => {
+                self.latest.clear();
+                self.previous.clear();
+            }
             _ => {}
         }
         self.episode = Some(b.episode);
@@ -77,18 +87,24 @@ impl PeerTable {
                 return false;
             }
         }
-        self.latest.insert(b.id.clone(), b.clone());
+        if let Some(old) = self.latest.insert(b.id.clone(), b.clone()) {
+            if old.step < b.step {
+                self.previous.insert(b.id.clone(), old);
+            }
+        }
         true
     }
 
     /// Drops a CAV whose liveliness token is gone.
     pub fn forget(&mut self, id: &VehicleId) {
         self.latest.remove(id);
+        self.previous.remove(id);
     }
 
     /// Forgets everything (a new episode).
     pub fn reset(&mut self) {
         self.latest.clear();
+        self.previous.clear();
         self.episode = None;
     }
 
@@ -112,6 +128,11 @@ impl PeerTable {
             .filter(|b| b.step == round || (b.step < round && step - b.step <= max_age))
             .map(|b| Peer {
                 stale: b.step < round,
+                before: self
+                    .previous
+                    .get(&b.id)
+                    .filter(|old| old.step + 1 == b.step)
+                    .map(|old| (old.x, old.lane)),
                 ..Peer::from_beacon(b, (step - b.step) as f64 * dt)
             })
             .collect()
@@ -167,6 +188,7 @@ pub(crate) mod fixtures {
             task: TaskKind::Avoid,
             enclosed: true,
             stale: false,
+            before: None,
         }
     }
 }
@@ -225,6 +247,18 @@ mod tests {
         assert!((peers[0].x - 51.5).abs() < 1e-12);
         assert_eq!(peers[0].lane, 0);
         assert!(!peers[0].stale);
+    }
+
+    #[test]
+    fn a_peer_remembers_where_the_beacon_of_the_step_before_put_it() {
+        let mut t = PeerTable::new();
+        t.on_beacon(&beacon(2, 4, 50.0, 0));
+        assert_eq!(t.peers_at(4, 0.025, Some(4), 0)[0].before, None);
+        t.on_beacon(&beacon(2, 5, 50.5, 1));
+        assert_eq!(t.peers_at(5, 0.025, Some(5), 0)[0].before, Some((50.0, 0)));
+        // An older beacon than the step before is no "before".
+        t.on_beacon(&beacon(2, 7, 51.5, 1));
+        assert_eq!(t.peers_at(7, 0.025, Some(7), 0)[0].before, None);
     }
 
     #[test]

@@ -115,13 +115,14 @@ impl Planner {
             let passes = |f: &&Peer| p.coordinate_any_front || f.task == TaskKind::Avoid;
             if let Some(front) = nb.front.as_ref().filter(|f| !leaving(f) && passes(f)) {
                 let blended = self.target_speed + p.w_v * (front.target_speed - self.target_speed);
-                self.target_speed = bound(blended, p.min_speed, p.max_speed);
+                let (lo, hi) = p.target_speed_range(road);
+                self.target_speed = bound(blended, lo, hi);
             }
         }
         // A leaving CAV with no convoy vehicle ahead or behind in its lane drives on its
         // own (the others skip it already once it lacks either); one that has left has
-        // no neighbours.
-        let raw = if self.task == TaskKind::Leave && !nb.linked() {
+        // no neighbours. The reference's leaver keeps its graph term.
+        let raw = if p.leaver_drives_alone && self.task == TaskKind::Leave && !nb.linked() {
             0.0
         } else {
             graph_term(ego.x, nb, p)
@@ -166,16 +167,24 @@ impl Planner {
         };
         let next = i16::from(self.lane) + dir;
         let next = Lane::try_from(next).unwrap_or(self.lane);
-        let held_by = if p.hold_counts_env { env } else { &[] };
-        if dir == 0 || next_lane_occupied(ego, next, held_by, peers, p.hold_window) {
+        if dir == 0 {
             return self.keep_lane(ego.y, road, p);
         }
         let half = road.lane_width / 2.0;
         let line = (road.lane_center(self.lane) + road.lane_center(next)) / 2.0;
         let d_line = (ego.y - line).abs().min(half);
         let toward = p.w_y * (p.lane_change_reach - d_line);
-        let dir = f64::from(dir);
-        dir * toward.max(dir * self.lateral)
+        let change = f64::from(dir) * toward.max(f64::from(dir) * self.lateral);
+        let held_by = if p.hold_counts_env { env } else { &[] };
+        if next_lane_occupied(ego, next, held_by, peers, p.hold_window) {
+            // The reference's hold pulls back to the lane centre only from off it; at
+            // the exact centre its lane-change speed of the step stands.
+            if p.held_change_moves_at_centre && road.lane_center(self.lane) == ego.y {
+                return change;
+            }
+            return self.keep_lane(ego.y, road, p);
+        }
+        change
     }
 
     /// 1.8 · (1.8 − d) towards the centre of the planner's lane, d the distance to the
@@ -627,6 +636,54 @@ mod tests {
             &p,
         );
         assert_eq!(pl.lateral_speed(), 0.0);
+    }
+
+    #[test]
+    fn the_reference_held_change_moves_for_a_step_from_the_exact_centre() {
+        let reference = Params {
+            held_change_moves_at_centre: true,
+            ..Params::default()
+        };
+        let cav = [peer(7, 96.0, 2)];
+        // Ours: held at the centre, nothing moves.
+        let (ego, mut pl, p) = setup(1);
+        pl.set_targets(2, 25.0);
+        pl.step(&ego, &road(), &Neighbours::default(), &[], &cav, &p);
+        assert_eq!(pl.lateral_speed(), 0.0);
+        // Theirs: the lane-change speed of the step, 1.8 · (2.0 − 1.8) = 0.36 m/s ...
+        let (mut ego, mut pl, _) = setup(1);
+        pl.set_targets(2, 25.0);
+        let plan = pl.step(&ego, &road(), &Neighbours::default(), &[], &cav, &reference);
+        assert!(close(pl.lateral_speed(), 0.36), "{}", pl.lateral_speed());
+        // ... then, off the centre, the hold pulls it back.
+        ego.y = plan.y;
+        pl.step(&ego, &road(), &Neighbours::default(), &[], &cav, &reference);
+        assert!(pl.lateral_speed() < 0.0, "{}", pl.lateral_speed());
+    }
+
+    #[test]
+    fn the_reference_leaver_keeps_the_graph_term_of_its_side_neighbours() {
+        let reference = Params {
+            leaver_drives_alone: false,
+            ..Params::default()
+        };
+        // A leaver in lane 2 with a front-right neighbour 15 m ahead: error 15 − 5.
+        let nb = Neighbours {
+            front_right: Some(peer(7, 115.0, 1)),
+            ..Neighbours::default()
+        };
+        let (ego, mut pl, p) = setup(2);
+        pl.set_task(TaskKind::Leave);
+        pl.step(&ego, &road(), &nb, &[], &[], &p);
+        assert_eq!(pl.g(), 0.0, "ours drives on its own");
+        let (ego, mut pl, _) = setup(2);
+        pl.set_task(TaskKind::Leave);
+        pl.step(&ego, &road(), &nb, &[], &[], &reference);
+        assert!(
+            close(pl.g(), 2.0 * 0.025),
+            "rate-limited towards +10: {}",
+            pl.g()
+        );
     }
 
     #[test]

@@ -23,6 +23,16 @@ impl Profile {
         }
     }
 
+    /// The formation law of this profile when `--graph-term` does not say: `shaped` for
+    /// ours (escort settles in 274 steps instead of 810, join at 20 environment vehicles
+    /// succeeds in 24 % of the seeds instead of 2 %), the authors' `mean` for theirs.
+    pub fn graph_term(self) -> crate::GraphTerm {
+        match self {
+            Profile::Default => crate::GraphTerm::Shaped,
+            Profile::Reference => crate::GraphTerm::Mean,
+        }
+    }
+
     /// The agents' planner switches of this profile.
     pub fn switches(self) -> Switches {
         self.switches_with(&[])
@@ -37,6 +47,12 @@ impl Profile {
             hold_counts_env: !theirs(PlannerSwitch::HoldConvoyOnly),
             coordinate_any_front: !theirs(PlannerSwitch::CoordinateAvoidingFrontOnly),
             exact_position_error: !theirs(PlannerSwitch::PositionErrorCentimetres),
+            stale_later_ids: theirs(PlannerSwitch::StaleLaterIds),
+            search_again_on_decisions: theirs(PlannerSwitch::SearchAgainOnDecisions),
+            join_heads_for_its_lane: theirs(PlannerSwitch::JoinHeadsForItsLane),
+            leaver_drives_alone: !theirs(PlannerSwitch::LeaverKeepsGraphTerm),
+            gate_on_sumo_speed: theirs(PlannerSwitch::SpeedActionsGatedBySumoSpeed),
+            held_change_moves_at_centre: theirs(PlannerSwitch::HeldChangeMovesAtCentre),
         }
     }
 
@@ -65,6 +81,24 @@ pub enum PlannerSwitch {
     /// (the scenario's `referee.position_error`).
     #[value(name = "position_error_centimetres")]
     PositionErrorCentimetres,
+    /// [`Switches::stale_later_ids`] on.
+    #[value(name = "stale_later_ids")]
+    StaleLaterIds,
+    /// [`Switches::search_again_on_decisions`] on.
+    #[value(name = "search_again_on_decisions")]
+    SearchAgainOnDecisions,
+    /// [`Switches::join_heads_for_its_lane`] on.
+    #[value(name = "join_heads_for_its_lane")]
+    JoinHeadsForItsLane,
+    /// [`Switches::leaver_drives_alone`] off.
+    #[value(name = "leaver_keeps_graph_term")]
+    LeaverKeepsGraphTerm,
+    /// [`Switches::gate_on_sumo_speed`] on.
+    #[value(name = "speed_actions_gated_by_sumo_speed")]
+    SpeedActionsGatedBySumoSpeed,
+    /// [`Switches::held_change_moves_at_centre`] on.
+    #[value(name = "held_change_moves_at_centre")]
+    HeldChangeMovesAtCentre,
 }
 
 impl PlannerSwitch {
@@ -73,6 +107,12 @@ impl PlannerSwitch {
             PlannerSwitch::HoldConvoyOnly => "hold_convoy_only",
             PlannerSwitch::CoordinateAvoidingFrontOnly => "coordinate_avoiding_front_only",
             PlannerSwitch::PositionErrorCentimetres => "position_error_centimetres",
+            PlannerSwitch::StaleLaterIds => "stale_later_ids",
+            PlannerSwitch::SearchAgainOnDecisions => "search_again_on_decisions",
+            PlannerSwitch::JoinHeadsForItsLane => "join_heads_for_its_lane",
+            PlannerSwitch::LeaverKeepsGraphTerm => "leaver_keeps_graph_term",
+            PlannerSwitch::SpeedActionsGatedBySumoSpeed => "speed_actions_gated_by_sumo_speed",
+            PlannerSwitch::HeldChangeMovesAtCentre => "held_change_moves_at_centre",
         }
     }
 
@@ -106,6 +146,40 @@ pub struct Switches {
     /// Theirs rounds each term to the centimetre first (`sumo/mutilEnv.py:199-201`) and
     /// logs that; the referee's criterion follows the same switch.
     pub exact_position_error: bool,
+    /// The neighbour search sees every peer where its latest beacon puts it (ours).
+    /// Theirs updates the CAVs one by one and searches each one's neighbours right after
+    /// its own update (`sumo/mutilEnv.py:124-127`, `get_state`): a CAV later in the list
+    /// is still where the step before left it (its x and lane; its target lane and task
+    /// are current). Their controller then uses the fresh positions of the neighbours
+    /// found.
+    pub stale_later_ids: bool,
+    /// Theirs, on every decision step: `run.py` calls `get_all_lead_cvs`
+    /// (`sumo/mutilEnv.py:268-275`), which runs `find_neighborhoods` again on every CAV
+    /// without clearing its slots, now on fresh positions: a nearer candidate replaces
+    /// an occupant, none is removed. Ours searches once.
+    pub search_again_on_decisions: bool,
+    /// Ours: a CAV told to join keeps its lane until a decision changes it. Theirs
+    /// builds every CAV with its target lane equal to its desired lane
+    /// (`sumo/convoyVehicle.py:13`, from `sumo/mutilEnv.py:228`), so the joiner heads for
+    /// the convoy's lane from the first step without any decision.
+    pub join_heads_for_its_lane: bool,
+    /// Ours: a leaving CAV with neither a same-lane front nor back drives on its own (no
+    /// graph term), or its side neighbours would hold it in formation. Theirs computes
+    /// the leaver's graph term like any CAV's (`sumo/convoyVehicle.py:136-168`, no
+    /// exception for state 2), so a leaver beside the convoy is pulled back towards it.
+    pub leaver_drives_alone: bool,
+    /// Ours: accelerate and decelerate are refused at a target speed of 30 and 1 m/s,
+    /// and the target speed stays within them. Theirs refuses them at SUMO's reported
+    /// speed (`sumo/mutilEnv.py:219`, `cv.speed >= 30`, `<= 1`) and bounds no target
+    /// speed (`:87-89`; `sumo/convoyVehicle.py:224-225`): a CAV whose SUMO speed lags
+    /// its target accelerates past 30 (here kept within the road's speed limit).
+    pub gate_on_sumo_speed: bool,
+    /// Ours: a CAV whose lane change is held keeps to its lane centre (at the centre, its
+    /// last lateral speed). Theirs sets the lane-change force first and lets the hold's
+    /// `keep_lane_force` replace it only off the centre (`sumo/convoyVehicle.py:170-181`,
+    /// `:197-208`: `left_distance < half_lane_width`), so a CAV exactly at the centre
+    /// starts to move into the held lane (0.36 m/s) for a step.
+    pub held_change_moves_at_centre: bool,
 }
 
 impl Switches {
@@ -121,6 +195,24 @@ impl Switches {
         }
         if self.exact_position_error != ours.exact_position_error {
             out.push(PlannerSwitch::PositionErrorCentimetres.as_str());
+        }
+        if self.stale_later_ids != ours.stale_later_ids {
+            out.push(PlannerSwitch::StaleLaterIds.as_str());
+        }
+        if self.search_again_on_decisions != ours.search_again_on_decisions {
+            out.push(PlannerSwitch::SearchAgainOnDecisions.as_str());
+        }
+        if self.join_heads_for_its_lane != ours.join_heads_for_its_lane {
+            out.push(PlannerSwitch::JoinHeadsForItsLane.as_str());
+        }
+        if self.leaver_drives_alone != ours.leaver_drives_alone {
+            out.push(PlannerSwitch::LeaverKeepsGraphTerm.as_str());
+        }
+        if self.gate_on_sumo_speed != ours.gate_on_sumo_speed {
+            out.push(PlannerSwitch::SpeedActionsGatedBySumoSpeed.as_str());
+        }
+        if self.held_change_moves_at_centre != ours.held_change_moves_at_centre {
+            out.push(PlannerSwitch::HeldChangeMovesAtCentre.as_str());
         }
         out
     }
@@ -138,7 +230,13 @@ mod tests {
             [
                 "hold_convoy_only",
                 "coordinate_avoiding_front_only",
-                "position_error_centimetres"
+                "position_error_centimetres",
+                "stale_later_ids",
+                "search_again_on_decisions",
+                "join_heads_for_its_lane",
+                "leaver_keeps_graph_term",
+                "speed_actions_gated_by_sumo_speed",
+                "held_change_moves_at_centre"
             ]
         );
         // One switch kept as ours: the others stay theirs.
@@ -147,7 +245,13 @@ mod tests {
             one.names(),
             [
                 "coordinate_avoiding_front_only",
-                "position_error_centimetres"
+                "position_error_centimetres",
+                "stale_later_ids",
+                "search_again_on_decisions",
+                "join_heads_for_its_lane",
+                "leaver_keeps_graph_term",
+                "speed_actions_gated_by_sumo_speed",
+                "held_change_moves_at_centre"
             ]
         );
         assert!(one.hold_counts_env && !one.coordinate_any_front);

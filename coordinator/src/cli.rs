@@ -99,9 +99,10 @@ pub struct RunArgs {
     /// How the planner's graph term combines the neighbour errors: `mean` as the
     /// authors' code (the paper's numbers), `sum` as the paper's equation, `shaped` ours
     /// (a speed offset that can be taken back without overshoot; formations settle in
-    /// about a third of the steps).
-    #[arg(long, value_enum, default_value = "mean")]
-    pub graph_term: GraphTerm,
+    /// about a third of the steps). Default: the profile's (`shaped`; `mean` for
+    /// `--profile reference`).
+    #[arg(long, value_enum)]
+    pub graph_term: Option<GraphTerm>,
     /// `reference`: behave as the authors' code where ours differs — their traffic
     /// (SUMO places it, it leaves at 700 m, tau 0.025, 10 s depart delay, CAV decel 50;
     /// a scenario file's fields still win) and their planner switches (the lane-change
@@ -441,7 +442,7 @@ impl RunArgs {
             peer_max_age: self.peer_max_age,
             beacon_from: self.beacon_from,
             shield: self.shield == Switch::On,
-            graph_term: self.graph_term,
+            graph_term: self.graph_term.unwrap_or(self.profile.graph_term()),
             profile: self.profile,
             ours: {
                 self.profile.check_ours(&self.ours)?;

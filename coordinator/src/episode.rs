@@ -118,7 +118,7 @@ impl EpisodeOptions {
             peer_max_age: 0.5,
             beacon_from: convoy_config::v2v::BeaconFrom::Plan,
             shield: true,
-            graph_term: GraphTerm::Mean,
+            graph_term: Profile::Default.graph_term(),
             profile: Profile::Default,
             ours: Vec::new(),
             realtime: None,

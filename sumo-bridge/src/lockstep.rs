@@ -647,6 +647,9 @@ impl Bridge {
             let road_frame = step
                 .is_multiple_of(frame_every)
                 .then(|| road_frame(&world, &answers));
+            if sc.referee.leave == convoy_scenario::LeaveTest::NoNeighbour {
+                world.before = Some((step, world.cavs.clone()));
+            }
             // 4. Step SUMO and read the new state.
             let results = client.step_with(&moves)?;
             self.absorb(client, &mut world, results)?;

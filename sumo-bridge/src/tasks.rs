@@ -71,6 +71,7 @@ pub struct TaskPlan {
     referee: Referee,
     /// What a CAV perceives (`run.perception_range`, `run.perception_max`).
     perception: (f64, usize),
+    decision_every: u64,
 }
 
 /// The step that starts at or after `at_s`.
@@ -165,6 +166,7 @@ impl TaskPlan {
             comm_range: sc.run.comm_range,
             referee: sc.referee,
             perception: (sc.run.perception_range, sc.run.perception_max),
+            decision_every: u64::from(sc.run.decision_every.max(1)),
         }
     }
 
@@ -211,7 +213,10 @@ impl TaskPlan {
 
     /// Whether `leaver` has left the convoy ([`LeaveTest`]): no other CAV on the road
     /// that has not left is within communication range of it, or (theirs) none would
-    /// fill one of its six neighbour slots.
+    /// fill one of its six neighbour slots, found as their loop finds them: a CAV later
+    /// in the convoy's order where it was at the start of the step
+    /// ([`World::before`]), and on the step before a decision step a second search over
+    /// the fresh positions (`run.py`'s `get_all_lead_cvs`).
     pub fn has_left(
         &self,
         leaver: &VehicleId,
@@ -222,25 +227,45 @@ impl TaskPlan {
         let Some(me) = world.cavs.get(leaver) else {
             return false;
         };
-        let mut members = world
+        let members: Vec<&VehicleState> = world
             .cavs
             .values()
-            .filter(|v| v.id != *leaver && task_of(assigned, &v.id) != TaskKind::Left);
+            .filter(|v| v.id != *leaver && task_of(assigned, &v.id) != TaskKind::Left)
+            .collect();
         match self.referee.leave {
-            LeaveTest::OutOfRange => members.all(|v| (v.x - me.x).abs() > self.comm_range),
+            LeaveTest::OutOfRange => members.iter().all(|v| (v.x - me.x).abs() > self.comm_range),
             LeaveTest::NoNeighbour => {
                 let mine = target_lane(answers, me);
                 let (ahead, behind) = self.slot_reach(me, mine, world);
-                !members.any(|v| {
-                    let theirs = target_lane(answers, v);
-                    // `sumo/convoyVehicle.py:57-66`: lanes within one; a CAV changing
-                    // lanes only into the same-lane slots, and only when it leaves or
-                    // enters the leaver's target lane.
-                    let lanes = (i16::from(theirs) - i16::from(mine)).abs() <= 1
-                        && (theirs == v.lane || theirs == mine || v.lane == mine);
-                    let dx = v.x - me.x;
-                    lanes && ((0.0..=ahead).contains(&dx) || (-behind..0.0).contains(&dx))
-                })
+                let (step, before) = match &world.before {
+                    Some((s, b)) => (Some(*s), Some(b)),
+                    None => (None, None),
+                };
+                let my_number = leaver.cav_number();
+                let stale = |v: &VehicleState| match (
+                    before.and_then(|b| b.get(&v.id)),
+                    v.id.cav_number(),
+                    my_number,
+                ) {
+                    (Some(b), Some(n), Some(m)) if n > m => (b.x, b.lane),
+                    _ => (v.x, v.lane),
+                };
+                let fresh = |v: &VehicleState| (v.x, v.lane);
+                let candidate = |pose: &dyn Fn(&VehicleState) -> (f64, Lane)| {
+                    members.iter().any(|v| {
+                        let (x, lane) = pose(v);
+                        let theirs = target_lane(answers, v);
+                        // `sumo/convoyVehicle.py:57-66`: lanes within one; a CAV
+                        // changing lanes only into the same-lane slots, and only when
+                        // it leaves or enters the leaver's target lane.
+                        let lanes = (i16::from(theirs) - i16::from(mine)).abs() <= 1
+                            && (theirs == lane || theirs == mine || lane == mine);
+                        let dx = x - me.x;
+                        lanes && ((0.0..=ahead).contains(&dx) || (-behind..0.0).contains(&dx))
+                    })
+                };
+                let again = step.is_some_and(|s| (s + 1) % self.decision_every == 0);
+                !(candidate(&stale) || (again && candidate(&fresh)))
             }
         }
     }
@@ -654,5 +679,43 @@ pub(crate) mod tests {
         // veh1 in lane 1 heading for lane 0: its target is two from the leaver's lane 2.
         assert!(theirs.has_left(&leaver, &world(&cavs, &[]), &heading, &tasks));
         assert!(!theirs.has_left(&leaver, &world(&cavs, &[]), &none, &tasks));
+    }
+
+    #[test]
+    fn their_leave_test_sees_later_cavs_where_the_step_began() {
+        let theirs = TaskPlan::of(&reference(TaskKind::Leave), 1);
+        let leaver = VehicleId::cav(3);
+        let tasks: Assigned = [(leaver.clone(), Assignment::plain(TaskKind::Leave))]
+            .into_iter()
+            .collect();
+        let none = BTreeMap::new();
+        // veh7 59.4 m behind now; at the start of the step it was where 60.6 m is now.
+        let cavs: BTreeMap<_, _> = [at("veh3", 200.0, 2), at("veh7", 140.6, 1)]
+            .into_iter()
+            .collect();
+        let mut road = world(&cavs, &[]);
+        assert!(
+            !theirs.has_left(&leaver, &road, &none, &tasks),
+            "fresh: in range"
+        );
+        let mut before = cavs.clone();
+        before.get_mut(&VehicleId::cav(7)).unwrap().x = 139.4;
+        road.before = Some((100, before.clone()));
+        assert!(
+            theirs.has_left(&leaver, &road, &none, &tasks),
+            "veh7 (later in the order) where the step began: out of range"
+        );
+        // After step 109 comes a decision step's second search, over fresh positions.
+        road.before = Some((109, before));
+        assert!(!theirs.has_left(&leaver, &road, &none, &tasks));
+        // An earlier CAV is always seen fresh.
+        let cavs: BTreeMap<_, _> = [at("veh3", 200.0, 2), at("veh1", 140.6, 1)]
+            .into_iter()
+            .collect();
+        let mut road = world(&cavs, &[]);
+        let mut before = cavs.clone();
+        before.get_mut(&VehicleId::cav(1)).unwrap().x = 139.4;
+        road.before = Some((100, before));
+        assert!(!theirs.has_left(&leaver, &road, &none, &tasks));
     }
 }

@@ -68,6 +68,9 @@ pub struct World {
     pub cavs: BTreeMap<VehicleId, VehicleState>,
     /// Environment vehicles on the road, by id.
     pub env: BTreeMap<VehicleId, VehicleState>,
+    /// The step just taken and the CAVs as they were at its start, kept for the
+    /// reference's leave test (`LeaveTest::NoNeighbour`); `None` for ours.
+    pub before: Option<(u64, BTreeMap<VehicleId, VehicleState>)>,
     /// `cavs` and `env` by x, rebuilt by [`World::reindex`]; `None` while stale (a
     /// query then scans the maps, so it is never wrong, only slower).
     index: Option<(ByX<VehicleState>, ByX<VehicleState>)>,

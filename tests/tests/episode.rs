@@ -220,6 +220,12 @@ fn the_reference_profile_runs_to_a_verdict_and_lists_its_switches() -> anyhow::R
         "traffic.route = first_edge",
         "convoy.decel = 50",
         "position_error_centimetres",
+        "stale_later_ids",
+        "search_again_on_decisions",
+        "join_heads_for_its_lane",
+        "leaver_keeps_graph_term",
+        "speed_actions_gated_by_sumo_speed",
+        "held_change_moves_at_centre",
         "referee.position_error = centimetres",
         "referee.leave = no_neighbour",
         "referee.collisions = neighbours",
@@ -227,6 +233,7 @@ fn the_reference_profile_runs_to_a_verdict_and_lists_its_switches() -> anyhow::R
         assert!(switches.contains(&want), "{want} not in {switches:?}");
     }
     assert_eq!(s["shield"], false);
+    assert_eq!(s["graph_term"], "mean", "the authors' law: {s}");
     // The position error in steps.csv is theirs: whole centimetres.
     let csv = std::fs::read_to_string(out.join("steps.csv"))?;
     let header: Vec<&str> = csv.lines().next().unwrap_or("").split(',').collect();

@@ -31,8 +31,8 @@ fn plots_exist(out: &Path) {
 }
 
 /// Each task with `rules` on seed 1 ends in success, with its completion step, the
-/// task vehicle in the summary and the plots; with `--graph-term shaped` the escort
-/// formation settles in fewer steps than with the paper's law.
+/// task vehicle in the summary and the plots; with the default `--graph-term shaped`
+/// the escort formation settles in fewer steps than with the paper's law (`mean`).
 #[test]
 fn join_leave_and_escort_succeed_with_rules() -> anyhow::Result<()> {
     let mut escort_done = None;
@@ -67,32 +67,25 @@ fn join_leave_and_escort_succeed_with_rules() -> anyhow::Result<()> {
             rows.iter().find(|(_, t)| t != task)
         );
         assert!(stdout.contains("criterion held at step"), "{stdout}");
-        assert_eq!(s["graph_term"], "mean", "the paper's law by default: {s}");
+        assert_eq!(s["graph_term"], "shaped", "ours by default: {s}");
         plots_exist(&out);
         let _ = std::fs::remove_dir_all(&out);
         if task == "escort" {
             escort_done = Some(done);
         }
     }
-    let out = temp_dir("task-escort-shaped");
-    let args = [
-        "--llm",
-        "rules",
-        "--task",
-        "escort",
-        "--graph-term",
-        "shaped",
-    ];
+    let out = temp_dir("task-escort-mean");
+    let args = ["--llm", "rules", "--task", "escort", "--graph-term", "mean"];
     let (code, stdout, stderr) =
         wait_with_timeout(spawn_run(&args, &out)?, Duration::from_secs(180))?;
     assert_eq!(code, 0, "{stdout}\n{stderr}");
     let s = summary(&out)?;
     assert_eq!(
         (&s["verdict"], &s["graph_term"]),
-        (&"success".into(), &"shaped".into()),
+        (&"success".into(), &"mean".into()),
         "{s}"
     );
-    let (shaped, mean) = (s["completion_step"].as_u64(), escort_done);
+    let (mean, shaped) = (s["completion_step"].as_u64(), escort_done);
     assert!(
         shaped.zip(mean).is_some_and(|(a, b)| a < b),
         "escort settles at step {shaped:?} shaped, {mean:?} with the mean"

@@ -94,7 +94,16 @@ impl Shield {
             .into_iter()
             .filter(|&a| {
                 a == Action::Idle
-                    || decode(a, s.lane, s.target_lane, s.target_speed, s.road, s.params).applied
+                    || decode(
+                        a,
+                        s.lane,
+                        s.target_lane,
+                        s.target_speed,
+                        s.ego.speed,
+                        s.road,
+                        s.params,
+                    )
+                    .applied
                         == a
             })
             .collect()
@@ -109,6 +118,7 @@ impl Shield {
             s.lane,
             s.target_lane,
             s.target_speed,
+            s.ego.speed,
             s.road,
             s.params,
         );
