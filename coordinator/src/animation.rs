@@ -5,7 +5,7 @@
 //! V2V links of each frame). The view follows the convoy; each CAV is labelled and
 //! coloured by its task.
 
-use crate::plots::{font, natural, RunInfo};
+use crate::plots::{font, RunInfo};
 use anyhow::{Context, Result};
 use convoy_proto::RoadFrame;
 use plotters::coord::Shift;
@@ -364,13 +364,11 @@ pub fn animate(dir: &Path, info: &RunInfo) -> Result<Vec<PathBuf>> {
     let out = dir.join("plots");
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
     let caption = |step: u64, f: &Frame| {
-        let mut ids: Vec<&str> = f.cavs.iter().map(|c| c.id.as_str()).collect();
-        ids.sort_by_key(|id| natural(id));
         format!(
             "{}   t = {:.1} s (step {step})   {} CAVs, {} env. vehicles",
             info.title,
             step as f64 * info.dt,
-            ids.len(),
+            f.cavs.len(),
             f.env.len()
         )
     };

@@ -259,7 +259,7 @@ pub struct RunInfo {
 }
 
 /// Vehicles in the order people read them: veh2 before veh10.
-pub(crate) fn natural(a: &str) -> (String, u64) {
+fn natural(a: &str) -> (String, u64) {
     let digits = a.trim_start_matches(|c: char| !c.is_ascii_digit());
     (
         a[..a.len() - digits.len()].to_owned(),
