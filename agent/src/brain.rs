@@ -2,7 +2,6 @@
 //! a decision on decision steps when this CAV decides, the plan, and what the next beacon
 //! says. No I/O and no clock: the step number is the time.
 
-use crate::decoder::decode;
 use crate::neighbours::{EgoView, Neighbours};
 use crate::params::Params;
 use crate::peers::Peer;
@@ -39,6 +38,29 @@ pub struct StepOutput {
     /// replacement, or IDLE when the asked one was impossible). Latency is the caller's
     /// to measure.
     pub decision: Option<(Decision, Action)>,
+}
+
+/// Step k half done ([`Brain::decide`]): what [`Brain::plan`] goes on from.
+#[derive(Debug, Clone)]
+pub struct Decided {
+    neighbours: Neighbours,
+    /// The perceived environment vehicles and the sensed CAVs the last round did not bring.
+    obstacles: Vec<VehicleState>,
+    decision: Option<(Decision, Action)>,
+}
+
+impl Decided {
+    /// The same-lane front neighbour, if any.
+    pub fn front(&self) -> Option<&Peer> {
+        self.neighbours.front.as_ref()
+    }
+
+    /// The front's target speed as heard between the halves of the step.
+    pub fn set_front_target_speed(&mut self, target_speed: f64) {
+        if let Some(f) = &mut self.neighbours.front {
+            f.target_speed = target_speed;
+        }
+    }
 }
 
 /// One CAV's state across steps.
@@ -175,7 +197,7 @@ impl Brain {
             pl.set_task(assignment.task);
             // The reference's joiner heads for its desired lane from the start.
             if let (true, TaskKind::Join, Some(lane)) = (
-                self.params.join_heads_for_its_lane,
+                self.params.switches.join_heads_for_its_lane,
                 assignment.task,
                 assignment.desired_lane,
             ) {
@@ -213,7 +235,8 @@ impl Brain {
 
     /// Step k: `perception` is perception(k), `peers` the other CAVs at step k (from
     /// [`crate::peers::PeerTable::peers_at`]). A step of a new episode without a
-    /// [`Brain::reset`] first resets from `perception.ego`.
+    /// [`Brain::reset`] first resets from `perception.ego`. [`Brain::decide`], then
+    /// [`Brain::plan`] with nothing heard between them.
     pub fn step(
         &mut self,
         perception: &Perception,
@@ -221,6 +244,21 @@ impl Brain {
         backend: &mut dyn Backend,
         all_decide: bool,
     ) -> StepOutput {
+        let decided = self.decide(perception, peers, backend, all_decide);
+        self.plan(decided, perception, peers)
+    }
+
+    /// Step k's first half: the neighbours found and, on a decision step of a CAV that
+    /// decides, the decision taken (its targets set); nothing planned yet. The reference's
+    /// loop lets a CAV hear its front's target speed of this step between the halves
+    /// ([`crate::params::Switches::targets_in_planning_order`]).
+    pub fn decide(
+        &mut self,
+        perception: &Perception,
+        peers: &[Peer],
+        backend: &mut dyn Backend,
+        all_decide: bool,
+    ) -> Decided {
         // The episode's shared parameters (the bridge's channel and referee use them).
         let t = &perception.timing;
         let positive = |x: f64| x.is_finite() && x > 0.0;
@@ -265,7 +303,7 @@ impl Brain {
         };
         let every = u64::from(perception.timing.decision_every.max(1));
         let mut nb = Neighbours::find(&view, peers, &perception.env, p);
-        if p.search_again_on_decisions && perception.step.is_multiple_of(every) {
+        if p.switches.search_again_on_decisions && perception.step.is_multiple_of(every) {
             nb = nb.search_again(&view, peers, &perception.env, p);
         }
 
@@ -304,29 +342,48 @@ impl Brain {
                 } else {
                     d.action
                 };
-                let decoded = decode(
-                    action,
-                    planner.lane(),
-                    planner.target_lane(),
-                    planner.target_speed(),
-                    ego.speed,
-                    &perception.road,
-                    p,
-                );
+                let decoded = scene.decode(action);
                 planner.set_targets(decoded.target_lane, decoded.target_speed);
                 (d, decoded.applied)
             })
         } else {
             None
         };
+        Decided {
+            neighbours: nb,
+            obstacles,
+            decision,
+        }
+    }
 
+    /// This CAV's target speed now (between [`Brain::decide`] and [`Brain::plan`]: the
+    /// decided one); `None` before its first step.
+    pub fn target_speed(&self) -> Option<f64> {
+        self.planner.as_ref().map(Planner::target_speed)
+    }
+
+    /// Step k's second half: the plan over the neighbours [`Brain::decide`] found.
+    pub fn plan(
+        &mut self,
+        decided: Decided,
+        perception: &Perception,
+        peers: &[Peer],
+    ) -> StepOutput {
+        let Decided {
+            neighbours: nb,
+            obstacles,
+            decision,
+        } = decided;
+        let p = &self.params;
+        let ego = &perception.ego;
+        let planner = self.planner.get_or_insert_with(|| Planner::new(ego, p));
         let plan = planner.step(ego, &perception.road, &nb, &obstacles, peers, p);
         let out = StepOutput {
             plan,
             target_lane: planner.target_lane(),
             target_speed: planner.target_speed(),
             neighbours: nb.ids(),
-            position_error: nb.position_error(ego.x, p.d_safe, p.exact_position_error),
+            position_error: nb.position_error(ego.x, p.d_safe, p.switches.exact_position_error),
             enclosed: nb.enclosed(),
             decision,
         };
@@ -339,6 +396,7 @@ impl Brain {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::params::Switches;
     use crate::peers::fixtures::{peer, road, vehicle};
     use crate::policy::Rules;
     use convoy_proto::{RoadInfo, StepTiming};
@@ -461,6 +519,30 @@ mod tests {
     }
 
     #[test]
+    fn a_front_target_heard_between_the_halves_is_the_one_blended_towards() {
+        // veh5 follows veh3 (25 m/s in its beacon) in lane 1; between decide and plan it
+        // hears veh3's target of this step, 27 m/s: the blend (w_v 0.5) goes half way there.
+        let ego = vehicle("veh5", 100.0, 1, 25.0);
+        let mut backend = Fixed {
+            action: Action::Idle,
+            calls: 0,
+        };
+        let front = peer(3, 110.0, 1);
+        let mut b = brain(&ego);
+        let q = perception(1, ego.clone(), vec![]);
+        let mut decided = b.decide(&q, std::slice::from_ref(&front), &mut backend, false);
+        assert_eq!(decided.front().map(|f| f.id.as_str()), Some("veh3"));
+        assert_eq!(b.target_speed(), Some(25.0), "nothing decided");
+        decided.set_front_target_speed(27.0);
+        let out = b.plan(decided, &q, std::slice::from_ref(&front));
+        assert_eq!(out.target_speed, 26.0);
+        // Without a note, decide and plan are one step: the beacon's 25 m/s.
+        let mut again = brain(&ego);
+        let out = again.step(&q, std::slice::from_ref(&front), &mut backend, false);
+        assert_eq!(out.target_speed, 25.0);
+    }
+
+    #[test]
     fn the_beacon_says_enclosed_with_a_same_lane_front_and_back() {
         let ego = vehicle("veh5", 100.0, 1, 25.0);
         let mut backend = Fixed {
@@ -494,7 +576,10 @@ mod tests {
         let mut theirs = Brain::new(
             ego.id.clone(),
             Params {
-                join_heads_for_its_lane: true,
+                switches: Switches {
+                    join_heads_for_its_lane: true,
+                    ..Switches::default()
+                },
                 ..Params::default()
             },
         );

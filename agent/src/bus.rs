@@ -371,6 +371,7 @@ impl AgentBus {
                 let from = match &v {
                     V2v::Hello(id) => id,
                     V2v::Beacon(b) => &b.id,
+                    V2v::Target(t) => &t.id,
                 };
                 if *from != sender {
                     return Err((

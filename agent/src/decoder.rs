@@ -22,7 +22,7 @@ pub struct Decoded {
 /// - left from the leftmost lane, right from the rightmost, decelerate at a target speed
 ///   ≤ `min_speed` and accelerate at ≥ `max_speed` are impossible and become IDLE;
 /// - the target speed is kept in `[min_speed, max_speed]`;
-/// - with [`Params::gate_on_sumo_speed`] (the reference, `sumo/mutilEnv.py:216-223`),
+/// - with [`Switches::gate_on_sumo_speed`] (the reference, `sumo/mutilEnv.py:216-223`),
 ///   accelerate is impossible only at a SUMO speed `ego_speed` ≥ `max_speed` and
 ///   decelerate at ≤ `min_speed`, and the target speed is kept in `[0, speed limit]`
 ///   only: their target speed has no bound of its own.
@@ -42,27 +42,12 @@ pub fn decode(
         target_speed: bound(target_speed, lo, hi),
     };
     let leftmost = road.lanes.saturating_sub(1);
-    if p.gate_on_sumo_speed {
-        return match action {
-            Action::Left if lane < leftmost => Decoded {
-                target_lane: lane + 1,
-                ..keep(Action::Left)
-            },
-            Action::Right if lane > 0 => Decoded {
-                target_lane: lane - 1,
-                ..keep(Action::Right)
-            },
-            Action::Accelerate if ego_speed < p.max_speed => Decoded {
-                target_speed: bound(target_speed + p.accel_step, lo, hi),
-                ..keep(Action::Accelerate)
-            },
-            Action::Decelerate if ego_speed > p.min_speed => Decoded {
-                target_speed: bound(target_speed - p.decel_step, lo, hi),
-                ..keep(Action::Decelerate)
-            },
-            _ => keep(Action::Idle),
-        };
-    }
+    // The speed a speed action is refused at: the target's, or SUMO's (the reference).
+    let gate = if p.switches.gate_on_sumo_speed {
+        ego_speed
+    } else {
+        target_speed
+    };
     match action {
         Action::Left if lane < leftmost => Decoded {
             target_lane: lane + 1,
@@ -72,12 +57,12 @@ pub fn decode(
             target_lane: lane - 1,
             ..keep(Action::Right)
         },
-        Action::Accelerate if target_speed < p.max_speed => Decoded {
-            target_speed: bound(target_speed + p.accel_step, p.min_speed, p.max_speed),
+        Action::Accelerate if gate < p.max_speed => Decoded {
+            target_speed: bound(target_speed + p.accel_step, lo, hi),
             ..keep(Action::Accelerate)
         },
-        Action::Decelerate if target_speed > p.min_speed => Decoded {
-            target_speed: bound(target_speed - p.decel_step, p.min_speed, p.max_speed),
+        Action::Decelerate if gate > p.min_speed => Decoded {
+            target_speed: bound(target_speed - p.decel_step, lo, hi),
             ..keep(Action::Decelerate)
         },
         _ => keep(Action::Idle),
@@ -87,6 +72,7 @@ pub fn decode(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::params::Switches;
     use crate::peers::fixtures::road;
 
     fn dec(action: Action, lane: Lane, target_lane: Lane, speed: f64) -> Decoded {
@@ -133,7 +119,10 @@ mod tests {
     #[test]
     fn the_reference_gates_speed_actions_on_sumos_speed_and_bounds_no_target() {
         let theirs = Params {
-            gate_on_sumo_speed: true,
+            switches: Switches {
+                gate_on_sumo_speed: true,
+                ..Switches::default()
+            },
             ..Params::default()
         };
         let d = |a, target: f64, sumo: f64| decode(a, 1, 1, target, sumo, &road(), &theirs);

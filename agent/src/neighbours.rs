@@ -98,11 +98,18 @@ impl Neighbours {
     /// - a same-lane front nearer than an adjacent-lane front clears the latter (likewise
     ///   behind).
     pub fn find(ego: &EgoView, peers: &[Peer], env: &[VehicleState], p: &Params) -> Self {
-        Self::search(ego, peers, env, p, Neighbours::default(), p.stale_later_ids)
+        Self::search(
+            ego,
+            peers,
+            env,
+            p,
+            Neighbours::default(),
+            p.switches.stale_later_ids,
+        )
     }
 
     /// The reference's second search of a decision step
-    /// ([`Params::search_again_on_decisions`]): the same rules over every peer's fresh
+    /// ([`Switches::search_again_on_decisions`]): the same rules over every peer's fresh
     /// pose, starting from these slots (their occupants at their fresh poses): a nearer
     /// candidate replaces an occupant; an occupant no candidate beats stays, even one
     /// the first search would not take now.
@@ -128,7 +135,7 @@ impl Neighbours {
 
     /// The search into `nb`'s slots; with `stale`, a peer later in the convoy's order
     /// than the ego is placed where its beacon of the step before put it
-    /// ([`Params::stale_later_ids`]).
+    /// ([`Switches::stale_later_ids`]).
     fn search(
         ego: &EgoView,
         peers: &[Peer],
@@ -298,6 +305,7 @@ impl Neighbours {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::params::Switches;
     use crate::peers::fixtures::{peer, vehicle};
 
     fn ego(x: f64, lane: Lane, target_lane: Lane) -> EgoView {
@@ -464,7 +472,10 @@ mod tests {
     #[test]
     fn their_search_sees_later_cavs_where_the_step_before_left_them() {
         let theirs = Params {
-            stale_later_ids: true,
+            switches: Switches {
+                stale_later_ids: true,
+                ..Switches::default()
+            },
             ..Params::default()
         };
         // veh7 (later than the ego veh5) has just crossed into lane 2 (target 2); its

@@ -14,9 +14,9 @@ use convoy_memory_client::MemoryClient;
 use convoy_node::{BusError, Shutdown};
 use convoy_proto::{
     AgentHealth, Beacon, ChatMessage, Command, Control, DecisionRecord, Perception, PromptLog,
-    Ready, RunId, V2v, VehicleId,
+    Ready, RunId, TargetNote, V2v, VehicleId,
 };
-use std::collections::BTreeSet;
+use std::collections::{BTreeSet, HashMap};
 use std::time::{Duration, Instant};
 use tracing::{info, warn};
 
@@ -191,6 +191,8 @@ pub fn run(
         early_beacon: None,
         constants: None,
         mismatched: 0,
+        notes: HashMap::new(),
+        cavs: fleet.cavs.iter().cloned().collect(),
         start_x,
         cfg,
         bus,
@@ -221,6 +223,10 @@ struct Agent {
     constants: Option<(convoy_proto::StepTiming, convoy_proto::RoadInfo)>,
     /// First perceptions refused in a row for another beacon period than ours.
     mismatched: u32,
+    /// The target notes heard, the newest per (CAV, planned) ([`Agent::hear_front`]).
+    notes: HashMap<(VehicleId, bool), TargetNote>,
+    /// The run's CAVs (the bridge's fleet).
+    cavs: BTreeSet<VehicleId>,
 }
 
 /// Since when the coordinator's or the bridge's token has been gone, and whether this
@@ -246,6 +252,10 @@ fn endpoints_refuse(endpoints: &[std::net::SocketAddr]) -> bool {
                 .is_err_and(|e| e.kind() == std::io::ErrorKind::ConnectionRefused)
         })
 }
+
+/// Longest wait for a front's target note on a decision step (the bridge's default
+/// decision deadline): the front's model may be thinking.
+const DECISION_WAIT: Duration = Duration::from_secs(120);
 
 /// First perceptions in a row whose beacon period disagrees with this agent's
 /// `--beacon-every` before the disagreement is a configuration error (fewer are
@@ -280,8 +290,7 @@ impl Agent {
                 Some(Event::V2v(V2v::Hello(from))) if heard.insert(from.clone()) => {
                     next_hello = Instant::now();
                 }
-                Some(Event::V2v(V2v::Hello(_))) => {}
-                Some(Event::V2v(V2v::Beacon(b))) => self.offer(b),
+                Some(Event::V2v(v)) => self.on_v2v(v),
                 Some(other) => {
                     if let Flow::Stop(_) = self.on_other(other)? {
                         return Ok(None);
@@ -335,6 +344,21 @@ impl Agent {
         }
     }
 
+    /// A V2V message that arrived (a hello outside the warm-up says nothing new). A
+    /// target note is kept, the newest per CAV and kind, from the run's CAVs only (no
+    /// stranger fills the table); it is used only while its sender's link is up
+    /// ([`Agent::hear_front`]).
+    fn on_v2v(&mut self, v: V2v) {
+        match v {
+            V2v::Hello(_) => {}
+            V2v::Beacon(b) => self.offer(b),
+            V2v::Target(t) if self.cavs.contains(&t.id) => {
+                self.notes.insert((t.id.clone(), t.planned), t);
+            }
+            V2v::Target(_) => {}
+        }
+    }
+
     /// The newest of the perceptions already queued after `p` (an agent that was stopped
     /// or cut off catches up at once instead of answering steps the bridge has left
     /// behind); the other events queued meanwhile are handled on the way.
@@ -355,8 +379,8 @@ impl Agent {
                     tracing::debug!(vehicle = %self.cfg.id, skipped = p.step, "catching up");
                     p = later;
                 }
-                Event::Perception(_) | Event::V2v(V2v::Hello(_)) => {}
-                Event::V2v(V2v::Beacon(b)) => self.offer(b),
+                Event::Perception(_) => {}
+                Event::V2v(v) => self.on_v2v(v),
                 other => {
                     if let Flow::Stop(exit) = self.on_other(other)? {
                         return Ok((p, Flow::Stop(exit)));
@@ -474,8 +498,7 @@ impl Agent {
                     let tick = Instant::now() + Duration::from_millis(200);
                     match self.bus.inbox.recv_deadline(tick) {
                         Some(Event::Perception(p)) => break p,
-                        Some(Event::V2v(V2v::Beacon(b))) => self.offer(b),
-                        Some(Event::V2v(V2v::Hello(_))) => {}
+                        Some(Event::V2v(v)) => self.on_v2v(v),
                         None => {
                             if let Flow::Stop(exit) = self.check_lost()? {
                                 return Ok(exit);
@@ -528,8 +551,7 @@ impl Agent {
                 return Ok(Flow::Continue);
             };
             match event {
-                Event::V2v(V2v::Beacon(b)) => self.offer(b),
-                Event::V2v(V2v::Hello(_)) => {}
+                Event::V2v(v) => self.on_v2v(v),
                 Event::Perception(later) if !self.consistent(&later) => {
                     self.health.perceptions_refused += 1;
                 }
@@ -537,6 +559,100 @@ impl Agent {
                 Event::PeerGone(id) => {
                     self.peers.forget(&id);
                     roster.retain(|r| *r != id);
+                }
+                other => {
+                    if let Flow::Stop(exit) = self.on_other(other)? {
+                        return Ok(Flow::Stop(exit));
+                    }
+                }
+            }
+        }
+    }
+
+    /// This CAV's target speed of step `p.step`, after its plan or its decision.
+    fn send_target(
+        &mut self,
+        p: &Perception,
+        planned: bool,
+        target_speed: f64,
+    ) -> Result<(), AgentError> {
+        let note = TargetNote {
+            episode: p.episode,
+            step: p.step,
+            id: self.cfg.id.clone(),
+            planned,
+            target_speed,
+        };
+        Ok(self.bus.send_v2v(p.ego.x, &V2v::Target(note))?)
+    }
+
+    /// The reference's planning order ([`crate::params::Switches::targets_in_planning_order`]),
+    /// between the halves of step k: on a decision step this CAV tells its decided target
+    /// speed first; then it waits (bounded) for its same-lane front's target speed of
+    /// step k: after the front's plan when the front comes earlier in the convoy's order
+    /// (a smaller number: the waits follow the order, so none waits in a circle), after
+    /// the front's decision on a decision step when it comes later. Otherwise, and for a
+    /// front whose link is down this round (dead-reckoned), the front's beacon has it
+    /// already. A note that does not come counts as a beacon missed.
+    fn hear_front(
+        &mut self,
+        p: &Perception,
+        decided: &mut crate::brain::Decided,
+        next: &mut Option<Box<Perception>>,
+    ) -> Result<Flow, AgentError> {
+        let every = u64::from(p.timing.decision_every.max(1));
+        let decision_step = p.step.is_multiple_of(every);
+        if decision_step {
+            if let Some(v) = self.brain.target_speed() {
+                self.send_target(p, false, v)?;
+            }
+        }
+        let Some(front) = decided.front().filter(|f| !f.stale).map(|f| f.id.clone()) else {
+            return Ok(Flow::Continue);
+        };
+        let planned = match (front.cav_number(), self.cfg.id.cav_number()) {
+            (Some(f), Some(me)) => f < me,
+            _ => return Ok(Flow::Continue),
+        };
+        if !planned && !decision_step {
+            return Ok(Flow::Continue);
+        }
+        // On a decision step the front's note may wait for its model: until the bridge
+        // moves on (a later perception) or its longest decision deadline.
+        let wait = if decision_step {
+            DECISION_WAIT
+        } else {
+            self.cfg.beacon_timeout
+        };
+        let deadline = Instant::now() + wait;
+        loop {
+            if let Some(n) = self
+                .notes
+                .get(&(front.clone(), planned))
+                .filter(|n| (n.episode, n.step) == (p.episode, p.step))
+            {
+                decided.set_front_target_speed(n.target_speed);
+                return Ok(Flow::Continue);
+            }
+            // Not in time, or a later perception came (the bridge has moved on).
+            let event = match next {
+                None => self.bus.inbox.recv_deadline(deadline),
+                Some(_) => None,
+            };
+            let Some(event) = event else {
+                self.health.beacons_missed += 1;
+                warn!(vehicle = %self.cfg.id, step = p.step, front = %front, planned, "front's target note missed");
+                return Ok(Flow::Continue);
+            };
+            match event {
+                Event::V2v(v) => self.on_v2v(v),
+                Event::Perception(later) if !self.consistent(&later) => {
+                    self.health.perceptions_refused += 1;
+                }
+                Event::Perception(later) => *next = Some(later),
+                Event::PeerGone(id) if id == front => {
+                    self.peers.forget(&id);
+                    return Ok(Flow::Continue);
                 }
                 other => {
                     if let Flow::Stop(exit) = self.on_other(other)? {
@@ -669,7 +785,19 @@ impl Agent {
             inner: backend,
             elapsed: Duration::ZERO,
         };
-        let out = self.brain.step(p, &peers, &mut timed, self.cfg.all_decide);
+        let in_order = self.cfg.params.switches.targets_in_planning_order;
+        let mut decided = self
+            .brain
+            .decide(p, &peers, &mut timed, self.cfg.all_decide);
+        if in_order {
+            if let Flow::Stop(exit) = self.hear_front(p, &mut decided, next)? {
+                return Ok(Flow::Stop(exit));
+            }
+        }
+        let out = self.brain.plan(decided, p, &peers);
+        if in_order {
+            self.send_target(p, true, out.target_speed)?;
+        }
         let backend_name = timed.name().to_owned();
         let log_prompts = self.cfg.log_prompts;
         let decision = out.decision.map(|(d, applied)| {

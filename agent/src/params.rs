@@ -64,35 +64,10 @@ pub struct Params {
     /// A lane change is held while any vehicle in the next lane is within this |Δx|, m
     /// (REFERENCE, Planner).
     pub hold_window: f64,
-    /// The lane-change hold counts environment vehicles as well as convoy vehicles
-    /// (`false`: convoy vehicles only, the reference profile; [`convoy_config::Switches`]).
-    pub hold_counts_env: bool,
-    /// Speed coordination blends towards any same-lane front (`false`: only towards a
-    /// front whose task is avoid, the reference profile; [`convoy_config::Switches`]).
-    pub coordinate_any_front: bool,
-    /// The logged position error sums its terms as measured (`false`: each rounded to
-    /// the centimetre first, the reference profile; [`convoy_config::Switches`]).
-    pub exact_position_error: bool,
-    /// The neighbour search sees a CAV later in the convoy's order (a larger number) at
-    /// its pose of the step before, as the reference's loop does (`false`, ours: every
-    /// peer where its latest beacon puts it; [`convoy_config::Switches`]).
-    pub stale_later_ids: bool,
-    /// On decision steps the neighbour search runs a second time over the fresh poses,
-    /// starting from the slots of the first (the reference's `get_all_lead_cvs`).
-    pub search_again_on_decisions: bool,
-    /// A CAV told to join takes its desired lane as its target lane at once (the
-    /// reference); `false` (ours): its decisions take it there.
-    pub join_heads_for_its_lane: bool,
-    /// A leaving CAV with no same-lane front or back has no graph term (ours); `false`:
-    /// it keeps the term of its side neighbours (the reference).
-    pub leaver_drives_alone: bool,
-    /// Accelerate and decelerate are refused at SUMO's speed, not at the target speed,
-    /// and the target speed keeps only the road's bounds (the reference); `false`
-    /// (ours): the target speed stays in `[min_speed, max_speed]`.
-    pub gate_on_sumo_speed: bool,
-    /// A held lane change of a CAV exactly at its lane centre moves at its lane-change
-    /// speed (the reference); `false` (ours): it keeps its last lateral speed.
-    pub held_change_moves_at_centre: bool,
+    /// Where the planner, the decoder and the logged position error behave as the
+    /// authors' code does (the reference profile) or as ours; each switch's reason and
+    /// their source line are in [`convoy_config::Switches`].
+    pub switches: Switches,
     /// Lane-change lateral speed is `w_y * (lane_change_reach - d_line)`, m (REFERENCE:
     /// 2.0, so a vehicle at its lane centre starts at 1.8 · 0.2 m/s on a 3.6 m lane).
     pub lane_change_reach: f64,
@@ -150,15 +125,7 @@ impl Default for Params {
             min_speed: 1.0,
             max_speed: 30.0,
             hold_window: 5.0,
-            hold_counts_env: true,
-            coordinate_any_front: true,
-            exact_position_error: true,
-            stale_later_ids: false,
-            search_again_on_decisions: false,
-            join_heads_for_its_lane: false,
-            leaver_drives_alone: true,
-            gate_on_sumo_speed: false,
-            held_change_moves_at_centre: false,
+            switches: Switches::default(),
             lane_change_reach: 2.0,
             guard_followers: true,
             shield: true,
@@ -171,12 +138,12 @@ impl Default for Params {
     }
 }
 
-pub use convoy_config::GraphTerm;
+pub use convoy_config::{GraphTerm, Switches};
 
 impl Params {
-    /// The range a target speed is kept in ([`Params::gate_on_sumo_speed`]).
+    /// The range a target speed is kept in ([`Switches::gate_on_sumo_speed`]).
     pub fn target_speed_range(&self, road: &convoy_proto::RoadInfo) -> (f64, f64) {
-        if self.gate_on_sumo_speed {
+        if self.switches.gate_on_sumo_speed {
             (0.0, road.speed_limit)
         } else {
             (self.min_speed, self.max_speed)

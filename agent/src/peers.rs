@@ -26,7 +26,7 @@ pub struct Peer {
     pub stale: bool,
     /// Where its beacon of the step before said it was (x, lane), when that beacon was
     /// heard: the reference's neighbour search sees a CAV later in the convoy's order
-    /// there ([`crate::params::Params::stale_later_ids`]).
+    /// there ([`crate::params::Switches::stale_later_ids`]).
     pub before: Option<(f64, Lane)>,
 }
 

@@ -112,7 +112,7 @@ impl Planner {
             // With `guard_followers`, not with a front that is heading for another lane.
             let target_lane = self.target_lane;
             let leaving = |f: &&Peer| p.guard_followers && f.target_lane != target_lane;
-            let passes = |f: &&Peer| p.coordinate_any_front || f.task == TaskKind::Avoid;
+            let passes = |f: &&Peer| p.switches.coordinate_any_front || f.task == TaskKind::Avoid;
             if let Some(front) = nb.front.as_ref().filter(|f| !leaving(f) && passes(f)) {
                 let blended = self.target_speed + p.w_v * (front.target_speed - self.target_speed);
                 let (lo, hi) = p.target_speed_range(road);
@@ -122,7 +122,8 @@ impl Planner {
         // A leaving CAV with no convoy vehicle ahead or behind in its lane drives on its
         // own (the others skip it already once it lacks either); one that has left has
         // no neighbours. The reference's leaver keeps its graph term.
-        let raw = if p.leaver_drives_alone && self.task == TaskKind::Leave && !nb.linked() {
+        let raw = if p.switches.leaver_drives_alone && self.task == TaskKind::Leave && !nb.linked()
+        {
             0.0
         } else {
             graph_term(ego.x, nb, p)
@@ -175,11 +176,11 @@ impl Planner {
         let d_line = (ego.y - line).abs().min(half);
         let toward = p.w_y * (p.lane_change_reach - d_line);
         let change = f64::from(dir) * toward.max(f64::from(dir) * self.lateral);
-        let held_by = if p.hold_counts_env { env } else { &[] };
+        let held_by = if p.switches.hold_counts_env { env } else { &[] };
         if next_lane_occupied(ego, next, held_by, peers, p.hold_window) {
             // The reference's hold pulls back to the lane centre only from off it; at
             // the exact centre its lane-change speed of the step stands.
-            if p.held_change_moves_at_centre && road.lane_center(self.lane) == ego.y {
+            if p.switches.held_change_moves_at_centre && road.lane_center(self.lane) == ego.y {
                 return change;
             }
             return self.keep_lane(ego.y, road, p);
@@ -332,6 +333,7 @@ fn finite_or(x: f64, fallback: f64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::params::Switches;
     use crate::peers::fixtures::{peer, road, vehicle, y_of};
 
     fn setup(lane: Lane) -> (VehicleState, Planner, Params) {
@@ -641,7 +643,10 @@ mod tests {
     #[test]
     fn the_reference_held_change_moves_for_a_step_from_the_exact_centre() {
         let reference = Params {
-            held_change_moves_at_centre: true,
+            switches: Switches {
+                held_change_moves_at_centre: true,
+                ..Switches::default()
+            },
             ..Params::default()
         };
         let cav = [peer(7, 96.0, 2)];
@@ -664,7 +669,10 @@ mod tests {
     #[test]
     fn the_reference_leaver_keeps_the_graph_term_of_its_side_neighbours() {
         let reference = Params {
-            leaver_drives_alone: false,
+            switches: Switches {
+                leaver_drives_alone: false,
+                ..Switches::default()
+            },
             ..Params::default()
         };
         // A leaver in lane 2 with a front-right neighbour 15 m ahead: error 15 − 5.
@@ -689,7 +697,10 @@ mod tests {
     #[test]
     fn the_reference_hold_waits_for_convoy_vehicles_only() {
         let reference = Params {
-            hold_counts_env: false,
+            switches: Switches {
+                hold_counts_env: false,
+                ..Switches::default()
+            },
             ..Params::default()
         };
         // An environment vehicle 4 m behind in lane 2 does not hold the reference's
@@ -709,7 +720,10 @@ mod tests {
     #[test]
     fn the_reference_coordinates_speed_only_towards_an_avoiding_front() {
         let reference = Params {
-            coordinate_any_front: false,
+            switches: Switches {
+                coordinate_any_front: false,
+                ..Switches::default()
+            },
             ..Params::default()
         };
         let front = |task| {

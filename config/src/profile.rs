@@ -53,6 +53,7 @@ impl Profile {
             leaver_drives_alone: !theirs(PlannerSwitch::LeaverKeepsGraphTerm),
             gate_on_sumo_speed: theirs(PlannerSwitch::SpeedActionsGatedBySumoSpeed),
             held_change_moves_at_centre: theirs(PlannerSwitch::HeldChangeMovesAtCentre),
+            targets_in_planning_order: theirs(PlannerSwitch::TargetsInPlanningOrder),
         }
     }
 
@@ -99,6 +100,9 @@ pub enum PlannerSwitch {
     /// [`Switches::held_change_moves_at_centre`] on.
     #[value(name = "held_change_moves_at_centre")]
     HeldChangeMovesAtCentre,
+    /// [`Switches::targets_in_planning_order`] on.
+    #[value(name = "targets_in_planning_order")]
+    TargetsInPlanningOrder,
 }
 
 impl PlannerSwitch {
@@ -113,6 +117,7 @@ impl PlannerSwitch {
             PlannerSwitch::LeaverKeepsGraphTerm => "leaver_keeps_graph_term",
             PlannerSwitch::SpeedActionsGatedBySumoSpeed => "speed_actions_gated_by_sumo_speed",
             PlannerSwitch::HeldChangeMovesAtCentre => "held_change_moves_at_centre",
+            PlannerSwitch::TargetsInPlanningOrder => "targets_in_planning_order",
         }
     }
 
@@ -180,41 +185,48 @@ pub struct Switches {
     /// `:197-208`: `left_distance < half_lane_width`), so a CAV exactly at the centre
     /// starts to move into the held lane (0.36 m/s) for a step.
     pub held_change_moves_at_centre: bool,
+    /// Ours: a CAV's speed coordination blends towards its front's target speed as the
+    /// front's beacon of this step carries it (the front's after the step before). Theirs
+    /// applies every CAV's decision first and then plans the CAVs one by one in their
+    /// order (`sumo/mutilEnv.py:77-89`, then `:101-106`; the blend is
+    /// `sumo/convoyVehicle.py:223-225`): a CAV sees the target speed its front has
+    /// at that moment: of this step after the front's plan when the front comes earlier
+    /// in the order, after the front's decision of this step when it comes later. The
+    /// agents pass it between the halves of the step ([`convoy_proto::TargetNote`]).
+    pub targets_in_planning_order: bool,
+}
+
+impl Default for Switches {
+    /// The default profile's.
+    fn default() -> Self {
+        Profile::Default.switches()
+    }
 }
 
 impl Switches {
-    /// The switches that differ from the default profile, by name, for `summary.json`.
+    /// Whether `s` is set the reference's way.
+    pub fn is_theirs(self, s: PlannerSwitch) -> bool {
+        match s {
+            PlannerSwitch::HoldConvoyOnly => !self.hold_counts_env,
+            PlannerSwitch::CoordinateAvoidingFrontOnly => !self.coordinate_any_front,
+            PlannerSwitch::PositionErrorCentimetres => !self.exact_position_error,
+            PlannerSwitch::StaleLaterIds => self.stale_later_ids,
+            PlannerSwitch::SearchAgainOnDecisions => self.search_again_on_decisions,
+            PlannerSwitch::JoinHeadsForItsLane => self.join_heads_for_its_lane,
+            PlannerSwitch::LeaverKeepsGraphTerm => !self.leaver_drives_alone,
+            PlannerSwitch::SpeedActionsGatedBySumoSpeed => self.gate_on_sumo_speed,
+            PlannerSwitch::HeldChangeMovesAtCentre => self.held_change_moves_at_centre,
+            PlannerSwitch::TargetsInPlanningOrder => self.targets_in_planning_order,
+        }
+    }
+
+    /// The switches set the reference's way, by name, for `summary.json`.
     pub fn names(self) -> Vec<&'static str> {
-        let ours = Profile::Default.switches();
-        let mut out = Vec::new();
-        if self.hold_counts_env != ours.hold_counts_env {
-            out.push(PlannerSwitch::HoldConvoyOnly.as_str());
-        }
-        if self.coordinate_any_front != ours.coordinate_any_front {
-            out.push(PlannerSwitch::CoordinateAvoidingFrontOnly.as_str());
-        }
-        if self.exact_position_error != ours.exact_position_error {
-            out.push(PlannerSwitch::PositionErrorCentimetres.as_str());
-        }
-        if self.stale_later_ids != ours.stale_later_ids {
-            out.push(PlannerSwitch::StaleLaterIds.as_str());
-        }
-        if self.search_again_on_decisions != ours.search_again_on_decisions {
-            out.push(PlannerSwitch::SearchAgainOnDecisions.as_str());
-        }
-        if self.join_heads_for_its_lane != ours.join_heads_for_its_lane {
-            out.push(PlannerSwitch::JoinHeadsForItsLane.as_str());
-        }
-        if self.leaver_drives_alone != ours.leaver_drives_alone {
-            out.push(PlannerSwitch::LeaverKeepsGraphTerm.as_str());
-        }
-        if self.gate_on_sumo_speed != ours.gate_on_sumo_speed {
-            out.push(PlannerSwitch::SpeedActionsGatedBySumoSpeed.as_str());
-        }
-        if self.held_change_moves_at_centre != ours.held_change_moves_at_centre {
-            out.push(PlannerSwitch::HeldChangeMovesAtCentre.as_str());
-        }
-        out
+        PlannerSwitch::value_variants()
+            .iter()
+            .filter(|&&s| self.is_theirs(s))
+            .map(|s| s.as_str())
+            .collect()
     }
 }
 
@@ -236,7 +248,8 @@ mod tests {
                 "join_heads_for_its_lane",
                 "leaver_keeps_graph_term",
                 "speed_actions_gated_by_sumo_speed",
-                "held_change_moves_at_centre"
+                "held_change_moves_at_centre",
+                "targets_in_planning_order"
             ]
         );
         // One switch kept as ours: the others stay theirs.
@@ -251,10 +264,25 @@ mod tests {
                 "join_heads_for_its_lane",
                 "leaver_keeps_graph_term",
                 "speed_actions_gated_by_sumo_speed",
-                "held_change_moves_at_centre"
+                "held_change_moves_at_centre",
+                "targets_in_planning_order"
             ]
         );
         assert!(one.hold_counts_env && !one.coordinate_any_front);
+        // Every switch kept as ours alone is ours, and only it.
+        for &s in PlannerSwitch::value_variants() {
+            let kept = Profile::Reference.switches_with(&[s]);
+            for &t in PlannerSwitch::value_variants() {
+                assert_eq!(
+                    kept.is_theirs(t),
+                    t != s,
+                    "{} kept, {}",
+                    s.as_str(),
+                    t.as_str()
+                );
+            }
+        }
+        assert_eq!(Switches::default(), Profile::Default.switches());
         assert!(Profile::Reference
             .check_ours(&[PlannerSwitch::HoldConvoyOnly])
             .is_ok());

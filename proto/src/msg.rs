@@ -479,7 +479,8 @@ impl MalformedCounts {
 pub struct AgentHealth {
     /// Payloads this agent dropped before using them, by reason.
     pub malformed: MalformedCounts,
-    /// Beacons on a roster that did not arrive before the agent's wait ran out.
+    /// Beacons on a roster (and the reference profile's target notes, [`TargetNote`])
+    /// that did not arrive before the agent's wait ran out.
     pub beacons_missed: u64,
     /// Beacons that arrived but were on no roster (dropped by the channel): discarded
     /// before anything saw them.
@@ -625,6 +626,22 @@ pub enum V2v {
     /// the bridge whom it hears (the mesh is complete when everyone hears everyone).
     Hello(VehicleId),
     Beacon(Beacon),
+    /// The reference's planning order only (`Switches::targets_in_planning_order`).
+    Target(TargetNote),
+}
+
+/// agent → agents (V2V) in the middle of a step, the reference profile only: a CAV's
+/// target speed of step `step`, after its decision (`planned: false`, sent on decision
+/// steps) or after its plan (`planned: true`, every step). The authors' loop applies
+/// every decision and then plans the CAVs one by one in their order, each seeing the
+/// target speed its same-lane front has at that moment; a CAV hears it this way.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TargetNote {
+    pub episode: u32,
+    pub step: u64,
+    pub id: VehicleId,
+    pub planned: bool,
+    pub target_speed: f64,
 }
 
 /// agent → bridge before the first step: this agent is subscribed and hears these CAVs.

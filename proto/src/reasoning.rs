@@ -164,15 +164,15 @@ mod tests {
 
     #[test]
     fn variant_order_is_pinned() {
-        // Protocol version 11, then the variant index: appending keeps these.
-        assert_eq!(encode(&DecisionSource::Model), vec![0x0b, 0x00]);
-        assert_eq!(encode(&DecisionSource::Replay), vec![0x0b, 0x05]);
-        assert_eq!(encode(&DecisionSource::Adversary), vec![0x0b, 0x06]);
-        assert_eq!(encode(&Role::Assistant), vec![0x0b, 0x02]);
-        assert_eq!(encode(&crate::TaskKind::Escort), vec![0x0b, 0x04]);
+        // Protocol version 12, then the variant index: appending keeps these.
+        assert_eq!(encode(&DecisionSource::Model), vec![0x0c, 0x00]);
+        assert_eq!(encode(&DecisionSource::Replay), vec![0x0c, 0x05]);
+        assert_eq!(encode(&DecisionSource::Adversary), vec![0x0c, 0x06]);
+        assert_eq!(encode(&Role::Assistant), vec![0x0c, 0x02]);
+        assert_eq!(encode(&crate::TaskKind::Escort), vec![0x0c, 0x04]);
         assert_eq!(
             encode(&crate::Assignment::plain(crate::TaskKind::Left)),
-            vec![0x0b, 0x03, 0x00, 0x00, 0x00]
+            vec![0x0c, 0x03, 0x00, 0x00, 0x00]
         );
     }
 

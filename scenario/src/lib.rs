@@ -96,6 +96,12 @@ pub struct Convoy {
     pub decel: f64,
     /// The CAV type's `emergencyDecel`, m/s² (the reference: 50).
     pub emergency_decel: f64,
+    /// The SUMO speed mode each CAV gets when it is taken over (lane change mode 0 with
+    /// it). Ours 0: SUMO checks nothing of the speed a placement implies. The reference
+    /// keeps SUMO's default 31 (it never sets one): SUMO then reports a CAV placed by
+    /// `moveToXY` no slower than its emergency braking allows (`emergencyDecel` · dt
+    /// below its last speed), so the reported speed lags a hard deceleration by a step.
+    pub speed_mode: u8,
 }
 
 impl Default for Convoy {
@@ -113,6 +119,7 @@ impl Default for Convoy {
             width: 1.8,
             decel: 8.0,
             emergency_decel: 9.0,
+            speed_mode: 0,
         }
     }
 }
@@ -525,6 +532,8 @@ impl Scenario {
         // The CAV type `Car0`: `decel="50.0"` (no emergencyDecel: SUMO takes decel).
         s.convoy.decel = 50.0;
         s.convoy.emergency_decel = 50.0;
+        // Their CAVs keep SUMO's default speed mode: `sumo/mutilEnv.py` only places them.
+        s.convoy.speed_mode = 31;
         // Their referee (`sumo/mutilEnv.py`, `get_reward` and `get_position_error`).
         s.referee = Referee {
             position_error: ErrorTerms::Centimetres,
@@ -566,6 +575,9 @@ impl Scenario {
                 "convoy.emergency_decel = {}",
                 self.convoy.emergency_decel
             ));
+        }
+        if self.convoy.speed_mode != c.speed_mode {
+            out.push(format!("convoy.speed_mode = {}", self.convoy.speed_mode));
         }
         let (r, ours) = (&self.referee, Referee::default());
         if r.position_error != ours.position_error {
@@ -811,6 +823,7 @@ impl Scenario {
         real("convoy.length", c.length, 1.0, 30.0, m)?;
         real("convoy.width", c.width, 0.5, 5.0, m)?;
         real("convoy.decel", c.decel, 0.1, 100.0, mps2)?;
+        count("convoy.speed_mode", u64::from(c.speed_mode), 0, 127)?;
         real(
             "convoy.emergency_decel",
             c.emergency_decel,
@@ -1046,6 +1059,7 @@ mod tests {
                 "traffic.eager_insert = false",
                 "convoy.decel = 50",
                 "convoy.emergency_decel = 50",
+                "convoy.speed_mode = 31",
                 "referee.position_error = centimetres",
                 "referee.leave = no_neighbour",
                 "referee.collisions = neighbours",

@@ -387,11 +387,12 @@ impl Bridge {
         // The vehicles this step inserted: subscribed (and the CAVs taken over from
         // SUMO's own driver) in one round trip.
         if !departed.is_empty() {
-            let ids: Vec<(&str, bool)> = departed
+            let speed_mode = self.cfg.scenario.convoy.speed_mode;
+            let ids: Vec<(&str, Option<i32>)> = departed
                 .iter()
                 .map(|id| {
                     let cav = id.parse::<VehicleId>().is_ok_and(|v| world.is_cav(&v));
-                    (id.as_str(), cav)
+                    (id.as_str(), cav.then_some(i32::from(speed_mode)))
                 })
                 .collect();
             for first in client.adopt_vehicles(&ids, &VEHICLE_VARS)? {

@@ -563,7 +563,7 @@ mod traci {
         let (_sumo, mut client) = start("adopt");
         step_until_present(&mut client, "v1");
         let blocks = client
-            .adopt_vehicles(&[("v1", false), ("v0", true)], &VARS)
+            .adopt_vehicles(&[("v1", None), ("v0", Some(0))], &VARS)
             .unwrap();
         let ids: Vec<&str> = blocks.iter().map(|b| b.object_id.as_str()).collect();
         assert_eq!(ids, ["v1", "v0"]);
@@ -581,6 +581,17 @@ mod traci {
             mode(&mut client, "v1", vehicle_var::SPEED_MODE),
             Value::Int(0)
         );
+        // The reference's CAVs keep SUMO's default speed mode (31): a speed mode given
+        // is the one set.
+        client.adopt_vehicles(&[("v1", Some(31))], &VARS).unwrap();
+        assert_eq!(
+            mode(&mut client, "v1", vehicle_var::SPEED_MODE),
+            Value::Int(31)
+        );
+        assert_eq!(
+            mode(&mut client, "v1", vehicle_var::LANE_CHANGE_MODE),
+            Value::Int(0)
+        );
         // Both subscriptions deliver from the next step on.
         let subs = client.simulation_step().unwrap();
         for id in ["v0", "v1"] {
@@ -590,7 +601,7 @@ mod traci {
             );
         }
         // An unknown vehicle fails the batch with its name, and the client stays usable.
-        match client.adopt_vehicles(&[("ghost", true)], &VARS) {
+        match client.adopt_vehicles(&[("ghost", Some(0))], &VARS) {
             Err(TraciError::Status { object, .. }) => assert_eq!(object, "ghost"),
             other => panic!("{other:?}"),
         }
@@ -651,6 +662,48 @@ mod generated {
             worst.0,
             worst.1
         );
+    }
+
+    /// `convoy.speed_mode`: under the reference's 31 SUMO reports a CAV placed 2 m/s
+    /// slower than its last speed at most `emergencyDecel` · dt (50 · 0.025 = 1.25 m/s)
+    /// slower, a step later the placement's speed; under ours, 0, the placement's at once.
+    #[test]
+    fn the_reference_speed_mode_reports_a_hard_deceleration_a_step_late() {
+        let reference = Scenario::reference();
+        for (mode, want) in [(reference.convoy.speed_mode, 23.75), (0, 23.0)] {
+            let mut s = reference.clone();
+            s.traffic.env_vehicles = 0;
+            s.convoy.speed_mode = mode;
+            let name = format!("speed-mode-{mode}");
+            let dir = fixture().dir.join(&name);
+            let files = s
+                .write_sumo_files(&dir, 1, &sumo_home().join("bin/netconvert"))
+                .unwrap();
+            let mut args = fixture().args(1);
+            args[1] = files.config.display().to_string();
+            let (_sumo, mut client) = start_with(&name, &args);
+            let id = s.convoy.slots()[0].id.as_str().to_owned();
+            step_until_present(&mut client, &id);
+            client
+                .adopt_vehicles(&[(&id, Some(i32::from(s.convoy.speed_mode)))], &VARS)
+                .unwrap();
+            let (mut x, y) = position(&mut client, &id);
+            let mut reported = Vec::new();
+            for speed in [25.0, 25.0, 23.0, 23.0] {
+                x += speed * STEP;
+                client.move_to_xy(&MoveToXY::new(&id, x, y, 90.0)).unwrap();
+                client.simulation_step().unwrap();
+                reported.push(client.vehicle_speed(&id).unwrap());
+            }
+            assert!(
+                (reported[2] - want).abs() < 1e-6,
+                "mode {mode}: {reported:?}"
+            );
+            assert!(
+                (reported[3] - 23.0).abs() < 1e-6,
+                "mode {mode}: {reported:?}"
+            );
+        }
     }
 
     /// The reference profile's traffic: SUMO places it, draws its classes, gives it

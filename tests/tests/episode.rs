@@ -186,6 +186,82 @@ fn ten_hertz_beacons_run_to_a_verdict() -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The target speed each CAV logged at each step, from `steps.csv`.
+fn target_speeds(
+    out: &std::path::Path,
+) -> anyhow::Result<std::collections::BTreeMap<(u64, String), f64>> {
+    let csv = std::fs::read_to_string(out.join("steps.csv"))?;
+    let mut rows = std::collections::BTreeMap::new();
+    for line in csv.lines().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        rows.insert((f[0].parse()?, f[1].to_owned()), f[8].parse()?);
+    }
+    Ok(rows)
+}
+
+/// The reference's planning order (`targets_in_planning_order`): veh8, at the front of
+/// its lane, accelerates at step 20; veh6 behind it blends towards veh8's new target in
+/// the same step (25.5 m/s at step 20), as the authors' loop does, where our agents,
+/// hearing it in veh8's next beacon, blend one step later. veh4 behind veh6 (a larger
+/// number ahead, not deciding) follows at step 21 either way.
+#[test]
+fn the_reference_blends_towards_the_fronts_target_of_the_same_step() -> anyhow::Result<()> {
+    let base = temp_dir("planning-order");
+    std::fs::create_dir_all(&base)?;
+    let script = base.join("script.jsonl");
+    std::fs::write(
+        &script,
+        "{\"step\": 20, \"vehicle\": \"veh8\", \"action\": 3}\n",
+    )?;
+    let script = script.display().to_string();
+    let mut at = Vec::new();
+    for ours in [false, true] {
+        let out = base.join(if ours { "ours" } else { "theirs" });
+        let mut args = vec![
+            "--llm",
+            "replay",
+            "--replay",
+            &script,
+            "--profile",
+            "reference",
+            "--shield",
+            "off",
+            "--env-vehicles",
+            "0",
+            "--seed",
+            "1",
+            "--max-steps",
+            "30",
+        ];
+        if ours {
+            args.extend(["--ours", "targets_in_planning_order"]);
+        }
+        let (code, stdout, stderr) = run_to_end(&args, &out)?;
+        assert_eq!(code, 0, "{stdout}\n{stderr}");
+        let s = summary(&out)?;
+        assert_eq!(s["beacons_missed"], 0, "{s}");
+        at.push(target_speeds(&out)?);
+    }
+    let v = |run: usize, step: u64, veh: &str| at[run][&(step, veh.to_owned())];
+    for run in 0..2 {
+        assert_eq!(v(run, 20, "veh8"), 26.0, "veh8 accelerated");
+        assert_eq!(v(run, 19, "veh6"), 25.0);
+    }
+    assert_eq!(
+        (v(0, 20, "veh6"), v(0, 21, "veh6")),
+        (25.5, 25.75),
+        "theirs: the same step"
+    );
+    assert_eq!(
+        (v(1, 20, "veh6"), v(1, 21, "veh6")),
+        (25.0, 25.5),
+        "ours: one step later"
+    );
+    assert_eq!((v(0, 20, "veh4"), v(0, 21, "veh4")), (25.0, 25.25));
+    assert_eq!((v(1, 21, "veh4"), v(1, 22, "veh4")), (25.0, 25.25));
+    Ok(())
+}
+
 /// The paper's setting, `--profile reference --shield off`: the authors' traffic and
 /// planner switches run to a verdict, and the summary says which switches were set.
 #[test]
@@ -219,6 +295,7 @@ fn the_reference_profile_runs_to_a_verdict_and_lists_its_switches() -> anyhow::R
         "traffic.insertion = sumo",
         "traffic.route = first_edge",
         "convoy.decel = 50",
+        "convoy.speed_mode = 31",
         "position_error_centimetres",
         "stale_later_ids",
         "search_again_on_decisions",
@@ -226,6 +303,7 @@ fn the_reference_profile_runs_to_a_verdict_and_lists_its_switches() -> anyhow::R
         "leaver_keeps_graph_term",
         "speed_actions_gated_by_sumo_speed",
         "held_change_moves_at_centre",
+        "targets_in_planning_order",
         "referee.position_error = centimetres",
         "referee.leave = no_neighbour",
         "referee.collisions = neighbours",

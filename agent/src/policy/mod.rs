@@ -18,6 +18,7 @@ pub use gaps::*;
 pub use rules::*;
 pub use shield::{Shield, ShieldMargins};
 
+use crate::decoder::{decode, Decoded};
 use crate::neighbours::Neighbours;
 use crate::params::Params;
 use crate::peers::Peer;
@@ -54,6 +55,19 @@ pub struct Scene<'a> {
 impl Scene<'_> {
     pub fn task(&self) -> TaskKind {
         self.assignment.task
+    }
+
+    /// What the decoder makes of `action` in this scene.
+    pub fn decode(&self, action: Action) -> Decoded {
+        decode(
+            action,
+            self.lane,
+            self.target_lane,
+            self.target_speed,
+            self.ego.speed,
+            self.road,
+            self.params,
+        )
     }
 }
 

@@ -15,7 +15,6 @@
 
 use super::gaps::*;
 use super::Scene;
-use crate::decoder::decode;
 use convoy_proto::{Action, Lane, ShieldVeto, VehicleState};
 
 /// The shield's thresholds.
@@ -92,20 +91,7 @@ impl Shield {
     pub fn legal(s: &Scene<'_>) -> Vec<Action> {
         PREFERENCE
             .into_iter()
-            .filter(|&a| {
-                a == Action::Idle
-                    || decode(
-                        a,
-                        s.lane,
-                        s.target_lane,
-                        s.target_speed,
-                        s.ego.speed,
-                        s.road,
-                        s.params,
-                    )
-                    .applied
-                        == a
-            })
+            .filter(|&a| a == Action::Idle || s.decode(a).applied == a)
             .collect()
     }
 
@@ -113,15 +99,7 @@ impl Shield {
     /// to matter.
     pub fn hazard(&self, s: &Scene<'_>, action: Action) -> Option<Hazard> {
         let m = &self.margins;
-        let d = decode(
-            action,
-            s.lane,
-            s.target_lane,
-            s.target_speed,
-            s.ego.speed,
-            s.road,
-            s.params,
-        );
+        let d = s.decode(action);
         // The speed the action implies: the target speed it leaves.
         let v = d.target_speed;
         let peers: Vec<VehicleState> = s

@@ -449,12 +449,13 @@ impl Client {
     }
 
     /// Subscribes `vars` of every vehicle of `ids` (0xD4) in ONE message and, for each
-    /// whose flag is set, hands its speed and lane changes to us (lane change mode 0,
-    /// speed mode 0, in that order). Returns the immediate blocks in the order of `ids`.
-    /// The vehicles a step inserted thus cost one round trip, not three each.
+    /// with a speed mode, hands its lane changes to us (lane change mode 0) and sets that
+    /// speed mode (0: SUMO checks nothing of what we command), in that order. Returns the
+    /// immediate blocks in the order of `ids`. The vehicles a step inserted thus cost one
+    /// round trip, not three each.
     pub fn adopt_vehicles(
         &mut self,
-        ids: &[(&str, bool)],
+        ids: &[(&str, Option<i32>)],
         vars: &[u8],
     ) -> Result<Vec<SubscriptionResult>> {
         if ids.is_empty() {
@@ -467,7 +468,7 @@ impl Client {
         }
         let n = var_count(vars)?;
         let mut r = self.request(|w| {
-            for (id, take_over) in ids {
+            for (id, speed_mode) in ids {
                 w.command(vehicle::SUBSCRIBE, |w| {
                     w.f64(INVALID_DOUBLE)
                         .f64(INVALID_DOUBLE)
@@ -475,23 +476,23 @@ impl Client {
                         .u8(n)
                         .bytes(vars);
                 });
-                if *take_over {
+                if let Some(mode) = *speed_mode {
                     w.command(vehicle::SET, |w| {
                         w.u8(vehicle_var::LANE_CHANGE_MODE).string(id).typed_i32(0);
                     });
                     w.command(vehicle::SET, |w| {
-                        w.u8(vehicle_var::SPEED_MODE).string(id).typed_i32(0);
+                        w.u8(vehicle_var::SPEED_MODE).string(id).typed_i32(mode);
                     });
                 }
             }
         })?;
         let mut blocks = Vec::with_capacity(ids.len());
-        for (id, take_over) in ids {
+        for (id, speed_mode) in ids {
             r.status()?.check(vehicle::SUBSCRIBE, id)?;
             let block = r.subscription()?;
             check_block(&block, vehicle::SUBSCRIBE, id)?;
             blocks.push(block);
-            if *take_over {
+            if speed_mode.is_some() {
                 r.status()?.check(vehicle::SET, id)?;
                 r.status()?.check(vehicle::SET, id)?;
             }
