@@ -267,6 +267,14 @@ enum Flow {
     Stop(Exit),
 }
 
+/// What an event that came during a wait within a step asks of the wait.
+enum Waited {
+    Handled,
+    /// A peer vanished (already forgotten).
+    PeerGone(VehicleId),
+    Stop(Exit),
+}
+
 impl Agent {
     /// Until the first perception: says hello on V2V and tells the bridge whom it hears.
     fn warm_up(&mut self, shutdown: &Shutdown) -> Result<Option<Box<Perception>>, AgentError> {
@@ -550,23 +558,40 @@ impl Agent {
                 warn!(vehicle = %self.cfg.id, step = p.step, missing, "beacons missed");
                 return Ok(Flow::Continue);
             };
-            match event {
-                Event::V2v(v) => self.on_v2v(v),
-                Event::Perception(later) if !self.consistent(&later) => {
-                    self.health.perceptions_refused += 1;
-                }
-                Event::Perception(later) => *next = Some(later),
-                Event::PeerGone(id) => {
-                    self.peers.forget(&id);
-                    roster.retain(|r| *r != id);
-                }
-                other => {
-                    if let Flow::Stop(exit) = self.on_other(other)? {
-                        return Ok(Flow::Stop(exit));
-                    }
+            match self.while_waiting(event, next)? {
+                Waited::Handled => {}
+                Waited::PeerGone(id) => roster.retain(|r| *r != id),
+                Waited::Stop(exit) => return Ok(Flow::Stop(exit)),
+            }
+        }
+    }
+
+    /// An event that came while this agent waits within a step (for beacons, for its
+    /// front's target note): V2V into the tables, a perception kept in `next` (the bridge
+    /// has moved on) unless it is refused, a vanished peer forgotten and handed back (each
+    /// wait has its own rule for it), the rest as [`Agent::on_other`] says.
+    fn while_waiting(
+        &mut self,
+        event: Event,
+        next: &mut Option<Box<Perception>>,
+    ) -> Result<Waited, AgentError> {
+        match event {
+            Event::V2v(v) => self.on_v2v(v),
+            Event::Perception(later) if !self.consistent(&later) => {
+                self.health.perceptions_refused += 1;
+            }
+            Event::Perception(later) => *next = Some(later),
+            Event::PeerGone(id) => {
+                self.peers.forget(&id);
+                return Ok(Waited::PeerGone(id));
+            }
+            other => {
+                if let Flow::Stop(exit) = self.on_other(other)? {
+                    return Ok(Waited::Stop(exit));
                 }
             }
         }
+        Ok(Waited::Handled)
     }
 
     /// This CAV's target speed of step `p.step`, after its plan or its decision.
@@ -644,21 +669,10 @@ impl Agent {
                 warn!(vehicle = %self.cfg.id, step = p.step, front = %front, planned, "front's target note missed");
                 return Ok(Flow::Continue);
             };
-            match event {
-                Event::V2v(v) => self.on_v2v(v),
-                Event::Perception(later) if !self.consistent(&later) => {
-                    self.health.perceptions_refused += 1;
-                }
-                Event::Perception(later) => *next = Some(later),
-                Event::PeerGone(id) if id == front => {
-                    self.peers.forget(&id);
-                    return Ok(Flow::Continue);
-                }
-                other => {
-                    if let Flow::Stop(exit) = self.on_other(other)? {
-                        return Ok(Flow::Stop(exit));
-                    }
-                }
+            match self.while_waiting(event, next)? {
+                Waited::PeerGone(id) if id == front => return Ok(Flow::Continue),
+                Waited::Handled | Waited::PeerGone(_) => {}
+                Waited::Stop(exit) => return Ok(Flow::Stop(exit)),
             }
         }
     }
