@@ -247,6 +247,7 @@ fn real_main() -> anyhow::Result<()> {
     };
     args.profile.check_ours(&args.ours)?;
     let switches = args.profile.switches_with(&args.ours);
+    switches.check_examples(memory.is_some())?;
     let signing = match (&args.bus.tls_dir, args.sign_beacons) {
         (_, false) => None,
         (Some(dir), true) => Some(match &enrolled_sign_key {

@@ -54,6 +54,7 @@ impl Profile {
             gate_on_sumo_speed: theirs(PlannerSwitch::SpeedActionsGatedBySumoSpeed),
             held_change_moves_at_centre: theirs(PlannerSwitch::HeldChangeMovesAtCentre),
             targets_in_planning_order: theirs(PlannerSwitch::TargetsInPlanningOrder),
+            reference_scene_text: theirs(PlannerSwitch::ReferenceSceneText),
         }
     }
 
@@ -103,6 +104,9 @@ pub enum PlannerSwitch {
     /// [`Switches::targets_in_planning_order`] on.
     #[value(name = "targets_in_planning_order")]
     TargetsInPlanningOrder,
+    /// [`Switches::reference_scene_text`] on.
+    #[value(name = "reference_scene_text")]
+    ReferenceSceneText,
 }
 
 impl PlannerSwitch {
@@ -118,6 +122,7 @@ impl PlannerSwitch {
             PlannerSwitch::SpeedActionsGatedBySumoSpeed => "speed_actions_gated_by_sumo_speed",
             PlannerSwitch::HeldChangeMovesAtCentre => "held_change_moves_at_centre",
             PlannerSwitch::TargetsInPlanningOrder => "targets_in_planning_order",
+            PlannerSwitch::ReferenceSceneText => "reference_scene_text",
         }
     }
 
@@ -194,6 +199,16 @@ pub struct Switches {
     /// in the order, after the front's decision of this step when it comes later. The
     /// agents pass it between the halves of the step ([`convoy_proto::TargetNote`]).
     pub targets_in_planning_order: bool,
+    /// Ours: the scene text of `convoy_prompt::scene` (relative distances, nearest
+    /// vehicles by lane occupancy, traffic for every task that perceives any) and our
+    /// prompt layout (intentions and actions in the system message, for the KV cache).
+    /// Theirs (`reasoning/scenarioDescription.py`, `reasoning/multiTaskPropmts.py`),
+    /// in our words (`convoy_prompt::reference`): absolute positions, the ego's speed
+    /// as its last target, all six traffic slots from the 10 nearest environment
+    /// vehicles by SUMO lane for the avoid task only, the cue that sends a CAV with
+    /// none of them to its desired lane, the neighbours' target speeds; the intentions
+    /// and actions in the human message; a checker that sees only the answer's tail.
+    pub reference_scene_text: bool,
 }
 
 impl Default for Switches {
@@ -217,7 +232,20 @@ impl Switches {
             PlannerSwitch::SpeedActionsGatedBySumoSpeed => self.gate_on_sumo_speed,
             PlannerSwitch::HeldChangeMovesAtCentre => self.held_change_moves_at_centre,
             PlannerSwitch::TargetsInPlanningOrder => self.targets_in_planning_order,
+            PlannerSwitch::ReferenceSceneText => self.reference_scene_text,
         }
+    }
+
+    /// Whether a run that shows the model `examples` from the memory may run with these
+    /// switches: the memory's experiences are written in our scene text, so the
+    /// reference's runs zero-shot (a store per scene format is not built yet).
+    pub fn check_examples(self, examples: bool) -> Result<(), crate::FlagError> {
+        if examples && self.reference_scene_text {
+            return Err(crate::FlagError(
+                "--profile reference writes the scene as the authors' code does (reference_scene_text), and the memory's experiences are in our scene text: run zero-shot (--few-shot 0) or keep our scene text (--ours reference_scene_text)".into(),
+            ));
+        }
+        Ok(())
     }
 
     /// The switches set the reference's way, by name, for `summary.json`.
@@ -249,7 +277,8 @@ mod tests {
                 "leaver_keeps_graph_term",
                 "speed_actions_gated_by_sumo_speed",
                 "held_change_moves_at_centre",
-                "targets_in_planning_order"
+                "targets_in_planning_order",
+                "reference_scene_text"
             ]
         );
         // One switch kept as ours: the others stay theirs.
@@ -265,7 +294,8 @@ mod tests {
                 "leaver_keeps_graph_term",
                 "speed_actions_gated_by_sumo_speed",
                 "held_change_moves_at_centre",
-                "targets_in_planning_order"
+                "targets_in_planning_order",
+                "reference_scene_text"
             ]
         );
         assert!(one.hold_counts_env && !one.coordinate_any_front);
@@ -298,5 +328,20 @@ mod tests {
             ["--ours", "hold_convoy_only,coordinate_avoiding_front_only"]
         );
         assert!(PlannerSwitch::to_args(&[]).is_empty());
+        // The reference's scene text is not the memory's.
+        assert!(Profile::Default.switches().check_examples(true).is_ok());
+        assert!(Profile::Reference.switches().check_examples(false).is_ok());
+        let e = Profile::Reference
+            .switches()
+            .check_examples(true)
+            .unwrap_err();
+        assert!(
+            e.0.contains("--few-shot 0") && e.0.contains("--ours reference_scene_text"),
+            "{e}"
+        );
+        assert!(Profile::Reference
+            .switches_with(&[PlannerSwitch::ReferenceSceneText])
+            .check_examples(true)
+            .is_ok());
     }
 }

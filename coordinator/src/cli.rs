@@ -446,6 +446,9 @@ impl RunArgs {
             profile: self.profile,
             ours: {
                 self.profile.check_ours(&self.ours)?;
+                self.profile
+                    .switches_with(&self.ours)
+                    .check_examples(reasoning.memory()?.is_some())?;
                 self.ours.clone()
             },
             sumo: self.sumo.clone(),

@@ -539,6 +539,28 @@ fn eval_cmd(args: EvalArgs, shutdown: &Shutdown) -> Result<std::process::ExitCod
         sc.validate()
             .with_context(|| format!("--env-vehicles {d}"))?;
     }
+    // The profile's scene text must be the memory's (the runs' `--ours` after `--`).
+    {
+        use clap::ValueEnum as _;
+        let mut ours = Vec::new();
+        let mut it = args.run_args.iter();
+        while let Some(a) = it.next() {
+            let list = match a.strip_prefix("--ours=") {
+                Some(list) => Some(list.to_owned()),
+                None if a == "--ours" => it.next().cloned(),
+                None => None,
+            };
+            for name in list.iter().flat_map(|l| l.split(',')) {
+                ours.push(
+                    convoy_config::PlannerSwitch::from_str(name, false)
+                        .map_err(|e| anyhow::anyhow!("--ours {name} after `--`: {e}"))?,
+                );
+            }
+        }
+        args.profile
+            .switches_with(&ours)
+            .check_examples(uses_memory)?;
+    }
     if channels[0].label.is_empty() {
         // No grid: the runs' own channel flags may go after `--`.
     } else {

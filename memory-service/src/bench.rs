@@ -161,6 +161,7 @@ fn synthetic_scene(rng: &mut Rng) -> SceneDescription {
             },
             distance: d,
             speed: rng.range(15.0, 30.0),
+            target_speed: 25.0,
             stale: false,
         });
     }
@@ -171,10 +172,12 @@ fn synthetic_scene(rng: &mut Rng) -> SceneDescription {
             id: VehicleId::cav(1 + rng.pick(8) as u32),
             lane,
             x,
+            y: 1.6 + 3.2 * f64::from(lane),
             speed,
             target_speed: speed.round(),
             target_lane: lane,
             changing_lanes: false,
+            desired_lane: None,
         },
         traffic,
         neighbours,

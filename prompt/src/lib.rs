@@ -7,8 +7,10 @@
 //!
 //! - [`scene`]: the scene description as text; when a scene has changed materially.
 //! - [`prompt`]: system message, intentions, actions, few-shot turns, checker re-prompt.
+//! - [`reference`]: the reference profile's scene content and prompt layout.
 //! - [`answer`]: the action id after the last `####`.
 
 pub mod answer;
 pub mod prompt;
+pub mod reference;
 pub mod scene;

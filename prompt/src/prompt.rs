@@ -6,7 +6,9 @@
 //! Layout: the reference puts the intentions and the actions in the human message; here
 //! they close the system message instead, so that everything that never changes within
 //! a task comes first and a local model can keep it in its KV cache (what the model
-//! must read per decision is what costs). The words are the reference's.
+//! must read per decision is what costs). What they say is the reference's (REFERENCE,
+//! Prompts); the words are ours. The reference's own layout and scene content are
+//! [`crate::reference`].
 
 use convoy_proto::{Action, ChatMessage, Lane, Role, TaskKind, VehicleId};
 use std::fmt::Write as _;
@@ -90,19 +92,27 @@ pub fn system(m: &Mission) -> String {
         }
     }
     s.push_str("\nDriving intentions:\n");
-    s.push_str(&intentions(m));
+    s.push_str(&intentions(m, &|l| format!("lane {l}")));
     s.push_str("Available actions:\n");
-    for a in Action::ALL {
-        let _ = writeln!(s, "- {} - {} Action_id: {}", a.name(), meaning(a), a.id());
-    }
+    s.push_str(&actions());
     s.push_str(FORMAT);
     s
 }
 
-fn intentions(m: &Mission) -> String {
+/// The five actions, one line each: name, meaning, id.
+pub(crate) fn actions() -> String {
+    let mut s = String::new();
+    for a in Action::ALL {
+        let _ = writeln!(s, "- {} - {} Action_id: {}", a.name(), meaning(a), a.id());
+    }
+    s
+}
+
+/// The task's driving intentions, one line each; `lane_name` names the desired lane.
+pub(crate) fn intentions(m: &Mission, lane_name: &dyn Fn(Lane) -> String) -> String {
     let lane = m
         .desired_lane
-        .map_or_else(|| "your desired lane".to_owned(), |l| format!("lane {l}"));
+        .map_or_else(|| "your desired lane".to_owned(), lane_name);
     match m.task {
         TaskKind::Avoid | TaskKind::Left => "\
 - If a convoy vehicle is ahead of you in your lane, keep IDLE.
@@ -157,16 +167,22 @@ pub fn human(scene_text: &str, with_examples: bool) -> String {
 /// The whole prompt: system message, the examples as user / assistant pairs, the human
 /// message about the present scene.
 pub fn build(m: &Mission, scene_text: &str, examples: &[Example]) -> Vec<ChatMessage> {
+    conversation(system(m), examples, human(scene_text, !examples.is_empty()))
+}
+
+/// A system message, the examples as user / assistant pairs, a human message.
+pub(crate) fn conversation(
+    system: String,
+    examples: &[Example],
+    human: String,
+) -> Vec<ChatMessage> {
     let mut msgs = Vec::with_capacity(2 + 2 * examples.len());
-    msgs.push(ChatMessage::new(Role::System, system(m)));
+    msgs.push(ChatMessage::new(Role::System, system));
     for e in examples {
         msgs.push(ChatMessage::new(Role::User, e.human.clone()));
         msgs.push(ChatMessage::new(Role::Assistant, e.response.clone()));
     }
-    msgs.push(ChatMessage::new(
-        Role::User,
-        human(scene_text, !examples.is_empty()),
-    ));
+    msgs.push(ChatMessage::new(Role::User, human));
     msgs
 }
 

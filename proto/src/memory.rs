@@ -197,7 +197,7 @@ mod tests {
             decode::<MemoryReply<MemoryCounts>>(&encode(&refused)),
             Ok(refused)
         );
-        assert_eq!(encode(&MemoryLookup::NotAsked), vec![0x0c, 0x00]);
+        assert_eq!(encode(&MemoryLookup::NotAsked), vec![0x0d, 0x00]);
         assert_eq!(
             serde_json::to_string(&MemoryLookup::Miss {
                 reason: "memory down".into()

@@ -128,7 +128,8 @@ pub mod task_name {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Assignment {
     pub task: TaskKind,
-    /// The lane the CAV should end in (join, escort).
+    /// The lane the CAV should end in: join's and escort's; avoid's is its lane in the
+    /// formation.
     pub desired_lane: Option<Lane>,
     /// The vehicle the escort protects.
     pub protected: Option<VehicleId>,

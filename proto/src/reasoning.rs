@@ -49,11 +49,19 @@ pub struct EgoDescription {
     pub lane: Lane,
     /// Front bumper, m along the road.
     pub x: f64,
+    /// Lateral position of the front bumper from the road's right edge, m (the
+    /// reference's scene text gives it: lane 0's centre is half a lane width).
+    #[serde(default)]
+    pub y: f64,
     /// The speed it drives at, m/s.
     pub speed: f64,
     pub target_speed: f64,
     pub target_lane: Lane,
     pub changing_lanes: bool,
+    /// The lane its task wants it in: the join's or escort's lane, else its lane in the
+    /// formation (the reference's scene text sends a CAV with nobody near there).
+    #[serde(default)]
+    pub desired_lane: Option<Lane>,
 }
 
 /// An environment vehicle seen from the ego.
@@ -87,6 +95,10 @@ pub struct NeighbourSighting {
     /// |Δx| to the ego, m.
     pub distance: f64,
     pub speed: f64,
+    /// Its target speed as its beacon carries it, m/s (the reference's scene text gives
+    /// a convoy neighbour's speed so).
+    #[serde(default)]
+    pub target_speed: f64,
     /// Not heard in the last beacon round: dead-reckoned from an older beacon.
     #[serde(default)]
     pub stale: bool,
@@ -164,15 +176,15 @@ mod tests {
 
     #[test]
     fn variant_order_is_pinned() {
-        // Protocol version 12, then the variant index: appending keeps these.
-        assert_eq!(encode(&DecisionSource::Model), vec![0x0c, 0x00]);
-        assert_eq!(encode(&DecisionSource::Replay), vec![0x0c, 0x05]);
-        assert_eq!(encode(&DecisionSource::Adversary), vec![0x0c, 0x06]);
-        assert_eq!(encode(&Role::Assistant), vec![0x0c, 0x02]);
-        assert_eq!(encode(&crate::TaskKind::Escort), vec![0x0c, 0x04]);
+        // Protocol version 13, then the variant index: appending keeps these.
+        assert_eq!(encode(&DecisionSource::Model), vec![0x0d, 0x00]);
+        assert_eq!(encode(&DecisionSource::Replay), vec![0x0d, 0x05]);
+        assert_eq!(encode(&DecisionSource::Adversary), vec![0x0d, 0x06]);
+        assert_eq!(encode(&Role::Assistant), vec![0x0d, 0x02]);
+        assert_eq!(encode(&crate::TaskKind::Escort), vec![0x0d, 0x04]);
         assert_eq!(
             encode(&crate::Assignment::plain(crate::TaskKind::Left)),
-            vec![0x0c, 0x03, 0x00, 0x00, 0x00]
+            vec![0x0d, 0x03, 0x00, 0x00, 0x00]
         );
     }
 
@@ -185,10 +197,12 @@ mod tests {
                 id: VehicleId::cav(3),
                 lane: 1,
                 x: 120.0,
+                y: 5.2,
                 speed: 24.8,
                 target_speed: 25.0,
                 target_lane: 1,
                 changing_lanes: false,
+                desired_lane: Some(1),
             },
             traffic: vec![LaneTraffic {
                 lane: 0,
@@ -208,6 +222,7 @@ mod tests {
                 x: 110.0,
                 distance: 10.0,
                 speed: 25.0,
+                target_speed: 25.0,
                 stale: false,
             }],
         };

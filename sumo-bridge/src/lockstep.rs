@@ -523,10 +523,13 @@ impl Bridge {
                     road: road.clone(),
                     env: world.perceived(ego, sc.run.perception_range, sc.run.perception_max),
                     roster: rosters.by_receiver.remove(&ego.id).unwrap_or_default(),
-                    // Every perception carries the CAV's present task, so that one
-                    // missed (a lost message, an agent that skipped a step, one that
-                    // was away) costs nothing.
-                    assignment: assigned.get(&ego.id).cloned(),
+                    // Every perception carries the CAV's present task (avoid, with its
+                    // formation lane, until another is given), so that one missed (a
+                    // lost message, an agent that skipped a step, one that was away)
+                    // costs nothing.
+                    assignment: Some(assigned.get(&ego.id).cloned().unwrap_or_else(|| {
+                        crate::tasks::assignment(&sc, &ego.id, TaskKind::Avoid)
+                    })),
                     roster_step: rosters.sent,
                     sensed: world.sensed_cavs(ego, sc.run.perception_range, Perception::MAX_SENSED),
                     ego: ego.clone(),

@@ -100,11 +100,17 @@ pub fn assignment(sc: &Scenario, vehicle: &VehicleId, task: TaskKind) -> Assignm
     let index = (1..=sc.convoy.cavs)
         .position(|n| VehicleId::cav(n) == *vehicle)
         .unwrap_or(0);
+    let formation_lane = sc.convoy.lanes.get(index % 2).copied();
     match task {
-        TaskKind::Avoid => Assignment::AVOID,
+        // The lane it holds in the formation (the reference's scene text sends an
+        // avoiding CAV with nobody near there).
+        TaskKind::Avoid => Assignment {
+            desired_lane: formation_lane,
+            ..Assignment::AVOID
+        },
         TaskKind::Leave | TaskKind::Left => Assignment::plain(task),
         TaskKind::Join => Assignment {
-            desired_lane: Some(sc.convoy.lanes[index % 2]),
+            desired_lane: formation_lane,
             ..Assignment::plain(TaskKind::Join)
         },
         TaskKind::Escort => {

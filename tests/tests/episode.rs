@@ -304,6 +304,7 @@ fn the_reference_profile_runs_to_a_verdict_and_lists_its_switches() -> anyhow::R
         "speed_actions_gated_by_sumo_speed",
         "held_change_moves_at_centre",
         "targets_in_planning_order",
+        "reference_scene_text",
         "referee.position_error = centimetres",
         "referee.leave = no_neighbour",
         "referee.collisions = neighbours",

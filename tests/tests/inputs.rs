@@ -126,6 +126,29 @@ fn evaluations_and_benchmarks_refuse_the_same_way() {
         ],
         "traffic.env_vehicles",
     );
+    // The reference's scene text is not the memory's: three-shot is refused, and so is
+    // a switch name that does not exist.
+    let model = [
+        "--llm",
+        "openai",
+        "--llm-url",
+        "http://127.0.0.1:9/v1",
+        "--llm-model",
+        "m",
+    ];
+    let mut args = vec![
+        "eval",
+        "--out",
+        &out,
+        "--seeds",
+        "1",
+        "--profile",
+        "reference",
+    ];
+    args.extend(model);
+    refused(&args, "--few-shot 0");
+    args.extend(["--", "--ours", "reference_scene_text,nonsense"]);
+    refused(&args, "--ours nonsense after `--`");
     refused(
         &[
             "bench",

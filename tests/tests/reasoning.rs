@@ -143,6 +143,94 @@ fn a_misbehaving_endpoint_gets_checker_prompts_and_fallbacks_and_the_run_goes_on
 }
 
 #[test]
+fn the_reference_profile_prompts_with_its_scene_content_and_its_checker_and_runs_zero_shot(
+) -> anyhow::Result<()> {
+    let (mut server, url) = fake_llm(&["--stall-ms", "3000"])?;
+    let model = ["--llm", "openai", "--llm-url", &url, "--llm-model", "fake"];
+    // Three-shot would show it examples written in our scene text: refused, saying why.
+    let refused = temp_dir("reference-prompt").join("refused");
+    let mut args = model.to_vec();
+    args.extend(["--profile", "reference", "--max-steps", "10"]);
+    let (code, _, stderr) = run_to_end(&args, &refused)?;
+    assert_ne!(code, 0);
+    assert!(
+        stderr.contains("--few-shot 0") && stderr.contains("--ours reference_scene_text"),
+        "{stderr}"
+    );
+    let out = temp_dir("reference-prompt").join("r");
+    let mut args = model.to_vec();
+    args.extend([
+        "--profile",
+        "reference",
+        "--llm-timeout",
+        "0.5",
+        "--env-vehicles",
+        "20",
+        "--seed",
+        "1",
+        "--max-steps",
+        "200",
+        "--few-shot",
+        "0",
+    ]);
+    let result = run_to_end(&args, &out);
+    let _ = server.kill();
+    let _ = server.wait();
+    let (code, stdout, stderr) = result?;
+    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    let s = summary(&out)?;
+    assert_ne!(s["verdict"], "aborted", "{s}");
+    assert!(
+        s["switches"]
+            .as_array()
+            .is_some_and(|a| a.iter().any(|x| x == "reference_scene_text")),
+        "{s}"
+    );
+    // The endpoint's answers without `####` went to the reference's checker, which it
+    // recognises and answers.
+    for src in ["model", "checker"] {
+        assert!(
+            s["decision_sources"][src].as_u64().unwrap_or(0) > 0,
+            "no {src} decision: {s}"
+        );
+    }
+    let lines = decisions(&out)?;
+    let mut cue_or_traffic = 0;
+    for d in lines.iter().filter(|d| d["prompt"].is_array()) {
+        let prompt = d["prompt"].as_array().unwrap();
+        // Zero-shot: the system message and the human message, which holds the
+        // preface, the scene, the intentions and the actions.
+        assert_eq!(prompt.len(), 2, "{d}");
+        let human = prompt[1]["content"].as_str().unwrap_or("");
+        assert!(
+            human.starts_with("The messages above are examples"),
+            "{human}"
+        );
+        assert!(
+            human.contains("#### Driving scene:\nRoad: 3 lanes; you drive in "),
+            "{human}"
+        );
+        assert!(human.contains("#### Available actions:\n"), "{human}");
+        // The ego's absolute position, from its description.
+        let ego = &d["scene"]["ego"];
+        let at = format!(
+            "You are at ({:.2}, {:.2})",
+            ego["x"].as_f64().unwrap_or(f64::NAN),
+            ego["y"].as_f64().unwrap_or(f64::NAN)
+        );
+        assert!(human.contains(&at), "{at}: {human}");
+        if human.contains("change to your desired lane")
+            || human.contains("Environment vehicles near you:")
+        {
+            cue_or_traffic += 1;
+        }
+    }
+    // Every avoiding CAV's scene has the traffic or the cue.
+    assert!(cue_or_traffic > 0, "no traffic described");
+    Ok(())
+}
+
+#[test]
 fn the_local_model_decides_in_a_real_run_and_its_scores_are_logged() -> anyhow::Result<()> {
     let dir = temp_dir("local");
     let out = dir.join("r");

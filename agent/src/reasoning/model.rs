@@ -209,7 +209,12 @@ impl<M: ChatModel> Backend for ModelBackend<M> {
                 }
             }
         }
-        let text = scene::text(&desc);
+        let theirs = s.params.switches.reference_scene_text;
+        let text = if theirs {
+            convoy_prompt::reference::scene_text(&desc)
+        } else {
+            scene::text(&desc)
+        };
         let mission = Mission {
             task: s.task(),
             desired_lane: s.assignment.desired_lane,
@@ -232,7 +237,11 @@ impl<M: ChatModel> Backend for ModelBackend<M> {
                 Vec::new()
             }
         };
-        let messages = prompt::build(&mission, &text, &examples);
+        let messages = if theirs {
+            convoy_prompt::reference::build(&mission, &text, s.road.lanes, &examples)
+        } else {
+            prompt::build(&mission, &text, &examples)
+        };
         trace.scene = Some(desc);
         trace.prompt = Some(messages.clone());
 
@@ -244,7 +253,12 @@ impl<M: ChatModel> Backend for ModelBackend<M> {
         let (action, reasoning) = match answer::parse(&first.text) {
             Ok(a) => (a, first.text),
             Err(why) => {
-                let again = prompt::checker(&messages, tail(&first.text, CHECKER_ECHO_CAP));
+                let echo = tail(&first.text, CHECKER_ECHO_CAP);
+                let again = if theirs {
+                    convoy_prompt::reference::checker(echo)
+                } else {
+                    prompt::checker(&messages, echo)
+                };
                 match self.ask(&again, &mut trace) {
                     Err(e) => {
                         return self.fall_back(s, trace, format!("{why}; checker: {}", e.reason()))

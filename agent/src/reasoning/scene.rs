@@ -3,29 +3,46 @@
 //! model ([`text`]; the text and [`Fingerprint`], which says when a scene has changed
 //! materially, live in `convoy-prompt`, which the coordinator's write-back shares).
 
-use crate::policy::{nearest_ahead, nearest_behind, Gap, Scene};
+use crate::policy::{nearest_ahead, nearest_behind, Scene};
 pub use convoy_prompt::scene::{text, Fingerprint};
 use convoy_proto::{
-    EgoDescription, LaneTraffic, NeighbourSighting, SceneDescription, Sighting, TaskKind,
+    EgoDescription, Lane, LaneTraffic, NeighbourSighting, SceneDescription, Sighting, TaskKind,
+    VehicleState,
 };
 
+/// Environment vehicles the reference's scene looks at: the nearest ten its perception
+/// holds (`sumo/convoyVehicle.py`, `find_surround_evs`).
+const REFERENCE_SURROUND: usize = 10;
+
 /// The description of `s`. Traffic is described for the avoid task (as in the
-/// reference), and for the other tasks whenever an environment vehicle is perceived.
+/// reference), and for the other tasks whenever an environment vehicle is perceived;
+/// under [`crate::params::Switches::reference_scene_text`] as the reference finds it.
 pub fn describe(s: &Scene<'_>) -> SceneDescription {
     let ego = s.ego;
-    let sighting = |g: Gap<'_>| Sighting {
-        id: g.vehicle.id.clone(),
-        x: round(g.vehicle.x, 2),
-        distance: round((g.vehicle.x - ego.x).abs(), 2),
-        speed: round(g.vehicle.speed, 2),
-        accel: round(g.vehicle.accel, 2),
+    let sighting = |v: &VehicleState| Sighting {
+        id: v.id.clone(),
+        x: round(v.x, 2),
+        distance: round((v.x - ego.x).abs(), 2),
+        speed: round(v.speed, 2),
+        accel: round(v.accel, 2),
     };
-    let traffic = if s.task() == TaskKind::Avoid || !s.env.is_empty() {
+    let traffic = if s.params.switches.reference_scene_text {
+        reference_traffic(s)
+            .into_iter()
+            .map(|(lane, ahead, behind)| LaneTraffic {
+                lane,
+                ahead: ahead.map(sighting),
+                behind: behind.map(sighting),
+            })
+            .collect()
+    } else if s.task() == TaskKind::Avoid || !s.env.is_empty() {
         (0..s.road.lanes)
             .map(|lane| LaneTraffic {
                 lane,
-                ahead: nearest_ahead(ego, s.speed, lane, s.road, s.env).map(sighting),
-                behind: nearest_behind(ego, s.speed, lane, s.road, s.env).map(sighting),
+                ahead: nearest_ahead(ego, s.speed, lane, s.road, s.env)
+                    .map(|g| sighting(g.vehicle)),
+                behind: nearest_behind(ego, s.speed, lane, s.road, s.env)
+                    .map(|g| sighting(g.vehicle)),
             })
             .collect()
     } else {
@@ -41,6 +58,7 @@ pub fn describe(s: &Scene<'_>) -> SceneDescription {
             x: round(p.x, 2),
             distance: round((p.x - ego.x).abs(), 2),
             speed: round(p.speed, 2),
+            target_speed: round(p.target_speed, 2),
             stale: p.stale,
         })
         .collect();
@@ -51,14 +69,45 @@ pub fn describe(s: &Scene<'_>) -> SceneDescription {
             id: ego.id.clone(),
             lane: s.lane,
             x: round(ego.x, 2),
+            y: round(ego.y - (s.road.lane0_y - s.road.lane_width / 2.0), 2),
             speed: round(s.speed, 2),
             target_speed: round(s.target_speed, 2),
             target_lane: s.target_lane,
             changing_lanes: s.changing_lanes,
+            desired_lane: s.assignment.desired_lane,
         },
         traffic,
         neighbours,
     }
+}
+
+/// The reference's traffic slots (`reasoning/scenarioDescription.py`,
+/// `processSurroundEVs`): per lane the nearest of the ten nearest perceived environment
+/// vehicles ahead (Δx ≥ 0) and behind by SUMO's lane, for the tasks whose scene the
+/// reference describes traffic in; none for the others.
+fn reference_traffic<'a>(
+    s: &Scene<'a>,
+) -> Vec<(Lane, Option<&'a VehicleState>, Option<&'a VehicleState>)> {
+    if !convoy_prompt::reference::describes_traffic(s.task()) {
+        return Vec::new();
+    }
+    let ego = s.ego;
+    // Perceptions list the nearest first.
+    let mut near: Vec<&VehicleState> = s.env.iter().filter(|v| v.id != ego.id).collect();
+    near.sort_by(|a, b| (a.x - ego.x).abs().total_cmp(&(b.x - ego.x).abs()));
+    near.truncate(REFERENCE_SURROUND);
+    (0..s.road.lanes)
+        .map(|lane| {
+            let in_lane = || near.iter().copied().filter(move |v| v.lane == lane);
+            let ahead = in_lane()
+                .filter(|v| v.x - ego.x >= 0.0)
+                .min_by(|a, b| a.x.total_cmp(&b.x));
+            let behind = in_lane()
+                .filter(|v| v.x - ego.x < 0.0)
+                .max_by(|a, b| a.x.total_cmp(&b.x));
+            (lane, ahead, behind)
+        })
+        .collect()
 }
 
 fn round(x: f64, digits: i32) -> f64 {
@@ -83,10 +132,23 @@ mod tests {
         nb: &Neighbours,
         task: TaskKind,
     ) -> (SceneDescription, String) {
+        let d = describe_with(env, nb, task, &Params::default());
+        let t = text(&d);
+        (d, t)
+    }
+
+    fn describe_with(
+        env: &[convoy_proto::VehicleState],
+        nb: &Neighbours,
+        task: TaskKind,
+        p: &Params,
+    ) -> SceneDescription {
         let ego = vehicle("veh3", 120.0, 1, 24.8);
-        let p = Params::default();
         let r = road();
-        let assignment = convoy_proto::Assignment::plain(task);
+        let assignment = convoy_proto::Assignment {
+            desired_lane: Some(0),
+            ..convoy_proto::Assignment::plain(task)
+        };
         let s = Scene {
             step: 40,
             ego: &ego,
@@ -100,11 +162,49 @@ mod tests {
             neighbours: nb,
             peers: &[],
             assignment: &assignment,
-            params: &p,
+            params: p,
         };
-        let d = describe(&s);
-        let t = text(&d);
-        (d, t)
+        describe(&s)
+    }
+
+    #[test]
+    fn the_reference_scene_takes_the_ten_nearest_by_sumo_lane_and_only_when_avoiding() {
+        let mut p = Params::default();
+        p.switches.reference_scene_text = true;
+        // Ten vehicles just ahead in lane 0, an eleventh-nearest one in lane 2.
+        let mut env: Vec<_> = (0..10)
+            .map(|i| vehicle(&format!("env{i}"), 121.0 + f64::from(i), 0, 20.0))
+            .collect();
+        env.push(vehicle("env10", 140.0, 2, 22.0));
+        let nb = Neighbours {
+            back: Some(crate::peers::Peer {
+                target_speed: 27.0,
+                ..peer(1, 110.0, 1)
+            }),
+            ..Neighbours::default()
+        };
+        let d = describe_with(&env, &nb, TaskKind::Avoid, &p);
+        let slot = |lane: usize| d.traffic[lane].ahead.as_ref().map(|s| s.id.to_string());
+        assert_eq!(slot(0).as_deref(), Some("env0"));
+        assert_eq!(slot(2), None, "the eleventh-nearest is not among their ten");
+        let ours = describe_with(&env, &nb, TaskKind::Avoid, &Params::default());
+        assert_eq!(
+            ours.traffic[2]
+                .ahead
+                .as_ref()
+                .map(|s| s.id.to_string())
+                .as_deref(),
+            Some("env10")
+        );
+        // What their text needs beyond ours: y, the desired lane, neighbours' targets.
+        // y from the road's right edge: lane 1's centre is a lane and a half from it.
+        assert_eq!(d.ego.y, round(1.5 * road().lane_width, 2));
+        assert_eq!(d.ego.desired_lane, Some(0));
+        assert_eq!(d.neighbours[0].target_speed, 27.0);
+        // No traffic outside the avoid task, however much is perceived.
+        assert!(describe_with(&env, &nb, TaskKind::Join, &p)
+            .traffic
+            .is_empty());
     }
 
     #[test]

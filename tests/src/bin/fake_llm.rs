@@ -2,7 +2,8 @@
 //! end-to-end tests. It prints `port <n>` once listening, then answers each
 //! `POST /v1/chat/completions` by its request number n (from 0), in turn:
 //!
-//! - a checker re-prompt (the last message asks for just the line): `#### 1`;
+//! - a checker re-prompt (the last message asks for just the line, or the reference
+//!   profile's checker asks for the id alone): `#### 1`;
 //! - n % 6 == 0: a good answer, `#### 3`;
 //! - n % 6 == 1: an answer without `####` (the checker re-prompt then succeeds);
 //! - n % 6 == 2: an out-of-range id, `#### 9`;
@@ -84,7 +85,10 @@ fn serve(
             respond(&mut out, 200, &chat("Keep the lane.\n#### 1"))?;
             continue;
         }
-        if last.contains("Reply with just that line") {
+        // Ours asks for just the line; the reference profile's is a fresh message.
+        if last.contains("Reply with just that line")
+            || last.contains("Answer as `#### <action id>`")
+        {
             respond(&mut out, 200, &chat("#### 1"))?;
             continue;
         }
