@@ -92,7 +92,8 @@ fn reference_traffic<'a>(
         return Vec::new();
     }
     let ego = s.ego;
-    // Perceptions list the nearest first.
+    // The perception lists the nearest first, but the CAVs the last round should have
+    // brought and did not (obstacles the brain adds) come after it.
     let mut near: Vec<&VehicleState> = s.env.iter().filter(|v| v.id != ego.id).collect();
     near.sort_by(|a, b| (a.x - ego.x).abs().total_cmp(&(b.x - ego.x).abs()));
     near.truncate(REFERENCE_SURROUND);
