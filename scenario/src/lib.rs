@@ -161,6 +161,14 @@ impl Convoy {
         self.spacing / 2.0 * f64::from(self.cavs.saturating_sub(1)) + self.gap
     }
 
+    /// A CAV's lane in the interlaced formation of its convoy; `None` for an id that is
+    /// none of the run's.
+    pub fn formation_lane(&self, id: &VehicleId) -> Option<Lane> {
+        let n = id.cav_number()?;
+        (n >= 1 && n <= self.total())
+            .then(|| self.lanes[(((n - 1) % self.cavs.max(1)) % 2) as usize])
+    }
+
     /// Departure slots of the interlaced formation, convoy after convoy.
     pub fn slots(&self) -> Vec<Slot> {
         (0..self.total())
@@ -1042,6 +1050,21 @@ mod tests {
         assert_eq!((slots[7].lane, slots[7].x), (0, 85.0));
         assert_eq!(s.road.info().lane_center(1), 0.0);
         assert_eq!(s.road.info().lane_center(0), -3.6);
+    }
+
+    #[test]
+    fn a_cavs_formation_lane_is_its_departure_slots() {
+        // Odd convoy sizes restart the interlacing with every convoy.
+        let c = Convoy {
+            cavs: 3,
+            convoys: 3,
+            ..Convoy::default()
+        };
+        for slot in c.slots() {
+            assert_eq!(c.formation_lane(&slot.id), Some(slot.lane), "{}", slot.id);
+        }
+        assert_eq!(c.formation_lane(&VehicleId::cav(10)), None);
+        assert_eq!(c.formation_lane(&"env1".parse().unwrap()), None);
     }
 
     #[test]

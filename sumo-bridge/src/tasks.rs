@@ -100,7 +100,7 @@ pub fn assignment(sc: &Scenario, vehicle: &VehicleId, task: TaskKind) -> Assignm
     let index = (1..=sc.convoy.cavs)
         .position(|n| VehicleId::cav(n) == *vehicle)
         .unwrap_or(0);
-    let formation_lane = sc.convoy.lanes.get(index % 2).copied();
+    let formation_lane = sc.convoy.formation_lane(vehicle);
     match task {
         // The lane it holds in the formation (the reference's scene text sends an
         // avoiding CAV with nobody near there).
@@ -110,7 +110,7 @@ pub fn assignment(sc: &Scenario, vehicle: &VehicleId, task: TaskKind) -> Assignm
         },
         TaskKind::Leave | TaskKind::Left => Assignment::plain(task),
         TaskKind::Join => Assignment {
-            desired_lane: formation_lane,
+            desired_lane: Some(formation_lane.unwrap_or(sc.convoy.lanes[0])),
             ..Assignment::plain(TaskKind::Join)
         },
         TaskKind::Escort => {
