@@ -421,6 +421,16 @@ impl Bridge {
         let mut referee_assigns: Vec<(VehicleId, Assignment)> = Vec::new();
         let mut answers: BTreeMap<VehicleId, Answer> = BTreeMap::new();
         let cavs = sc.convoy.ids();
+        // A CAV's task until another is given: avoid, with its formation lane.
+        let standing: BTreeMap<VehicleId, Assignment> = cavs
+            .iter()
+            .map(|id| {
+                (
+                    id.clone(),
+                    crate::tasks::assignment(&sc, id, TaskKind::Avoid),
+                )
+            })
+            .collect();
         let road = sc.road.info();
         let timing = sc.timing();
         let reach = Reach::of(sc.convoy.max_speed, &road);
@@ -527,9 +537,10 @@ impl Bridge {
                     // formation lane, until another is given), so that one missed (a
                     // lost message, an agent that skipped a step, one that was away)
                     // costs nothing.
-                    assignment: Some(assigned.get(&ego.id).cloned().unwrap_or_else(|| {
-                        crate::tasks::assignment(&sc, &ego.id, TaskKind::Avoid)
-                    })),
+                    assignment: assigned
+                        .get(&ego.id)
+                        .or_else(|| standing.get(&ego.id))
+                        .cloned(),
                     roster_step: rosters.sent,
                     sensed: world.sensed_cavs(ego, sc.run.perception_range, Perception::MAX_SENSED),
                     ego: ego.clone(),
