@@ -151,7 +151,9 @@ fn real_main() -> anyhow::Result<()> {
                 threads: llm_threads,
                 rounds,
                 few_shot,
-                store: memory.unwrap_or_else(convoy_node::paths::memory_store),
+                store: memory.unwrap_or_else(|| {
+                    convoy_node::paths::memory_store(convoy_proto::SceneFormat::Ours)
+                }),
             })?;
         if json {
             println!("{}", serde_json::to_string(&figures)?);
@@ -247,7 +249,6 @@ fn real_main() -> anyhow::Result<()> {
     };
     args.profile.check_ours(&args.ours)?;
     let switches = args.profile.switches_with(&args.ours);
-    switches.check_examples(memory.is_some())?;
     let signing = match (&args.bus.tls_dir, args.sign_beacons) {
         (_, false) => None,
         (Some(dir), true) => Some(match &enrolled_sign_key {

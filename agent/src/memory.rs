@@ -15,7 +15,7 @@
 use crate::reasoning::model::ExampleSource;
 use crate::reasoning::prompt::Example;
 use convoy_memory_client::MemoryClient;
-use convoy_proto::{RetrieveRequest, TaskKind};
+use convoy_proto::{RetrieveRequest, SceneFormat, TaskKind};
 
 /// How many candidates per shown example the service is asked for.
 pub const CANDIDATES_PER_EXAMPLE: u32 = 3;
@@ -25,15 +25,19 @@ pub const CANDIDATES_PER_EXAMPLE: u32 = 3;
 pub struct MemoryExamples {
     client: MemoryClient,
     k: u32,
+    /// The scene text the prompts are written in: the service answers only from a
+    /// store of the same.
+    format: SceneFormat,
     /// The task and examples of the last prompt, in its order.
     last: Option<(TaskKind, Vec<Example>)>,
 }
 
 impl MemoryExamples {
-    pub fn new(client: MemoryClient, k: u32) -> Self {
+    pub fn new(client: MemoryClient, k: u32, format: SceneFormat) -> Self {
         Self {
             client,
             k,
+            format,
             last: None,
         }
     }
@@ -46,6 +50,7 @@ impl ExampleSource for MemoryExamples {
             .saturating_mul(CANDIDATES_PER_EXAMPLE)
             .clamp(self.k, RetrieveRequest::MAX_K);
         let request = RetrieveRequest {
+            format: self.format,
             task,
             description: description.to_owned(),
             k: wanted,

@@ -176,7 +176,11 @@ pub fn run(
     bus.watch_peers(&members)?;
     if let Some(m) = &cfg.memory {
         let client = MemoryClient::new(bus.session().clone(), cfg.run.clone(), m.timeout);
-        backend.use_examples(Box::new(MemoryExamples::new(client, m.few_shot)));
+        backend.use_examples(Box::new(MemoryExamples::new(
+            client,
+            m.few_shot,
+            cfg.params.switches.scene_format(),
+        )));
     }
     bus.declare_alive()?;
     info!(vehicle = %cfg.id, backend = backend.name(), "agent up");

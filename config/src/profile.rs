@@ -236,16 +236,14 @@ impl Switches {
         }
     }
 
-    /// Whether a run that shows the model `examples` from the memory may run with these
-    /// switches: the memory's experiences are written in our scene text, so the
-    /// reference's runs zero-shot (a store per scene format is not built yet).
-    pub fn check_examples(self, examples: bool) -> Result<(), crate::FlagError> {
-        if examples && self.reference_scene_text {
-            return Err(crate::FlagError(
-                "--profile reference writes the scene as the authors' code does (reference_scene_text), and the memory's experiences are in our scene text: run zero-shot (--few-shot 0) or keep our scene text (--ours reference_scene_text)".into(),
-            ));
+    /// The scene text the prompts are written in, and so the memory store their examples
+    /// come from and go to (one store per format).
+    pub fn scene_format(self) -> convoy_proto::SceneFormat {
+        if self.reference_scene_text {
+            convoy_proto::SceneFormat::Reference
+        } else {
+            convoy_proto::SceneFormat::Ours
         }
-        Ok(())
     }
 
     /// The switches set the reference's way, by name, for `summary.json`.
@@ -328,20 +326,21 @@ mod tests {
             ["--ours", "hold_convoy_only,coordinate_avoiding_front_only"]
         );
         assert!(PlannerSwitch::to_args(&[]).is_empty());
-        // The reference's scene text is not the memory's.
-        assert!(Profile::Default.switches().check_examples(true).is_ok());
-        assert!(Profile::Reference.switches().check_examples(false).is_ok());
-        let e = Profile::Reference
-            .switches()
-            .check_examples(true)
-            .unwrap_err();
-        assert!(
-            e.0.contains("--few-shot 0") && e.0.contains("--ours reference_scene_text"),
-            "{e}"
+        // The reference's scene text has its own memory.
+        use convoy_proto::SceneFormat;
+        assert_eq!(
+            Profile::Default.switches().scene_format(),
+            SceneFormat::Ours
         );
-        assert!(Profile::Reference
-            .switches_with(&[PlannerSwitch::ReferenceSceneText])
-            .check_examples(true)
-            .is_ok());
+        assert_eq!(
+            Profile::Reference.switches().scene_format(),
+            SceneFormat::Reference
+        );
+        assert_eq!(
+            Profile::Reference
+                .switches_with(&[PlannerSwitch::ReferenceSceneText])
+                .scene_format(),
+            SceneFormat::Ours
+        );
     }
 }

@@ -446,14 +446,15 @@ impl RunArgs {
             profile: self.profile,
             ours: {
                 self.profile.check_ours(&self.ours)?;
-                self.profile
-                    .switches_with(&self.ours)
-                    .check_examples(reasoning.memory()?.is_some())?;
                 self.ours.clone()
             },
             sumo: self.sumo.clone(),
             progress: !self.quiet,
-            memory: MemoryPlan::of(&self.memory, reasoning.memory()?.is_some()),
+            memory: MemoryPlan::of(
+                &self.memory,
+                reasoning.memory()?.is_some(),
+                self.profile.switches_with(&self.ours).scene_format(),
+            ),
             retrieves: reasoning.memory()?.is_some(),
             episode: 0,
             fleet,

@@ -375,7 +375,15 @@ pub fn run_episode(opts: &EpisodeOptions, shutdown: &Shutdown) -> Result<Episode
     let scenario_path = opts.out.join("scenario.toml");
     std::fs::write(&scenario_path, sc.to_toml())
         .with_context(|| format!("cannot write {}", scenario_path.display()))?;
-    let mut recorder = Recorder::create(&opts.out)?;
+    let mut recorder = Recorder::create(
+        &opts.out,
+        memory::SceneWriter::of(
+            opts.memory
+                .as_ref()
+                .map_or(convoy_proto::SceneFormat::Ours, |p| p.format),
+            sc,
+        ),
+    )?;
     // The router of a router topology: started first, stopped last.
     let mut infra = Fleet::default();
     // The run's CA and every process's certificate, before anything connects; the
@@ -863,6 +871,8 @@ fn spawn_memory(
     args.extend([
         "--store".to_owned(),
         std::path::absolute(&plan.store)?.display().to_string(),
+        "--scene-format".to_owned(),
+        convoy_memory_client::scene_format_flag(plan.format).to_owned(),
         "--follow-coordinator".to_owned(),
     ]);
     args.extend(plan.embedder_args.iter().cloned());
@@ -944,7 +954,7 @@ fn write_back(
     if let Err(e) = std::fs::write(&file, lines) {
         tracing::warn!(file = %file.display(), error = %e, "cannot keep the write-back's experiences");
     }
-    let (r, error) = memory::write_back(client, chosen);
+    let (r, error) = memory::write_back(client, plan.format, chosen);
     summary.added = u64::from(r.added);
     summary.replaced = u64::from(r.replaced);
     summary.rejected = r.rejected.len() as u64;

@@ -2,7 +2,7 @@
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use convoy_config::Llm;
+use convoy_config::{Llm, Profile};
 use convoy_coordinator::cli::{results_dir, RunArgs};
 use convoy_coordinator::compose::{self, FleetDownArgs, FleetUpArgs};
 use convoy_coordinator::episode::EpisodeOptions;
@@ -103,6 +103,11 @@ enum MemoryCmd {
         /// Do nothing when the memory already holds experiences.
         #[arg(long)]
         if_empty: bool,
+        /// The profile the seeding episodes run under; its scene text is the store's
+        /// (`reference` fills the reference's own store, default
+        /// $CONVOY_CACHE/memory-reference.redb).
+        #[arg(long, value_enum, default_value = "default")]
+        profile: Profile,
         /// Where the seeding episodes' results go (default: a temporary folder).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -225,7 +230,7 @@ struct EvalArgs {
     /// Every episode's profile (`convoy run --profile`): `reference` for the paper's
     /// experiment as the authors' code runs it.
     #[arg(long, value_enum, default_value = "default")]
-    profile: convoy_config::Profile,
+    profile: Profile,
     /// Every episode's safety additions (`convoy run --shield`); the paper's setting is
     /// `--profile reference --shield off`.
     #[arg(long, value_enum, default_value = "on")]
@@ -246,7 +251,8 @@ struct EvalArgs {
     #[arg(long, value_name = "I/N")]
     shard: Option<convoy_coordinator::eval::Shard>,
     /// The memory every episode starts from (each parallel slot gets its own copy, and
-    /// nothing is written back); default: $CONVOY_CACHE/memory.redb for model backends.
+    /// nothing is written back); default: $CONVOY_CACHE/memory.redb for model backends,
+    /// memory-reference.redb under the reference's scene text.
     #[arg(long, env = "CONVOY_MEMORY")]
     memory: Option<PathBuf>,
     /// Results folder (default: results/eval-<time>). Episodes that already have a
@@ -394,6 +400,7 @@ fn real_main() -> Result<std::process::ExitCode> {
                     episodes,
                     env_vehicles,
                     if_empty,
+                    profile,
                     out,
                     sumo,
                     insecure,
@@ -404,6 +411,7 @@ fn real_main() -> Result<std::process::ExitCode> {
                 episodes,
                 env_vehicles,
                 if_empty,
+                profile,
                 out,
                 sumo,
                 secure: !insecure,
@@ -425,6 +433,7 @@ struct Seeding {
     episodes: u32,
     env_vehicles: u32,
     if_empty: bool,
+    profile: Profile,
     out: Option<PathBuf>,
     sumo: Option<PathBuf>,
     secure: bool,
@@ -436,11 +445,13 @@ fn seed(margs: &MemoryArgs, s: Seeding, shutdown: &Shutdown) -> Result<std::proc
         episodes,
         env_vehicles,
         if_empty,
+        profile,
         out,
         sumo,
         secure,
     } = s;
-    let path = margs.store();
+    let format = profile.switches().scene_format();
+    let path = margs.store(format);
     if if_empty {
         if let Some(n) = memory::stored_experiences(&path)?.filter(|n| *n > 0) {
             println!(
@@ -455,7 +466,7 @@ fn seed(margs: &MemoryArgs, s: Seeding, shutdown: &Shutdown) -> Result<std::proc
     });
     let plan = MemoryPlan {
         writeback: margs.memory_writeback.unwrap_or(memory::Writeback::Success),
-        ..MemoryPlan::of(margs, true).context("no memory plan")?
+        ..MemoryPlan::of(margs, true, format).context("no memory plan")?
     };
     let mut added = 0;
     for task in TaskKind::TASKS {
@@ -463,13 +474,14 @@ fn seed(margs: &MemoryArgs, s: Seeding, shutdown: &Shutdown) -> Result<std::proc
             if shutdown.is_triggered() {
                 anyhow::bail!("interrupted");
             }
-            let mut sc = Scenario::default();
+            let mut sc = convoy_coordinator::cli::preset(profile, &[]);
             sc.task.kind = task;
             sc.traffic.env_vehicles = if task == TaskKind::Avoid {
                 env_vehicles
             } else {
                 0
             };
+            sc.traffic.env_vehicles_given = true;
             sc.run.seed = u64::from(seed);
             sc.validate()?;
             let task = task.as_str();
@@ -478,6 +490,8 @@ fn seed(margs: &MemoryArgs, s: Seeding, shutdown: &Shutdown) -> Result<std::proc
                 memory: Some(plan.clone()),
                 episode: seed,
                 secure,
+                profile,
+                graph_term: profile.graph_term(),
                 ..EpisodeOptions::local(
                     sc,
                     "rules",
@@ -497,7 +511,11 @@ fn seed(margs: &MemoryArgs, s: Seeding, shutdown: &Shutdown) -> Result<std::proc
             );
         }
     }
-    println!("seeded {} with {added} experiences", path.display());
+    println!(
+        "seeded {} with {added} experiences ({} scene text)",
+        path.display(),
+        format
+    );
     Ok(std::process::ExitCode::SUCCESS)
 }
 
@@ -513,11 +531,6 @@ fn eval_cmd(args: EvalArgs, shutdown: &Shutdown) -> Result<std::process::ExitCod
         convoy_config::model::check_model_file(&reasoning.model_path(), true)?;
     }
     let uses_memory = reasoning.memory()?.is_some();
-    let memory = uses_memory.then(|| {
-        args.memory
-            .clone()
-            .unwrap_or_else(convoy_node::paths::memory_store)
-    });
     // The flags eval sets for every episode itself.
     let mut own = vec![
         "--task",
@@ -539,8 +552,9 @@ fn eval_cmd(args: EvalArgs, shutdown: &Shutdown) -> Result<std::process::ExitCod
         sc.validate()
             .with_context(|| format!("--env-vehicles {d}"))?;
     }
-    // The profile's scene text must be the memory's (the runs' `--ours` after `--`).
-    {
+    // The runs' scene text (the profile's, or ours with `--ours` after `--`) picks the
+    // memory store: one per scene format.
+    let format = {
         use clap::ValueEnum as _;
         let mut ours = Vec::new();
         let mut it = args.run_args.iter();
@@ -557,10 +571,13 @@ fn eval_cmd(args: EvalArgs, shutdown: &Shutdown) -> Result<std::process::ExitCod
                 );
             }
         }
-        args.profile
-            .switches_with(&ours)
-            .check_examples(uses_memory)?;
-    }
+        args.profile.switches_with(&ours).scene_format()
+    };
+    let memory = uses_memory.then(|| {
+        args.memory
+            .clone()
+            .unwrap_or_else(|| convoy_node::paths::memory_store(format))
+    });
     if channels[0].label.is_empty() {
         // No grid: the runs' own channel flags may go after `--`.
     } else {
@@ -581,7 +598,7 @@ fn eval_cmd(args: EvalArgs, shutdown: &Shutdown) -> Result<std::process::ExitCod
     let mut run_args = reasoning.to_args();
     // Only what differs from `convoy run`'s defaults: a default evaluation's flag line
     // names no profile and no shield.
-    if args.profile != convoy_config::Profile::Default {
+    if args.profile != Profile::Default {
         run_args.extend(["--profile".to_owned(), args.profile.as_str().to_owned()]);
     }
     if args.shield != convoy_config::Switch::On {

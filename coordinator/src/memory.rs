@@ -12,11 +12,12 @@
 
 use anyhow::{Context, Result};
 use convoy_memory_client::{ClientError, EmbedderArgs, MemoryClient};
-use convoy_prompt::{answer, prompt, scene};
+use convoy_prompt::{answer, prompt, reference, scene};
 use convoy_proto::{
     AddReply, AddRequest, DecisionRecord, DecisionSource, NewExperience, Outcome, Provenance,
-    TaskKind, Verdict,
+    SceneDescription, SceneFormat, TaskKind, VehicleId, Verdict,
 };
+use convoy_scenario::Scenario;
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -44,7 +45,8 @@ impl Writeback {
 /// The memory flags of `convoy run` (and `convoy memory`).
 #[derive(Debug, Clone, clap::Args)]
 pub struct MemoryArgs {
-    /// The memory store (default: $CONVOY_CACHE/memory.redb).
+    /// The memory store (default: $CONVOY_CACHE/memory.redb, or memory-reference.redb
+    /// for the reference's scene text: one store per scene format).
     #[arg(long, env = "CONVOY_MEMORY")]
     pub memory: Option<PathBuf>,
     /// When the episode's decisions are added to the memory. Default: `success` when the
@@ -60,11 +62,11 @@ pub struct MemoryArgs {
 }
 
 impl MemoryArgs {
-    /// The store's path.
-    pub fn store(&self) -> PathBuf {
+    /// The store's path, for texts in `format`.
+    pub fn store(&self, format: SceneFormat) -> PathBuf {
         self.memory
             .clone()
-            .unwrap_or_else(convoy_node::paths::memory_store)
+            .unwrap_or_else(|| convoy_node::paths::memory_store(format))
     }
 }
 
@@ -72,6 +74,8 @@ impl MemoryArgs {
 #[derive(Debug, Clone)]
 pub struct MemoryPlan {
     pub store: PathBuf,
+    /// The scene text of the run's prompts: the store's, and the write-back's.
+    pub format: SceneFormat,
     pub writeback: Writeback,
     pub every: u32,
     /// The `convoy-memory` flags for its embedder.
@@ -79,9 +83,9 @@ pub struct MemoryPlan {
 }
 
 impl MemoryPlan {
-    /// The plan of a run whose agents ask the memory (`retrieves`) or not; `None` when
-    /// the run needs no memory at all.
-    pub fn of(args: &MemoryArgs, retrieves: bool) -> Option<Self> {
+    /// The plan of a run whose agents ask the memory (`retrieves`) or not, in scene text
+    /// `format`; `None` when the run needs no memory at all.
+    pub fn of(args: &MemoryArgs, retrieves: bool, format: SceneFormat) -> Option<Self> {
         let writeback = match (args.memory_writeback, retrieves) {
             (Some(w), _) => w,
             (None, true) => Writeback::Success,
@@ -91,11 +95,66 @@ impl MemoryPlan {
             return None;
         }
         Some(Self {
-            store: args.store(),
+            store: args.store(format),
+            format,
             writeback,
             every: args.memory_every,
             embedder_args: args.embedder.to_args(),
         })
+    }
+}
+
+/// How a run's decisions become the texts of experiences: in the run's scene format,
+/// as its agents wrote their prompts (a prompt shows an example's human message beside
+/// the present scene's).
+#[derive(Debug, Clone)]
+pub enum SceneWriter {
+    /// Our scene text and human message.
+    Ours,
+    /// The reference's: its human message holds the task's intentions, whose mission
+    /// (desired lane, escort slot) is rebuilt from the scenario as the bridge assigns it.
+    Reference { scenario: Box<Scenario> },
+}
+
+impl SceneWriter {
+    pub fn of(format: SceneFormat, sc: &Scenario) -> Self {
+        match format {
+            SceneFormat::Ours => SceneWriter::Ours,
+            SceneFormat::Reference => SceneWriter::Reference {
+                scenario: Box::new(sc.clone()),
+            },
+        }
+    }
+
+    pub fn format(&self) -> SceneFormat {
+        match self {
+            SceneWriter::Ours => SceneFormat::Ours,
+            SceneWriter::Reference { .. } => SceneFormat::Reference,
+        }
+    }
+
+    /// The description and the human message of `vehicle`'s decision on `desc`.
+    pub fn texts(&self, vehicle: &VehicleId, desc: &SceneDescription) -> (String, String) {
+        match self {
+            SceneWriter::Ours => {
+                let text = scene::text(desc);
+                (text.clone(), prompt::human(&text, false))
+            }
+            SceneWriter::Reference { scenario } => {
+                let a = convoy_sumo_bridge::tasks::assignment(scenario, vehicle, desc.task);
+                let mission = prompt::Mission {
+                    task: desc.task,
+                    cavs: scenario.convoy.cavs,
+                    comm_range: scenario.run.comm_range,
+                    desired_lane: a.desired_lane,
+                    slot: a.slot,
+                    protected: a.protected,
+                };
+                let text = reference::scene_text(desc);
+                let human = reference::human(&mission, &text, desc.lanes);
+                (text, human)
+            }
+        }
     }
 }
 
@@ -113,8 +172,9 @@ pub struct Candidate {
 }
 
 impl Candidate {
-    /// The decision as an experience candidate, if it is eligible.
-    pub fn of(d: &DecisionRecord) -> Option<Self> {
+    /// The decision as an experience candidate, its texts written by `writer`, if it is
+    /// eligible.
+    pub fn of(d: &DecisionRecord, writer: &SceneWriter) -> Option<Self> {
         // Skipped decisions asked nobody; a fallback's text is the rules', not the
         // backend's answer; the adversary's are what not to do; a vetoed action was
         // unsafe (and is not the one applied).
@@ -130,10 +190,10 @@ impl Candidate {
         if answer::parse(&d.reasoning).ok()? != d.action {
             return None;
         }
-        let description = scene::text(desc);
+        let (description, human) = writer.texts(&d.vehicle, desc);
         Some(Self {
             task: desc.task,
-            human: prompt::human(&description, false),
+            human,
             description,
             response: d.reasoning.clone(),
             record_step: d.step,
@@ -200,6 +260,7 @@ pub fn select(
 /// the batches that were acknowledged, and the error that stopped the rest, if any.
 pub fn write_back(
     client: &MemoryClient,
+    format: SceneFormat,
     experiences: Vec<NewExperience>,
 ) -> (AddReply, Option<ClientError>) {
     let mut total = AddReply {
@@ -213,6 +274,7 @@ pub fn write_back(
         let timeout = Duration::from_secs(60) + Duration::from_secs(2) * chunk.len() as u32;
         match client.add(
             &AddRequest {
+                format,
                 experiences: chunk.to_vec(),
             },
             timeout,
@@ -354,12 +416,46 @@ mod tests {
             shield: None,
             age_steps: 0,
         };
-        let c = Candidate::of(&record).expect("eligible");
+        let ours = SceneWriter::Ours;
+        let c = Candidate::of(&record, &ours).expect("eligible");
         assert_eq!(
             c.human,
             format!("{}Which action do you take?", c.description)
         );
         assert!(c.description.starts_with("Road: 3 lanes"));
+        // In the reference's scene text, its human message is the one its prompt shows.
+        let sc = Scenario::default();
+        let theirs = SceneWriter::of(SceneFormat::Reference, &sc);
+        assert_eq!(theirs.format(), SceneFormat::Reference);
+        let r = Candidate::of(&record, &theirs).expect("eligible");
+        let desc = record.scene.as_ref().unwrap();
+        assert_eq!(r.description, reference::scene_text(desc));
+        assert_eq!(
+            r.human,
+            reference::human(&prompt::Mission::avoid(sc.convoy.cavs), &r.description, 3)
+        );
+        // A joiner's intentions name its lane, an escort's its slot, as the bridge
+        // assigns them.
+        for task in [TaskKind::Join, TaskKind::Escort] {
+            let mut record = record.clone();
+            record.scene.as_mut().unwrap().task = task;
+            let a = convoy_sumo_bridge::tasks::assignment(&sc, &record.vehicle, task);
+            let mission = prompt::Mission {
+                task,
+                cavs: sc.convoy.cavs,
+                comm_range: sc.run.comm_range,
+                desired_lane: a.desired_lane,
+                slot: a.slot.clone(),
+                protected: a.protected,
+            };
+            let r = Candidate::of(&record, &theirs).expect("eligible");
+            assert_eq!(r.human, reference::human(&mission, &r.description, 3));
+            let lane = reference::lane_name(a.desired_lane.expect("a desired lane"), 3);
+            assert!(r.human.contains(&lane), "{task:?}: {}", r.human);
+            if task == TaskKind::Escort {
+                assert!(r.human.contains(a.slot.as_deref().unwrap()), "{}", r.human);
+            }
+        }
         for source in [
             DecisionSource::Skipped,
             DecisionSource::Fallback,
@@ -369,14 +465,14 @@ mod tests {
                 source,
                 ..record.clone()
             };
-            assert!(Candidate::of(&other).is_none(), "{source:?}");
+            assert!(Candidate::of(&other, &ours).is_none(), "{source:?}");
         }
         // The model said LEFT, the decoder applied IDLE: not an example of either.
         let decoded = DecisionRecord {
             action: Action::Idle,
             ..record.clone()
         };
-        assert!(Candidate::of(&decoded).is_none());
+        assert!(Candidate::of(&decoded, &ours).is_none());
         // Vetoed by the shield: unsafe, whatever was applied instead.
         let vetoed = DecisionRecord {
             shield: Some(convoy_proto::ShieldVeto {
@@ -385,11 +481,11 @@ mod tests {
             }),
             ..record.clone()
         };
-        assert!(Candidate::of(&vetoed).is_none());
+        assert!(Candidate::of(&vetoed, &ours).is_none());
         let no_scene = DecisionRecord {
             scene: None,
             ..record
         };
-        assert!(Candidate::of(&no_scene).is_none());
+        assert!(Candidate::of(&no_scene, &ours).is_none());
     }
 }

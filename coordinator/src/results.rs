@@ -1,7 +1,7 @@
 //! The results folder of a run: `steps.csv` and `decisions.jsonl` written as the
 //! reports arrive (so a crash loses nothing already seen), `summary.json` at the end.
 
-use crate::memory::Candidate;
+use crate::memory::{Candidate, SceneWriter};
 use anyhow::{Context, Result};
 use convoy_proto::{DecisionSource, MemoryLookup, PromptLog, StepReport, Verdict};
 use serde::Serialize;
@@ -295,6 +295,8 @@ pub struct Recorder {
     memory_hits: u64,
     memory_misses: u64,
     candidates: Vec<Candidate>,
+    /// How the candidates' texts are written: the run's scene format.
+    writer: SceneWriter,
     missed: BTreeMap<String, u64>,
     malformed: convoy_proto::MalformedCounts,
     own_malformed: convoy_proto::MalformedCounts,
@@ -319,7 +321,7 @@ fn create(path: &Path) -> Result<BufWriter<File>> {
 }
 
 impl Recorder {
-    pub fn create(dir: &Path) -> Result<Self> {
+    pub fn create(dir: &Path, writer: SceneWriter) -> Result<Self> {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
         let mut steps = create(&dir.join("steps.csv"))?;
         writeln!(steps, "{STEPS_HEADER}")?;
@@ -348,6 +350,7 @@ impl Recorder {
             memory_hits: 0,
             memory_misses: 0,
             candidates: Vec::new(),
+            writer,
             missed: BTreeMap::new(),
             malformed: Default::default(),
             own_malformed: Default::default(),
@@ -513,7 +516,7 @@ impl Recorder {
                 MemoryLookup::Hit { .. } => self.memory_hits += 1,
                 MemoryLookup::Miss { .. } => self.memory_misses += 1,
             }
-            if let Some(c) = Candidate::of(d) {
+            if let Some(c) = Candidate::of(d, &self.writer) {
                 self.candidates.push(c);
             }
         }

@@ -45,7 +45,7 @@ fn main() {
     let mut rng = Rng(0x1234_5678_9ABC_DEF1);
     for size in [1_000usize, 10_000] {
         let path = dir.join(format!("m{size}.redb"));
-        let mut store = Store::open(&path, &info).expect("store");
+        let mut store = Store::open(&path, &info, convoy_proto::SceneFormat::Ours).expect("store");
         let vectors: Vec<Vec<f32>> = (0..size).map(|_| rng.unit(dim)).collect();
         let batch: Vec<Experience> = vectors
             .iter()

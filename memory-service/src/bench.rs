@@ -247,7 +247,7 @@ pub fn memory_bench(
     let mut have = 0usize;
     for &size in &sizes {
         // Fill, in-process.
-        let mut store = Store::open(&store_path, &info)?;
+        let mut store = Store::open(&store_path, &info, convoy_proto::SceneFormat::Ours)?;
         let started = Instant::now();
         let mut filled = 0usize;
         while have < size {
@@ -325,6 +325,7 @@ pub fn memory_bench(
         for i in 0..MEASURED_ADDS {
             let r = client.add(
                 &AddRequest {
+                    format: convoy_proto::SceneFormat::Ours,
                     experiences: vec![experience(&mut rng, have + i)],
                 },
                 Duration::from_secs(30),
@@ -363,6 +364,7 @@ pub fn memory_bench(
 
 fn request(text: &str, embedding: Option<Vec<f32>>, k: u32) -> RetrieveRequest {
     RetrieveRequest {
+        format: convoy_proto::SceneFormat::Ours,
         task: TaskKind::Avoid,
         description: text.to_owned(),
         k,

@@ -1,16 +1,16 @@
 //! A store as JSON lines, for backups, sharing and hand-made examples: a header line
-//! naming the schema and the embedder, then one [`Experience`] per line, pool by pool,
-//! oldest first.
+//! naming the schema, the embedder and the scene format, then one [`Experience`] per
+//! line, pool by pool, oldest first.
 //!
 //! Import is hostile-input parsing: every line is parsed and validated on its own, a
 //! bad one is reported with its line number and skipped, the good ones are added in
 //! durable batches. A line without an embedding, or a file written with another
-//! embedder, has its description embedded again by the store's embedder.
+//! embedder, has its description embedded again by the store's embedder. The lines after
+//! a header of another scene format are refused: a store holds one.
 
 use crate::embed::Embedder;
 use crate::store::{Store, SCHEMA_VERSION};
-use convoy_proto::Experience;
-use convoy_proto::TaskKind;
+use convoy_proto::{Experience, SceneFormat, TaskKind};
 use serde::{Deserialize, Serialize};
 use std::io::{BufRead, Write};
 
@@ -25,6 +25,9 @@ pub struct HeaderBody {
     pub schema: u32,
     pub embedder: String,
     pub dim: u32,
+    /// The scene format of the texts (absent in an export from before the key: ours).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scene_format: Option<String>,
 }
 
 /// Experiences added per transaction on import.
@@ -49,6 +52,7 @@ pub fn export(store: &Store, out: &mut dyn Write) -> Result<u64, JsonlError> {
             schema: SCHEMA_VERSION,
             embedder: info.name.clone(),
             dim: info.dim,
+            scene_format: Some(store.format().as_str().to_owned()),
         },
     };
     serde_json::to_writer(&mut *out, &header).map_err(std::io::Error::other)?;
@@ -86,6 +90,8 @@ pub fn import(
     let mut report = ImportReport::default();
     let mut pending: Vec<(u64, Experience, bool)> = Vec::new();
     let mut foreign = false;
+    // Why the lines under the last header are refused (another scene format).
+    let mut refused: Option<String> = None;
     let mut line_no = 0u64;
     let mut buf = Vec::new();
     loop {
@@ -128,6 +134,18 @@ pub fn import(
                             "the file's embeddings are another embedder's: embedding again"
                         );
                     }
+                    let format = h.convoy_memory.scene_format.as_deref();
+                    refused = match format.map_or(Some(SceneFormat::Ours), SceneFormat::parse) {
+                        Some(f) if f == store.format() => None,
+                        Some(f) => Some(format!(
+                            "under a header of the {f} scene text; the store's is {}: one store, one scene format",
+                            store.format()
+                        )),
+                        None => Some(format!(
+                            "under a header of an unknown scene format {:?}",
+                            format.unwrap_or_default()
+                        )),
+                    };
                     if h.convoy_memory.schema != SCHEMA_VERSION {
                         tracing::warn!(
                             file = h.convoy_memory.schema,
@@ -140,6 +158,10 @@ pub fn import(
                     .bad
                     .push((line_no, format!("a malformed header: {e}"))),
             }
+            continue;
+        }
+        if let Some(why) = &refused {
+            report.bad.push((line_no, why.clone()));
             continue;
         }
         let exp: Experience = match serde_json::from_str(text) {
@@ -319,7 +341,7 @@ mod tests {
 
     #[test]
     fn export_then_import_round_trips() {
-        let mut a = Store::open(&temp("a"), &info()).unwrap();
+        let mut a = Store::open(&temp("a"), &info(), SceneFormat::Ours).unwrap();
         let originals = [
             exp(TaskKind::Avoid, "one", [1.0, 0.0, 0.0]),
             exp(TaskKind::Avoid, "two", [0.0, 1.0, 0.0]),
@@ -330,7 +352,7 @@ mod tests {
         }
         let mut text = Vec::new();
         assert_eq!(export(&a, &mut text).unwrap(), 3);
-        let mut b = Store::open(&temp("b"), &info()).unwrap();
+        let mut b = Store::open(&temp("b"), &info(), SceneFormat::Ours).unwrap();
         let report = import(&mut b, None, &mut text.as_slice()).unwrap();
         assert_eq!((report.added, report.replaced, report.embedded), (3, 0, 0));
         assert!(report.bad.is_empty(), "{:?}", report.bad);
@@ -345,11 +367,45 @@ mod tests {
         // Importing again updates in place.
         let again = import(&mut b, None, &mut text.as_slice()).unwrap();
         assert_eq!((again.added, again.replaced), (0, 3));
+        // A store of the reference's scene text takes none of them, each line said why.
+        let mut theirs = Store::open(&temp("theirs"), &info(), SceneFormat::Reference).unwrap();
+        let r = import(&mut theirs, None, &mut text.as_slice()).unwrap();
+        assert_eq!(r.added, 0);
+        assert_eq!(r.bad.iter().map(|b| b.0).collect::<Vec<_>>(), [2, 3, 4]);
+        assert!(
+            r.bad[0]
+                .1
+                .contains("ours/1 scene text; the store's is reference/1"),
+            "{:?}",
+            r.bad
+        );
+        // An export from before the format's key is ours; an unknown format is refused.
+        let old = String::from_utf8(text.clone())
+            .unwrap()
+            .replace(",\"scene_format\":\"ours/1\"", "");
+        assert!(!old.contains("scene_format"), "{old}");
+        assert_eq!(
+            import(&mut theirs, None, &mut old.as_bytes())
+                .unwrap()
+                .added,
+            0
+        );
+        assert_eq!(
+            import(&mut b, None, &mut old.as_bytes()).unwrap().replaced,
+            3
+        );
+        let unknown = String::from_utf8(text).unwrap().replace("ours/1", "mine/7");
+        let r = import(&mut b, None, &mut unknown.as_bytes()).unwrap();
+        assert!(
+            r.bad.len() == 3 && r.bad[0].1.contains("\"mine/7\""),
+            "{:?}",
+            r.bad
+        );
     }
 
     #[test]
     fn bad_lines_are_reported_and_the_good_ones_added() {
-        let mut s = Store::open(&temp("bad"), &info()).unwrap();
+        let mut s = Store::open(&temp("bad"), &info(), SceneFormat::Ours).unwrap();
         let good = serde_json::to_string(&exp(TaskKind::Avoid, "good", [1.0, 2.0, 3.0])).unwrap();
         let wrong_dim = good.replace("[1.0,2.0,3.0]", "[1.0,2.0]");
         let no_pool = good
@@ -375,7 +431,7 @@ mod tests {
 
     #[test]
     fn an_overlong_line_is_skipped_without_buffering_it_and_a_bom_is_ignored() {
-        let mut s = Store::open(&temp("long"), &info()).unwrap();
+        let mut s = Store::open(&temp("long"), &info(), SceneFormat::Ours).unwrap();
         let good = serde_json::to_string(&exp(TaskKind::Avoid, "good", [1.0, 2.0, 3.0])).unwrap();
         let header = "\u{feff}{\"convoy_memory\":{\"schema\":1,\"embedder\":\"test\",\"dim\":3}}";
         let long = "x".repeat(3 * MAX_LINE);
@@ -393,7 +449,7 @@ mod tests {
 
     #[test]
     fn a_file_of_another_embedder_is_embedded_again() {
-        let mut s = Store::open(&temp("foreign"), &info()).unwrap();
+        let mut s = Store::open(&temp("foreign"), &info(), SceneFormat::Ours).unwrap();
         let header = "{\"convoy_memory\":{\"schema\":1,\"embedder\":\"other\",\"dim\":3}}";
         let line = serde_json::to_string(&exp(TaskKind::Avoid, "aaa", [0.0, 0.0, 1.0])).unwrap();
         let input = format!("{header}\n{line}\n");

@@ -9,8 +9,9 @@ use clap::{Parser, Subcommand};
 use convoy_memory::embed::{self, EmbedderArgs};
 use convoy_memory::service::{self, Exit};
 use convoy_memory::Store;
+use convoy_memory_client::scene_format_arg;
 use convoy_node::{BusArgs, Shutdown};
-use convoy_proto::RunId;
+use convoy_proto::{RunId, SceneFormat};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -25,9 +26,15 @@ use std::path::{Path, PathBuf};
 struct Args {
     #[command(subcommand)]
     cmd: Option<Cmd>,
-    /// The store file (created if missing; default $CONVOY_CACHE/memory.redb).
+    /// The store file (created if missing; default $CONVOY_CACHE/memory.redb, or
+    /// memory-reference.redb for `--scene-format reference`).
     #[arg(long, env = "CONVOY_MEMORY")]
     store: Option<PathBuf>,
+    /// The scene text the store's experiences are written in: `ours` or `reference`
+    /// (what `--profile reference` writes). A store of the other is refused, and so is
+    /// every request in the other.
+    #[arg(long, default_value = "ours", value_parser = scene_format_arg)]
+    scene_format: SceneFormat,
     /// A store to start from when `--store` does not exist yet: copied to it once (the
     /// compose fleet's volume, seeded from the host's `convoy memory seed`).
     #[arg(long)]
@@ -48,9 +55,12 @@ struct Args {
 enum Cmd {
     /// Experiences per pool, and the store's embedder.
     Stats {
-        /// The memory store (default: $CONVOY_CACHE/memory.redb).
+        /// The memory store (default: the default store of `--scene-format`).
         #[arg(long, env = "CONVOY_MEMORY")]
         memory: Option<PathBuf>,
+        /// Whose default store, when `--memory` is not given: `ours` or `reference`.
+        #[arg(long, default_value = "ours", value_parser = scene_format_arg)]
+        scene_format: SceneFormat,
         /// Print the counts as JSON.
         #[arg(long)]
         json: bool,
@@ -59,6 +69,9 @@ enum Cmd {
     Export {
         #[arg(long, env = "CONVOY_MEMORY")]
         memory: Option<PathBuf>,
+        /// Whose default store, when `--memory` is not given: `ours` or `reference`.
+        #[arg(long, default_value = "ours", value_parser = scene_format_arg)]
+        scene_format: SceneFormat,
         /// Output file (default: standard output).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -69,6 +82,11 @@ enum Cmd {
         file: PathBuf,
         #[arg(long, env = "CONVOY_MEMORY")]
         memory: Option<PathBuf>,
+        /// The scene text of a new store (and whose default path, when `--memory` is not
+        /// given); an existing store keeps its own. The file's lines under a header of
+        /// another format than the store's are refused.
+        #[arg(long, default_value = "ours", value_parser = scene_format_arg)]
+        scene_format: SceneFormat,
         #[command(flatten)]
         embedder: EmbedderArgs,
     },
@@ -112,14 +130,16 @@ fn real_main() -> Result<std::process::ExitCode> {
     }
     let run = args.run.context("--run (or CONVOY_RUN) is required")?;
     let embedder = embed::load(&args.embedder)?;
-    let path = args.store.unwrap_or_else(convoy_node::paths::memory_store);
+    let path = args
+        .store
+        .unwrap_or_else(|| convoy_node::paths::memory_store(args.scene_format));
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
     if let Some(seed) = &args.seed {
         seed_once(seed, &path)?;
     }
-    let store = Store::open(&path, &embedder.info())?;
+    let store = Store::open(&path, &embedder.info(), args.scene_format)?;
     let (exit, stats) = service::serve(
         store,
         embedder,
@@ -163,25 +183,32 @@ fn open_existing(path: &Path) -> Result<Store> {
             path.display()
         );
     }
-    let info = Store::embedder_of(path)?;
-    Store::open(path, &info).context("cannot open the memory store")
+    let (info, format) = Store::identity_of(path)?;
+    Store::open(path, &info, format).context("cannot open the memory store")
 }
 
 fn tool(cmd: Cmd, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
-    let store_path = |m: Option<PathBuf>| m.unwrap_or_else(convoy_node::paths::memory_store);
+    let store_path = |m: Option<PathBuf>, f: SceneFormat| {
+        m.unwrap_or_else(|| convoy_node::paths::memory_store(f))
+    };
     match cmd {
-        Cmd::Stats { memory, json } => {
-            let path = store_path(memory);
+        Cmd::Stats {
+            memory,
+            scene_format,
+            json,
+        } => {
+            let path = store_path(memory, scene_format);
             let store = open_existing(&path)?;
             let c = service::counts(&store);
             if json {
                 println!("{}", serde_json::to_string(&c)?);
             } else {
                 println!(
-                    "memory {} ({} embeddings, dimension {})",
+                    "memory {} ({} embeddings, dimension {}; {} scene text)",
                     path.display(),
                     c.embedder,
-                    c.dim
+                    c.dim,
+                    c.format
                 );
                 for (pool, n) in [
                     ("avoid", c.avoid),
@@ -194,8 +221,12 @@ fn tool(cmd: Cmd, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
                 println!("  {:<7}{:>8}", "total", c.total());
             }
         }
-        Cmd::Export { memory, out } => {
-            let path = store_path(memory);
+        Cmd::Export {
+            memory,
+            scene_format,
+            out,
+        } => {
+            let path = store_path(memory, scene_format);
             let store = open_existing(&path)?;
             let n = match &out {
                 Some(file) => {
@@ -225,8 +256,16 @@ fn tool(cmd: Cmd, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
         Cmd::Import {
             file,
             memory,
+            scene_format,
             embedder,
-        } => return import(&file, &store_path(memory), &embedder),
+        } => {
+            return import(
+                &file,
+                &store_path(memory, scene_format),
+                scene_format,
+                &embedder,
+            )
+        }
         Cmd::Bench {
             json,
             sizes,
@@ -249,21 +288,27 @@ fn tool(cmd: Cmd, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
     Ok(std::process::ExitCode::SUCCESS)
 }
 
-fn import(file: &Path, path: &Path, flags: &EmbedderArgs) -> Result<std::process::ExitCode> {
+fn import(
+    file: &Path,
+    path: &Path,
+    format: SceneFormat,
+    flags: &EmbedderArgs,
+) -> Result<std::process::ExitCode> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir)?;
     }
     // The store's own embedder if it exists, else the flags'.
     let mut embedder = embed::load(flags);
-    let info = if path.is_file() {
-        Store::embedder_of(path)?
+    // An existing store keeps its own format.
+    let (info, format) = if path.is_file() {
+        Store::identity_of(path)?
     } else {
         match &embedder {
-            Ok(e) => e.info(),
+            Ok(e) => (e.info(), format),
             Err(e) => anyhow::bail!("cannot create {}: {e}", path.display()),
         }
     };
-    let mut store = Store::open(path, &info)?;
+    let mut store = Store::open(path, &info, format)?;
     let embedder_ref: Option<&mut dyn convoy_memory::Embedder> = match &mut embedder {
         Ok(e) if e.info() == info => Some(e.as_mut()),
         Ok(e) => {

@@ -210,7 +210,20 @@ pub fn counts(store: &Store) -> MemoryCounts {
         escort: n(TaskKind::Escort),
         embedder: store.embedder().name.clone(),
         dim: store.embedder().dim,
+        format: store.format(),
     }
+}
+
+/// A request's scene format against the store's: a prompt would show the example in
+/// one text beside the scene in another.
+fn same_format(store: &Store, asked: convoy_proto::SceneFormat) -> MemoryReply<()> {
+    if asked == store.format() {
+        return Ok(());
+    }
+    Err(format!(
+        "the request is in the {asked} scene text, this memory's store holds {}: one store, one scene format (start the memory on the store of {asked})",
+        store.format()
+    ))
 }
 
 /// One retrieval: embed the description (unless the query brings its embedding), then
@@ -220,6 +233,7 @@ pub fn retrieve(
     embedder: &mut dyn Embedder,
     r: &RetrieveRequest,
 ) -> MemoryReply<Retrieved> {
+    same_format(store, r.format)?;
     let pool = Some(r.task)
         .filter(|t| t.is_task())
         .ok_or_else(|| format!("task {} has no pool", r.task.as_str()))?;
@@ -261,6 +275,7 @@ pub fn retrieve(
 
 /// One add: embed every description in one call, then one durable transaction.
 pub fn add(store: &mut Store, embedder: &mut dyn Embedder, r: AddRequest) -> MemoryReply<AddReply> {
+    same_format(store, r.format)?;
     if r.experiences.len() > MAX_BATCH {
         return Err(format!(
             "{} experiences in one add (at most {MAX_BATCH})",

@@ -3,12 +3,13 @@
 //! in memory, unit-normalised and contiguous per pool, so that a search is one pass of
 //! dot products (exact search, until a benchmark says otherwise).
 //!
-//! The file records its schema version and the embedder (name and dimension) it was
-//! built with; opening it with another embedder, or a schema this build does not know,
-//! is refused with a clear error. An experience whose description is already in its
+//! The file records its schema version, the embedder (name and dimension) it was built
+//! with and the scene format its texts are written in (a store without the key is
+//! ours: it predates the key); opening it with another embedder or format, or a schema
+//! this build does not know, is refused with a clear error. An experience whose description is already in its
 //! pool replaces that one instead of adding a duplicate.
 
-use convoy_proto::{Experience, Outcome, TaskKind};
+use convoy_proto::{Experience, Outcome, SceneFormat, TaskKind};
 use redb::{Database, ReadableTable, TableDefinition};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -53,6 +54,12 @@ pub enum StoreError {
         store_dim: u32,
         name: String,
         dim: u32,
+    },
+    #[error("memory store {path} holds experiences in the {found} scene text, not {wanted}: one store, one scene format (each format has its own default store; `convoy memory seed --profile reference` fills the reference's)")]
+    Format {
+        path: PathBuf,
+        found: SceneFormat,
+        wanted: SceneFormat,
     },
     #[error("invalid experience: {0}")]
     Invalid(String),
@@ -131,12 +138,31 @@ pub struct Store {
     path: PathBuf,
     db: Database,
     embedder: EmbedderInfo,
+    format: SceneFormat,
     mirrors: HashMap<TaskKind, Mirror>,
 }
 
+/// A store's scene format as its meta table records it (none: ours, from before the key).
+fn format_in(path: &Path, v: Option<Vec<u8>>) -> Result<SceneFormat, StoreError> {
+    match v {
+        None => Ok(SceneFormat::Ours),
+        Some(v) => {
+            let name = String::from_utf8_lossy(&v);
+            SceneFormat::parse(&name).ok_or_else(|| StoreError::Db {
+                path: path.to_owned(),
+                why: format!("an unknown scene format {name:?}"),
+            })
+        }
+    }
+}
+
 impl Store {
-    /// Opens (or creates) the store at `path` for `embedder`.
-    pub fn open(path: &Path, embedder: &EmbedderInfo) -> Result<Self, StoreError> {
+    /// Opens (or creates) the store at `path` for `embedder` and texts in `format`.
+    pub fn open(
+        path: &Path,
+        embedder: &EmbedderInfo,
+        format: SceneFormat,
+    ) -> Result<Self, StoreError> {
         let db_err = |e: &dyn std::fmt::Display| StoreError::Db {
             path: path.to_owned(),
             why: e.to_string(),
@@ -163,6 +189,8 @@ impl Store {
                         .map_err(|e| db_err(&e))?;
                     meta.insert("dim", embedder.dim.to_le_bytes().as_slice())
                         .map_err(|e| db_err(&e))?;
+                    meta.insert("scene_format", format.as_str().as_bytes())
+                        .map_err(|e| db_err(&e))?;
                 }
                 Some(v) => {
                     let found = u32_of(&v).ok_or_else(|| db_err(&"a malformed schema version"))?;
@@ -185,6 +213,14 @@ impl Store {
                             dim: embedder.dim,
                         });
                     }
+                    let found = format_in(path, get(&meta, "scene_format")?)?;
+                    if found != format {
+                        return Err(StoreError::Format {
+                            path: path.to_owned(),
+                            found,
+                            wanted: format,
+                        });
+                    }
                 }
             }
             for pool in TaskKind::TASKS {
@@ -197,15 +233,16 @@ impl Store {
             path: path.to_owned(),
             db,
             embedder: embedder.clone(),
+            format,
             mirrors: HashMap::new(),
         };
         store.load_mirrors()?;
         Ok(store)
     }
 
-    /// The embedder the store at `path` was built with (its schema checked), without
-    /// loading anything else.
-    pub fn embedder_of(path: &Path) -> Result<EmbedderInfo, StoreError> {
+    /// The embedder the store at `path` was built with and the scene format of its
+    /// texts (its schema checked), without loading anything else.
+    pub fn identity_of(path: &Path) -> Result<(EmbedderInfo, SceneFormat), StoreError> {
         let db_err = |e: &dyn std::fmt::Display| StoreError::Db {
             path: path.to_owned(),
             why: e.to_string(),
@@ -235,7 +272,8 @@ impl Store {
             .map(|v| String::from_utf8_lossy(&v).into_owned())
             .unwrap_or_default();
         let dim = get("dim")?.as_deref().and_then(u32_of).unwrap_or(0);
-        Ok(EmbedderInfo { name, dim })
+        let format = format_in(path, get("scene_format")?)?;
+        Ok((EmbedderInfo { name, dim }, format))
     }
 
     fn db_err(&self, e: &dyn std::fmt::Display) -> StoreError {
@@ -274,6 +312,11 @@ impl Store {
 
     pub fn embedder(&self) -> &EmbedderInfo {
         &self.embedder
+    }
+
+    /// The scene format of the store's texts.
+    pub fn format(&self) -> SceneFormat {
+        self.format
     }
 
     /// Checks `exp` against the store: a task with a pool, an embedding of the store's
@@ -663,7 +706,7 @@ mod tests {
     #[test]
     fn retrieves_the_nearest_of_the_right_pool() {
         let path = temp("nearest");
-        let mut s = Store::open(&path, &info()).unwrap();
+        let mut s = Store::open(&path, &info(), SceneFormat::Ours).unwrap();
         s.add(&exp(TaskKind::Avoid, "a", [1.0, 0.0, 0.0])).unwrap();
         s.add(&exp(TaskKind::Avoid, "b", [0.0, 1.0, 0.0])).unwrap();
         s.add(&exp(TaskKind::Avoid, "c", [0.7, 0.7, 0.0])).unwrap();
@@ -696,7 +739,7 @@ mod tests {
     fn the_same_description_replaces_and_everything_survives_reopening() {
         let path = temp("reopen");
         {
-            let mut s = Store::open(&path, &info()).unwrap();
+            let mut s = Store::open(&path, &info(), SceneFormat::Ours).unwrap();
             let first = s.add(&exp(TaskKind::Avoid, "a", [1.0, 0.0, 0.0])).unwrap();
             let mut again = exp(TaskKind::Avoid, "a", [0.0, 0.0, 1.0]);
             again.action = Action::Left;
@@ -705,7 +748,7 @@ mod tests {
             s.add(&exp(TaskKind::Avoid, "b", [0.0, 1.0, 0.0])).unwrap();
             assert_eq!(s.count(TaskKind::Avoid), 2);
         }
-        let s = Store::open(&path, &info()).unwrap();
+        let s = Store::open(&path, &info(), SceneFormat::Ours).unwrap();
         assert_eq!(s.count(TaskKind::Avoid), 2);
         let hit = &s.search(TaskKind::Avoid, &[0.0, 0.0, 1.0], 1).unwrap()[0];
         assert_eq!(
@@ -719,18 +762,44 @@ mod tests {
     }
 
     #[test]
-    fn another_embedder_or_schema_is_refused_clearly() {
+    fn another_embedder_format_or_schema_is_refused_clearly() {
         let path = temp("embedder");
-        Store::open(&path, &info()).unwrap();
+        Store::open(&path, &info(), SceneFormat::Ours).unwrap();
         let other = EmbedderInfo {
             name: "minilm".into(),
             dim: 384,
         };
-        let e = Store::open(&path, &other).unwrap_err().to_string();
+        let e = Store::open(&path, &other, SceneFormat::Ours)
+            .unwrap_err()
+            .to_string();
         assert!(
             e.contains("test embeddings of dimension 3") && e.contains("one store, one embedder"),
             "{e}"
         );
+        // A store of the other scene format, and one from before the format's key.
+        let e = Store::open(&path, &info(), SceneFormat::Reference)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("ours/1 scene text, not reference/1")
+                && e.contains("convoy memory seed --profile reference"),
+            "{e}"
+        );
+        let theirs = temp("theirs");
+        Store::open(&theirs, &info(), SceneFormat::Reference).unwrap();
+        assert_eq!(
+            Store::identity_of(&theirs).unwrap(),
+            (info(), SceneFormat::Reference)
+        );
+        assert!(Store::open(&theirs, &info(), SceneFormat::Ours).is_err());
+        {
+            let db = Database::create(&path).unwrap();
+            let tx = db.begin_write().unwrap();
+            tx.open_table(META).unwrap().remove("scene_format").unwrap();
+            tx.commit().unwrap();
+        }
+        assert_eq!(Store::identity_of(&path).unwrap().1, SceneFormat::Ours);
+        assert!(Store::open(&path, &info(), SceneFormat::Reference).is_err());
         // A store of another schema version.
         {
             let db = Database::create(&path).unwrap();
@@ -741,7 +810,9 @@ mod tests {
                 .unwrap();
             tx.commit().unwrap();
         }
-        let e = Store::open(&path, &info()).unwrap_err().to_string();
+        let e = Store::open(&path, &info(), SceneFormat::Ours)
+            .unwrap_err()
+            .to_string();
         assert!(
             e.contains("schema version 7") && e.contains("export"),
             "{e}"
@@ -750,7 +821,7 @@ mod tests {
         let junk = temp("junk");
         std::fs::write(&junk, b"not a database at all, just some bytes").unwrap();
         assert!(matches!(
-            Store::open(&junk, &info()),
+            Store::open(&junk, &info(), SceneFormat::Ours),
             Err(StoreError::Db { .. })
         ));
     }
@@ -758,7 +829,7 @@ mod tests {
     #[test]
     fn a_batch_is_one_transaction_with_a_result_each() {
         let path = temp("batch");
-        let mut s = Store::open(&path, &info()).unwrap();
+        let mut s = Store::open(&path, &info(), SceneFormat::Ours).unwrap();
         s.add(&exp(TaskKind::Avoid, "old", [1.0, 0.0, 0.0]))
             .unwrap();
         let batch = [
@@ -778,7 +849,7 @@ mod tests {
         assert_eq!(ok, [(1, false), (0, true), (0, false), (1, true)]);
         assert_eq!((s.count(TaskKind::Avoid), s.count(TaskKind::Join)), (2, 1));
         drop(s);
-        let s = Store::open(&path, &info()).unwrap();
+        let s = Store::open(&path, &info(), SceneFormat::Ours).unwrap();
         let hit = &s.search(TaskKind::Avoid, &[1.0, 1.0, 0.0], 1).unwrap()[0];
         assert_eq!((hit.id, hit.experience.description.as_str()), (1, "a"));
         assert_eq!(s.all(TaskKind::Avoid).unwrap().len(), 2);
@@ -851,7 +922,7 @@ mod tests {
     #[test]
     fn malformed_records_and_queries_are_errors() {
         let path = temp("invalid");
-        let mut s = Store::open(&path, &info()).unwrap();
+        let mut s = Store::open(&path, &info(), SceneFormat::Ours).unwrap();
         let cases = [
             (exp(TaskKind::Left, "x", [1.0, 0.0, 0.0]), "no pool"),
             (

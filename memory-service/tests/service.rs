@@ -10,7 +10,7 @@ use convoy_memory_client::{ClientError, MemoryClient};
 use convoy_node::BusConfig;
 use convoy_proto::{
     decode, keys, Action, AddRequest, MemoryReply, NewExperience, Outcome, Provenance,
-    RetrieveRequest, Retrieved, RunId, TaskKind, VehicleId,
+    RetrieveRequest, Retrieved, RunId, SceneFormat, TaskKind, VehicleId,
 };
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -109,7 +109,13 @@ fn exp(task: TaskKind, description: &str, action: Action) -> NewExperience {
 }
 
 fn add(client: &MemoryClient, experiences: Vec<NewExperience>) -> Result<(), ClientError> {
-    let r = client.add(&AddRequest { experiences }, Duration::from_secs(30))?;
+    let r = client.add(
+        &AddRequest {
+            format: SceneFormat::Ours,
+            experiences,
+        },
+        Duration::from_secs(30),
+    )?;
     assert!(r.rejected.is_empty(), "{:?}", r.rejected);
     Ok(())
 }
@@ -117,6 +123,7 @@ fn add(client: &MemoryClient, experiences: Vec<NewExperience>) -> Result<(), Cli
 fn retrieve(client: &MemoryClient, task: TaskKind, text: &str, k: u32) -> Retrieved {
     client
         .retrieve(&RetrieveRequest {
+            format: SceneFormat::Ours,
             task,
             description: text.to_owned(),
             k,
@@ -257,8 +264,8 @@ fn kill_9_during_a_stream_of_adds_loses_nothing_acknowledged() {
     again.kill().unwrap();
     again.wait().unwrap();
     // ... and each one by its description.
-    let info = Store::embedder_of(&store).unwrap();
-    let s = Store::open(&store, &info).unwrap();
+    let (info, format) = Store::identity_of(&store).unwrap();
+    let s = Store::open(&store, &info, format).unwrap();
     let have: std::collections::HashSet<String> = s
         .all(convoy_proto::TaskKind::Avoid)
         .unwrap()
@@ -298,6 +305,7 @@ fn malformed_and_invalid_queries_get_errors_and_the_service_goes_on() {
         other => panic!("{other:?}"),
     };
     let ok = RetrieveRequest {
+        format: SceneFormat::Ours,
         task: TaskKind::Avoid,
         description: "a scene".into(),
         k: 3,
@@ -329,12 +337,32 @@ fn malformed_and_invalid_queries_get_errors_and_the_service_goes_on() {
         ..ok.clone()
     })
     .contains("not finite"));
+    // A request in the other scene text than the store's.
+    let why = bad(RetrieveRequest {
+        format: SceneFormat::Reference,
+        ..ok.clone()
+    });
+    assert!(
+        why.contains("reference/1 scene text, this memory's store holds ours/1"),
+        "{why}"
+    );
+    match c.add(
+        &AddRequest {
+            format: SceneFormat::Reference,
+            experiences: vec![exp(TaskKind::Avoid, "theirs", Action::Idle)],
+        },
+        Duration::from_secs(30),
+    ) {
+        Err(ClientError::Refused(why)) => assert!(why.contains("one scene format"), "{why}"),
+        other => panic!("{other:?}"),
+    }
     // Invalid records are refused one by one; the good one in the batch gets in.
     let mut long = exp(TaskKind::Avoid, "long", Action::Idle);
     long.response = "x".repeat(300 * 1024);
     let r = c
         .add(
             &AddRequest {
+                format: SceneFormat::Ours,
                 experiences: vec![
                     exp(TaskKind::Left, "left", Action::Idle),
                     long,

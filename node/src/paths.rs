@@ -16,7 +16,12 @@ pub fn model_path(name: &str) -> PathBuf {
     cache_dir().join("models").join(name)
 }
 
-/// The default shared memory store: `$CONVOY_CACHE/memory.redb`.
-pub fn memory_store() -> PathBuf {
-    cache_dir().join("memory.redb")
+/// The default shared memory store of a scene format: `$CONVOY_CACHE/memory.redb` for
+/// ours, `$CONVOY_CACHE/memory-reference.redb` for the reference's (one file each, so
+/// that switching profiles never mixes them nor seeds again).
+pub fn memory_store(format: convoy_proto::SceneFormat) -> PathBuf {
+    cache_dir().join(match format {
+        convoy_proto::SceneFormat::Ours => "memory.redb",
+        convoy_proto::SceneFormat::Reference => "memory-reference.redb",
+    })
 }

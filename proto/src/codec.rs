@@ -3,7 +3,7 @@
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
 
 /// Version of the wire protocol; travels in every [`Frame`].
-pub const PROTOCOL_VERSION: u16 = 13;
+pub const PROTOCOL_VERSION: u16 = 14;
 
 /// Envelope of every message on the wire: the protocol version, then the body.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -101,8 +101,8 @@ mod tests {
     #[test]
     fn round_trip_and_golden_bytes() {
         let bytes = encode(&Control::Shutdown);
-        // version 13 as a varint, then variant index 0.
-        assert_eq!(bytes, vec![0x0d, 0x00]);
+        // version 14 as a varint, then variant index 0.
+        assert_eq!(bytes, vec![0x0e, 0x00]);
         assert_eq!(decode::<Control>(&bytes), Ok(Control::Shutdown));
     }
 
@@ -119,7 +119,7 @@ mod tests {
             Err(DecodeError::Version { found: 2 })
         );
         assert!(matches!(
-            decode::<Control>(&[0x0d, 0x55]),
+            decode::<Control>(&[0x0e, 0x55]),
             Err(DecodeError::Malformed { .. })
         ));
         assert!(matches!(

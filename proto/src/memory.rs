@@ -16,6 +16,43 @@ pub enum Outcome {
     Aborted,
 }
 
+/// The scene text a store's experiences are written in: a prompt shows an example's
+/// human message beside the present scene, so a store holds one format, and every
+/// retrieval and add names the one it means (the service refuses another).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SceneFormat {
+    /// Our scene text and prompt (`convoy_prompt::scene`, `convoy_prompt::prompt`).
+    #[default]
+    Ours,
+    /// The authors' scene content and prompt layout (`convoy_prompt::reference`), what
+    /// `--profile reference` writes.
+    Reference,
+}
+
+impl SceneFormat {
+    pub const ALL: [SceneFormat; 2] = [SceneFormat::Ours, SceneFormat::Reference];
+
+    /// The name a store's meta table and an export header record (versioned: a change
+    /// of the text's layout is a new format).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            SceneFormat::Ours => "ours/1",
+            SceneFormat::Reference => "reference/1",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|f| f.as_str() == s)
+    }
+}
+
+impl std::fmt::Display for SceneFormat {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 /// Where an experience came from.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Provenance {
@@ -80,6 +117,8 @@ impl NewExperience {
 /// `task`'s pool most similar to `description`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RetrieveRequest {
+    /// The scene text `description` is written in: the store's, or the query is refused.
+    pub format: SceneFormat,
     pub task: TaskKind,
     pub description: String,
     pub k: u32,
@@ -123,6 +162,9 @@ pub struct Retrieved {
 /// one durable transaction.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AddRequest {
+    /// The scene text the experiences are written in: the store's, or the batch is
+    /// refused.
+    pub format: SceneFormat,
     pub experiences: Vec<NewExperience>,
 }
 
@@ -147,6 +189,8 @@ pub struct MemoryCounts {
     pub escort: u64,
     pub embedder: String,
     pub dim: u32,
+    /// The scene text the store's experiences are written in.
+    pub format: SceneFormat,
 }
 
 impl MemoryCounts {
@@ -179,6 +223,7 @@ mod tests {
     #[test]
     fn memory_messages_round_trip_and_lookup_variants_are_pinned() {
         let r = RetrieveRequest {
+            format: SceneFormat::Reference,
             task: TaskKind::Escort,
             description: "scene".into(),
             k: 3,
@@ -197,7 +242,7 @@ mod tests {
             decode::<MemoryReply<MemoryCounts>>(&encode(&refused)),
             Ok(refused)
         );
-        assert_eq!(encode(&MemoryLookup::NotAsked), vec![0x0d, 0x00]);
+        assert_eq!(encode(&MemoryLookup::NotAsked), vec![0x0e, 0x00]);
         assert_eq!(
             serde_json::to_string(&MemoryLookup::Miss {
                 reason: "memory down".into()

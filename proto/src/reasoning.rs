@@ -176,15 +176,15 @@ mod tests {
 
     #[test]
     fn variant_order_is_pinned() {
-        // Protocol version 13, then the variant index: appending keeps these.
-        assert_eq!(encode(&DecisionSource::Model), vec![0x0d, 0x00]);
-        assert_eq!(encode(&DecisionSource::Replay), vec![0x0d, 0x05]);
-        assert_eq!(encode(&DecisionSource::Adversary), vec![0x0d, 0x06]);
-        assert_eq!(encode(&Role::Assistant), vec![0x0d, 0x02]);
-        assert_eq!(encode(&crate::TaskKind::Escort), vec![0x0d, 0x04]);
+        // Protocol version 14, then the variant index: appending keeps these.
+        assert_eq!(encode(&DecisionSource::Model), vec![0x0e, 0x00]);
+        assert_eq!(encode(&DecisionSource::Replay), vec![0x0e, 0x05]);
+        assert_eq!(encode(&DecisionSource::Adversary), vec![0x0e, 0x06]);
+        assert_eq!(encode(&Role::Assistant), vec![0x0e, 0x02]);
+        assert_eq!(encode(&crate::TaskKind::Escort), vec![0x0e, 0x04]);
         assert_eq!(
             encode(&crate::Assignment::plain(crate::TaskKind::Left)),
-            vec![0x0d, 0x03, 0x00, 0x00, 0x00]
+            vec![0x0e, 0x03, 0x00, 0x00, 0x00]
         );
     }
 

@@ -223,9 +223,34 @@ pub fn fleet_processes(out: &Path) -> Vec<(u32, String)> {
     procs
 }
 
+/// A child process killed and reaped when dropped, so that a test that fails (panics)
+/// leaves no server behind holding its output open.
+#[derive(Debug)]
+pub struct Reaped(pub Child);
+
+impl Drop for Reaped {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+impl std::ops::Deref for Reaped {
+    type Target = Child;
+    fn deref(&self) -> &Child {
+        &self.0
+    }
+}
+
+impl std::ops::DerefMut for Reaped {
+    fn deref_mut(&mut self) -> &mut Child {
+        &mut self.0
+    }
+}
+
 /// Starts `convoy-fake-llm args…` (an OpenAI-compatible endpoint on a free loopback
-/// port); returns it with its base URL (`http://127.0.0.1:PORT/v1`).
-pub fn fake_llm(args: &[&str]) -> Result<(Child, String)> {
+/// port); returns it, killed when dropped, with its base URL (`http://127.0.0.1:PORT/v1`).
+pub fn fake_llm(args: &[&str]) -> Result<(Reaped, String)> {
     let mut server = Command::new(bin("convoy-fake-llm"))
         .args(args)
         .stdout(Stdio::piped())
@@ -238,7 +263,7 @@ pub fn fake_llm(args: &[&str]) -> Result<(Child, String)> {
         .strip_prefix("port ")
         .with_context(|| format!("convoy-fake-llm printed {line:?}, not its port"))?
         .to_owned();
-    Ok((server, format!("http://127.0.0.1:{port}/v1")))
+    Ok((Reaped(server), format!("http://127.0.0.1:{port}/v1")))
 }
 
 /// A hand-written avoid experience for `convoy memory import`: a success whose human

@@ -126,8 +126,8 @@ fn evaluations_and_benchmarks_refuse_the_same_way() {
         ],
         "traffic.env_vehicles",
     );
-    // The reference's scene text is not the memory's: three-shot is refused, and so is
-    // a switch name that does not exist.
+    // The reference's scene text has its own memory: evaluating three-shot without one
+    // names what fills it; a switch name that does not exist is refused.
     let model = [
         "--llm",
         "openai",
@@ -136,6 +136,7 @@ fn evaluations_and_benchmarks_refuse_the_same_way() {
         "--llm-model",
         "m",
     ];
+    let none = format!("{out}/no-memory.redb");
     let mut args = vec![
         "eval",
         "--out",
@@ -144,9 +145,11 @@ fn evaluations_and_benchmarks_refuse_the_same_way() {
         "1",
         "--profile",
         "reference",
+        "--memory",
+        &none,
     ];
     args.extend(model);
-    refused(&args, "--few-shot 0");
+    refused(&args, "`convoy memory seed` (`--profile reference`");
     args.extend(["--", "--ours", "reference_scene_text,nonsense"]);
     refused(&args, "--ours nonsense after `--`");
     refused(

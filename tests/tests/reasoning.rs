@@ -143,40 +143,71 @@ fn a_misbehaving_endpoint_gets_checker_prompts_and_fallbacks_and_the_run_goes_on
 }
 
 #[test]
-fn the_reference_profile_prompts_with_its_scene_content_and_its_checker_and_runs_zero_shot(
+fn the_reference_profile_prompts_with_its_scene_content_and_its_checker_and_keeps_its_own_memory(
 ) -> anyhow::Result<()> {
-    let (mut server, url) = fake_llm(&["--stall-ms", "3000"])?;
+    let (_server, url) = fake_llm(&["--stall-ms", "3000"])?;
+    let dir = temp_dir("reference-prompt");
     let model = ["--llm", "openai", "--llm-url", &url, "--llm-model", "fake"];
-    // Three-shot would show it examples written in our scene text: refused, saying why.
-    let refused = temp_dir("reference-prompt").join("refused");
-    let mut args = model.to_vec();
-    args.extend(["--profile", "reference", "--max-steps", "10"]);
-    let (code, _, stderr) = run_to_end(&args, &refused)?;
-    assert_ne!(code, 0);
+    // A store of our scene text cannot serve the reference's prompts: refused, saying
+    // why and what fills the reference's own.
+    let ours = dir.join("ours.redb");
+    let lines = dir.join("ours.jsonl");
+    let d = "Road: 3 lanes, lane 0 rightmost, lane 2 leftmost.\nYou: veh1, convoy vehicle in lane 1, at 100 m, 24.0 m/s (target 25.0 m/s), keeping your lane.\nOther vehicles: none.\nConvoy neighbours: none.\n";
+    std::fs::write(&lines, format!("{}\n", avoid_experience(d, 1)))?;
+    let out = convoy()?
+        .args(["memory", "import"])
+        .arg(&lines)
+        .arg("--memory")
+        .arg(&ours)
+        .output()?;
     assert!(
-        stderr.contains("--few-shot 0") && stderr.contains("--ours reference_scene_text"),
-        "{stderr}"
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
     );
-    let out = temp_dir("reference-prompt").join("r");
     let mut args = model.to_vec();
+    let ours_s = ours.to_str().context("path")?;
     args.extend([
         "--profile",
         "reference",
-        "--llm-timeout",
-        "0.5",
-        "--env-vehicles",
-        "20",
-        "--seed",
-        "1",
         "--max-steps",
-        "200",
-        "--few-shot",
-        "0",
+        "10",
+        "--memory",
+        ours_s,
     ]);
-    let result = run_to_end(&args, &out);
-    let _ = server.kill();
-    let _ = server.wait();
-    let (code, stdout, stderr) = result?;
+    let (code, _, stderr) = run_to_end(&args, &dir.join("refused"))?;
+    assert_ne!(code, 0);
+    assert!(
+        stderr.contains("ours/1 scene text, not reference/1")
+            && stderr.contains("convoy memory seed --profile reference"),
+        "{stderr}"
+    );
+
+    // Three-shot on a store of its own, which the run's decisions go into.
+    let store = dir.join("reference.redb");
+    let store_s = store.to_str().context("path")?;
+    let run = |out: &std::path::Path, steps: &str, writeback: &str| {
+        let mut args = model.to_vec();
+        args.extend([
+            "--profile",
+            "reference",
+            "--llm-timeout",
+            "0.5",
+            "--env-vehicles",
+            "20",
+            "--seed",
+            "1",
+            "--max-steps",
+            steps,
+            "--memory",
+            store_s,
+            "--memory-writeback",
+            writeback,
+        ]);
+        run_to_end(&args, out)
+    };
+    let out = dir.join("r");
+    let (code, stdout, stderr) = run(&out, "200", "always")?;
     assert_eq!(code, 0, "{stdout}\n{stderr}");
     let s = summary(&out)?;
     assert_ne!(s["verdict"], "aborted", "{s}");
@@ -194,12 +225,16 @@ fn the_reference_profile_prompts_with_its_scene_content_and_its_checker_and_runs
             "no {src} decision: {s}"
         );
     }
+    assert!(
+        s["memory_writeback"]["added"].as_u64() > Some(0),
+        "nothing written back: {s}"
+    );
     let lines = decisions(&out)?;
     let mut cue_or_traffic = 0;
     for d in lines.iter().filter(|d| d["prompt"].is_array()) {
-        let prompt = d["prompt"].as_array().unwrap();
-        // Zero-shot: the system message and the human message, which holds the
-        // preface, the scene, the intentions and the actions.
+        let prompt = d["prompt"].as_array().context("prompt")?;
+        // The memory started empty: the system message and the human message, which
+        // holds the preface, the scene, the intentions and the actions.
         assert_eq!(prompt.len(), 2, "{d}");
         let human = prompt[1]["content"].as_str().unwrap_or("");
         assert!(
@@ -227,6 +262,100 @@ fn the_reference_profile_prompts_with_its_scene_content_and_its_checker_and_runs
     }
     // Every avoiding CAV's scene has the traffic or the cue.
     assert!(cue_or_traffic > 0, "no traffic described");
+    let stats = convoy()?
+        .args(["memory", "stats", "--json", "--memory", store_s])
+        .output()?;
+    let stats: serde_json::Value = serde_json::from_slice(&stats.stdout)?;
+    assert_eq!(stats["format"], "reference", "{stats}");
+    // What went in is what the agent's prompt said: its human message, whose scene is
+    // the description.
+    let exported = convoy()?
+        .args(["memory", "export", "--memory", store_s])
+        .output()?;
+    assert!(
+        exported.status.success(),
+        "{}",
+        String::from_utf8_lossy(&exported.stderr)
+    );
+    let text = String::from_utf8(exported.stdout)?;
+    let mut rows = text.lines();
+    let header: serde_json::Value = serde_json::from_str(rows.next().context("a header")?)?;
+    assert_eq!(
+        header["convoy_memory"]["scene_format"], "reference/1",
+        "{header}"
+    );
+    let mut checked = 0;
+    for row in rows.clone() {
+        let e: serde_json::Value = serde_json::from_str(row)?;
+        let p = &e["provenance"];
+        let d = lines
+            .iter()
+            .find(|d| d["step"] == p["step"] && d["vehicle"] == p["vehicle"])
+            .with_context(|| format!("no decision of {p}"))?;
+        let prompt = d["prompt"].as_array().context("prompt")?;
+        assert_eq!(e["human"], prompt[prompt.len() - 1]["content"], "{e}");
+        let scene = format!(
+            "#### Driving scene:\n{}\n#### Driving intentions:",
+            e["description"].as_str().unwrap_or("?")
+        );
+        assert!(e["human"].as_str().unwrap_or("").contains(&scene), "{e}");
+        checked += 1;
+    }
+    assert_eq!(
+        checked,
+        s["memory_writeback"]["added"].as_u64().unwrap_or(0)
+    );
+    // The run did not succeed (it stopped at --max-steps), and only successes are
+    // shown: imported again as successes.
+    let successes = dir.join("successes.jsonl");
+    let mut as_successes = text.clone();
+    for o in ["timeout", "collision"] {
+        as_successes =
+            as_successes.replace(&format!("\"outcome\":\"{o}\""), "\"outcome\":\"success\"");
+    }
+    std::fs::write(&successes, as_successes)?;
+    let out = convoy()?
+        .args(["memory", "import"])
+        .arg(&successes)
+        .args(["--memory", store_s])
+        .output()?;
+    let said = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success() && said.contains(&format!("{checked} replaced")),
+        "{said}"
+    );
+
+    // The next run's prompts show those decisions as the reference's examples: its
+    // human messages, each followed by the response.
+    let again = dir.join("again");
+    let (code, stdout, stderr) = run(&again, "40", "never")?;
+    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    let mut shown = 0;
+    for d in decisions(&again)?.iter().filter(|d| d["prompt"].is_array()) {
+        let prompt = d["prompt"].as_array().context("prompt")?;
+        assert!(prompt.len() % 2 == 0, "{d}");
+        for pair in prompt[1..prompt.len() - 1].chunks(2) {
+            let (human, response) = (&pair[0], &pair[1]);
+            assert_eq!(
+                (&human["role"], &response["role"]),
+                (&"user".into(), &"assistant".into()),
+                "{d}"
+            );
+            let text = human["content"].as_str().unwrap_or("");
+            assert!(
+                text.starts_with("The messages above are examples")
+                    && text.contains("#### Driving scene:\nRoad: 3 lanes; you drive in ")
+                    && text.contains("#### Driving intentions:\n"),
+                "{text}"
+            );
+            assert!(
+                response["content"].as_str().unwrap_or("").contains("####"),
+                "{d}"
+            );
+            shown += 1;
+        }
+    }
+    assert!(shown > 0, "no example shown");
     Ok(())
 }
 

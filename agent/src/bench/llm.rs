@@ -110,7 +110,11 @@ pub fn llm_bench(cfg: &LlmBenchConfig) -> Result<LlmBench> {
     let few_shot = match &memory {
         None => None,
         Some(memory) => {
-            let mut examples = MemoryExamples::new(memory.client.clone(), cfg.few_shot);
+            let mut examples = MemoryExamples::new(
+                memory.client.clone(),
+                cfg.few_shot,
+                convoy_proto::SceneFormat::Ours,
+            );
             // A fresh cache, as a new agent's.
             Some(setting(
                 &mut LocalModel::load(&local)?,

@@ -121,7 +121,14 @@ const ZENOH_CLIENT: &str = "/etc/convoy/zenoh/client.json5";
 const ZENOH_ROUTER: &str = "/etc/convoy/zenoh/router.json5";
 const RESULTS: &str = "/results";
 const REPLAY: &str = "/inputs/replay.jsonl";
-const STORE: &str = "/store/memory.redb";
+/// The volume's store of a scene format: one file each, as on the host, so that a fleet
+/// of the other profile never opens it.
+fn volume_store(format: convoy_proto::SceneFormat) -> &'static str {
+    match format {
+        convoy_proto::SceneFormat::Ours => "/store/memory.redb",
+        convoy_proto::SceneFormat::Reference => "/store/memory-reference.redb",
+    }
+}
 const SEED: &str = "/seed/memory.redb";
 const SUMO_WORK: &str = "/work/sumo";
 /// A service's share of a secure fleet's certificates ([`tls`]).
@@ -228,9 +235,15 @@ fn environment(
         // The agent image carries the setup's model; another one is not shipped.
         agent.drain(i..(i + 2).min(agent.len()));
     }
+    let format = opts
+        .memory
+        .as_ref()
+        .map_or(convoy_proto::SceneFormat::Ours, |p| p.format);
     let mut memory = vec![
         "--store".to_owned(),
-        STORE.to_owned(),
+        volume_store(format).to_owned(),
+        "--scene-format".to_owned(),
+        convoy_memory_client::scene_format_flag(format).to_owned(),
         "--seed".to_owned(),
         SEED.to_owned(),
         "--follow-coordinator".to_owned(),
@@ -607,13 +620,24 @@ fn seed_host_memory(opts: &EpisodeOptions) -> Result<()> {
     if crate::memory::stored_experiences(&plan.store)?.is_some_and(|n| n > 0) {
         return Ok(());
     }
+    let profile = match plan.format {
+        convoy_proto::SceneFormat::Ours => "default",
+        convoy_proto::SceneFormat::Reference => "reference",
+    };
     eprintln!(
-        "fleet: seeding the memory {} (convoy memory seed --if-empty)",
+        "fleet: seeding the memory {} (convoy memory seed --if-empty --profile {profile})",
         plan.store.display()
     );
     let exe = std::env::current_exe().context("cannot find the running executable")?;
     let status = Command::new(exe)
-        .args(["memory", "seed", "--if-empty", "--memory"])
+        .args([
+            "memory",
+            "seed",
+            "--if-empty",
+            "--profile",
+            profile,
+            "--memory",
+        ])
         .arg(&plan.store)
         .args(&plan.embedder_args)
         .stdin(Stdio::null())

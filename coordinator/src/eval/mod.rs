@@ -475,7 +475,7 @@ pub fn eval(o: &EvalOptions, shutdown: &Shutdown) -> Result<EvalReport> {
             Some(src) => {
                 anyhow::ensure!(
                     src.is_file(),
-                    "no memory at {}: fill it with `convoy memory seed`, or evaluate zero-shot with --few-shot 0",
+                    "no memory at {}: fill it with `convoy memory seed` (`--profile reference` for the reference's scene text), or evaluate zero-shot with --few-shot 0",
                     src.display()
                 );
                 let dst = o.out.join("memory").join(format!("slot{slot}.redb"));
