@@ -102,6 +102,16 @@ pub fn unheard(
         .collect()
 }
 
+/// How far a round's beacons come from: the channel's reach, never short of the V2V
+/// range (a malformed timing falls back to it).
+fn radio_reach(t: &convoy_proto::StepTiming) -> f64 {
+    if t.radio_range.is_finite() && t.radio_range >= t.comm_range {
+        t.radio_range
+    } else {
+        t.comm_range
+    }
+}
+
 impl Brain {
     pub fn new(id: VehicleId, params: Params) -> Self {
         Self {
@@ -155,7 +165,7 @@ impl Brain {
             self.round = Some(sent);
         }
         if self.seen.back().is_none_or(|(s, _)| *s != perception.step) {
-            let range = perception.timing.comm_range;
+            let range = radio_reach(&perception.timing);
             let ego_x = perception.ego.x;
             let in_range = perception
                 .sensed
@@ -285,7 +295,7 @@ impl Brain {
             self.expected(),
             peers,
             perception.ego.x,
-            perception.timing.comm_range,
+            radio_reach(&perception.timing),
         ));
         let p = &self.params;
         let ego = &perception.ego;
@@ -427,6 +437,7 @@ mod tests {
                 decision_every: 10,
                 beacon_every: 1,
                 comm_range: 60.0,
+                radio_range: 60.0,
                 d_safe: 10.0,
                 delay: 0,
             },

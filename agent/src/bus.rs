@@ -14,7 +14,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 use zenoh::{pubsub::Publisher, sample::SampleKind, Session, Wait};
 
-/// Cells per V2V range: a cell is a third of it.
+/// Cells per radio reach: a cell is a third of it.
 pub const CELLS_PER_RANGE: f64 = 3.0;
 
 /// Cells subscribed to on either side of this CAV's: a sender in range is at most three
@@ -45,7 +45,7 @@ pub struct AgentBus {
     /// V2V by road cell: the cells subscribed to (around this CAV) and published on.
     cells: BTreeMap<i64, zenoh::pubsub::Subscriber<()>>,
     cell_publishers: BTreeMap<i64, Publisher<'static>>,
-    /// The cell size, m (the V2V range); `None` before the fleet is known.
+    /// The cell size, m (a third of the radio's reach); `None` before the fleet is known.
     cell_m: Option<f64>,
     v2v_tx: std::sync::mpsc::Sender<Event>,
     /// Every sample the subscriber callbacks received.
@@ -322,9 +322,9 @@ impl AgentBus {
         self.samples.load(Ordering::Relaxed)
     }
 
-    /// Starts V2V by road cells (a third of the V2V range `comm_range`), around `x`.
-    pub fn use_cells(&mut self, comm_range: f64, x: f64) -> Result<(), BusError> {
-        self.cell_m = Some((comm_range / CELLS_PER_RANGE).max(1.0));
+    /// Starts V2V by road cells (a third of the radio's reach `radio_range`), around `x`.
+    pub fn use_cells(&mut self, radio_range: f64, x: f64) -> Result<(), BusError> {
+        self.cell_m = Some((radio_range / CELLS_PER_RANGE).max(1.0));
         self.follow(x)
     }
 

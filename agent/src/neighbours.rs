@@ -94,7 +94,9 @@ impl Neighbours {
     ///   the ego's target lane; a candidate changing lanes is same-lane when its target
     ///   lane or lane is the ego's target lane, and skipped otherwise;
     /// - front = nearest with Δx ≥ 0, back = nearest with Δx < 0, unless an environment
-    ///   vehicle in the ego's lane or target lane is closer in that direction;
+    ///   vehicle in the ego's lane or target lane is closer in that direction (with
+    ///   [`Switches::search_to_traffic`], such a vehicle sets the reach in its direction
+    ///   even past `comm_range`);
     /// - a same-lane front nearer than an adjacent-lane front clears the latter (likewise
     ///   behind).
     pub fn find(ego: &EgoView, peers: &[Peer], env: &[VehicleState], p: &Params) -> Self {
@@ -146,14 +148,28 @@ impl Neighbours {
     ) -> Self {
         let blocks = |v: &&VehicleState| v.lane == ego.lane || v.lane == ego.target_lane;
         let env_dx = env.iter().filter(blocks).map(|v| v.x - ego.x);
+        // The reference counts an environment vehicle level with the ego as neither
+        // ahead nor behind.
+        let to_traffic = p.switches.search_to_traffic;
         let env_ahead = env_dx
             .clone()
-            .filter(|d| *d >= 0.0)
+            .filter(|d| *d > 0.0 || (*d == 0.0 && !to_traffic))
             .fold(f64::INFINITY, f64::min);
         let env_behind = env_dx
             .filter(|d| *d < 0.0)
             .map(f64::abs)
             .fold(f64::INFINITY, f64::min);
+        // How far the search reaches each way: ours within the V2V range and short of
+        // the nearest blocking environment vehicle; the reference's up to that vehicle
+        // whatever its distance, or the V2V range when there is none.
+        let reach = |env: f64| {
+            if to_traffic && env.is_finite() {
+                env
+            } else {
+                env.min(p.comm_range)
+            }
+        };
+        let (reach_ahead, reach_behind) = (reach(env_ahead), reach(env_behind));
 
         if ego.task == TaskKind::Left {
             return Neighbours::default();
@@ -184,8 +200,8 @@ impl Neighbours {
             let dx = x - ego.x;
             let ahead = dx >= 0.0;
             let dist = dx.abs();
-            let env_limit = if ahead { env_ahead } else { env_behind };
-            if dist.is_nan() || dist > p.comm_range || env_limit < dist {
+            let reach = if ahead { reach_ahead } else { reach_behind };
+            if dist.is_nan() || dist > reach {
                 continue;
             }
             let slot = nb.slot_mut(Slot::of(row, ahead));
@@ -435,6 +451,61 @@ mod tests {
         assert_eq!(id(&nb.front), Some("veh7"), "exactly 60 m is in range");
         assert!(nb.back.is_none(), "61 m behind is out of range");
         assert!(nb.front_right.is_none());
+    }
+
+    #[test]
+    fn their_search_reaches_the_nearest_blocking_environment_vehicle_past_the_v2v_range() {
+        let theirs = Params {
+            switches: Switches {
+                search_to_traffic: true,
+                ..Switches::default()
+            },
+            ..Params::default()
+        };
+        let search = |peers: &[Peer], env: &[VehicleState], p: &Params| {
+            Neighbours::find(&ego(70.0, 1, 1), peers, env, p)
+        };
+        // A truck 100 m ahead in the ego's lane, 90 m behind in its lane: theirs reach
+        // up to it (inclusive) each way, ours stop at 60 m.
+        let peers = [peer(7, 150.0, 1), peer(3, -20.0, 1), peer(6, 120.0, 0)];
+        let env = [
+            vehicle("env1", 170.0, 1, 20.0),
+            vehicle("env2", -20.0, 1, 20.0),
+        ];
+        let nb = search(&peers, &env, &theirs);
+        assert_eq!(id(&nb.front), Some("veh7"), "80 m ahead, the truck at 100");
+        assert_eq!(id(&nb.back), Some("veh3"), "90 m behind, level with env2");
+        assert_eq!(id(&nb.front_right), Some("veh6"), "nearer than the front");
+        let ours = search(&peers, &env, &Params::default());
+        assert_eq!((id(&ours.front), id(&ours.back)), (None, None));
+        assert_eq!(id(&ours.front_right), Some("veh6"));
+        // Past the truck: not found, however near the V2V range says.
+        let nb = search(&[peer(7, 175.0, 1)], &env, &theirs);
+        assert!(nb.front.is_none());
+        // With no blocking vehicle (one in a lane two away does not block), 60 m as ours.
+        let aside = [vehicle("env1", 170.0, 2, 20.0)];
+        let nb = search(&[peer(7, 131.0, 0), peer(6, 130.0, 0)], &aside, &theirs);
+        assert!(nb.front.is_none());
+        assert_eq!(id(&nb.front_right), Some("veh6"), "exactly 60 m");
+        // A blocking vehicle nearer than 60 m stops both searches short of it.
+        let close = [vehicle("env1", 100.0, 1, 20.0)];
+        for p in [&theirs, &Params::default()] {
+            assert!(search(&[peer(7, 110.0, 1)], &close, p).front.is_none());
+            assert_eq!(
+                id(&search(&[peer(7, 95.0, 1)], &close, p).front),
+                Some("veh7")
+            );
+        }
+        // One level with the ego is neither ahead nor behind for theirs (no reach then:
+        // 60 m); for ours it is ahead at 0 m.
+        let level = [vehicle("env1", 70.0, 1, 20.0)];
+        assert_eq!(
+            id(&search(&[peer(7, 100.0, 1)], &level, &theirs).front),
+            Some("veh7")
+        );
+        assert!(search(&[peer(7, 100.0, 1)], &level, &Params::default())
+            .front
+            .is_none());
     }
 
     #[test]

@@ -162,7 +162,7 @@ pub fn run(
         .position(|c| *c == cfg.id)
         .and_then(|i| fleet.start_x.get(i).copied())
         .unwrap_or(0.0);
-    bus.use_cells(fleet.comm_range, start_x)?;
+    bus.use_cells(fleet.radio_range, start_x)?;
     let members: Vec<VehicleId> = match cfg.id.cav_number() {
         Some(n) if fleet.convoy_cavs > 0 => {
             let first = (n - 1) / fleet.convoy_cavs * fleet.convoy_cavs + 1;

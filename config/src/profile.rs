@@ -55,6 +55,7 @@ impl Profile {
             held_change_moves_at_centre: theirs(PlannerSwitch::HeldChangeMovesAtCentre),
             targets_in_planning_order: theirs(PlannerSwitch::TargetsInPlanningOrder),
             reference_scene_text: theirs(PlannerSwitch::ReferenceSceneText),
+            search_to_traffic: theirs(PlannerSwitch::SearchToTraffic),
         }
     }
 
@@ -107,6 +108,10 @@ pub enum PlannerSwitch {
     /// [`Switches::reference_scene_text`] on.
     #[value(name = "reference_scene_text")]
     ReferenceSceneText,
+    /// [`Switches::search_to_traffic`] on; the scenario's radio reach with it
+    /// (`run.radio_range`).
+    #[value(name = "search_to_traffic")]
+    SearchToTraffic,
 }
 
 impl PlannerSwitch {
@@ -123,6 +128,7 @@ impl PlannerSwitch {
             PlannerSwitch::HeldChangeMovesAtCentre => "held_change_moves_at_centre",
             PlannerSwitch::TargetsInPlanningOrder => "targets_in_planning_order",
             PlannerSwitch::ReferenceSceneText => "reference_scene_text",
+            PlannerSwitch::SearchToTraffic => "search_to_traffic",
         }
     }
 
@@ -209,6 +215,15 @@ pub struct Switches {
     /// none of them to its desired lane, the neighbours' target speeds; the intentions
     /// and actions in the human message; a checker that sees only the answer's tail.
     pub reference_scene_text: bool,
+    /// Ours: the neighbour search reaches `comm_range` (60 m), or less where an
+    /// environment vehicle in the ego's lane or target lane is nearer in that direction.
+    /// Theirs (`sumo/convoyVehicle.py:70-90`) reaches the nearest such environment
+    /// vehicle ahead (behind) whatever its distance among the ten perceived within
+    /// 150 m, and 60 m only when there is none: a CAV behind a truck 100 m ahead takes a
+    /// convoy vehicle 80 m ahead as its front. Their CAVs know every CAV's state; here
+    /// the beacons must carry that far, so the reference's radio reaches the
+    /// perception range (`run.radio_range`).
+    pub search_to_traffic: bool,
 }
 
 impl Default for Switches {
@@ -233,6 +248,7 @@ impl Switches {
             PlannerSwitch::HeldChangeMovesAtCentre => self.held_change_moves_at_centre,
             PlannerSwitch::TargetsInPlanningOrder => self.targets_in_planning_order,
             PlannerSwitch::ReferenceSceneText => self.reference_scene_text,
+            PlannerSwitch::SearchToTraffic => self.search_to_traffic,
         }
     }
 
@@ -276,7 +292,8 @@ mod tests {
                 "speed_actions_gated_by_sumo_speed",
                 "held_change_moves_at_centre",
                 "targets_in_planning_order",
-                "reference_scene_text"
+                "reference_scene_text",
+                "search_to_traffic"
             ]
         );
         // One switch kept as ours: the others stay theirs.
@@ -293,7 +310,8 @@ mod tests {
                 "speed_actions_gated_by_sumo_speed",
                 "held_change_moves_at_centre",
                 "targets_in_planning_order",
-                "reference_scene_text"
+                "reference_scene_text",
+                "search_to_traffic"
             ]
         );
         assert!(one.hold_counts_env && !one.coordinate_any_front);

@@ -243,7 +243,8 @@ fn channel_file(path: &std::path::Path) -> Result<ChannelSettings> {
 }
 
 /// The scenario a profile starts from (a scenario file is read over it), with the
-/// referee's half of the switches kept as ours in `ours`.
+/// scenario's half of the switches kept as ours in `ours` (the referee's position
+/// error, the radio's reach).
 pub fn preset(profile: Profile, ours: &[PlannerSwitch]) -> Scenario {
     match profile {
         Profile::Default => Scenario::default(),
@@ -251,6 +252,9 @@ pub fn preset(profile: Profile, ours: &[PlannerSwitch]) -> Scenario {
             let mut sc = Scenario::reference();
             if ours.contains(&PlannerSwitch::PositionErrorCentimetres) {
                 sc.referee.position_error = convoy_scenario::ErrorTerms::Exact;
+            }
+            if ours.contains(&PlannerSwitch::SearchToTraffic) {
+                sc.run.radio_range = None;
             }
             sc
         }

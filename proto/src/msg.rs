@@ -161,8 +161,12 @@ pub struct StepTiming {
     pub decision_every: u32,
     /// Beacons on steps where `step % beacon_every == 0`.
     pub beacon_every: u32,
-    /// V2V range, m: the channel's, so that neighbours and the leave task agree with it.
+    /// V2V range, m: how far the neighbour search reaches, so that neighbours and the
+    /// leave task agree.
     pub comm_range: f64,
+    /// How far the channel carries a beacon, m (≥ `comm_range`): a round brings the
+    /// beacons of the CAVs within it.
+    pub radio_range: f64,
     /// D_safe, m: the formation gap the referee's position error measures against.
     pub d_safe: f64,
     /// The channel's delay, steps: a beacon sent at step s is on rosters of step
@@ -661,8 +665,9 @@ pub struct Fleet {
     /// Each CAV's departure x, m, in the order of `cavs`: the road cells an agent
     /// listens to before its first perception.
     pub start_x: Vec<f64>,
-    /// The V2V range, m: the size of a road cell.
-    pub comm_range: f64,
+    /// How far the radio carries a beacon, m: the size of the road cells an agent
+    /// listens to.
+    pub radio_range: f64,
     /// CAVs per convoy.
     pub convoy_cavs: u32,
 }

@@ -373,8 +373,13 @@ pub struct RunSettings {
     pub max_steps: u64,
     /// Avoid succeeds when the leading CAV's front reaches this x, m.
     pub goal_x: f64,
-    /// V2V range, m (longitudinal).
+    /// V2V range, m (longitudinal): how far the neighbour search reaches.
     pub comm_range: f64,
+    /// How far the radio carries a beacon, m (longitudinal; default: `comm_range`).
+    /// The reference's neighbour search reaches past `comm_range` (up to an environment
+    /// vehicle within the perception range), so its preset sets the perception range.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub radio_range: Option<f64>,
     /// Perception range, m (longitudinal), and how many environment vehicles a CAV sees.
     pub perception_range: f64,
     pub perception_max: usize,
@@ -390,6 +395,7 @@ impl Default for RunSettings {
             max_steps: 20_000,
             goal_x: 980.0,
             comm_range: 60.0,
+            radio_range: None,
             perception_range: 150.0,
             perception_max: 10,
         }
@@ -542,6 +548,10 @@ impl Scenario {
         s.convoy.emergency_decel = 50.0;
         // Their CAVs keep SUMO's default speed mode: `sumo/mutilEnv.py` only places them.
         s.convoy.speed_mode = 31;
+        // Their CAVs know every CAV's state, and their neighbour search reaches an
+        // environment vehicle up to the perception range (`sumo/convoyVehicle.py:70-90`):
+        // the beacons carry as far.
+        s.run.radio_range = Some(s.run.perception_range);
         // Their referee (`sumo/mutilEnv.py`, `get_reward` and `get_position_error`).
         s.referee = Referee {
             position_error: ErrorTerms::Centimetres,
@@ -586,6 +596,9 @@ impl Scenario {
         }
         if self.convoy.speed_mode != c.speed_mode {
             out.push(format!("convoy.speed_mode = {}", self.convoy.speed_mode));
+        }
+        if let Some(r) = self.run.radio_range {
+            out.push(format!("run.radio_range = {r}"));
         }
         let (r, ours) = (&self.referee, Referee::default());
         if r.position_error != ours.position_error {
@@ -872,6 +885,9 @@ impl Scenario {
         count("run.max_steps", s.max_steps, 1, 10_000_000)?;
         real("run.goal_x", s.goal_x, 0.0, MAX_ROAD, m)?;
         real("run.comm_range", s.comm_range, 1.0, 10_000.0, m)?;
+        if let Some(r) = s.radio_range {
+            real("run.radio_range", r, s.comm_range, 10_000.0, m)?;
+        }
         real("run.perception_range", s.perception_range, 1.0, 10_000.0, m)?;
         count("run.perception_max", s.perception_max as u64, 0, 64)?;
         real("task.at_s", k.at_s, 0.0, 1e7, sec)?;
@@ -1024,12 +1040,18 @@ impl Scenario {
         slots
     }
 
+    /// How far the radio carries a beacon, m ([`RunSettings::radio_range`]).
+    pub fn radio_range(&self) -> f64 {
+        self.run.radio_range.unwrap_or(self.run.comm_range)
+    }
+
     pub fn timing(&self) -> StepTiming {
         StepTiming {
             dt: self.run.dt,
             decision_every: self.run.decision_every,
             beacon_every: self.run.beacon_every,
             comm_range: self.run.comm_range,
+            radio_range: self.radio_range(),
             d_safe: self.task.d_safe,
             delay: self.channel.delay,
         }
@@ -1083,6 +1105,7 @@ mod tests {
                 "convoy.decel = 50",
                 "convoy.emergency_decel = 50",
                 "convoy.speed_mode = 31",
+                "run.radio_range = 150",
                 "referee.position_error = centimetres",
                 "referee.leave = no_neighbour",
                 "referee.collisions = neighbours",
@@ -1161,6 +1184,7 @@ mod tests {
         // inf literals, so a file can say them.
         let cases = [
             ("[run]\ncomm_range = nan", "run.comm_range"),
+            ("[run]\nradio_range = 30.0", "run.radio_range"),
             ("[run]\ncomm_range = -5.0", "run.comm_range"),
             ("[run]\nperception_range = inf", "run.perception_range"),
             ("[run]\nperception_max = 100000", "run.perception_max"),

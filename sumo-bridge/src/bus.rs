@@ -94,13 +94,13 @@ fn zerr(e: impl std::fmt::Display) -> BusError {
 }
 
 impl BridgeBus {
-    /// `slots`: every CAV of the run and its departure x; `comm_range` the V2V range;
+    /// `slots`: every CAV of the run and its departure x; `radio_range` the radio's reach;
     /// `convoy_cavs` the CAVs per convoy (the fleet query's answer).
     pub fn open(
         config: &BusConfig,
         run: &RunId,
         slots: &[(VehicleId, f64)],
-        comm_range: f64,
+        radio_range: f64,
         convoy_cavs: u32,
         enrol: Option<&Path>,
     ) -> Result<Self, BusError> {
@@ -205,7 +205,7 @@ impl BridgeBus {
                     cavs: all.clone(),
                     claims,
                     start_x: start_x.clone(),
-                    comm_range,
+                    radio_range,
                     convoy_cavs,
                 };
                 reply_later(q, fleet_key.clone(), encode(&fleet));

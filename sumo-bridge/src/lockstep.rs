@@ -110,7 +110,7 @@ pub fn run(cfg: BridgeConfig, shutdown: Shutdown) -> Result<Vec<Verdict>, Bridge
         &cfg.bus,
         &cfg.run,
         &slots,
-        cfg.scenario.run.comm_range,
+        cfg.scenario.radio_range(),
         cfg.scenario.convoy.cavs,
         cfg.enrol.as_deref(),
     )?;
@@ -313,7 +313,7 @@ impl Bridge {
 
     fn not_ready(&self, cavs: &[VehicleId]) -> Vec<String> {
         let slots = self.cfg.scenario.slots();
-        let range = self.cfg.scenario.run.comm_range;
+        let range = self.cfg.scenario.radio_range();
         let expected: BTreeMap<&VehicleId, Vec<&VehicleId>> = slots
             .iter()
             .map(|s| {
@@ -335,8 +335,8 @@ impl Bridge {
                 missing.push(format!("{id} has not reported ready"));
                 continue;
             };
-            // It must hear the CAVs its first roster can hold: those in V2V range of
-            // its departure slot (not every agent: start-up stays O(N)).
+            // It must hear the CAVs its first roster can hold: those in the radio's
+            // reach of its departure slot (not every agent: start-up stays O(N)).
             let deaf: Vec<&str> = expected
                 .get(id)
                 .into_iter()
@@ -458,7 +458,7 @@ impl Bridge {
             self.absorb(client, &mut world, results)?;
         }
         let mut channel = RadioChannel::with_faults(
-            sc.run.comm_range,
+            sc.radio_range(),
             sc.run.beacon_every,
             timing.dt,
             seed,

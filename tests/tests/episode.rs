@@ -305,6 +305,8 @@ fn the_reference_profile_runs_to_a_verdict_and_lists_its_switches() -> anyhow::R
         "held_change_moves_at_centre",
         "targets_in_planning_order",
         "reference_scene_text",
+        "search_to_traffic",
+        "run.radio_range = 150",
         "referee.position_error = centimetres",
         "referee.leave = no_neighbour",
         "referee.collisions = neighbours",
@@ -341,7 +343,7 @@ fn the_reference_profile_runs_to_a_verdict_and_lists_its_switches() -> anyhow::R
             "--profile",
             "reference",
             "--ours",
-            "hold_convoy_only,position_error_centimetres",
+            "hold_convoy_only,position_error_centimetres,search_to_traffic",
             "--scenario-toml",
             "[traffic]\ninsertion = \"spaced\"\n",
             "--env-vehicles",
@@ -388,10 +390,13 @@ fn the_reference_profile_runs_to_a_verdict_and_lists_its_switches() -> anyhow::R
         .map(|a| a.iter().filter_map(|v| v.as_str()).collect())
         .unwrap_or_default();
     assert!(!switches.contains(&"hold_convoy_only"), "{switches:?}");
-    // One name sets both halves of the position error back to ours.
+    // One name sets both halves of the position error (and of the search's reach:
+    // the radio's) back to ours.
     for ours in [
         "position_error_centimetres",
         "referee.position_error = centimetres",
+        "search_to_traffic",
+        "run.radio_range = 150",
     ] {
         assert!(!switches.contains(&ours), "{switches:?}");
     }

@@ -104,7 +104,7 @@ fn forge_perception(endpoint: &str, run: &str, vehicle: &str, seconds: f64) -> R
         if p.timing.beacon_every > 8 {
             return Ok(false);
         }
-        let cell = keys::cell_of(p.ego.x, p.timing.comm_range / 3.0);
+        let cell = keys::cell_of(p.ego.x, p.timing.radio_range / 3.0);
         let beacon = V2v::Beacon(Beacon {
             episode: u32::MAX,
             step: u64::MAX,
