@@ -7,15 +7,15 @@ use crate::reasoning::model::{ModelBackend, SkipPolicy};
 use crate::reasoning::openai::{OpenAi, OpenAiConfig};
 use crate::reasoning::prompt::Mission;
 use crate::reasoning::replay::Replay;
-use convoy_config::{FlagError, Llm, ReasoningArgs};
+use convoy_config::{FlagError, Llm, Profile, ReasoningArgs};
 use convoy_proto::VehicleId;
 
 pub use convoy_config::model::default_model_path;
 
-/// The skipping policy the flags ask for.
-fn skip(args: &ReasoningArgs) -> SkipPolicy {
+/// The skipping policy the flags ask for under `profile`.
+fn skip(args: &ReasoningArgs, profile: Profile) -> SkipPolicy {
     SkipPolicy {
-        unchanged: args.skips_unchanged(),
+        unchanged: args.skips_unchanged(profile),
         reask_after: args.reask_after,
     }
 }
@@ -33,8 +33,12 @@ pub fn openai_config(args: &ReasoningArgs) -> Result<OpenAiConfig, FlagError> {
     })
 }
 
-/// The backend of vehicle `id`.
-pub fn backend(args: &ReasoningArgs, id: &VehicleId) -> Result<Box<dyn Backend>, CliError> {
+/// The backend of vehicle `id` under `profile`.
+pub fn backend(
+    args: &ReasoningArgs,
+    profile: Profile,
+    id: &VehicleId,
+) -> Result<Box<dyn Backend>, CliError> {
     Ok(match args.llm {
         Llm::Rules => Box::new(Rules::new()),
         Llm::Adversary => Box::new(Adversary::new()),
@@ -52,7 +56,7 @@ pub fn backend(args: &ReasoningArgs, id: &VehicleId) -> Result<Box<dyn Backend>,
                 "openai",
                 model,
                 Mission::avoid(8),
-                skip(args),
+                skip(args, profile),
             ))
         }
         Llm::Local => {
@@ -72,7 +76,7 @@ pub fn backend(args: &ReasoningArgs, id: &VehicleId) -> Result<Box<dyn Backend>,
                 "local",
                 model,
                 Mission::avoid(8),
-                skip(args),
+                skip(args, profile),
             ))
         }
     })

@@ -240,12 +240,12 @@ fn real_main() -> anyhow::Result<()> {
         }
     };
     let mut backend: Box<dyn convoy_agent::policy::Backend> = if args.realtime {
-        let (reasoning, id) = (args.reasoning.clone(), id.clone());
+        let (reasoning, profile, id) = (args.reasoning.clone(), args.profile, id.clone());
         Box::new(convoy_agent::realtime::Pipelined::spawn(move || {
-            convoy_agent::cli::backend(&reasoning, &id)
+            convoy_agent::cli::backend(&reasoning, profile, &id)
         })?)
     } else {
-        convoy_agent::cli::backend(&args.reasoning, &id)?
+        convoy_agent::cli::backend(&args.reasoning, args.profile, &id)?
     };
     args.profile.check_ours(&args.ours)?;
     let switches = args.profile.switches_with(&args.ours);

@@ -56,6 +56,7 @@ impl Profile {
             targets_in_planning_order: theirs(PlannerSwitch::TargetsInPlanningOrder),
             reference_scene_text: theirs(PlannerSwitch::ReferenceSceneText),
             search_to_traffic: theirs(PlannerSwitch::SearchToTraffic),
+            strict_answer: theirs(PlannerSwitch::StrictAnswer),
         }
     }
 
@@ -112,6 +113,9 @@ pub enum PlannerSwitch {
     /// (`run.radio_range`).
     #[value(name = "search_to_traffic")]
     SearchToTraffic,
+    /// [`Switches::strict_answer`] on.
+    #[value(name = "strict_answer")]
+    StrictAnswer,
 }
 
 impl PlannerSwitch {
@@ -129,6 +133,7 @@ impl PlannerSwitch {
             PlannerSwitch::TargetsInPlanningOrder => "targets_in_planning_order",
             PlannerSwitch::ReferenceSceneText => "reference_scene_text",
             PlannerSwitch::SearchToTraffic => "search_to_traffic",
+            PlannerSwitch::StrictAnswer => "strict_answer",
         }
     }
 
@@ -224,6 +229,17 @@ pub struct Switches {
     /// the beacons must carry that far, so the reference's radio reaches the
     /// perception range (`run.radio_range`).
     pub search_to_traffic: bool,
+    /// Ours (`convoy_prompt::answer::parse`): the id after the last `####`, markup
+    /// around it (`**1**`, `` `1` ``, `1.`) skipped; the checker re-prompt's answer read
+    /// the same way, and the `rules` fallback when it names no id in 0-4. Theirs
+    /// (`reasoning/decisionMaker.py:80-112`, `answer::parse_theirs`): Python's `int()`
+    /// of the part after the last `####` (the whole answer without one), anything else
+    /// to the checker; the checker's answer read by `int()` alone, an id out of range
+    /// kept as IDLE (none of their decoder's branches). Where their `int()` raises on
+    /// the checker's answer the exception ends their run (the episode logged as a
+    /// failure, the rest not run); ours falls back to `rules` and counts it. The local model's score mode names an id
+    /// every time, so the switch acts on generated answers only.
+    pub strict_answer: bool,
 }
 
 impl Default for Switches {
@@ -249,6 +265,7 @@ impl Switches {
             PlannerSwitch::TargetsInPlanningOrder => self.targets_in_planning_order,
             PlannerSwitch::ReferenceSceneText => self.reference_scene_text,
             PlannerSwitch::SearchToTraffic => self.search_to_traffic,
+            PlannerSwitch::StrictAnswer => self.strict_answer,
         }
     }
 
@@ -293,7 +310,8 @@ mod tests {
                 "held_change_moves_at_centre",
                 "targets_in_planning_order",
                 "reference_scene_text",
-                "search_to_traffic"
+                "search_to_traffic",
+                "strict_answer"
             ]
         );
         // One switch kept as ours: the others stay theirs.
@@ -311,7 +329,8 @@ mod tests {
                 "held_change_moves_at_centre",
                 "targets_in_planning_order",
                 "reference_scene_text",
-                "search_to_traffic"
+                "search_to_traffic",
+                "strict_answer"
             ]
         );
         assert!(one.hold_counts_env && !one.coordinate_any_front);

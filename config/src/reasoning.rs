@@ -205,8 +205,9 @@ pub struct ReasoningArgs {
     #[arg(long, default_value_t = 1)]
     pub llm_retries: u32,
     /// Do not ask the model again while the scene has not changed materially (the
-    /// decision keeps the targets and is logged as `skipped`). Default: on for `local`,
-    /// off otherwise.
+    /// decision keeps the targets and is logged as `skipped`). Default: on for `local`
+    /// (off under `--profile reference`: their code asks at every decision), off
+    /// otherwise.
     #[arg(long, value_enum)]
     pub skip_unchanged: Option<Switch>,
     /// With --skip-unchanged, ask again anyway after this many steps (120 = 3 s: a
@@ -288,10 +289,15 @@ impl ReasoningArgs {
         matches!(self.llm, Llm::Local | Llm::Openai)
     }
 
-    /// Whether the model is skipped while the scene has not changed materially.
-    pub fn skips_unchanged(&self) -> bool {
-        self.skip_unchanged
-            .map_or(self.llm == Llm::Local, |s| s == Switch::On)
+    /// Whether the model is skipped while the scene has not changed materially: by
+    /// default the local model under our profile only. The authors' code asks every
+    /// deciding CAV at every decision step (`run.py:84-118`), so the reference profile
+    /// does too unless `--skip-unchanged on` says otherwise.
+    pub fn skips_unchanged(&self, profile: crate::Profile) -> bool {
+        self.skip_unchanged.map_or(
+            self.llm == Llm::Local && profile == crate::Profile::Default,
+            |s| s == Switch::On,
+        )
     }
 
     /// How agents ask the memory: `None` with `--few-shot 0` or a backend that asks no
@@ -399,7 +405,7 @@ mod tests {
         assert_eq!(again.llm, Llm::Openai);
         assert_eq!(again.log_prompts, PromptLogging::Hash);
         assert_eq!(again.llm_timeout, 7.0);
-        assert!(again.skips_unchanged());
+        assert!(again.skips_unchanged(crate::Profile::Reference));
         let local = parse(&[
             "--llm",
             "local",
@@ -417,6 +423,14 @@ mod tests {
         );
         assert_eq!(again.local_mode, LocalMode::Generate);
         assert_eq!(again.few_shot, 0);
+        // The local model skips unchanged scenes under our profile only, unless told.
+        use crate::Profile::{Default, Reference};
+        assert!(again.skips_unchanged(Default) && !again.skips_unchanged(Reference));
+        let told = parse(&["--llm", "local", "--skip-unchanged", "on"]);
+        assert!(told.skips_unchanged(Reference));
+        let off = parse(&["--llm", "local", "--skip-unchanged", "off"]);
+        assert!(!off.skips_unchanged(Default));
+        assert!(!parse(&["--llm", "openai"]).skips_unchanged(Default));
     }
 
     #[test]

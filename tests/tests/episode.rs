@@ -306,6 +306,7 @@ fn the_reference_profile_runs_to_a_verdict_and_lists_its_switches() -> anyhow::R
         "targets_in_planning_order",
         "reference_scene_text",
         "search_to_traffic",
+        "strict_answer",
         "run.radio_range = 150",
         "referee.position_error = centimetres",
         "referee.leave = no_neighbour",

@@ -249,8 +249,14 @@ impl<M: ChatModel> Backend for ModelBackend<M> {
             Ok(c) => c,
             Err(e) => return self.fall_back(s, trace, e.reason()),
         };
-        trace.raw_action = answer::raw_id(&first.text);
-        let (action, reasoning) = match answer::parse(&first.text) {
+        let strict = s.params.switches.strict_answer;
+        let read = if strict {
+            answer::parse_theirs(&first.text)
+        } else {
+            answer::parse(&first.text)
+        };
+        trace.raw_action = answer::raw_of(&read);
+        let (action, reasoning) = match read {
             Ok(a) => (a, first.text),
             Err(why) => {
                 let echo = tail(&first.text, CHECKER_ECHO_CAP);
@@ -259,23 +265,29 @@ impl<M: ChatModel> Backend for ModelBackend<M> {
                 } else {
                     prompt::checker(&messages, echo)
                 };
-                match self.ask(&again, &mut trace) {
+                let c = match self.ask(&again, &mut trace) {
+                    Ok(c) => c,
                     Err(e) => {
                         return self.fall_back(s, trace, format!("{why}; checker: {}", e.reason()))
                     }
-                    Ok(c) => match answer::parse(&c.text) {
-                        Ok(a) => {
-                            trace.source = DecisionSource::Checker;
-                            trace.raw_action = Some(a.id());
-                            (a, c.text)
+                };
+                let checked = if strict {
+                    answer::checker_theirs(&c.text).map(|(a, id)| (a, u8::try_from(id).ok()))
+                } else {
+                    answer::parse(&c.text).map(|a| (a, Some(a.id())))
+                };
+                match checked {
+                    Ok((a, raw)) => {
+                        trace.source = DecisionSource::Checker;
+                        trace.raw_action = raw;
+                        (a, c.text)
+                    }
+                    Err(why2) => {
+                        if trace.raw_action.is_none() {
+                            trace.raw_action = answer::raw_id(&c.text);
                         }
-                        Err(why2) => {
-                            if trace.raw_action.is_none() {
-                                trace.raw_action = answer::raw_id(&c.text);
-                            }
-                            return self.fall_back(s, trace, format!("{why}; checker: {why2}"));
-                        }
-                    },
+                        return self.fall_back(s, trace, format!("{why}; checker: {why2}"));
+                    }
                 }
             }
         };
@@ -360,9 +372,12 @@ mod tests {
 
     /// `backend`'s decision for veh3 at x = 100 in lane 1, one vehicle at `env_x` ahead.
     fn decide_at(backend: &mut dyn Backend, step: u64, env_x: f64) -> Decision {
+        decide_with(backend, step, env_x, &Params::default())
+    }
+
+    fn decide_with(backend: &mut dyn Backend, step: u64, env_x: f64, p: &Params) -> Decision {
         let ego = vehicle("veh3", 100.0, 1, 25.0);
         let env = [vehicle("env1", env_x, 1, 20.0)];
-        let p = Params::default();
         let r = road();
         let nb = Neighbours::default();
         let s = Scene {
@@ -378,7 +393,7 @@ mod tests {
             neighbours: &nb,
             peers: &[],
             assignment: &Assignment::AVOID,
-            params: &p,
+            params: p,
         };
         backend.decide(&s)
     }
@@ -453,6 +468,54 @@ mod tests {
         assert_eq!(
             d.trace.fallback_reason.as_deref(),
             Some("the answer has no `####`; checker: timeout after 30.0 s")
+        );
+    }
+
+    #[test]
+    fn their_parse_sends_markup_to_the_checker_and_keeps_an_id_it_cannot_use() {
+        let mut theirs = Params::default();
+        theirs.switches.strict_answer = true;
+        // Ours reads the id in its markup; theirs asks the checker, whose 7 keeps the
+        // targets (IDLE), as none of their decoder's branches matches it.
+        let d = decide_at(&mut backend(vec![Ok("#### **3**")]), 10, 300.0);
+        assert_eq!((d.action, d.trace.llm_calls), (Action::Accelerate, 1));
+        let d = decide_with(
+            &mut backend(vec![Ok("#### **3**"), Ok("#### 7")]),
+            10,
+            300.0,
+            &theirs,
+        );
+        assert_eq!(
+            (
+                d.action,
+                d.trace.source,
+                d.trace.raw_action,
+                d.trace.llm_calls
+            ),
+            (Action::Idle, DecisionSource::Checker, Some(7), 2)
+        );
+        // A bare id is an answer to theirs; ours wants the marker.
+        let d = decide_with(&mut backend(vec![Ok("3")]), 10, 300.0, &theirs);
+        assert_eq!((d.action, d.trace.llm_calls), (Action::Accelerate, 1));
+        let d = decide_at(&mut backend(vec![Ok("3"), Ok("#### 4")]), 10, 300.0);
+        assert_eq!(
+            (d.action, d.trace.source),
+            (Action::Decelerate, DecisionSource::Checker)
+        );
+        // Where their int() raises on the checker's answer (their episode ends), ours
+        // falls back to the rules and says why.
+        let d = decide_with(
+            &mut backend(vec![Ok("#### 1 (IDLE)"), Ok("#### four")]),
+            10,
+            130.0,
+            &theirs,
+        );
+        assert_eq!(d.trace.source, DecisionSource::Fallback);
+        let reason = d.trace.fallback_reason.unwrap_or_default();
+        assert!(
+            reason.starts_with("`1 (IDLE)` is not an integer (their parse")
+                && reason.contains("checker: `four`"),
+            "{reason}"
         );
     }
 
