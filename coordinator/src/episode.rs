@@ -918,8 +918,9 @@ fn wait_for_memory(
 }
 
 /// Applies the write-back policy to the episode's decisions. The chosen experiences
-/// are first written to `writeback.jsonl` in the results folder, so that a memory that
-/// is away (or refuses) loses nothing: `convoy memory import` takes that file.
+/// are first written to `writeback.jsonl` in the results folder (after a header naming
+/// their scene format), so that a memory that is away (or refuses) loses nothing:
+/// `convoy memory import` takes that file, into a store of that format.
 fn write_back(
     plan: &MemoryPlan,
     client: &MemoryClient,
@@ -946,9 +947,12 @@ fn write_back(
         return summary;
     }
     let file = dir.join("writeback.jsonl");
-    let lines: String = chosen
-        .iter()
-        .filter_map(|e| serde_json::to_string(e).ok())
+    // The header names the scene format, so that an import puts the lines into a store
+    // of that format only.
+    let header = convoy_proto::MemoryFileHeader::writeback(plan.format);
+    let lines: String = std::iter::once(serde_json::to_string(&header).ok())
+        .chain(chosen.iter().map(|e| serde_json::to_string(e).ok()))
+        .flatten()
         .map(|l| l + "\n")
         .collect();
     if let Err(e) = std::fs::write(&file, lines) {

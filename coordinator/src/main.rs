@@ -108,6 +108,13 @@ enum MemoryCmd {
         /// $CONVOY_CACHE/memory-reference.redb).
         #[arg(long, value_enum, default_value = "default")]
         profile: Profile,
+        /// The seeding episodes' safety additions (`convoy run --shield`). A vetoed
+        /// decision is never an example, but what the shield chose stays: under the
+        /// reference, whose speed coordination never acts in escort, one veto's
+        /// acceleration keeps an escort from settling, so `--profile reference --shield
+        /// off` (the paper's setting) is what gives its store escort experiences.
+        #[arg(long, value_enum, default_value = "on")]
+        shield: convoy_config::Switch,
         /// Where the seeding episodes' results go (default: a temporary folder).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -401,6 +408,7 @@ fn real_main() -> Result<std::process::ExitCode> {
                     env_vehicles,
                     if_empty,
                     profile,
+                    shield,
                     out,
                     sumo,
                     insecure,
@@ -412,6 +420,7 @@ fn real_main() -> Result<std::process::ExitCode> {
                 env_vehicles,
                 if_empty,
                 profile,
+                shield: shield == convoy_config::Switch::On,
                 out,
                 sumo,
                 secure: !insecure,
@@ -434,6 +443,7 @@ struct Seeding {
     env_vehicles: u32,
     if_empty: bool,
     profile: Profile,
+    shield: bool,
     out: Option<PathBuf>,
     sumo: Option<PathBuf>,
     secure: bool,
@@ -446,6 +456,7 @@ fn seed(margs: &MemoryArgs, s: Seeding, shutdown: &Shutdown) -> Result<std::proc
         env_vehicles,
         if_empty,
         profile,
+        shield,
         out,
         sumo,
         secure,
@@ -490,6 +501,7 @@ fn seed(margs: &MemoryArgs, s: Seeding, shutdown: &Shutdown) -> Result<std::proc
                 memory: Some(plan.clone()),
                 episode: seed,
                 secure,
+                shield,
                 profile,
                 graph_term: profile.graph_term(),
                 ..EpisodeOptions::local(
@@ -654,6 +666,16 @@ fn eval_cmd(args: EvalArgs, shutdown: &Shutdown) -> Result<std::process::ExitCod
 
 fn run(args: &RunArgs, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
     let opts = args.episode()?;
+    // A run that asks the default store for examples gets a store to ask: seeded when
+    // it is missing or empty, seeded anew (the old one kept beside it) when it is of
+    // another version. A store named with --memory is used as it is. SUMO is looked
+    // for first: a run that cannot start says so before minutes of seeding.
+    if let Some(plan) = &opts.memory {
+        if opts.retrieves && args.memory.memory.is_none() && !args.deployed {
+            convoy_sumo_bridge::locate::SumoBinaries::locate(opts.sumo.as_deref())?;
+            memory::ensure_seeded(plan, true, "convoy", &opts)?;
+        }
+    }
     let outcome = episode::run_episode(&opts, shutdown)?;
     print!("{}", episode::outcome_text(&opts, &outcome));
     // A collision or a timeout is a result, not a failure of the program.

@@ -298,11 +298,23 @@ pub fn write_back(
 /// Experiences per add request of a write-back.
 const WRITEBACK_BATCH: usize = 64;
 
-/// The experiences in the store at `path`, counted by `convoy-memory stats` (the
-/// coordinator links no store); `None` when there is no store there.
-pub fn stored_experiences(path: &std::path::Path) -> Result<Option<u64>> {
+/// What the store file at a path holds, as `convoy-memory stats` reads it (the
+/// coordinator links no store).
+#[derive(Debug, Clone, PartialEq)]
+pub enum StoreState {
+    /// No file there.
+    Missing,
+    /// A store of this build's, with its counts and scene format.
+    Holds(convoy_proto::MemoryCounts),
+    /// A store of another version (schema or scene format), with `convoy-memory`'s
+    /// message.
+    OtherVersion(String),
+}
+
+/// What the store at `path` holds.
+pub fn store_state(path: &std::path::Path) -> Result<StoreState> {
     if !path.is_file() {
-        return Ok(None);
+        return Ok(StoreState::Missing);
     }
     let bin = crate::fleet::bin_dir()?.join("convoy-memory");
     let out = std::process::Command::new(&bin)
@@ -310,16 +322,206 @@ pub fn stored_experiences(path: &std::path::Path) -> Result<Option<u64>> {
         .arg(path)
         .output()
         .with_context(|| format!("cannot run {}", bin.display()))?;
+    let stderr = || {
+        let e = String::from_utf8_lossy(&out.stderr);
+        e.trim()
+            .trim_start_matches("convoy-memory: error: ")
+            .to_owned()
+    };
+    if out.status.code() == Some(i32::from(convoy_proto::OTHER_VERSION_EXIT)) {
+        return Ok(StoreState::OtherVersion(stderr()));
+    }
     if !out.status.success() {
-        anyhow::bail!(
-            "convoy-memory stats {}: {}",
-            path.display(),
-            String::from_utf8_lossy(&out.stderr).trim()
-        );
+        anyhow::bail!("convoy-memory stats {}: {}", path.display(), stderr());
     }
     let counts: convoy_proto::MemoryCounts =
         serde_json::from_slice(&out.stdout).context("convoy-memory stats printed no counts")?;
-    Ok(Some(counts.total()))
+    Ok(StoreState::Holds(counts))
+}
+
+/// The experiences in the store at `path`; `None` when there is no store there.
+pub fn stored_experiences(path: &std::path::Path) -> Result<Option<u64>> {
+    match store_state(path)? {
+        StoreState::Missing => Ok(None),
+        StoreState::Holds(c) => Ok(Some(c.total())),
+        StoreState::OtherVersion(why) => anyhow::bail!("{why}"),
+    }
+}
+
+/// Whether a store must be seeded before a run in `format` uses it, and why; `Err` for a
+/// store that cannot be used as it is.
+#[derive(Debug, Clone, PartialEq)]
+pub enum SeedNeed {
+    /// It holds experiences in the run's format.
+    Ready(u64),
+    /// Missing or empty: seed it.
+    Empty,
+    /// Of another version, or of the other scene format: seed a new one in its place
+    /// (after moving it aside, when it is the default store), with the reason.
+    Replace(String),
+}
+
+impl SeedNeed {
+    pub fn of(state: &StoreState, format: SceneFormat) -> Self {
+        match state {
+            StoreState::Missing => SeedNeed::Empty,
+            StoreState::Holds(c) if c.format != format => SeedNeed::Replace(format!(
+                "it holds experiences in the {} scene text, not {format}",
+                c.format
+            )),
+            StoreState::Holds(c) if c.total() == 0 => SeedNeed::Empty,
+            StoreState::Holds(c) => SeedNeed::Ready(c.total()),
+            StoreState::OtherVersion(why) => SeedNeed::Replace(why.clone()),
+        }
+    }
+}
+
+/// `path` renamed to a free name beside it (`memory.redb.old-1`, `-2`, …), so that a
+/// store this build cannot use is kept for the build that wrote it.
+pub fn move_aside(path: &std::path::Path) -> Result<PathBuf> {
+    let name = path
+        .file_name()
+        .context("a store path without a file name")?
+        .to_string_lossy()
+        .into_owned();
+    for n in 1..10_000 {
+        let aside = path.with_file_name(format!("{name}.old-{n}"));
+        if !aside.exists() {
+            std::fs::rename(path, &aside).with_context(|| {
+                format!(
+                    "cannot move {} aside to {}",
+                    path.display(),
+                    aside.display()
+                )
+            })?;
+            return Ok(aside);
+        }
+    }
+    anyhow::bail!("{}: no free name to move it aside to", path.display())
+}
+
+/// The profile whose episodes write `format` (the one that seeds a store of it).
+pub fn seeding_profile(format: SceneFormat) -> convoy_config::Profile {
+    match format {
+        SceneFormat::Ours => convoy_config::Profile::Default,
+        SceneFormat::Reference => convoy_config::Profile::Reference,
+    }
+}
+
+/// Before a run that retrieves examples from `plan.store`: seeds it with `rules`
+/// episodes (`convoy memory seed`, in this process's executable) when it is missing or
+/// empty. A store of another version or scene format is moved aside first and seeded
+/// anew when `replace` (the default store: nothing is lost, and the run gets examples
+/// it can read), and refused otherwise, naming `convoy memory seed`. `who` prefixes
+/// the messages (`convoy`, `fleet`). The seeding runs with the run's `--sumo` and
+/// `--shield`.
+pub fn ensure_seeded(
+    plan: &MemoryPlan,
+    replace: bool,
+    who: &str,
+    run: &crate::episode::EpisodeOptions,
+) -> Result<()> {
+    let store = &plan.store;
+    if matches!(
+        SeedNeed::of(&store_state(store)?, plan.format),
+        SeedNeed::Ready(_)
+    ) {
+        return Ok(());
+    }
+    // One seeding at a time per store: a second run waits here, then finds it seeded.
+    let _lock = SeedLock::take(store, who)?;
+    let why = match SeedNeed::of(&store_state(store)?, plan.format) {
+        SeedNeed::Ready(_) => return Ok(()),
+        SeedNeed::Empty => "holds no experiences".to_owned(),
+        SeedNeed::Replace(why) if replace => {
+            let aside = move_aside(store)?;
+            format!(
+                "could not be used ({why}); it is kept as {}",
+                aside.display()
+            )
+        }
+        SeedNeed::Replace(why) => anyhow::bail!(
+            "memory {}: {why}; `convoy memory seed{} --memory FILE` fills a store of this build's",
+            store.display(),
+            seed_flag(plan.format)
+        ),
+    };
+    eprintln!(
+        "{who}: the memory {} {why}: seeding it first with rules episodes of every task (convoy memory seed{}{}) …",
+        store.display(),
+        seed_flag(plan.format),
+        if run.shield { "" } else { " --shield off" }
+    );
+    let exe = std::env::current_exe().context("cannot find the running executable")?;
+    let mut seed = std::process::Command::new(exe);
+    seed.args([
+        "memory",
+        "seed",
+        "--if-empty",
+        "--profile",
+        seeding_profile(plan.format).as_str(),
+        "--memory",
+    ])
+    .arg(store)
+    .args(&plan.embedder_args)
+    .args(["--shield", if run.shield { "on" } else { "off" }]);
+    if let Some(sumo) = &run.sumo {
+        seed.arg("--sumo").arg(sumo);
+    }
+    let status = seed
+        .stdin(std::process::Stdio::null())
+        // Its progress beside ours: the run's stdout stays its result.
+        .stdout(std::io::stderr())
+        .status()
+        .context("cannot run convoy memory seed")?;
+    anyhow::ensure!(status.success(), "convoy memory seed failed ({status})");
+    Ok(())
+}
+
+/// An exclusive lock on `<store>.seeding` while a store is seeded (released when
+/// dropped, or when the process dies: the kernel's lock, not the file's existence).
+struct SeedLock {
+    _held: std::fs::File,
+}
+
+impl SeedLock {
+    fn take(store: &std::path::Path, who: &str) -> Result<Self> {
+        if let Some(dir) = store.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir)
+                .with_context(|| format!("cannot create {}", dir.display()))?;
+        }
+        let mut name = store.as_os_str().to_owned();
+        name.push(".seeding");
+        let path = PathBuf::from(name);
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&path)
+            .with_context(|| format!("cannot open {}", path.display()))?;
+        match file.try_lock() {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => {
+                eprintln!(
+                    "{who}: another process is seeding {}: waiting for it …",
+                    store.display()
+                );
+                file.lock()
+                    .with_context(|| format!("cannot lock {}", path.display()))?;
+            }
+            Err(std::fs::TryLockError::Error(e)) => {
+                return Err(e).with_context(|| format!("cannot lock {}", path.display()))
+            }
+        }
+        Ok(Self { _held: file })
+    }
+}
+
+fn seed_flag(format: SceneFormat) -> &'static str {
+    match format {
+        SceneFormat::Ours => "",
+        SceneFormat::Reference => " --profile reference",
+    }
 }
 
 #[cfg(test)]
@@ -487,5 +689,64 @@ mod tests {
             ..record
         };
         assert!(Candidate::of(&no_scene, &ours).is_none());
+    }
+
+    #[test]
+    fn a_store_is_seeded_when_empty_and_replaced_when_of_another_version() {
+        let counts = |avoid: u64, format: SceneFormat| convoy_proto::MemoryCounts {
+            avoid,
+            join: 0,
+            leave: 0,
+            escort: 0,
+            embedder: "minilm".into(),
+            dim: 384,
+            format,
+        };
+        let ours = SceneFormat::Ours;
+        assert_eq!(SeedNeed::of(&StoreState::Missing, ours), SeedNeed::Empty);
+        assert_eq!(
+            SeedNeed::of(&StoreState::Holds(counts(0, ours)), ours),
+            SeedNeed::Empty
+        );
+        assert_eq!(
+            SeedNeed::of(&StoreState::Holds(counts(7, ours)), ours),
+            SeedNeed::Ready(7)
+        );
+        // Even an empty store of the other format is replaced, not added to.
+        let SeedNeed::Replace(why) =
+            SeedNeed::of(&StoreState::Holds(counts(0, SceneFormat::Reference)), ours)
+        else {
+            panic!("a reference store is no ours store")
+        };
+        assert!(why.contains("reference/1 scene text, not ours/1"), "{why}");
+        assert_eq!(
+            SeedNeed::of(&StoreState::OtherVersion("ours/2".into()), ours),
+            SeedNeed::Replace("ours/2".into())
+        );
+        assert_eq!(seeding_profile(ours), convoy_config::Profile::Default);
+        assert_eq!(
+            seeding_profile(SceneFormat::Reference),
+            convoy_config::Profile::Reference
+        );
+    }
+
+    #[test]
+    fn a_store_moved_aside_keeps_its_bytes_under_a_free_name() {
+        let dir = std::env::temp_dir().join(format!("convoy-aside-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let store = dir.join("memory.redb");
+        std::fs::write(dir.join("memory.redb.old-1"), b"an older one").unwrap();
+        std::fs::write(&store, b"the store").unwrap();
+        let aside = move_aside(&store).unwrap();
+        assert_eq!(aside, dir.join("memory.redb.old-2"));
+        assert!(!store.exists());
+        assert_eq!(std::fs::read(&aside).unwrap(), b"the store");
+        assert_eq!(
+            std::fs::read(dir.join("memory.redb.old-1")).unwrap(),
+            b"an older one"
+        );
+        assert!(move_aside(&store).is_err(), "nothing left to move");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -6,29 +6,14 @@
 //! bad one is reported with its line number and skipped, the good ones are added in
 //! durable batches. A line without an embedding, or a file written with another
 //! embedder, has its description embedded again by the store's embedder. The lines after
-//! a header of another scene format are refused: a store holds one.
+//! a header of another scene format are refused: a store holds one. A run's
+//! `writeback.jsonl` has the same header without schema or embedder
+//! ([`MemoryFileHeader::writeback`]): its lines are embedded on import.
 
 use crate::embed::Embedder;
 use crate::store::{Store, SCHEMA_VERSION};
-use convoy_proto::{Experience, SceneFormat, TaskKind};
-use serde::{Deserialize, Serialize};
+use convoy_proto::{Experience, MemoryFileHeader, MemoryFileInfo, SceneFormat, TaskKind};
 use std::io::{BufRead, Write};
-
-/// The first line of an export.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-pub struct Header {
-    pub convoy_memory: HeaderBody,
-}
-
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-pub struct HeaderBody {
-    pub schema: u32,
-    pub embedder: String,
-    pub dim: u32,
-    /// The scene format of the texts (absent in an export from before the key: ours).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub scene_format: Option<String>,
-}
 
 /// Experiences added per transaction on import.
 const BATCH: usize = 512;
@@ -47,8 +32,8 @@ pub enum JsonlError {
 /// Writes every experience of `store` to `out`; returns how many.
 pub fn export(store: &Store, out: &mut dyn Write) -> Result<u64, JsonlError> {
     let info = store.embedder();
-    let header = Header {
-        convoy_memory: HeaderBody {
+    let header = MemoryFileHeader {
+        convoy_memory: MemoryFileInfo {
             schema: SCHEMA_VERSION,
             embedder: info.name.clone(),
             dim: info.dim,
@@ -122,12 +107,13 @@ pub fn import(
         // A header (first, or starting a concatenated export) says whose embeddings
         // the lines after it carry.
         if text.starts_with("{\"convoy_memory\"") {
-            match serde_json::from_str::<Header>(text) {
+            match serde_json::from_str::<MemoryFileHeader>(text) {
                 Ok(h) => {
                     let info = store.embedder();
                     foreign =
                         h.convoy_memory.embedder != info.name || h.convoy_memory.dim != info.dim;
-                    if foreign {
+                    // A write-back file's lines carry no embeddings: nothing to say.
+                    if foreign && !h.convoy_memory.embedder.is_empty() {
                         tracing::info!(
                             file = %h.convoy_memory.embedder,
                             store = %info.name,
@@ -146,7 +132,7 @@ pub fn import(
                             format.unwrap_or_default()
                         )),
                     };
-                    if h.convoy_memory.schema != SCHEMA_VERSION {
+                    if h.convoy_memory.schema != SCHEMA_VERSION && h.convoy_memory.schema != 0 {
                         tracing::warn!(
                             file = h.convoy_memory.schema,
                             this = SCHEMA_VERSION,
@@ -445,6 +431,36 @@ mod tests {
         assert_eq!(r.added, 1, "{:?}", r.bad);
         assert_eq!(r.bad.len(), 1);
         assert_eq!(r.bad[0].0, 2);
+    }
+
+    #[test]
+    fn a_runs_writeback_file_goes_into_a_store_of_its_scene_format_only() {
+        // As the coordinator writes it: the header, then experiences without embeddings.
+        let header =
+            serde_json::to_string(&MemoryFileHeader::writeback(SceneFormat::Reference)).unwrap();
+        assert_eq!(
+            header,
+            r#"{"convoy_memory":{"schema":0,"embedder":"","dim":0,"scene_format":"reference/1"}}"#
+        );
+        let e = exp(TaskKind::Avoid, "their scene", [0.0; 3]);
+        let line = serde_json::to_string(&convoy_proto::NewExperience {
+            task: e.task,
+            description: e.description,
+            human: e.human,
+            response: e.response,
+            action: e.action,
+            outcome: e.outcome,
+            provenance: e.provenance,
+        })
+        .unwrap();
+        let input = format!("{header}\n{line}\n");
+        let mut ours = Store::open(&temp("wb-ours"), &info(), SceneFormat::Ours).unwrap();
+        let r = import(&mut ours, Some(&mut Letters), &mut input.as_bytes()).unwrap();
+        assert_eq!(r.added, 0);
+        assert!(r.bad[0].1.contains("reference/1 scene text"), "{:?}", r.bad);
+        let mut theirs = Store::open(&temp("wb-theirs"), &info(), SceneFormat::Reference).unwrap();
+        let r = import(&mut theirs, Some(&mut Letters), &mut input.as_bytes()).unwrap();
+        assert_eq!((r.added, r.embedded), (1, 1), "{:?}", r.bad);
     }
 
     #[test]

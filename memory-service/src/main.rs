@@ -8,7 +8,7 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use convoy_memory::embed::{self, EmbedderArgs};
 use convoy_memory::service::{self, Exit};
-use convoy_memory::Store;
+use convoy_memory::{Store, StoreError};
 use convoy_memory_client::scene_format_arg;
 use convoy_node::{BusArgs, Shutdown};
 use convoy_proto::{RunId, SceneFormat};
@@ -117,7 +117,15 @@ fn main() -> std::process::ExitCode {
         Ok(code) => code,
         Err(e) => {
             eprintln!("convoy-memory: error: {e:#}");
-            std::process::ExitCode::FAILURE
+            // A store of another version says so by its exit status too, for `convoy
+            // run`, which re-seeds its default store then.
+            if e.downcast_ref::<StoreError>()
+                .is_some_and(StoreError::other_version)
+            {
+                std::process::ExitCode::from(convoy_proto::OTHER_VERSION_EXIT)
+            } else {
+                std::process::ExitCode::FAILURE
+            }
         }
     }
 }

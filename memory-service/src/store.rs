@@ -61,8 +61,21 @@ pub enum StoreError {
         found: SceneFormat,
         wanted: SceneFormat,
     },
+    #[error("memory store {path} holds experiences in the scene text {found:?}, which this build does not read (it writes {}): it is of another version; `convoy memory seed` fills a store of this build's (`convoy run` re-seeds its default store itself)", SceneFormat::names())]
+    UnknownFormat { path: PathBuf, found: String },
     #[error("invalid experience: {0}")]
     Invalid(String),
+}
+
+impl StoreError {
+    /// The store is of another version (its schema or its scene format): readable by
+    /// the build that wrote it, not by this one.
+    pub fn other_version(&self) -> bool {
+        matches!(
+            self,
+            StoreError::Schema { .. } | StoreError::UnknownFormat { .. }
+        )
+    }
 }
 
 /// What an add did.
@@ -148,9 +161,9 @@ fn format_in(path: &Path, v: Option<Vec<u8>>) -> Result<SceneFormat, StoreError>
         None => Ok(SceneFormat::Ours),
         Some(v) => {
             let name = String::from_utf8_lossy(&v);
-            SceneFormat::parse(&name).ok_or_else(|| StoreError::Db {
+            SceneFormat::parse(&name).ok_or_else(|| StoreError::UnknownFormat {
                 path: path.to_owned(),
-                why: format!("an unknown scene format {name:?}"),
+                found: name.chars().take(64).collect(),
             })
         }
     }
@@ -800,6 +813,31 @@ mod tests {
         }
         assert_eq!(Store::identity_of(&path).unwrap().1, SceneFormat::Ours);
         assert!(Store::open(&path, &info(), SceneFormat::Reference).is_err());
+        // A scene format of another version (a later build's ours/2).
+        let later = temp("later");
+        Store::open(&later, &info(), SceneFormat::Ours).unwrap();
+        {
+            let db = Database::create(&later).unwrap();
+            let tx = db.begin_write().unwrap();
+            tx.open_table(META)
+                .unwrap()
+                .insert("scene_format", b"ours/2".as_slice())
+                .unwrap();
+            tx.commit().unwrap();
+        }
+        for e in [
+            Store::identity_of(&later).unwrap_err(),
+            Store::open(&later, &info(), SceneFormat::Ours).unwrap_err(),
+        ] {
+            assert!(e.other_version(), "{e}");
+            let e = e.to_string();
+            assert!(
+                e.contains(
+                    "\"ours/2\", which this build does not read (it writes ours/1 and reference/1)"
+                ) && e.contains("`convoy memory seed`"),
+                "{e}"
+            );
+        }
         // A store of another schema version.
         {
             let db = Database::create(&path).unwrap();
@@ -817,6 +855,7 @@ mod tests {
             e.contains("schema version 7") && e.contains("export"),
             "{e}"
         );
+        assert!(Store::identity_of(&path).unwrap_err().other_version());
         // Not a store at all.
         let junk = temp("junk");
         std::fs::write(&junk, b"not a database at all, just some bytes").unwrap();
@@ -824,6 +863,7 @@ mod tests {
             Store::open(&junk, &info(), SceneFormat::Ours),
             Err(StoreError::Db { .. })
         ));
+        assert!(!Store::identity_of(&junk).unwrap_err().other_version());
     }
 
     #[test]

@@ -391,3 +391,55 @@ fn malformed_and_invalid_queries_get_errors_and_the_service_goes_on() {
     );
     assert!(t.elapsed() < Duration::from_secs(11));
 }
+
+#[test]
+fn stats_says_a_store_of_another_version_by_its_exit_status() {
+    let dir = temp("version");
+    let stats = |store: &Path| {
+        Command::new(env!("CARGO_BIN_EXE_convoy-memory"))
+            .args(["stats", "--json", "--memory"])
+            .arg(store)
+            .output()
+            .unwrap()
+    };
+    let info = convoy_memory::EmbedderInfo {
+        name: "test".into(),
+        dim: 3,
+    };
+    // This build's store: counts, exit 0.
+    let ours = dir.join("ours.redb");
+    drop(Store::open(&ours, &info, SceneFormat::Ours).unwrap());
+    let out = stats(&ours);
+    assert!(out.status.success(), "{out:?}");
+    let counts: convoy_proto::MemoryCounts = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!((counts.total(), counts.format), (0, SceneFormat::Ours));
+    // A later build's scene format, and a later schema: another version, exit 3.
+    let meta: redb::TableDefinition<&str, &[u8]> = redb::TableDefinition::new("meta");
+    for (key, value) in [
+        ("scene_format", b"ours/2".to_vec()),
+        ("schema", 9u32.to_le_bytes().to_vec()),
+    ] {
+        let later = dir.join(format!("{key}.redb"));
+        drop(Store::open(&later, &info, SceneFormat::Ours).unwrap());
+        {
+            let db = redb::Database::create(&later).unwrap();
+            let tx = db.begin_write().unwrap();
+            tx.open_table(meta)
+                .unwrap()
+                .insert(key, value.as_slice())
+                .unwrap();
+            tx.commit().unwrap();
+        }
+        let out = stats(&later);
+        assert_eq!(
+            out.status.code(),
+            Some(i32::from(convoy_proto::OTHER_VERSION_EXIT)),
+            "{key}: {out:?}"
+        );
+        assert!(!String::from_utf8_lossy(&out.stderr).is_empty());
+    }
+    // Not a store at all: a plain failure.
+    let junk = dir.join("junk.redb");
+    std::fs::write(&junk, b"no database").unwrap();
+    assert_eq!(stats(&junk).status.code(), Some(1));
+}

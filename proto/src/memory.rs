@@ -45,6 +45,12 @@ impl SceneFormat {
     pub fn parse(s: &str) -> Option<Self> {
         Self::ALL.into_iter().find(|f| f.as_str() == s)
     }
+
+    /// Every format's name, for messages: `ours/1 and reference/1`.
+    pub fn names() -> String {
+        let names: Vec<&str> = Self::ALL.iter().map(|f| f.as_str()).collect();
+        names.join(" and ")
+    }
 }
 
 impl std::fmt::Display for SceneFormat {
@@ -52,6 +58,48 @@ impl std::fmt::Display for SceneFormat {
         f.write_str(self.as_str())
     }
 }
+
+/// The first line of a memory file, an export or a run's `writeback.jsonl`: what the
+/// lines after it are (an import checks them against its store).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct MemoryFileHeader {
+    pub convoy_memory: MemoryFileInfo,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct MemoryFileInfo {
+    /// The schema of the store an export was made from; 0 in a write-back file.
+    #[serde(default)]
+    pub schema: u32,
+    /// The embedder of the lines' embeddings; empty when they carry none (a write-back
+    /// file: its lines are embedded on import).
+    #[serde(default)]
+    pub embedder: String,
+    #[serde(default)]
+    pub dim: u32,
+    /// The scene format of the texts (absent in an export from before the key: ours).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scene_format: Option<String>,
+}
+
+impl MemoryFileHeader {
+    /// The header of a run's write-back file in `format`: no embeddings, no schema.
+    pub fn writeback(format: SceneFormat) -> Self {
+        Self {
+            convoy_memory: MemoryFileInfo {
+                schema: 0,
+                embedder: String::new(),
+                dim: 0,
+                scene_format: Some(format.as_str().to_owned()),
+            },
+        }
+    }
+}
+
+/// The exit status of `convoy-memory` when the store it was given is of another version
+/// (a schema or a scene format this build does not read): `convoy run` moves its
+/// default store aside then and seeds a new one.
+pub const OTHER_VERSION_EXIT: u8 = 3;
 
 /// Where an experience came from.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]

@@ -228,9 +228,28 @@ fn few_shot_from_the_memory_survives_its_crash_and_is_written_back() -> anyhow::
     assert!(w["added"].as_u64() > Some(0) && w["error"].is_null(), "{w}");
     let kept = std::fs::read_to_string(out.join("writeback.jsonl"))?;
     assert_eq!(
-        Some(kept.lines().count() as u64),
+        kept.lines().next(),
+        Some(r#"{"convoy_memory":{"schema":0,"embedder":"","dim":0,"scene_format":"ours/1"}}"#),
+        "a header names the scene format"
+    );
+    assert_eq!(
+        Some(kept.lines().count() as u64 - 1),
         w["offered"].as_u64(),
         "every offered experience is kept in the results"
+    );
+    // The kept file goes back into a store of its format, embedded on import.
+    let restored = dir.join("restored.redb");
+    let kept_s = out.join("writeback.jsonl");
+    let (code, stdout, stderr) = memory_cli(&[
+        "import",
+        kept_s.to_str().context("path")?,
+        "--memory",
+        restored.to_str().context("path")?,
+    ])?;
+    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    assert!(
+        stdout.contains(&format!("{} embedded again, 0 bad lines", w["offered"])),
+        "{stdout}"
     );
 
     // The store holds the seeds and the write-back, and round-trips through JSONL.
@@ -273,5 +292,107 @@ fn few_shot_from_the_memory_survives_its_crash_and_is_written_back() -> anyhow::
         std::fs::read(&again)?,
         "export → import → export is the identity"
     );
+    Ok(())
+}
+
+#[test]
+fn a_run_seeds_its_default_store_and_keeps_one_of_another_format_aside() -> anyhow::Result<()> {
+    let dir = temp_dir("auto-seed");
+    // The run's cache is the test's own; the embedder is the setup's.
+    let cache = dir.join("cache");
+    std::fs::create_dir_all(&cache)?;
+    let embedder = convoy_node::paths::model_path("all-MiniLM-L6-v2");
+    let embedder_s = embedder.to_str().context("path")?;
+    // A store of the reference's scene text where ours belongs: a short reference run
+    // writes its decisions into it.
+    let misplaced = cache.join("memory.redb");
+    let (code, stdout, stderr) = run_to_end(
+        &[
+            "--llm",
+            "rules",
+            "--profile",
+            "reference",
+            "--max-steps",
+            "100",
+            "--memory",
+            misplaced.to_str().context("path")?,
+            "--memory-writeback",
+            "always",
+            "--embedder-dir",
+            embedder_s,
+        ],
+        &dir.join("reference"),
+    )?;
+    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    let stats = |store: &std::path::Path| -> anyhow::Result<serde_json::Value> {
+        let (code, stdout, stderr) = memory_cli(&[
+            "stats",
+            "--json",
+            "--memory",
+            store.to_str().context("path")?,
+        ])?;
+        anyhow::ensure!(code == 0, "{stderr}");
+        Ok(serde_json::from_str(&stdout)?)
+    };
+    assert_eq!(stats(&misplaced)?["format"], "reference");
+
+    // A three-shot run on the default store: it is moved aside, and seeded in our
+    // scene text before the episode starts.
+    let (_server, url) = fake_llm(&["--good"])?;
+    let on_default_store = |steps: &str, out: &std::path::Path| -> anyhow::Result<_> {
+        Ok(convoy()?
+            .env("CONVOY_CACHE", &cache)
+            .env_remove("CONVOY_MEMORY")
+            .args([
+                "run",
+                "--llm",
+                "openai",
+                "--llm-model",
+                "fake",
+                "--llm-url",
+                &url,
+            ])
+            .args(["--env-vehicles", "20", "--seed", "1", "--max-steps", steps])
+            .args(["--embedder-dir", embedder_s, "--quiet", "--out"])
+            .arg(out)
+            .output()?)
+    };
+    let out = dir.join("run");
+    let run = on_default_store("60", &out)?;
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(run.status.success(), "{stderr}");
+    let aside = cache.join("memory.redb.old-1");
+    assert!(
+        stderr.contains(&format!(
+            "could not be used (it holds experiences in the reference/1 scene text, not ours/1); it is kept as {}",
+            aside.display()
+        )) && stderr.contains("seeding it first with rules episodes of every task"),
+        "{stderr}"
+    );
+    // The seeding's progress is on stderr, beside the run's; stdout is the run's.
+    assert!(stderr.contains("seed escort s3: "), "{stderr}");
+    assert!(
+        !String::from_utf8_lossy(&run.stdout).contains("seed avoid"),
+        "{run:?}"
+    );
+    assert_eq!(stats(&aside)?["format"], "reference", "kept as it was");
+    let seeded = stats(&misplaced)?;
+    assert_eq!(seeded["format"], "ours", "{seeded}");
+    assert!(seeded["avoid"].as_u64() > Some(0), "{seeded}");
+    let s = summary(&out)?;
+    assert!(s["memory_hits"].as_u64() > Some(0), "{s}");
+    assert!(
+        decisions(&out).iter().any(|d| d["memory"]["hit"]["ids"]
+            .as_array()
+            .is_some_and(|a| !a.is_empty())),
+        "no decision had an example"
+    );
+
+    // Seeded now: the next run starts at once.
+    let again = on_default_store("20", &dir.join("again"))?;
+    let stderr = String::from_utf8_lossy(&again.stderr);
+    assert!(again.status.success(), "{stderr}");
+    assert!(!stderr.contains("seeding it first"), "{stderr}");
+    assert!(!cache.join("memory.redb.old-2").exists());
     Ok(())
 }

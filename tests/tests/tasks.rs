@@ -1,6 +1,7 @@
 //! Join, leave and escort over real processes, SUMO and Zenoh; assignments mid-run;
-//! `convoy eval` with an episode that crashes.
+//! `convoy eval` with an episode that crashes, and in shards merged into one table.
 
+use anyhow::Context;
 use convoy_e2e::*;
 use std::path::Path;
 use std::time::Duration;
@@ -243,6 +244,65 @@ fn an_eval_with_a_crashing_episode_finishes_and_counts_it() -> anyhow::Result<()
     let stderr = String::from_utf8_lossy(&refused.stderr);
     assert_eq!(refused.status.code(), Some(2), "{stderr}");
     assert!(stderr.contains("other settings"), "{stderr}");
+    let _ = std::fs::remove_dir_all(&out);
+    Ok(())
+}
+
+#[test]
+fn an_eval_run_in_shards_merges_into_one_table() -> anyhow::Result<()> {
+    let out = temp_dir("eval-shards");
+    let part = |i: u32| -> anyhow::Result<std::path::PathBuf> {
+        let dir = out.join(format!("part{i}"));
+        let o = convoy()?
+            .args(["eval", "--task", "leave", "--env-vehicles", "0"])
+            .args(["--seeds", "1-2", "--llm", "rules", "--quiet"])
+            .args(["--shard", &format!("{i}/2"), "--out"])
+            .arg(&dir)
+            .output()?;
+        anyhow::ensure!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        Ok(dir)
+    };
+    let (one, two) = (part(1)?, part(2)?);
+    let merge = |dirs: &[&std::path::Path], to: &str| -> anyhow::Result<std::process::Output> {
+        Ok(convoy()?
+            .args(["eval", "merge", "--out"])
+            .arg(out.join(to))
+            .args(dirs)
+            .output()?)
+    };
+    let merged = merge(&[&one, &two], "all")?;
+    let stdout = String::from_utf8_lossy(&merged.stdout);
+    assert!(
+        merged.status.success(),
+        "{}",
+        String::from_utf8_lossy(&merged.stderr)
+    );
+    assert!(stdout.contains("| leave | 0 | 2 | "), "{stdout}");
+    // The time is the parts', not the merge's own.
+    let wall = |dir: &std::path::Path| -> anyhow::Result<f64> {
+        let r: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("eval.json"))?)?;
+        r["wall_time_s"].as_f64().context("wall_time_s")
+    };
+    let sum = wall(&one)? + wall(&two)?;
+    assert!(sum > 1.0, "two episodes take time: {sum}");
+    let all = out.join("all");
+    assert!((wall(&all)? - sum).abs() < 0.2, "{} vs {sum}", wall(&all)?);
+    let md = std::fs::read_to_string(all.join("eval.md"))?;
+    assert!(
+        md.contains(&format!(
+            "Wall time {:.0} s: the 2 parts' wall times, summed.",
+            wall(&all)?
+        )),
+        "{md}"
+    );
+    // A part twice is an overlap, refused.
+    let twice = merge(&[&one, &one], "twice")?;
+    assert!(!twice.status.success());
+    assert!(
+        String::from_utf8_lossy(&twice.stderr).contains("shards overlap"),
+        "{twice:?}"
+    );
     let _ = std::fs::remove_dir_all(&out);
     Ok(())
 }

@@ -612,39 +612,13 @@ fn summary_verdict(s: &Summary) -> convoy_proto::Verdict {
 }
 
 /// When the host store is empty or missing, seeds it as `scripts/run-episode` does
-/// (`convoy memory seed --if-empty`), so that the volume starts from useful examples.
+/// (`convoy memory seed --if-empty`), so that the volume starts from useful examples; a
+/// store of another version is refused, naming `convoy memory seed`.
 fn seed_host_memory(opts: &EpisodeOptions) -> Result<()> {
-    let Some(plan) = &opts.memory else {
-        return Ok(());
-    };
-    if crate::memory::stored_experiences(&plan.store)?.is_some_and(|n| n > 0) {
-        return Ok(());
+    match &opts.memory {
+        Some(plan) => crate::memory::ensure_seeded(plan, false, "fleet", opts),
+        None => Ok(()),
     }
-    let profile = match plan.format {
-        convoy_proto::SceneFormat::Ours => "default",
-        convoy_proto::SceneFormat::Reference => "reference",
-    };
-    eprintln!(
-        "fleet: seeding the memory {} (convoy memory seed --if-empty --profile {profile})",
-        plan.store.display()
-    );
-    let exe = std::env::current_exe().context("cannot find the running executable")?;
-    let status = Command::new(exe)
-        .args([
-            "memory",
-            "seed",
-            "--if-empty",
-            "--profile",
-            profile,
-            "--memory",
-        ])
-        .arg(&plan.store)
-        .args(&plan.embedder_args)
-        .stdin(Stdio::null())
-        .status()
-        .context("cannot run convoy memory seed")?;
-    anyhow::ensure!(status.success(), "convoy memory seed failed ({status})");
-    Ok(())
 }
 
 /// What following a fleet found.

@@ -5,14 +5,13 @@
 //! system — a Slurm array, a Kubernetes indexed job, N hosts each with a fleet — runs
 //! one shard per task, each into its own folder.
 
-use super::{read_summary, result_of, Episode, EpisodeResult, EvalReport, Table};
+use super::{read_summary, result_of, Elapsed, Episode, EpisodeResult, EvalReport, Table};
 use crate::grid::ChannelVariant;
 use anyhow::{bail, Context, Result};
 use convoy_proto::TaskKind;
 
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
-use std::time::Instant;
 
 /// The I-th (1-based) of N parts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -114,7 +113,6 @@ fn episode_dirs(dir: &Path) -> Vec<(Episode, PathBuf)> {
 
 /// `convoy eval merge --out OUT DIR…`: one table of the parts' episodes.
 pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<EvalReport> {
-    let started = Instant::now();
     anyhow::ensure!(!dirs.is_empty(), "name the evaluations' folders to merge");
     let first = manifest(&dirs[0])?;
     for d in &dirs[1..] {
@@ -138,7 +136,9 @@ pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<EvalReport> {
         .unwrap_or_default();
     let mut results: Vec<EpisodeResult> = Vec::new();
     let mut seen = std::collections::BTreeSet::new();
+    let mut wall_s = 0.0;
     for d in dirs {
+        let before = results.len();
         for (e, dir) in episode_dirs(d) {
             let key = (
                 e.task.as_str(),
@@ -159,6 +159,10 @@ pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<EvalReport> {
             let failure = summary.is_none().then(|| "no summary".to_owned());
             results.push(result_of(&e, summary, failure, true));
         }
+        // The part's own wall time; its episodes' summed when it wrote no table (it was
+        // interrupted).
+        wall_s += part_wall_time(d)
+            .unwrap_or_else(|| results[before..].iter().map(|r| r.wall_time_s).sum::<f64>());
     }
     anyhow::ensure!(!results.is_empty(), "no episodes in {}", dirs[0].display());
     let mut tasks: Vec<TaskKind> = Vec::new();
@@ -195,7 +199,24 @@ pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<EvalReport> {
         run_args: &run_args,
     };
     let complete = results.iter().all(|r| r.outcome != "interrupted");
-    table.write(out, &results, complete, started, |m| eprintln!("{m}"))
+    table.write(
+        out,
+        &results,
+        complete,
+        Elapsed::Merged {
+            parts: dirs.len(),
+            sum_s: wall_s,
+        },
+        |m| eprintln!("{m}"),
+    )
+}
+
+/// The wall time in a part's `eval.json`, if it wrote one.
+fn part_wall_time(dir: &Path) -> Option<f64> {
+    let text = std::fs::read_to_string(dir.join("eval.json")).ok()?;
+    serde_json::from_str::<serde_json::Value>(&text).ok()?["wall_time_s"]
+        .as_f64()
+        .filter(|s| s.is_finite() && *s >= 0.0)
 }
 
 /// The loss rate a channel folder's name gives (`loss0.3-delay2` → 0.3).

@@ -153,7 +153,11 @@ pub struct EvalReport {
     pub seeds: Vec<u64>,
     pub rows: Vec<Row>,
     pub crashed: Vec<EpisodeResult>,
+    /// The evaluation's wall time; of a merged one, its parts' wall times summed.
     pub wall_time_s: f64,
+    /// The parts a merged evaluation was tabulated from (`convoy eval merge`); 0 for
+    /// one that ran its episodes itself.
+    pub merged_parts: usize,
     pub plots: Vec<PathBuf>,
 }
 
@@ -568,7 +572,13 @@ pub fn eval(o: &EvalOptions, shutdown: &Shutdown) -> Result<EvalReport> {
         run_args: &o.run_args,
     };
     let complete = results.len() == all.len();
-    let report = table.write(&o.out, &results, complete, started, |m| bar.say(m))?;
+    let report = table.write(
+        &o.out,
+        &results,
+        complete,
+        Elapsed::Ran(started.elapsed()),
+        |m| bar.say(m),
+    )?;
     Ok(report)
 }
 
@@ -583,6 +593,15 @@ pub struct Table<'a> {
     pub run_args: &'a [String],
 }
 
+/// The time an evaluation's table reports.
+#[derive(Debug, Clone, Copy)]
+pub enum Elapsed {
+    /// It ran its episodes for this long.
+    Ran(std::time::Duration),
+    /// Merged from this many parts, whose wall times sum to this many seconds.
+    Merged { parts: usize, sum_s: f64 },
+}
+
 impl Table<'_> {
     /// Writes `eval.json`, `eval.md` and the plots of `results` into `out`.
     pub fn write(
@@ -590,9 +609,13 @@ impl Table<'_> {
         out: &Path,
         results: &[EpisodeResult],
         complete: bool,
-        started: Instant,
+        elapsed: Elapsed,
         warn: impl Fn(&str),
     ) -> Result<EvalReport> {
+        let (wall_time_s, merged_parts) = match elapsed {
+            Elapsed::Ran(d) => (d.as_secs_f64(), 0),
+            Elapsed::Merged { parts, sum_s } => (sum_s, parts),
+        };
         let mut report = EvalReport {
             complete,
             backend: self.backend.to_owned(),
@@ -604,7 +627,8 @@ impl Table<'_> {
                 .filter(|r| r.outcome == "crashed")
                 .cloned()
                 .collect(),
-            wall_time_s: round(started.elapsed().as_secs_f64(), 1),
+            wall_time_s: round(wall_time_s, 1),
+            merged_parts,
             plots: Vec::new(),
         };
         let plot_dir = out.join("plots");
@@ -746,7 +770,7 @@ mod tests {
         assert_eq!(r.shield_vetoes, 12);
         assert_eq!(rows[1].collisions, 1);
         assert_eq!((rows[2].episodes, rows[2].mean_speed_mps), (0, None));
-        let md = markdown(&EvalReport {
+        let report = EvalReport {
             complete: true,
             backend: "rules".to_owned(),
             run_args: vec![
@@ -759,8 +783,20 @@ mod tests {
             rows,
             crashed: vec![result("join", 0, "crashed", None, None)],
             wall_time_s: 3.0,
+            merged_parts: 0,
             plots: Vec::new(),
+        };
+        let md = markdown(&report);
+        assert!(md.contains("\nWall time 3 s.\n"), "{md}");
+        let merged = markdown(&EvalReport {
+            wall_time_s: 2014.4,
+            merged_parts: 2,
+            ..report
         });
+        assert!(
+            merged.contains("\nWall time 2014 s: the 2 parts' wall times, summed.\n"),
+            "{merged}"
+        );
         assert!(md.contains("seeds 1-3"), "{md}");
         assert!(
             md.contains("Every episode: `convoy run --llm rules --graph-term shaped`."),

@@ -139,6 +139,13 @@ pub fn markdown(r: &EvalReport) -> String {
     if !r.complete {
         s.push_str("\n**Incomplete**: interrupted before every episode ran; run the same command again to finish.\n");
     }
-    s.push_str(&format!("\nWall time {:.0} s.\n", r.wall_time_s));
+    if r.merged_parts > 0 {
+        s.push_str(&format!(
+            "\nWall time {:.0} s: the {} parts' wall times, summed.\n",
+            r.wall_time_s, r.merged_parts
+        ));
+    } else {
+        s.push_str(&format!("\nWall time {:.0} s.\n", r.wall_time_s));
+    }
     s
 }
