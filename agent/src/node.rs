@@ -174,16 +174,25 @@ pub fn run(
         _ => fleet.cavs.clone(),
     };
     bus.watch_peers(&members)?;
-    if let Some(m) = &cfg.memory {
+    let memory = cfg.memory.as_ref().map(|m| {
         let client = MemoryClient::new(bus.session().clone(), cfg.run.clone(), m.timeout);
         backend.use_examples(Box::new(MemoryExamples::new(
-            client,
+            client.clone(),
             m.few_shot,
             cfg.params.switches.scene_format(),
         )));
-    }
+        client
+    });
     bus.declare_alive()?;
     info!(vehicle = %cfg.id, backend = backend.name(), "agent up");
+    // Ready (and so the first step) only once the memory answers, so that the first
+    // decision finds it: a fleet starts its memory service beside the agents, not
+    // before them as a local run does.
+    if let Some(client) = &memory {
+        if !wait_for_memory(client, &cfg.id, &shutdown) {
+            return Ok(Exit::Shutdown);
+        }
+    }
     let mut agent = Agent {
         brain: Brain::new(cfg.id.clone(), cfg.params.clone()),
         gate: Gate::new(),
@@ -205,6 +214,38 @@ pub fn run(
         return Ok(Exit::Shutdown);
     };
     agent.main_loop(first, backend, &shutdown)
+}
+
+/// The longest an agent waits for the run's memory before its first step (the bridge
+/// waits 60 s for the agents by default); then it decides without examples until the
+/// memory answers (each decision asks again, and counts a miss).
+const MEMORY_WAIT: Duration = Duration::from_secs(30);
+
+/// Waits up to [`MEMORY_WAIT`] for the memory service's liveliness token (declared once
+/// its queryables are: a vehicle may not ask for counts); false on shutdown.
+fn wait_for_memory(client: &MemoryClient, id: &VehicleId, shutdown: &Shutdown) -> bool {
+    let started = Instant::now();
+    let mut said = false;
+    loop {
+        if shutdown.is_triggered() {
+            return false;
+        }
+        if client.alive(Duration::from_millis(500)) {
+            if said {
+                info!(vehicle = %id, waited_s = started.elapsed().as_secs_f64(), "memory ready");
+            }
+            return true;
+        }
+        if started.elapsed() >= MEMORY_WAIT {
+            warn!(vehicle = %id, waited_s = MEMORY_WAIT.as_secs(), "the memory does not answer: deciding without examples until it does");
+            return true;
+        }
+        if !said {
+            info!(vehicle = %id, "waiting for the memory service");
+            said = true;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
 }
 
 struct Agent {

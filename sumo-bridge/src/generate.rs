@@ -54,6 +54,9 @@ pub trait Generate {
     fn write_sumo_files(&self, dir: &Path, seed: u64, netconvert: &Path) -> Result<SumoFiles>;
     /// The route file of `seed`: vehicle types, the CAVs, the environment vehicles.
     fn routes_xml(&self, seed: u64) -> Result<String>;
+    /// SUMO's configuration of `seed` over the files `net` and `routes` (names in the
+    /// same directory): step length, insertion, collisions, the seed.
+    fn config_xml(&self, seed: u64, net: &str, routes: &str) -> String;
 }
 
 impl Generate for Scenario {
@@ -182,14 +185,7 @@ impl Generate for Scenario {
         )?;
         let config = write(
             dir.join(format!("seed{seed}.sumocfg")),
-            &format!(
-                "<configuration>\n  <input>\n    <net-file value=\"{}\"/>\n    <route-files value=\"{}\"/>\n  </input>\n  <time>\n    <step-length value=\"{}\"/>\n  </time>\n  <processing>\n    <max-depart-delay value=\"{}\"/>\n    <eager-insert value=\"{}\"/>\n    <collision.action value=\"none\"/>\n    <time-to-teleport value=\"-1\"/>\n    <lanechange.duration value=\"1.5\"/>\n  </processing>\n  <random_number>\n    <seed value=\"{seed}\"/>\n  </random_number>\n  <report>\n    <no-warnings value=\"true\"/>\n    <no-step-log value=\"true\"/>\n    <duration-log.disable value=\"true\"/>\n  </report>\n</configuration>\n",
-                file_name(&net),
-                file_name(&routes),
-                self.run.dt,
-                self.traffic.max_depart_delay,
-                self.traffic.eager_insert
-            ),
+            &self.config_xml(seed, &file_name(&net), &file_name(&routes)),
         )?;
         Ok(SumoFiles {
             net,
@@ -199,6 +195,15 @@ impl Generate for Scenario {
     }
 
     /// The route file of `seed`: vehicle types, the CAVs, the environment vehicles.
+    fn config_xml(&self, seed: u64, net: &str, routes: &str) -> String {
+        format!(
+            "<configuration>\n  <input>\n    <net-file value=\"{net}\"/>\n    <route-files value=\"{routes}\"/>\n  </input>\n  <time>\n    <step-length value=\"{}\"/>\n  </time>\n  <processing>\n    <max-depart-delay value=\"{}\"/>\n    <eager-insert value=\"{}\"/>\n    <collision.action value=\"none\"/>\n    <time-to-teleport value=\"-1\"/>\n    <lanechange.duration value=\"1.5\"/>\n  </processing>\n  <random_number>\n    <seed value=\"{seed}\"/>\n  </random_number>\n  <report>\n    <no-warnings value=\"true\"/>\n    <no-step-log value=\"true\"/>\n    <duration-log.disable value=\"true\"/>\n  </report>\n</configuration>\n",
+            self.run.dt,
+            self.traffic.max_depart_delay,
+            self.traffic.eager_insert
+        )
+    }
+
     fn routes_xml(&self, seed: u64) -> Result<String> {
         let c = &self.convoy;
         let mut xml = String::from("<routes>\n");
@@ -296,6 +301,31 @@ mod tests {
         }
         s.traffic.env_vehicles = 1000;
         assert!(s.env_vehicles(1).is_err());
+    }
+
+    #[test]
+    fn the_reference_config_inserts_late_and_not_eagerly_and_ours_at_once_or_never() {
+        let theirs = Scenario::reference().config_xml(7, "road.net.xml", "seed7.rou.xml");
+        assert!(
+            theirs.contains("<max-depart-delay value=\"10\"/>"),
+            "{theirs}"
+        );
+        assert!(
+            theirs.contains("<eager-insert value=\"false\"/>"),
+            "{theirs}"
+        );
+        assert!(
+            theirs.contains("<step-length value=\"0.025\"/>"),
+            "{theirs}"
+        );
+        assert!(theirs.contains("<seed value=\"7\"/>"), "{theirs}");
+        assert!(
+            theirs.contains("<route-files value=\"seed7.rou.xml\"/>"),
+            "{theirs}"
+        );
+        let ours = Scenario::default().config_xml(7, "road.net.xml", "seed7.rou.xml");
+        assert!(ours.contains("<max-depart-delay value=\"0\"/>"), "{ours}");
+        assert!(ours.contains("<eager-insert value=\"true\"/>"), "{ours}");
     }
 
     #[test]

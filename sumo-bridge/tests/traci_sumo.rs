@@ -618,50 +618,58 @@ mod generated {
 
     /// A CAV moved by `moveToXY` at 25 m/s keeps a reported speed of 25 m/s across
     /// the 700 m edge boundary (with netconvert's junction lane it read 29.04 m/s on the
-    /// first step past it and took more than 10 steps to come back within 0.1).
+    /// first step past it and took more than 10 steps to come back within 0.1), under
+    /// either profile's speed mode (ours 0, the reference's 31: SUMO's own checks).
     #[test]
     fn a_cav_moved_across_the_edge_boundary_keeps_its_speed() {
-        let mut s = Scenario::default();
-        s.traffic.env_vehicles = 0;
-        let dir = fixture().dir.join("generated");
-        let files = s
-            .write_sumo_files(&dir, 1, &sumo_home().join("bin/netconvert"))
-            .unwrap();
-        let mut args = fixture().args(1);
-        args[1] = files.config.display().to_string();
-        let (_sumo, mut client) = start_with("generated", &args);
-        let id = s.convoy.slots()[0].id.as_str().to_owned();
-        step_until_present(&mut client, &id);
-        client.set_speed_mode(&id, 0).unwrap();
-        client.set_lane_change_mode(&id, 0).unwrap();
-        let (mut x, y) = position(&mut client, &id);
-        let boundary = s.road.first_edge;
-        let (speed, dx) = (25.0, 25.0 * STEP);
-        let mut worst = (0.0f64, 0.0);
-        let mut step = 0;
-        while x < boundary + 60.0 {
-            // One jump to 60 m before the boundary, then 25 m/s; the speed is checked
-            // from 40 m before it, after the jump's reported speed has passed.
-            x = if x < boundary - 60.0 {
-                boundary - 60.0
-            } else {
-                x + dx
-            };
-            client.move_to_xy(&MoveToXY::new(&id, x, y, 90.0)).unwrap();
-            client.simulation_step().unwrap();
-            step += 1;
-            let v = client.vehicle_speed(&id).unwrap();
-            if x > boundary - 40.0 && (v - speed).abs() > worst.0.abs() {
-                worst = (v - speed, x);
+        for (name, mut s) in [
+            ("generated", Scenario::default()),
+            ("generated-reference", Scenario::reference()),
+        ] {
+            s.traffic.env_vehicles = 0;
+            let dir = fixture().dir.join(name);
+            let files = s
+                .write_sumo_files(&dir, 1, &sumo_home().join("bin/netconvert"))
+                .unwrap();
+            let mut args = fixture().args(1);
+            args[1] = files.config.display().to_string();
+            let (_sumo, mut client) = start_with(name, &args);
+            let id = s.convoy.slots()[0].id.as_str().to_owned();
+            step_until_present(&mut client, &id);
+            client
+                .set_speed_mode(&id, i32::from(s.convoy.speed_mode))
+                .unwrap();
+            client.set_lane_change_mode(&id, 0).unwrap();
+            let (mut x, y) = position(&mut client, &id);
+            let boundary = s.road.first_edge;
+            let (speed, dx) = (25.0, 25.0 * STEP);
+            let mut worst = (0.0f64, 0.0);
+            let mut step = 0;
+            while x < boundary + 60.0 {
+                // One jump to 60 m before the boundary, then 25 m/s; the speed is
+                // checked from 40 m before it, after the jump's reported speed has
+                // passed.
+                x = if x < boundary - 60.0 {
+                    boundary - 60.0
+                } else {
+                    x + dx
+                };
+                client.move_to_xy(&MoveToXY::new(&id, x, y, 90.0)).unwrap();
+                client.simulation_step().unwrap();
+                step += 1;
+                let v = client.vehicle_speed(&id).unwrap();
+                if x > boundary - 40.0 && (v - speed).abs() > worst.0.abs() {
+                    worst = (v - speed, x);
+                }
             }
+            assert!(step > 150, "{name}: {step} steps");
+            assert!(
+                worst.0.abs() < 0.1,
+                "{name}: reported speed {:+.3} m/s off at x = {:.3} m",
+                worst.0,
+                worst.1
+            );
         }
-        assert!(step > 150, "{step} steps");
-        assert!(
-            worst.0.abs() < 0.1,
-            "reported speed {:+.3} m/s off at x = {:.3} m",
-            worst.0,
-            worst.1
-        );
     }
 
     /// `convoy.speed_mode`: under the reference's 31 SUMO reports a CAV placed 2 m/s
