@@ -194,7 +194,9 @@ impl Generate for Scenario {
         })
     }
 
-    /// The route file of `seed`: vehicle types, the CAVs, the environment vehicles.
+    /// SUMO's configuration: the scenario's step length and insertion (the reference's
+    /// 10 s depart delay without eager insertion, ours 0 with it), no collision action
+    /// or teleport (the referee judges), continuous lane changes.
     fn config_xml(&self, seed: u64, net: &str, routes: &str) -> String {
         format!(
             "<configuration>\n  <input>\n    <net-file value=\"{net}\"/>\n    <route-files value=\"{routes}\"/>\n  </input>\n  <time>\n    <step-length value=\"{}\"/>\n  </time>\n  <processing>\n    <max-depart-delay value=\"{}\"/>\n    <eager-insert value=\"{}\"/>\n    <collision.action value=\"none\"/>\n    <time-to-teleport value=\"-1\"/>\n    <lanechange.duration value=\"1.5\"/>\n  </processing>\n  <random_number>\n    <seed value=\"{seed}\"/>\n  </random_number>\n  <report>\n    <no-warnings value=\"true\"/>\n    <no-step-log value=\"true\"/>\n    <duration-log.disable value=\"true\"/>\n  </report>\n</configuration>\n",
@@ -204,6 +206,7 @@ impl Generate for Scenario {
         )
     }
 
+    /// The route file of `seed`: vehicle types, the CAVs, the environment vehicles.
     fn routes_xml(&self, seed: u64) -> Result<String> {
         let c = &self.convoy;
         let mut xml = String::from("<routes>\n");
