@@ -14,6 +14,7 @@
 //! - [`referee`]: the box collision test.
 //! - [`tasks`]: the episode's assignments by step, and the tasks' success criteria.
 //! - [`bus`]: the bridge's Zenoh adapter.
+//! - [`liveness`]: which agents the step waits for.
 //! - [`lockstep`]: the step loop.
 //! - [`rng`]: a small seeded generator.
 
@@ -21,6 +22,7 @@ pub mod bus;
 pub mod channel;
 pub mod claims;
 pub mod generate;
+pub mod liveness;
 pub mod locate;
 pub mod lockstep;
 pub mod referee;

@@ -7,6 +7,7 @@
 use crate::bus::{BridgeBus, Event};
 use crate::channel::RadioChannel;
 use crate::generate::Generate;
+use crate::liveness::{Change, Liveness};
 use crate::locate::SumoBinaries;
 use crate::referee;
 use crate::tasks::{task_of, Answer, Assigned, TaskPlan};
@@ -84,7 +85,7 @@ pub struct Bridge {
     cfg: BridgeConfig,
     bus: BridgeBus,
     shutdown: Shutdown,
-    live: BTreeSet<VehicleId>,
+    live: Liveness,
     ready: BTreeMap<VehicleId, Ready>,
     /// Commands refused, by reason (cumulative, in every report).
     refused: BTreeMap<&'static str, u64>,
@@ -118,7 +119,7 @@ pub fn run(cfg: BridgeConfig, shutdown: Shutdown) -> Result<Vec<Verdict>, Bridge
         cfg,
         bus,
         shutdown,
-        live: BTreeSet::new(),
+        live: Liveness::default(),
         ready: BTreeMap::new(),
         refused: BTreeMap::new(),
     };
@@ -249,19 +250,16 @@ impl Bridge {
         }
     }
 
-    /// Handles events that are not commands; returns the command if it is one.
-    fn handle(&mut self, event: Event) -> Result<Option<Box<Command>>, BridgeError> {
+    /// Handles events that are not commands, at `step`; returns the command if it is one.
+    fn handle(&mut self, event: Event, step: u64) -> Result<Option<Box<Command>>, BridgeError> {
         match event {
             Event::Command(c) => return Ok(Some(c)),
             Event::Ready(r) => {
                 self.ready.insert(r.id.clone(), r);
             }
-            Event::Alive(id, true) => {
-                self.live.insert(id);
-            }
-            Event::Alive(id, false) => {
-                if self.live.remove(&id) {
-                    warn!(vehicle = %id, "agent gone: no longer waited for");
+            Event::Alive(id, present) => {
+                if self.live.token(&id, present, step) == Change::Gone {
+                    warn!(step, vehicle = %id, "agent gone: no longer waited for");
                 }
             }
             Event::Control(Control::Shutdown) => {
@@ -304,7 +302,7 @@ impl Bridge {
             }
             let tick = (Instant::now() + Duration::from_millis(50)).min(deadline);
             while let Some(event) = self.bus.inbox.recv_deadline(tick) {
-                if let Some(c) = self.handle(event)? {
+                if let Some(c) = self.handle(event, 0)? {
                     warn!(vehicle = %c.id, "command before the first step, dropped");
                 }
             }
@@ -327,7 +325,7 @@ impl Bridge {
             .collect();
         let mut missing = Vec::new();
         for id in cavs {
-            if !self.live.contains(id) {
+            if !self.live.has_token(id) {
                 missing.push(format!("{id} has no liveliness token"));
                 continue;
             }
@@ -457,6 +455,7 @@ impl Bridge {
             let results = client.step_with(&[])?;
             self.absorb(client, &mut world, results)?;
         }
+        self.live.new_episode();
         let mut channel = RadioChannel::with_faults(
             sc.radio_range(),
             sc.run.beacon_every,
@@ -487,7 +486,7 @@ impl Bridge {
             let on_road: Vec<VehicleState> = world.cavs.values().cloned().collect();
             let live_positions: Vec<(VehicleId, f64)> = on_road
                 .iter()
-                .filter(|v| self.live.contains(&v.id))
+                .filter(|v| self.live.waited_for(&v.id, step))
                 .map(|v| (v.id.clone(), v.x))
                 .collect();
             // Each convoy's lead (a cut of `lead` isolates those of its first step).
@@ -517,14 +516,15 @@ impl Bridge {
                 info!(step, vehicle = %id, task = a.task.as_str(), "task assigned");
                 assigned.insert(id, a);
             }
-            // Only the CAVs that got perception(k) can answer it: an agent that comes
-            // (back) during the wait is waited for from the next step on.
+            // Every CAV on the road gets its perception, so that an agent whose token
+            // went can answer and be waited for again (`liveness`); those waited for
+            // are the ones waited for now: an agent whose token comes during the wait
+            // is waited for from the next step on.
             let mut asked: BTreeSet<VehicleId> = BTreeSet::new();
             for ego in &on_road {
-                if !self.live.contains(&ego.id) {
-                    continue;
+                if self.live.waited_for(&ego.id, step) {
+                    asked.insert(ego.id.clone());
                 }
-                asked.insert(ego.id.clone());
                 let perception = Perception {
                     episode,
                     step,
@@ -567,15 +567,22 @@ impl Bridge {
                 }
                 let waiting = asked
                     .iter()
-                    .any(|id| self.live.contains(id) && !pending.contains_key(id));
+                    .any(|id| self.live.waited_for(id, step) && !pending.contains_key(id));
                 if !waiting {
                     break;
                 }
                 let Some(event) = self.bus.inbox.recv_deadline(deadline) else {
                     break;
                 };
-                if let Some(c) = self.handle(event)? {
-                    if c.episode != episode || c.step != step {
+                if let Some(c) = self.handle(event, step)? {
+                    if c.episode != episode || c.step > step {
+                        continue;
+                    }
+                    // An answer, late or not, says its agent lives (`liveness`).
+                    if self.live.answered(&c.id, c.step, step) == Change::Back {
+                        warn!(step, vehicle = %c.id, "agent back without its liveliness token: waited for again");
+                    }
+                    if c.step != step {
                         continue;
                     }
                     let Some(ego) = world.cavs.get(&c.id) else {
