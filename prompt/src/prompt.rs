@@ -44,10 +44,12 @@ impl Mission {
 }
 
 /// A past success, as the memory returns it.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Example {
     /// The experience's id in its memory pool.
     pub id: u64,
+    /// Cosine similarity of its description to the present scene's (logged, not shown).
+    pub similarity: f32,
     /// The human message of that decision.
     pub human: String,
     /// The model's response to it.
@@ -255,6 +257,7 @@ Answer with your reasoning in one or two short sentences, then a last line `####
     fn examples_come_before_the_question_as_turns() {
         let ex = [Example {
             id: 7,
+            similarity: 0.9,
             human: "old scene".into(),
             response: "It was free.\n#### 3".into(),
         }];

@@ -319,6 +319,7 @@ mod tests {
         );
         let ex = [Example {
             id: 1,
+            similarity: 0.9,
             human: "old".into(),
             response: "#### 1".into(),
         }];

@@ -251,14 +251,19 @@ impl MemoryCounts {
 pub type MemoryReply<T> = Result<T, String>;
 
 /// How one decision used the memory.
-#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum MemoryLookup {
     /// Zero-shot by configuration (`--few-shot 0`), or not a model decision.
     #[default]
     NotAsked,
-    /// The memory answered with these experiences (possibly none, from an empty pool).
-    Hit { ids: Vec<u64> },
+    /// The memory answered with these experiences (possibly none, from an empty pool),
+    /// shown in this order, and each one's cosine similarity to the scene.
+    Hit {
+        ids: Vec<u64>,
+        #[serde(default)]
+        similarity: Vec<f32>,
+    },
     /// The memory was down, slow or failed: the decision went zero-shot.
     Miss { reason: String },
 }

@@ -245,7 +245,10 @@ mod tests {
             llm_calls: 2,
             scores: vec![-1.0, -0.5],
             scene: Some(scene),
-            memory: crate::MemoryLookup::Hit { ids: vec![3, 1] },
+            memory: crate::MemoryLookup::Hit {
+                ids: vec![3, 1],
+                similarity: vec![0.97, 0.95],
+            },
             shield: Some(ShieldVeto {
                 asked: Action::Left,
                 reason: "lane 2: env3 2.0 m behind".into(),

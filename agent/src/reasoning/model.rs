@@ -228,6 +228,7 @@ impl<M: ChatModel> Backend for ModelBackend<M> {
             Some(Ok(examples)) => {
                 trace.memory = MemoryLookup::Hit {
                     ids: examples.iter().map(|e| e.id).collect(),
+                    similarity: examples.iter().map(|e| e.similarity).collect(),
                 };
                 examples
             }
