@@ -34,6 +34,7 @@ pub struct BridgeBus {
     report: Publisher<'static>,
     pub inbox: Inbox<Event>,
     pub malformed: Malformed,
+    claims: Arc<Mutex<ClaimBook>>,
     // Held for their lifetime: dropping them undeclares them.
     _token: zenoh::liveliness::LivelinessToken,
     _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
@@ -212,7 +213,7 @@ impl BridgeBus {
             })
             .wait()
             .map_err(zerr)?;
-        let (claim_key, book, bad) = (keys::claim(run), claims, malformed.clone());
+        let (claim_key, book, bad) = (keys::claim(run), claims.clone(), malformed.clone());
         let claim = session
             .declare_queryable(claim_key.clone())
             .callback(move |q| {
@@ -267,6 +268,7 @@ impl BridgeBus {
             report,
             inbox,
             malformed,
+            claims,
             _token: token,
             _subscribers: subscribers,
             _queryables: vec![fleet, claim],
@@ -285,6 +287,15 @@ impl BridgeBus {
 
     pub fn send_report(&self, r: &StepReport) -> Result<(), BusError> {
         bus::put(&self.report, encode(r))
+    }
+
+    /// `id`'s agent answered (its command reached the bridge): it holds its claim even
+    /// without its token ([`ClaimBook::answered`]).
+    pub fn answered(&self, id: &VehicleId) {
+        self.claims
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .answered(id, Instant::now());
     }
 
     /// Whether `id`'s agent has subscribed to its perception, and the coordinator (when

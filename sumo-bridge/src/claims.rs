@@ -5,6 +5,10 @@
 //!
 //! An id is held while its agent's liveliness token exists, or, between the grant and
 //! the token, for [`ClaimBook::GRACE`]; a grant whose token never came is free again.
+//! After its token went, while its agent still answers (its commands reach the bridge,
+//! [`ClaimBook::answered`]) for [`ClaimBook::ANSWER_HOLD`] after each answer: a router
+//! that loses tokens must not hand a living agent's id to a spare replica (see
+//! `liveness`).
 //! A claimant that held an id before gets it back once its predecessor's token is gone
 //! (a container restarted in place asks with the same name), and is told to wait while
 //! that token still exists. Time is passed in.
@@ -19,6 +23,10 @@ struct Holder {
     claimant: Option<String>,
     granted: Instant,
     alive: bool,
+    /// Its token went (the grant's grace is over).
+    token_gone: bool,
+    /// Its last answer since its token last went.
+    answered: Option<Instant>,
 }
 
 /// The claims of one run.
@@ -34,6 +42,9 @@ impl ClaimBook {
     /// How long a grant holds its id before the agent's token appears.
     pub const GRACE: Duration = Duration::from_secs(15);
 
+    /// How long an answer holds an id whose token went.
+    pub const ANSWER_HOLD: Duration = Duration::from_secs(5);
+
     pub fn new(cavs: Vec<VehicleId>) -> Self {
         Self {
             cavs,
@@ -43,9 +54,12 @@ impl ClaimBook {
     }
 
     fn is_held(&self, id: &VehicleId, now: Instant) -> bool {
-        self.held
-            .get(id)
-            .is_some_and(|h| h.alive || now.duration_since(h.granted) < Self::GRACE)
+        self.held.get(id).is_some_and(|h| {
+            h.alive
+                || h.answered
+                    .is_some_and(|a| now.duration_since(a) < Self::ANSWER_HOLD)
+                || (!h.token_gone && now.duration_since(h.granted) < Self::GRACE)
+        })
     }
 
     /// Answers `claimant`'s claim at `now`.
@@ -80,6 +94,8 @@ impl ClaimBook {
                 claimant: Some(claimant.to_owned()),
                 granted: now,
                 alive: false,
+                token_gone: false,
+                answered: None,
             },
         );
         self.last.insert(claimant.to_owned(), id.clone());
@@ -96,10 +112,32 @@ impl ClaimBook {
                     claimant: None,
                     granted: now,
                     alive: true,
+                    token_gone: false,
+                    answered: None,
                 });
-        } else {
-            self.held.remove(id);
+        } else if let Some(h) = self.held.get_mut(id) {
+            // Its answers before do not hold it (the agent that sent them may be dead).
+            h.alive = false;
+            h.token_gone = true;
+            h.answered = None;
         }
+    }
+
+    /// `id`'s agent answered at `now` (a command on its key reached the bridge).
+    pub fn answered(&mut self, id: &VehicleId, now: Instant) {
+        if !self.cavs.contains(id) {
+            return;
+        }
+        self.held
+            .entry(id.clone())
+            .and_modify(|h| h.answered = Some(now))
+            .or_insert(Holder {
+                claimant: None,
+                granted: now,
+                alive: false,
+                token_gone: true,
+                answered: Some(now),
+            });
     }
 
     /// The ids held by a claimant, in CAV order.
@@ -183,6 +221,34 @@ mod tests {
                 .collect::<Vec<_>>(),
             ["a", "b", "c"]
         );
+    }
+
+    #[test]
+    fn a_holder_whose_token_went_keeps_its_id_while_it_answers() {
+        let (mut b, t) = book();
+        b.claim("a", t);
+        b.alive(&VehicleId::cav(1), true, t);
+        // The router loses a's token; a answers on.
+        b.alive(&VehicleId::cav(1), false, t);
+        b.answered(&VehicleId::cav(1), t);
+        let soon = t + ClaimBook::ANSWER_HOLD / 2;
+        b.answered(&VehicleId::cav(1), soon);
+        let later = soon + ClaimBook::ANSWER_HOLD / 2;
+        assert_eq!(b.claim("z", later), ClaimReply::Granted(VehicleId::cav(2)));
+        assert_eq!(b.held(later)[0].claimant, "a");
+        // It stops answering: its id is free once the hold is over.
+        let gone = soon + ClaimBook::ANSWER_HOLD;
+        assert_eq!(b.claim("y", gone), ClaimReply::Granted(VehicleId::cav(1)));
+        // Answers before a token went do not hold the id after it.
+        b.alive(&VehicleId::cav(1), true, gone);
+        b.answered(&VehicleId::cav(1), gone);
+        b.alive(&VehicleId::cav(1), false, gone);
+        assert_eq!(b.claim("x", gone), ClaimReply::Granted(VehicleId::cav(1)));
+        // An id nobody claimed, answered on without a token (an agent started with
+        // --id), is held as well; an unknown id is ignored.
+        b.answered(&VehicleId::cav(3), gone);
+        b.answered(&VehicleId::cav(9), gone);
+        assert!(matches!(b.claim("w", gone), ClaimReply::NoneLeft { .. }));
     }
 
     #[test]

@@ -10,6 +10,12 @@
 //! it (the agent that sent them may be dead); an answer after it re-admits the agent.
 //! Every CAV on the road is sent its perception, waited for or not, so that an agent
 //! without a token can answer and be waited for again.
+//!
+//! A token that goes ends a *generation* of its vehicle's agent: a step waits only for
+//! the generations it sent its perception to. An agent killed during a step's wait and
+//! started again before the step ends has a token again, but the new process never got
+//! that step's perception (it subscribed after it was sent): waiting for it would hold
+//! the step to its deadline (2 minutes on a decision step).
 
 use convoy_proto::VehicleId;
 use std::collections::{BTreeMap, BTreeSet};
@@ -19,6 +25,8 @@ pub struct Liveness {
     tokens: BTreeSet<VehicleId>,
     /// The latest step each agent answered since its token last went.
     answered: BTreeMap<VehicleId, u64>,
+    /// How many times each agent's token went.
+    generation: BTreeMap<VehicleId, u64>,
 }
 
 /// What a change did, for the log.
@@ -43,6 +51,7 @@ impl Liveness {
         } else {
             self.tokens.remove(id);
             self.answered.remove(id);
+            *self.generation.entry(id.clone()).or_default() += 1;
         }
         match (before, self.waited_for(id, step)) {
             (true, false) => Change::Gone,
@@ -65,6 +74,11 @@ impl Liveness {
     /// Steps count from 0 again: the answers of the episode before are forgotten.
     pub fn new_episode(&mut self) {
         self.answered.clear();
+    }
+
+    /// The agent's generation: a step waits for the ones it sent perceptions to.
+    pub fn generation(&self, id: &VehicleId) -> u64 {
+        self.generation.get(id).copied().unwrap_or(0)
     }
 
     pub fn has_token(&self, id: &VehicleId) -> bool {
@@ -101,6 +115,28 @@ mod tests {
         assert_eq!(l.token(&veh(1), false, 2), Change::Gone);
         assert!(!l.waited_for(&veh(1), 2) && !l.has_token(&veh(1)));
         assert!(!l.waited_for(&veh(2), 2));
+    }
+
+    #[test]
+    fn an_agent_killed_and_started_again_is_another_generation() {
+        let mut l = Liveness::default();
+        l.token(&veh(3), true, 0);
+        let asked = l.generation(&veh(3));
+        // Killed during step 410's wait, started again before it ends.
+        l.token(&veh(3), false, 410);
+        l.token(&veh(3), true, 410);
+        assert!(l.waited_for(&veh(3), 410));
+        assert_ne!(
+            l.generation(&veh(3)),
+            asked,
+            "the new process never got perception(410)"
+        );
+        // Answers do not make a generation: the agent that lost its token lives on.
+        let now = l.generation(&veh(3));
+        l.token(&veh(3), false, 411);
+        l.answered(&veh(3), 411, 411);
+        assert_eq!(l.generation(&veh(3)), now + 1);
+        assert_eq!(l.generation(&veh(4)), 0);
     }
 
     #[test]

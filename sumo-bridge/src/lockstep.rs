@@ -518,12 +518,13 @@ impl Bridge {
             }
             // Every CAV on the road gets its perception, so that an agent whose token
             // went can answer and be waited for again (`liveness`); those waited for
-            // are the ones waited for now: an agent whose token comes during the wait
-            // is waited for from the next step on.
-            let mut asked: BTreeSet<VehicleId> = BTreeSet::new();
+            // are the ones waited for now, each in its present generation: an agent
+            // whose token comes during the wait (one started again) is waited for
+            // from the next step on.
+            let mut asked: BTreeMap<VehicleId, u64> = BTreeMap::new();
             for ego in &on_road {
                 if self.live.waited_for(&ego.id, step) {
-                    asked.insert(ego.id.clone());
+                    asked.insert(ego.id.clone(), self.live.generation(&ego.id));
                 }
                 let perception = Perception {
                     episode,
@@ -565,9 +566,11 @@ impl Bridge {
                 if self.shutdown.is_triggered() {
                     return Err(BridgeError::Interrupted);
                 }
-                let waiting = asked
-                    .iter()
-                    .any(|id| self.live.waited_for(id, step) && !pending.contains_key(id));
+                let waiting = asked.iter().any(|(id, g)| {
+                    self.live.generation(id) == *g
+                        && self.live.waited_for(id, step)
+                        && !pending.contains_key(id)
+                });
                 if !waiting {
                     break;
                 }
@@ -578,7 +581,9 @@ impl Bridge {
                     if c.episode != episode || c.step > step {
                         continue;
                     }
-                    // An answer, late or not, says its agent lives (`liveness`).
+                    // An answer, late or not, says its agent lives (`liveness`), and
+                    // holds its claim.
+                    self.bus.answered(&c.id);
                     if self.live.answered(&c.id, c.step, step) == Change::Back {
                         warn!(step, vehicle = %c.id, "agent back without its liveliness token: waited for again");
                     }
