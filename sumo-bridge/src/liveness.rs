@@ -7,7 +7,9 @@
 //! agent's at once, and none comes back until the agents reconnect. So an answer counts
 //! as well: an agent that answered one of the last [`Liveness::ANSWERED_WITHIN`] steps
 //! is waited for with or without its token. A token that goes forgets the answers before
-//! it (the agent that sent them may be dead); an answer after it re-admits the agent.
+//! it (the agent that sent them may be dead); an answer after it, to a step no earlier
+//! than the one the token went at, re-admits the agent (a dead agent's last command,
+//! late, answers an earlier step).
 //! Every CAV on the road is sent its perception, waited for or not, so that an agent
 //! without a token can answer and be waited for again.
 //!
@@ -27,6 +29,8 @@ pub struct Liveness {
     answered: BTreeMap<VehicleId, u64>,
     /// How many times each agent's token went.
     generation: BTreeMap<VehicleId, u64>,
+    /// The step each agent's token last went at (this episode).
+    gone_at: BTreeMap<VehicleId, u64>,
 }
 
 /// What a change did, for the log.
@@ -52,6 +56,7 @@ impl Liveness {
             self.tokens.remove(id);
             self.answered.remove(id);
             *self.generation.entry(id.clone()).or_default() += 1;
+            self.gone_at.insert(id.clone(), step);
         }
         match (before, self.waited_for(id, step)) {
             (true, false) => Change::Gone,
@@ -62,6 +67,9 @@ impl Liveness {
     /// The agent answered `answered` (its command for that step came) while the bridge
     /// is at `step`.
     pub fn answered(&mut self, id: &VehicleId, answered: u64, step: u64) -> Change {
+        if self.gone_at.get(id).is_some_and(|&g| answered < g) {
+            return Change::None;
+        }
         let before = self.waited_for(id, step);
         let latest = self.answered.entry(id.clone()).or_insert(answered);
         *latest = (*latest).max(answered);
@@ -74,6 +82,7 @@ impl Liveness {
     /// Steps count from 0 again: the answers of the episode before are forgotten.
     pub fn new_episode(&mut self) {
         self.answered.clear();
+        self.gone_at.clear();
     }
 
     /// The agent's generation: a step waits for the ones it sent perceptions to.
@@ -166,6 +175,11 @@ mod tests {
         // An old answer landing late does not move the latest back.
         l.answered(&veh(1), 650, 702);
         assert!(!l.waited_for(&veh(1), 702));
+        // A dead agent's last command, late, answers a step before its token went.
+        l.token(&veh(2), false, 703);
+        assert_eq!(l.answered(&veh(2), 702, 703), Change::None);
+        assert!(!l.waited_for(&veh(2), 703));
+        assert_eq!(l.answered(&veh(2), 703, 704), Change::Back);
         // Its token comes back: waited for whatever it answered.
         l.token(&veh(1), true, 703);
         assert!(l.waited_for(&veh(1), 10_000));
