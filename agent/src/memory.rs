@@ -69,7 +69,13 @@ impl ExampleSource for MemoryExamples {
             .take(wanted as usize)
             .map(|e| Example {
                 id: e.id,
-                similarity: e.score,
+                // A cosine, from another process: kept finite and within [-1, 1], so
+                // that the decision log (JSON has no NaN) stays readable.
+                similarity: if e.score.is_finite() {
+                    e.score.clamp(-1.0, 1.0)
+                } else {
+                    -1.0
+                },
                 human: e.human,
                 response: e.response,
             })
