@@ -582,8 +582,11 @@ impl Bridge {
                         continue;
                     }
                     // An answer, late or not, says its agent lives (`liveness`), and
-                    // holds its claim.
-                    self.bus.answered(&c.id);
+                    // holds its claim once its token went (the token holds it before:
+                    // no lock of the claims on the step's path while tokens are there).
+                    if !self.live.has_token(&c.id) {
+                        self.bus.answered(&c.id);
+                    }
                     if self.live.answered(&c.id, c.step, step) == Change::Back {
                         warn!(step, vehicle = %c.id, "agent back without its liveliness token: waited for again");
                     }
