@@ -934,6 +934,8 @@ fn write_back(
         candidates,
         plan.writeback,
         plan.every,
+        // Our scene text's store keeps every manoeuvre; the reference's every fifth only.
+        plan.format == convoy_proto::SceneFormat::Ours,
         verdict,
         run,
         episode,

@@ -204,6 +204,21 @@ impl Candidate {
     }
 }
 
+impl Candidate {
+    /// A lane change in any task; in join, leave and escort any action but IDLE (the
+    /// joiner's speeding up, the leaver's moving away).
+    pub fn is_manoeuvre(&self) -> bool {
+        match self.action {
+            convoy_proto::Action::Left | convoy_proto::Action::Right => true,
+            convoy_proto::Action::Idle => false,
+            convoy_proto::Action::Accelerate | convoy_proto::Action::Decelerate => matches!(
+                self.task,
+                TaskKind::Join | TaskKind::Leave | TaskKind::Escort
+            ),
+        }
+    }
+}
+
 /// The outcome of a verdict, as experiences record it.
 pub fn outcome(v: &Verdict) -> Outcome {
     match v {
@@ -215,11 +230,14 @@ pub fn outcome(v: &Verdict) -> Outcome {
 }
 
 /// The experiences `policy` adds from an episode's candidates: none unless the verdict
-/// qualifies; then every `every`-th, in (step, vehicle) order.
+/// qualifies; then every `every`-th, in (step, vehicle) order, and with `manoeuvres`
+/// every manoeuvre besides ([`Candidate::is_manoeuvre`]: the decisions a task turns on
+/// are a few among hundreds, and every fifth would miss most of them).
 pub fn select(
     mut candidates: Vec<Candidate>,
     policy: Writeback,
     every: u32,
+    manoeuvres: bool,
     verdict: &Verdict,
     run: &str,
     episode: u32,
@@ -237,7 +255,10 @@ pub fn select(
     candidates
         .into_iter()
         .enumerate()
-        .filter(|(i, _)| (*i as u64 + 1).is_multiple_of(u64::from(every.max(1))))
+        .filter(|(i, c)| {
+            (*i as u64 + 1).is_multiple_of(u64::from(every.max(1)))
+                || (manoeuvres && c.is_manoeuvre())
+        })
         .map(|(_, c)| NewExperience {
             task: c.task,
             description: c.description,
@@ -552,12 +573,22 @@ mod tests {
             step: 5,
             vehicles: vec![VehicleId::cav(1)],
         };
-        assert!(select(all.clone(), Writeback::Never, 5, &Verdict::Success, "r", 0).is_empty());
-        assert!(select(all.clone(), Writeback::Success, 5, &collision, "r", 0).is_empty());
+        assert!(select(
+            all.clone(),
+            Writeback::Never,
+            5,
+            true,
+            &Verdict::Success,
+            "r",
+            0
+        )
+        .is_empty());
+        assert!(select(all.clone(), Writeback::Success, 5, true, &collision, "r", 0).is_empty());
         let picked = select(
             all.clone(),
             Writeback::Success,
             5,
+            true,
             &Verdict::Success,
             "r",
             3,
@@ -571,7 +602,37 @@ mod tests {
         assert!(picked
             .iter()
             .all(|e| e.outcome == Outcome::Success && e.provenance.episode == 3));
-        let kept = select(all.clone(), Writeback::Always, 1, &collision, "r", 0);
+        // A lane change between the fifths is kept too, an avoider's speed change is
+        // not; without `manoeuvres` neither.
+        let mut changes = all.clone();
+        changes[0].action = Action::Left; // (50, veh2)
+        changes[1].action = Action::Accelerate; // (50, veh1), avoid
+        let mut joining = candidate(30, 2);
+        joining.task = TaskKind::Join;
+        joining.action = Action::Accelerate;
+        changes.push(joining);
+        let at = |manoeuvres: bool| -> Vec<(u64, u32)> {
+            select(
+                changes.clone(),
+                Writeback::Success,
+                5,
+                manoeuvres,
+                &Verdict::Success,
+                "r",
+                0,
+            )
+            .iter()
+            .map(|e| {
+                (
+                    e.provenance.step,
+                    e.provenance.vehicle.cav_number().unwrap_or(0),
+                )
+            })
+            .collect()
+        };
+        assert_eq!(at(true), [(20, 1), (30, 2), (40, 1), (50, 2)]);
+        assert_eq!(at(false), [(20, 1), (40, 1)]);
+        let kept = select(all.clone(), Writeback::Always, 1, false, &collision, "r", 0);
         assert_eq!(kept.len(), 12);
         assert!(kept.iter().all(|e| e.outcome == Outcome::Collision));
     }
@@ -594,6 +655,7 @@ mod tests {
             },
             traffic: Vec::new(),
             neighbours: Vec::new(),
+            task_state: None,
         };
         let record = DecisionRecord {
             step: 40,
@@ -718,7 +780,7 @@ mod tests {
         else {
             panic!("a reference store is no ours store")
         };
-        assert!(why.contains("reference/1 scene text, not ours/1"), "{why}");
+        assert!(why.contains("reference/1 scene text, not ours/2"), "{why}");
         assert_eq!(
             SeedNeed::of(&StoreState::OtherVersion("ours/2".into()), ours),
             SeedNeed::Replace("ours/2".into())

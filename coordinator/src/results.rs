@@ -118,6 +118,11 @@ pub struct Summary {
     pub decision_sources: BTreeMap<String, u64>,
     /// Decisions where the model gave nothing usable and the rules decided.
     pub fallbacks: u64,
+    /// Applied LEFT and RIGHT actions by who chose them: the decision's source, or
+    /// `shield` where the shield put one in place of what was asked (whether a task's
+    /// manoeuvre came from the model; skipped decisions apply nothing new).
+    #[serde(default)]
+    pub lane_change_actions: BTreeMap<String, u64>,
     /// Decisions whose action the shield replaced as unsafe (`shield` in
     /// `decisions.jsonl` says what was asked and why).
     #[serde(default)]
@@ -288,6 +293,7 @@ pub struct Recorder {
     last_step: Option<u64>,
     decision_count: u64,
     sources: BTreeMap<String, u64>,
+    lane_changes: BTreeMap<String, u64>,
     llm_calls: u64,
     latencies_ms: Vec<f64>,
     prompt_tokens: Vec<f64>,
@@ -343,6 +349,7 @@ impl Recorder {
             last_step: None,
             decision_count: 0,
             sources: BTreeMap::new(),
+            lane_changes: BTreeMap::new(),
             llm_calls: 0,
             latencies_ms: Vec::new(),
             prompt_tokens: Vec::new(),
@@ -501,6 +508,19 @@ impl Recorder {
             if d.shield.is_some() {
                 self.shield_vetoes += 1;
             }
+            if d.source != DecisionSource::Skipped
+                && matches!(
+                    d.action,
+                    convoy_proto::Action::Left | convoy_proto::Action::Right
+                )
+            {
+                let who = if d.shield.is_some() {
+                    "shield"
+                } else {
+                    d.source.as_str()
+                };
+                *self.lane_changes.entry(who.to_owned()).or_default() += 1;
+            }
             if d.source != DecisionSource::Skipped {
                 self.ages.push(d.age_steps as f64);
             }
@@ -600,6 +620,7 @@ impl Recorder {
             decisions: self.decision_count,
             fallbacks: self.sources.get("fallback").copied().unwrap_or(0),
             shield_vetoes: self.shield_vetoes,
+            lane_change_actions: self.lane_changes,
             realtime: meta.realtime,
             decision_age_steps: LatencySummary::of(&self.ages),
             decision_overruns: self.overruns,

@@ -16,7 +16,7 @@ pub use embedder::{EmbedderArgs, EmbedderKind};
 use convoy_proto::SceneFormat;
 
 /// A `--scene-format` value: `ours` or `reference` (or the versioned names a store
-/// records, `ours/1`, `reference/1`).
+/// records, `ours/2`, `reference/1`).
 pub fn scene_format_arg(s: &str) -> Result<SceneFormat, String> {
     SceneFormat::parse(s)
         .or_else(|| {
@@ -48,6 +48,6 @@ mod tests {
         assert!(scene_format_arg("theirs")
             .unwrap_err()
             .contains("ours or reference"));
-        assert!(scene_format_arg("ours/2").is_err());
+        assert!(scene_format_arg("ours/3").is_err());
     }
 }

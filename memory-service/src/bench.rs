@@ -181,6 +181,7 @@ fn synthetic_scene(rng: &mut Rng) -> SceneDescription {
         },
         traffic,
         neighbours,
+        task_state: None,
     }
 }
 

@@ -120,16 +120,19 @@ pub fn import(
                             "the file's embeddings are another embedder's: embedding again"
                         );
                     }
-                    let format = h.convoy_memory.scene_format.as_deref();
-                    refused = match format.map_or(Some(SceneFormat::Ours), SceneFormat::parse) {
+                    let format = h
+                        .convoy_memory
+                        .scene_format
+                        .as_deref()
+                        .unwrap_or(SceneFormat::UNKEYED);
+                    refused = match SceneFormat::parse(format) {
                         Some(f) if f == store.format() => None,
                         Some(f) => Some(format!(
                             "under a header of the {f} scene text; the store's is {}: one store, one scene format",
                             store.format()
                         )),
                         None => Some(format!(
-                            "under a header of an unknown scene format {:?}",
-                            format.unwrap_or_default()
+                            "under a header of an unknown scene format {format:?}"
                         )),
                     };
                     if h.convoy_memory.schema != SCHEMA_VERSION && h.convoy_memory.schema != 0 {
@@ -361,26 +364,27 @@ mod tests {
         assert!(
             r.bad[0]
                 .1
-                .contains("ours/1 scene text; the store's is reference/1"),
+                .contains("ours/2 scene text; the store's is reference/1"),
             "{:?}",
             r.bad
         );
-        // An export from before the format's key is ours; an unknown format is refused.
+        // An export from before the format's key holds our first scene text, which no
+        // store of this build takes; an unknown format is refused too.
         let old = String::from_utf8(text.clone())
             .unwrap()
-            .replace(",\"scene_format\":\"ours/1\"", "");
+            .replace(",\"scene_format\":\"ours/2\"", "");
         assert!(!old.contains("scene_format"), "{old}");
-        assert_eq!(
-            import(&mut theirs, None, &mut old.as_bytes())
-                .unwrap()
-                .added,
-            0
-        );
-        assert_eq!(
-            import(&mut b, None, &mut old.as_bytes()).unwrap().replaced,
-            3
-        );
-        let unknown = String::from_utf8(text).unwrap().replace("ours/1", "mine/7");
+        for store in [&mut theirs, &mut b] {
+            let r = import(store, None, &mut old.as_bytes()).unwrap();
+            assert!(
+                r.added + r.replaced == 0
+                    && r.bad.len() == 3
+                    && r.bad[0].1.contains("unknown scene format \"ours/1\""),
+                "{:?}",
+                r.bad
+            );
+        }
+        let unknown = String::from_utf8(text).unwrap().replace("ours/2", "mine/7");
         let r = import(&mut b, None, &mut unknown.as_bytes()).unwrap();
         assert!(
             r.bad.len() == 3 && r.bad[0].1.contains("\"mine/7\""),
@@ -419,7 +423,7 @@ mod tests {
     fn an_overlong_line_is_skipped_without_buffering_it_and_a_bom_is_ignored() {
         let mut s = Store::open(&temp("long"), &info(), SceneFormat::Ours).unwrap();
         let good = serde_json::to_string(&exp(TaskKind::Avoid, "good", [1.0, 2.0, 3.0])).unwrap();
-        let header = "\u{feff}{\"convoy_memory\":{\"schema\":1,\"embedder\":\"test\",\"dim\":3}}";
+        let header = "\u{feff}{\"convoy_memory\":{\"schema\":1,\"embedder\":\"test\",\"dim\":3,\"scene_format\":\"ours/2\"}}";
         let long = "x".repeat(3 * MAX_LINE);
         let input = format!("{header}\n{long}\n{good}\n");
         let r = import(
@@ -466,7 +470,8 @@ mod tests {
     #[test]
     fn a_file_of_another_embedder_is_embedded_again() {
         let mut s = Store::open(&temp("foreign"), &info(), SceneFormat::Ours).unwrap();
-        let header = "{\"convoy_memory\":{\"schema\":1,\"embedder\":\"other\",\"dim\":3}}";
+        let header =
+            "{\"convoy_memory\":{\"schema\":1,\"embedder\":\"other\",\"dim\":3,\"scene_format\":\"ours/2\"}}";
         let line = serde_json::to_string(&exp(TaskKind::Avoid, "aaa", [0.0, 0.0, 1.0])).unwrap();
         let input = format!("{header}\n{line}\n");
         let r = import(&mut s, Some(&mut Letters), &mut input.as_bytes()).unwrap();

@@ -155,18 +155,17 @@ pub struct Store {
     mirrors: HashMap<TaskKind, Mirror>,
 }
 
-/// A store's scene format as its meta table records it (none: ours, from before the key).
+/// A store's scene format as its meta table records it (none: from before the key,
+/// [`SceneFormat::UNKEYED`]).
 fn format_in(path: &Path, v: Option<Vec<u8>>) -> Result<SceneFormat, StoreError> {
-    match v {
-        None => Ok(SceneFormat::Ours),
-        Some(v) => {
-            let name = String::from_utf8_lossy(&v);
-            SceneFormat::parse(&name).ok_or_else(|| StoreError::UnknownFormat {
-                path: path.to_owned(),
-                found: name.chars().take(64).collect(),
-            })
-        }
-    }
+    let name = v.map_or_else(
+        || SceneFormat::UNKEYED.to_owned(),
+        |v| String::from_utf8_lossy(&v).into_owned(),
+    );
+    SceneFormat::parse(&name).ok_or_else(|| StoreError::UnknownFormat {
+        path: path.to_owned(),
+        found: name.chars().take(64).collect(),
+    })
 }
 
 impl Store {
@@ -794,7 +793,7 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(
-            e.contains("ours/1 scene text, not reference/1")
+            e.contains("ours/2 scene text, not reference/1")
                 && e.contains("convoy memory seed --profile reference"),
             "{e}"
         );
@@ -811,9 +810,26 @@ mod tests {
             tx.open_table(META).unwrap().remove("scene_format").unwrap();
             tx.commit().unwrap();
         }
-        assert_eq!(Store::identity_of(&path).unwrap().1, SceneFormat::Ours);
-        assert!(Store::open(&path, &info(), SceneFormat::Reference).is_err());
-        // A scene format of another version (a later build's ours/2).
+        // A store from before the key holds our first scene text: another version.
+        for e in [
+            Store::identity_of(&path).unwrap_err(),
+            Store::open(&path, &info(), SceneFormat::Ours).unwrap_err(),
+        ] {
+            assert!(
+                e.other_version() && e.to_string().contains("\"ours/1\""),
+                "{e}"
+            );
+        }
+        {
+            let db = Database::create(&path).unwrap();
+            let tx = db.begin_write().unwrap();
+            tx.open_table(META)
+                .unwrap()
+                .insert("scene_format", SceneFormat::Ours.as_str().as_bytes())
+                .unwrap();
+            tx.commit().unwrap();
+        }
+        // A scene format of another version (a later build's ours/3).
         let later = temp("later");
         Store::open(&later, &info(), SceneFormat::Ours).unwrap();
         {
@@ -821,7 +837,7 @@ mod tests {
             let tx = db.begin_write().unwrap();
             tx.open_table(META)
                 .unwrap()
-                .insert("scene_format", b"ours/2".as_slice())
+                .insert("scene_format", b"ours/3".as_slice())
                 .unwrap();
             tx.commit().unwrap();
         }
@@ -833,7 +849,7 @@ mod tests {
             let e = e.to_string();
             assert!(
                 e.contains(
-                    "\"ours/2\", which this build does not read (it writes ours/1 and reference/1)"
+                    "\"ours/3\", which this build does not read (it writes ours/2 and reference/1)"
                 ) && e.contains("`convoy memory seed`"),
                 "{e}"
             );

@@ -343,7 +343,7 @@ fn malformed_and_invalid_queries_get_errors_and_the_service_goes_on() {
         ..ok.clone()
     });
     assert!(
-        why.contains("reference/1 scene text, this memory's store holds ours/1"),
+        why.contains("reference/1 scene text, this memory's store holds ours/2"),
         "{why}"
     );
     match c.add(
@@ -416,7 +416,7 @@ fn stats_says_a_store_of_another_version_by_its_exit_status() {
     // A later build's scene format, and a later schema: another version, exit 3.
     let meta: redb::TableDefinition<&str, &[u8]> = redb::TableDefinition::new("meta");
     for (key, value) in [
-        ("scene_format", b"ours/2".to_vec()),
+        ("scene_format", b"ours/3".to_vec()),
         ("schema", 9u32.to_le_bytes().to_vec()),
     ] {
         let later = dir.join(format!("{key}.redb"));

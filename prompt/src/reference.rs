@@ -234,6 +234,7 @@ mod tests {
                 target_speed: 26.0,
                 stale: false,
             }],
+            task_state: None,
         }
     }
 

@@ -37,16 +37,20 @@ impl SceneFormat {
     /// of the text's layout is a new format).
     pub fn as_str(self) -> &'static str {
         match self {
-            SceneFormat::Ours => "ours/1",
+            SceneFormat::Ours => "ours/2",
             SceneFormat::Reference => "reference/1",
         }
     }
+
+    /// What a store or an export from before the format's key holds: our first scene
+    /// text, which this build no longer writes (`ours/2` states the task's state).
+    pub const UNKEYED: &'static str = "ours/1";
 
     pub fn parse(s: &str) -> Option<Self> {
         Self::ALL.into_iter().find(|f| f.as_str() == s)
     }
 
-    /// Every format's name, for messages: `ours/1 and reference/1`.
+    /// Every format's name, for messages: `ours/2 and reference/1`.
     pub fn names() -> String {
         let names: Vec<&str> = Self::ALL.iter().map(|f| f.as_str()).collect();
         names.join(" and ")
@@ -77,7 +81,8 @@ pub struct MemoryFileInfo {
     pub embedder: String,
     #[serde(default)]
     pub dim: u32,
-    /// The scene format of the texts (absent in an export from before the key: ours).
+    /// The scene format of the texts (absent in an export from before the key:
+    /// [`SceneFormat::UNKEYED`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub scene_format: Option<String>,
 }

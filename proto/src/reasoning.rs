@@ -115,6 +115,45 @@ pub struct SceneDescription {
     pub traffic: Vec<LaneTraffic>,
     /// Filled slots, in the reference's order.
     pub neighbours: Vec<NeighbourSighting>,
+    /// What the task asks of the ego now, in the terms our scene text (`ours/2`) states
+    /// it; `None` in a description written before it, or by the reference's scene.
+    #[serde(default)]
+    pub task_state: Option<TaskState>,
+}
+
+/// The state of the ego's task as our scene text states it: the lanes beside and whether
+/// each leaves room to change into now, and for the leave task where the convoy is.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TaskState {
+    /// The lanes beside the ego, right one first.
+    pub beside: Vec<LaneRoom>,
+    /// Leave: convoy vehicles within communication range in each lane or changing to
+    /// it, lowest lane first (empty for the other tasks).
+    pub convoy_per_lane: Vec<u32>,
+    /// Leave: the lane to head for, with fewer convoy vehicles than the ego's.
+    pub leave_goal: Option<Lane>,
+    /// Leave, with no lane to head for and convoy vehicles in range: the sooner way out
+    /// of their range.
+    pub way_out: Option<WayOut>,
+}
+
+/// A lane beside the ego.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LaneRoom {
+    pub lane: Lane,
+    /// Room to change into it now: the gaps to environment traffic ahead and behind that
+    /// the driving intentions ask for, and no convoy vehicle alongside.
+    pub free: bool,
+}
+
+/// Which way a leaving CAV gets out of the convoy's range sooner.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum WayOut {
+    /// Ahead of the front convoy vehicle: speed up.
+    Ahead,
+    /// Behind the rear one: slow down.
+    Behind,
 }
 
 /// Where the applied action of a decision came from.
@@ -225,6 +264,21 @@ mod tests {
                 target_speed: 25.0,
                 stale: false,
             }],
+            task_state: Some(TaskState {
+                beside: vec![
+                    LaneRoom {
+                        lane: 0,
+                        free: false,
+                    },
+                    LaneRoom {
+                        lane: 2,
+                        free: true,
+                    },
+                ],
+                convoy_per_lane: vec![0, 3, 1],
+                leave_goal: Some(0),
+                way_out: None,
+            }),
         };
         let record = DecisionRecord {
             step: 40,

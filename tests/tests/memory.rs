@@ -229,7 +229,7 @@ fn few_shot_from_the_memory_survives_its_crash_and_is_written_back() -> anyhow::
     let kept = std::fs::read_to_string(out.join("writeback.jsonl"))?;
     assert_eq!(
         kept.lines().next(),
-        Some(r#"{"convoy_memory":{"schema":0,"embedder":"","dim":0,"scene_format":"ours/1"}}"#),
+        Some(r#"{"convoy_memory":{"schema":0,"embedder":"","dim":0,"scene_format":"ours/2"}}"#),
         "a header names the scene format"
     );
     assert_eq!(
@@ -364,7 +364,7 @@ fn a_run_seeds_its_default_store_and_keeps_one_of_another_format_aside() -> anyh
     let aside = cache.join("memory.redb.old-1");
     assert!(
         stderr.contains(&format!(
-            "could not be used (it holds experiences in the reference/1 scene text, not ours/1); it is kept as {}",
+            "could not be used (it holds experiences in the reference/1 scene text, not ours/2); it is kept as {}",
             aside.display()
         )) && stderr.contains("seeding it first with rules episodes of every task"),
         "{stderr}"

@@ -178,7 +178,7 @@ fn the_reference_profile_prompts_with_its_scene_content_and_its_checker_and_keep
     let (code, _, stderr) = run_to_end(&args, &dir.join("refused"))?;
     assert_ne!(code, 0);
     assert!(
-        stderr.contains("ours/1 scene text, not reference/1")
+        stderr.contains("ours/2 scene text, not reference/1")
             && stderr.contains("convoy memory seed --profile reference"),
         "{stderr}"
     );

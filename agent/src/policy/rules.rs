@@ -16,7 +16,7 @@
 use super::gaps::*;
 use super::{Backend, Decision, Scene};
 use crate::peers::Peer;
-use convoy_proto::{Action, Lane, TaskKind};
+use convoy_proto::{Action, Lane, TaskKind, WayOut};
 use std::fmt::Write as _;
 
 /// How the way ahead looks.
@@ -249,6 +249,38 @@ impl Rules {
     }
 }
 
+/// Leave: convoy vehicles in `lane` or changing to it.
+pub(crate) fn convoy_count(convoy: &[&Peer], lane: Lane) -> usize {
+    convoy
+        .iter()
+        .filter(|p| p.lane == lane || p.target_lane == lane)
+        .count()
+}
+
+/// Leave: the lane to head for — the one with the fewest convoy vehicles among those
+/// with fewer than the ego's lane (the lane it changes to, while changing), the nearest,
+/// then the left one, on a tie; `None` when none has fewer, and speed alone must do.
+pub(crate) fn leave_goal(s: &Scene<'_>, convoy: &[&Peer]) -> Option<Lane> {
+    let here = if s.changing_lanes {
+        s.target_lane
+    } else {
+        s.lane
+    };
+    let count = |l: Lane| convoy_count(convoy, l);
+    (0..s.road.lanes)
+        .filter(|&l| l != here && count(l) < count(here))
+        .min_by_key(|&l| (count(l), l.abs_diff(here), std::cmp::Reverse(l)))
+}
+
+/// The convoy vehicles (not the ego, none that has left) within communication range.
+pub(crate) fn convoy_in_range<'a>(s: &Scene<'a>) -> Vec<&'a Peer> {
+    s.peers
+        .iter()
+        .filter(|p| p.id != s.ego.id && p.task != TaskKind::Left)
+        .filter(|p| (p.x - s.ego.x).abs() <= s.params.comm_range)
+        .collect()
+}
+
 fn describe(g: &Gap<'_>, lane: Lane) -> String {
     format!(
         "{} is {:.1} m ahead in lane {lane} at {:.1} m/s (closing at {:.1} m/s)",
@@ -288,7 +320,7 @@ impl Rules {
     /// `min_gap` ahead and behind, no danger ahead, room for the closing speed behind.
     /// Convoy vehicles do not count: the planner holds the change while one is
     /// alongside, and the graph spaces them.
-    fn room_in(&self, s: &Scene<'_>, lane: Lane) -> bool {
+    pub(crate) fn room_in(&self, s: &Scene<'_>, lane: Lane) -> bool {
         let m = &self.margins;
         let ahead = nearest_ahead(s.ego, s.speed, lane, s.road, s.env);
         let behind = nearest_behind(s.ego, s.speed, lane, s.road, s.env);
@@ -344,12 +376,7 @@ impl Rules {
     fn leave(&self, s: &Scene<'_>) -> Decision {
         let m = &self.margins;
         let range = s.params.comm_range;
-        let convoy: Vec<&Peer> = s
-            .peers
-            .iter()
-            .filter(|p| p.id != s.ego.id && p.task != TaskKind::Left)
-            .filter(|p| (p.x - s.ego.x).abs() <= range)
-            .collect();
+        let convoy = convoy_in_range(s);
         if self.env_danger(s) {
             return self.avoid(s);
         }
@@ -361,22 +388,7 @@ impl Rules {
             let action = possible(self.speed_keeping(s, &mut why), s);
             return Decision::answer(action, &why);
         }
-        let count = |l: Lane| {
-            convoy
-                .iter()
-                .filter(|p| p.lane == l || p.target_lane == l)
-                .count()
-        };
-        let here = if s.changing_lanes {
-            s.target_lane
-        } else {
-            s.lane
-        };
-        // The nearest lane with fewer convoy vehicles than ours, the fewest (ties: the
-        // left one); with none, speed alone must do.
-        let goal = (0..s.road.lanes)
-            .filter(|&l| l != here && count(l) < count(here))
-            .min_by_key(|&l| (count(l), l.abs_diff(here), std::cmp::Reverse(l)));
+        let goal = leave_goal(s, &convoy);
         if goal.is_some() {
             let step = goal
                 .filter(|_| !s.changing_lanes)
@@ -396,13 +408,7 @@ impl Rules {
                 }
             }
         }
-        // Ahead of the front CAV or behind the rear one, whichever is sooner.
-        let front = convoy.iter().map(|p| p.x).fold(f64::MIN, f64::max);
-        let rear = convoy.iter().map(|p| p.x).fold(f64::MAX, f64::min);
-        let desired = s.params.desired_speed;
-        let t_ahead = (front + range - s.ego.x).max(0.0) / (m.max_speed - desired).max(0.5);
-        let t_behind = (s.ego.x - rear + range).max(0.0) / (desired - m.min_speed).max(0.5);
-        let action = if t_ahead <= t_behind {
+        let action = if self.way_out(s, &convoy) == WayOut::Ahead {
             let _ = write!(
                 why,
                 " I speed up to get {range:.0} m ahead of the front convoy vehicle."
@@ -424,6 +430,23 @@ impl Rules {
             }
         };
         Decision::answer(possible(action, s), &why)
+    }
+
+    /// Leave: ahead of the front convoy vehicle in range or behind the rear one,
+    /// whichever is sooner at the speeds the intentions allow.
+    pub(crate) fn way_out(&self, s: &Scene<'_>, convoy: &[&Peer]) -> WayOut {
+        let m = &self.margins;
+        let range = s.params.comm_range;
+        let front = convoy.iter().map(|p| p.x).fold(f64::MIN, f64::max);
+        let rear = convoy.iter().map(|p| p.x).fold(f64::MAX, f64::min);
+        let desired = s.params.desired_speed;
+        let t_ahead = (front + range - s.ego.x).max(0.0) / (m.max_speed - desired).max(0.5);
+        let t_behind = (s.ego.x - rear + range).max(0.0) / (desired - m.min_speed).max(0.5);
+        if t_ahead <= t_behind {
+            WayOut::Ahead
+        } else {
+            WayOut::Behind
+        }
     }
 
     /// Avoid obstacles (REFERENCE's avoid intentions).

@@ -3,11 +3,13 @@
 //! model ([`text`]; the text and [`Fingerprint`], which says when a scene has changed
 //! materially, live in `convoy-prompt`, which the coordinator's write-back shares).
 
-use crate::policy::{nearest_ahead, nearest_behind, Scene};
+use crate::policy::{
+    convoy_count, convoy_in_range, leave_goal, nearest_ahead, nearest_behind, Rules, Scene,
+};
 pub use convoy_prompt::scene::{text, Fingerprint};
 use convoy_proto::{
-    EgoDescription, Lane, LaneTraffic, NeighbourSighting, SceneDescription, Sighting, TaskKind,
-    VehicleState,
+    EgoDescription, Lane, LaneRoom, LaneTraffic, NeighbourSighting, SceneDescription, Sighting,
+    TaskKind, TaskState, VehicleState,
 };
 
 /// Environment vehicles the reference's scene looks at: the nearest ten its perception
@@ -78,7 +80,49 @@ pub fn describe(s: &Scene<'_>) -> SceneDescription {
         },
         traffic,
         neighbours,
+        task_state: (!s.params.switches.reference_scene_text)
+            .then(|| task_state(s))
+            .flatten(),
     }
+}
+
+/// The task's state for join, escort and leave (avoid's scene is its traffic): the lanes
+/// beside and whether the traffic leaves room in each, as the `rules` backend judges it;
+/// for leave, the convoy vehicles in range per lane and the sooner way out.
+fn task_state(s: &Scene<'_>) -> Option<TaskState> {
+    if !matches!(
+        s.task(),
+        TaskKind::Join | TaskKind::Escort | TaskKind::Leave
+    ) {
+        return None;
+    }
+    let rules = Rules::default();
+    let beside = [s.lane.checked_sub(1), s.lane.checked_add(1)]
+        .into_iter()
+        .flatten()
+        .filter(|l| *l < s.road.lanes)
+        .map(|lane| LaneRoom {
+            lane,
+            free: rules.room_in(s, lane),
+        })
+        .collect();
+    let (convoy_per_lane, leave_goal, way_out) = if s.task() == TaskKind::Leave {
+        let convoy = convoy_in_range(s);
+        let per_lane = (0..s.road.lanes)
+            .map(|l| u32::try_from(convoy_count(&convoy, l)).unwrap_or(u32::MAX))
+            .collect();
+        let goal = leave_goal(s, &convoy);
+        let way = (goal.is_none() && !convoy.is_empty()).then(|| rules.way_out(s, &convoy));
+        (per_lane, goal, way)
+    } else {
+        (Vec::new(), None, None)
+    };
+    Some(TaskState {
+        beside,
+        convoy_per_lane,
+        leave_goal,
+        way_out,
+    })
 }
 
 /// The reference's traffic slots (`reasoning/scenarioDescription.py`,
@@ -127,6 +171,7 @@ mod tests {
     use crate::neighbours::Neighbours;
     use crate::params::Params;
     use crate::peers::fixtures::{peer, road, vehicle};
+    use convoy_proto::WayOut;
 
     fn scene_text(
         env: &[convoy_proto::VehicleState],
@@ -141,6 +186,16 @@ mod tests {
     fn describe_with(
         env: &[convoy_proto::VehicleState],
         nb: &Neighbours,
+        task: TaskKind,
+        p: &Params,
+    ) -> SceneDescription {
+        describe_among(env, nb, &[], task, p)
+    }
+
+    fn describe_among(
+        env: &[convoy_proto::VehicleState],
+        nb: &Neighbours,
+        peers: &[crate::peers::Peer],
         task: TaskKind,
         p: &Params,
     ) -> SceneDescription {
@@ -161,7 +216,7 @@ mod tests {
             road: &r,
             env,
             neighbours: nb,
-            peers: &[],
+            peers,
             assignment: &assignment,
             params: p,
         };
@@ -277,5 +332,135 @@ mod tests {
             &scene_text(&[vehicle("env5", 230.0, 1, 28.0)], &nb, TaskKind::Avoid).0,
         );
         assert_eq!(far_a, far_b, "beyond 60 m a vehicle is as good as none");
+    }
+    #[test]
+    fn a_join_scene_states_the_desired_lane_and_whether_the_lane_towards_it_is_free() {
+        let nb = Neighbours::default();
+        let (d, t) = scene_text(&[], &nb, TaskKind::Join);
+        assert!(
+            t.contains(
+                "keeping your lane.\nTask: reach lane 0, your desired lane, 1 lane to your right. \
+                 Lane 0 on your right is free: change right.\nConvoy neighbours: none.\n"
+            ),
+            "{t}"
+        );
+        // A vehicle 3 m ahead in lane 0: no room, and the fingerprint sees it (the model
+        // is asked again once the room is there).
+        let close = [vehicle("env1", 123.0, 0, 24.0)];
+        let (d_close, t) = scene_text(&close, &nb, TaskKind::Join);
+        assert!(
+            t.contains("Lane 0 on your right has no room yet: wait.\n"),
+            "{t}"
+        );
+        assert_ne!(Fingerprint::of(&d), Fingerprint::of(&d_close));
+        // Escort states it the same way; avoid has no task line.
+        assert!(scene_text(&[], &nb, TaskKind::Escort)
+            .1
+            .contains("Task: reach lane 0"));
+        let (avoid, t) = scene_text(&[], &nb, TaskKind::Avoid);
+        assert!(avoid.task_state.is_none() && !t.contains("Task:"), "{t}");
+        // Under the reference's scene text there is none either.
+        let mut p = Params::default();
+        p.switches.reference_scene_text = true;
+        assert!(describe_with(&[], &nb, TaskKind::Join, &p)
+            .task_state
+            .is_none());
+    }
+
+    #[test]
+    fn a_join_scene_in_the_desired_lane_says_keep_it() {
+        let p = Params::default();
+        let ego = vehicle("veh3", 120.0, 0, 24.8);
+        let r = road();
+        let assignment = convoy_proto::Assignment {
+            desired_lane: Some(0),
+            ..convoy_proto::Assignment::plain(TaskKind::Join)
+        };
+        let nb = Neighbours::default();
+        let s = Scene {
+            step: 40,
+            ego: &ego,
+            speed: 24.8,
+            lane: 0,
+            target_lane: 0,
+            target_speed: 25.0,
+            changing_lanes: false,
+            road: &r,
+            env: &[],
+            neighbours: &nb,
+            peers: &[],
+            assignment: &assignment,
+            params: &p,
+        };
+        let t = text(&describe(&s));
+        assert!(
+            t.contains("Task: you are in your desired lane 0: keep it.\n"),
+            "{t}"
+        );
+        let s = Scene {
+            lane: 1,
+            target_lane: 0,
+            changing_lanes: true,
+            ..s
+        };
+        let t = text(&describe(&s));
+        assert!(
+            t.contains("Task: reach lane 0, your desired lane; you are changing to lane 0.\n"),
+            "{t}"
+        );
+    }
+
+    #[test]
+    fn a_leave_scene_counts_the_convoy_per_lane_and_names_the_way_out() {
+        let p = Params::default();
+        let nb = Neighbours::default();
+        // veh3 in lane 1 with two convoy vehicles in its lane behind it, one in lane 2,
+        // one out of range.
+        let peers = [
+            peer(1, 100.0, 1),
+            peer(2, 90.0, 1),
+            peer(4, 110.0, 2),
+            peer(5, 300.0, 1),
+        ];
+        let d = describe_among(&[], &nb, &peers, TaskKind::Leave, &p);
+        let ts = d.task_state.as_ref().unwrap();
+        assert_eq!(ts.convoy_per_lane, [0, 2, 1]);
+        assert_eq!(ts.leave_goal, Some(0), "the fewest");
+        assert_eq!(ts.way_out, None, "a lane to head for comes first");
+        let t = text(&d);
+        assert!(
+            t.contains(
+                "Task: leave. Convoy vehicles in range by lane: lane 0: 0, lane 1: 2, lane 2: 1. \
+                 Head for lane 0, which has fewer. Lane 0 on your right is free: change right.\n"
+            ),
+            "{t}"
+        );
+        // The lane with none, not the one with more.
+        let left = [peer(1, 100.0, 1), peer(2, 90.0, 0), peer(4, 110.0, 0)];
+        let d = describe_among(&[], &nb, &left, TaskKind::Leave, &p);
+        assert_eq!(d.task_state.as_ref().unwrap().leave_goal, Some(2));
+        assert!(
+            text(&d).contains(
+                "Head for lane 2, which has fewer. Lane 2 on your left is free: change left.\n"
+            ),
+            "{}",
+            text(&d)
+        );
+        // Alone in its lane, with the convoy behind: speed up to get ahead of it (60 m
+        // beyond the front at +5 m/s, against 60 m behind the rear at -10 m/s).
+        let alone = [peer(1, 100.0, 2), peer(2, 90.0, 2)];
+        let d = describe_among(&[], &nb, &alone, TaskKind::Leave, &p);
+        assert_eq!(d.task_state.as_ref().unwrap().way_out, Some(WayOut::Ahead));
+        assert!(
+            text(&d).contains("None in your lane: speed up to get ahead of the convoy.\n"),
+            "{}",
+            text(&d)
+        );
+        let behind_it = [peer(1, 200.0, 2), peer(2, 170.0, 2)];
+        let d = describe_among(&[], &nb, &behind_it, TaskKind::Leave, &p);
+        assert_eq!(d.task_state.as_ref().unwrap().way_out, Some(WayOut::Behind));
+        assert!(text(&d).contains("slow down to fall behind the convoy"));
+        let gone = describe_among(&[], &nb, &[peer(5, 300.0, 1)], TaskKind::Leave, &p);
+        assert!(text(&gone).contains("lane 2: 0. None is in range.\n"));
     }
 }

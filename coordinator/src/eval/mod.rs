@@ -22,7 +22,7 @@ use convoy_node::Shutdown;
 use convoy_proto::TaskKind;
 
 use serde::Serialize;
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, VecDeque};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -109,6 +109,9 @@ pub struct EpisodeResult {
     /// Actions the shield replaced as unsafe.
     #[serde(default)]
     pub shield_vetoes: u64,
+    /// Applied lane-change actions by who chose them ([`Summary::lane_change_actions`]).
+    #[serde(default)]
+    pub lane_change_actions: BTreeMap<String, u64>,
     pub missed_commands: u64,
     pub wall_time_s: f64,
     /// Taken from an earlier run of the evaluation.
@@ -138,6 +141,10 @@ pub struct Row {
     pub max_completion_steps: Option<u64>,
     pub fallbacks: u64,
     pub shield_vetoes: u64,
+    /// Applied lane-change actions, and those of them with source `model` (the model's
+    /// first answer, not vetoed): whose the manoeuvres were.
+    pub lane_changes: u64,
+    pub model_lane_changes: u64,
     pub missed_commands: u64,
 }
 
@@ -238,6 +245,7 @@ fn result_of(
         steps: 0,
         fallbacks: 0,
         shield_vetoes: 0,
+        lane_change_actions: BTreeMap::new(),
         missed_commands: 0,
         wall_time_s: 0.0,
         resumed,
@@ -253,6 +261,7 @@ fn result_of(
             steps: s.steps,
             fallbacks: s.fallbacks,
             shield_vetoes: s.shield_vetoes,
+            lane_change_actions: s.lane_change_actions.clone(),
             missed_commands: s.missed_commands,
             wall_time_s: s.wall_time_s,
             ..base
@@ -734,6 +743,7 @@ mod tests {
             steps: 100,
             fallbacks: 1,
             shield_vetoes: 3,
+            lane_change_actions: [("model".to_owned(), 2), ("shield".to_owned(), 1)].into(),
             missed_commands: 0,
             wall_time_s: 1.0,
             resumed: false,
@@ -768,6 +778,7 @@ mod tests {
         assert_eq!(r.max_completion_steps, Some(500));
         assert_eq!(r.fallbacks, 4);
         assert_eq!(r.shield_vetoes, 12);
+        assert_eq!((r.model_lane_changes, r.lane_changes), (8, 12));
         assert_eq!(rows[1].collisions, 1);
         assert_eq!((rows[2].episodes, rows[2].mean_speed_mps), (0, None));
         let report = EvalReport {
@@ -804,7 +815,7 @@ mod tests {
         );
         assert!(
             md.contains(
-                "| join | 0 | 4 | 50.0 % | 0 | 1 | 1 | 24.00 | 25.00 | 0.500 | 400.0 | 500 | 4 | 12 | 0 |"
+                "| join | 0 | 4 | 50.0 % | 0 | 1 | 1 | 24.00 | 25.00 | 0.500 | 400.0 | 500 | 4 | 12 | 8 / 12 | 0 |"
             ),
             "{md}"
         );

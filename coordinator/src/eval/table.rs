@@ -65,6 +65,14 @@ pub fn rows(
                     max_completion_steps: completions.iter().copied().max(),
                     fallbacks: mine.iter().map(|r| r.fallbacks).sum(),
                     shield_vetoes: mine.iter().map(|r| r.shield_vetoes).sum(),
+                    lane_changes: mine
+                        .iter()
+                        .flat_map(|r| r.lane_change_actions.values())
+                        .sum(),
+                    model_lane_changes: mine
+                        .iter()
+                        .filter_map(|r| r.lane_change_actions.get("model"))
+                        .sum(),
                     missed_commands: mine.iter().map(|r| r.missed_commands).sum(),
                 });
             }
@@ -89,7 +97,7 @@ pub fn markdown(r: &EvalReport) -> String {
         ("", "")
     };
     let mut s = format!(
-        "# convoy eval: {}, seeds {seeds}\n\nEvery episode: `convoy run {}`.\n\n| task | env. vehicles |{channel_head} episodes | success | collisions | timeouts | crashed | mean speed (m/s) | their average speed (m/s) | mean position error (m) | mean completion steps | max completion steps | fallbacks | shield vetoes | missed commands |\n|---|---:|{channel_rule}---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "# convoy eval: {}, seeds {seeds}\n\nEvery episode: `convoy run {}`.\n\n| task | env. vehicles |{channel_head} episodes | success | collisions | timeouts | crashed | mean speed (m/s) | their average speed (m/s) | mean position error (m) | mean completion steps | max completion steps | fallbacks | shield vetoes | lane changes (model / all) | missed commands |\n|---|---:|{channel_rule}---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
         r.backend,
         r.run_args.join(" ")
     );
@@ -100,7 +108,7 @@ pub fn markdown(r: &EvalReport) -> String {
             (None, false) => String::new(),
         };
         s.push_str(&format!(
-            "| {} | {} |{channel} {} | {:.1} % | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            "| {} | {} |{channel} {} | {:.1} % | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} / {} | {} |\n",
             row.task,
             row.env_vehicles,
             row.episodes,
@@ -116,6 +124,8 @@ pub fn markdown(r: &EvalReport) -> String {
                 .map_or("–".to_owned(), |m| m.to_string()),
             row.fallbacks,
             row.shield_vetoes,
+            row.model_lane_changes,
+            row.lane_changes,
             row.missed_commands
         ));
     }
