@@ -65,8 +65,8 @@ pub fn text(d: &SceneDescription) -> String {
 
 /// The task's state, one line (scene format `ours/2`): for join and escort the desired
 /// lane and whether the lane beside towards it is free; for leave the convoy vehicles in
-/// range per lane, the lane to head for and the way out. Like the reference's cue for a CAV with nobody near,
-/// it says what the state calls for.
+/// range per lane, the lane to head for and the way out. Like the reference's cue for a
+/// CAV with nobody near, it says what the state calls for.
 fn task_text(t: &mut String, d: &SceneDescription, ts: &TaskState) {
     let e = &d.ego;
     let side = |lane: Lane| if lane > e.lane { "left" } else { "right" };
