@@ -88,7 +88,8 @@ pub fn describe(s: &Scene<'_>) -> SceneDescription {
 
 /// The task's state for join, escort and leave (avoid's scene is its traffic): the lanes
 /// beside and whether the traffic leaves room in each, as the `rules` backend judges it;
-/// for leave, the convoy vehicles in range per lane and the sooner way out.
+/// for leave, the convoy vehicles in range per lane, the lane to head for and the
+/// sooner way out.
 fn task_state(s: &Scene<'_>) -> Option<TaskState> {
     if !matches!(
         s.task(),
