@@ -463,14 +463,29 @@ fn seed(margs: &MemoryArgs, s: Seeding, shutdown: &Shutdown) -> Result<std::proc
     } = s;
     let format = profile.switches().scene_format();
     let path = margs.store(format);
-    if if_empty {
-        if let Some(n) = memory::stored_experiences(&path)?.filter(|n| *n > 0) {
+    match memory::SeedNeed::of(&memory::store_state(&path)?, format) {
+        memory::SeedNeed::Ready(n) if if_empty => {
             println!(
                 "memory {} holds {n} experiences: not seeding",
                 path.display()
             );
             return Ok(std::process::ExitCode::SUCCESS);
         }
+        // The default store of an earlier build (or the other format's file in its
+        // place), as `convoy run` treats it: kept aside, and a new one seeded.
+        memory::SeedNeed::Replace(why) if margs.memory.is_none() => {
+            let aside = memory::move_aside(&path)?;
+            println!(
+                "memory {} could not be used ({why}); it is kept as {}: seeding a new one",
+                path.display(),
+                aside.display()
+            );
+        }
+        memory::SeedNeed::Replace(why) => anyhow::bail!(
+            "memory {}: {why}; give `--memory` a new file to seed a store of this build's",
+            path.display()
+        ),
+        memory::SeedNeed::Ready(_) | memory::SeedNeed::Empty => {}
     }
     let out = out.unwrap_or_else(|| {
         std::env::temp_dir().join(format!("convoy-seed-{}", std::process::id()))

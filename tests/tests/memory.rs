@@ -394,5 +394,44 @@ fn a_run_seeds_its_default_store_and_keeps_one_of_another_format_aside() -> anyh
     assert!(again.status.success(), "{stderr}");
     assert!(!stderr.contains("seeding it first"), "{stderr}");
     assert!(!cache.join("memory.redb.old-2").exists());
+
+    // `convoy memory seed --if-empty` (what `scripts/run-episode` runs first) treats a
+    // default store of another version as a run does: kept aside, a new one seeded.
+    std::fs::copy(&aside, &misplaced)?;
+    let seed = |store: Option<&std::path::Path>| -> anyhow::Result<_> {
+        let mut c = convoy()?;
+        c.env("CONVOY_CACHE", &cache)
+            .env_remove("CONVOY_MEMORY")
+            .args(["memory", "seed", "--if-empty", "--episodes", "1"])
+            .args(["--embedder-dir", embedder_s, "--out"])
+            .arg(dir.join("seed"));
+        if let Some(store) = store {
+            c.arg("--memory").arg(store);
+        }
+        Ok(c.output()?)
+    };
+    let seeded = seed(None)?;
+    let out = String::from_utf8_lossy(&seeded.stdout);
+    assert!(
+        seeded.status.success(),
+        "{out}\n{}",
+        String::from_utf8_lossy(&seeded.stderr)
+    );
+    assert!(
+        out.contains(&format!(
+            "could not be used (it holds experiences in the reference/1 scene text, not ours/2); it is kept as {}: seeding a new one",
+            cache.join("memory.redb.old-2").display()
+        )),
+        "{out}"
+    );
+    assert_eq!(stats(&misplaced)?["format"], "ours");
+    // Named with --memory, a store of another version is refused, not replaced.
+    let refused = seed(Some(&aside))?;
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        !refused.status.success() && err.contains("give `--memory` a new file"),
+        "{err}"
+    );
+    assert_eq!(stats(&aside)?["format"], "reference", "left as it was");
     Ok(())
 }
