@@ -425,6 +425,10 @@ impl RunArgs {
                 } else {
                     crate::episode::Topology::Mesh
                 }),
+                lease_ms: self
+                    .bus
+                    .lease_ms
+                    .unwrap_or_else(|| convoy_node::bus::lease_for(sc.convoy.total())),
             }
         };
         let task = sc.task.kind.as_str();

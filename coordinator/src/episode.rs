@@ -32,6 +32,9 @@ pub enum FleetMode {
     Local {
         zenoh_config: Option<PathBuf>,
         topology: Topology,
+        /// Every process's link lease, ms (`--lease-ms`; by default
+        /// [`bus::lease_for`] the run's CAVs).
+        lease_ms: u64,
     },
     /// Started elsewhere (the compose fleet), on this bus: nothing is started here.
     Deployed { bus: BusConfig },
@@ -104,6 +107,7 @@ impl EpisodeOptions {
     /// A local episode of `scenario` with the default deadlines, no memory and no
     /// progress line (seeding, benchmarks).
     pub fn local(scenario: Scenario, backend: &str, agent_args: Vec<String>, out: PathBuf) -> Self {
+        let lease_ms = bus::lease_for(scenario.convoy.total());
         Self {
             scenario,
             backend: backend.to_owned(),
@@ -130,6 +134,7 @@ impl EpisodeOptions {
             fleet: FleetMode::Local {
                 zenoh_config: None,
                 topology: Topology::Mesh,
+                lease_ms,
             },
             secure: true,
             sign_beacons: false,
@@ -237,6 +242,7 @@ impl CoordinatorBus {
             FleetMode::Local {
                 zenoh_config,
                 topology,
+                lease_ms,
             } => {
                 let port = bus::free_port().context("no free port for Zenoh")?;
                 let scheme = if ca.is_some() { "tls" } else { "tcp" };
@@ -251,10 +257,16 @@ impl CoordinatorBus {
                         connect: Vec::new(),
                         zenoh_config: zenoh_config.clone(),
                         tls,
+                        lease_ms: Some(*lease_ms),
                     },
                     Topology::Router => {
-                        let mut args =
-                            vec!["router".to_owned(), "--listen".to_owned(), endpoint.clone()];
+                        let mut args = vec![
+                            "router".to_owned(),
+                            "--listen".to_owned(),
+                            endpoint.clone(),
+                            "--lease-ms".to_owned(),
+                            lease_ms.to_string(),
+                        ];
                         if let Some(file) = zenoh_config {
                             args.extend(["--zenoh-config".to_owned(), file.display().to_string()]);
                         }
@@ -271,6 +283,7 @@ impl CoordinatorBus {
                             connect: vec![endpoint.clone()],
                             zenoh_config: zenoh_config.clone(),
                             tls,
+                            lease_ms: Some(*lease_ms),
                         }
                     }
                 };
@@ -646,8 +659,10 @@ fn common_args(opts: &EpisodeOptions, join: &Joining, name: Option<&str>) -> Vec
     if let FleetMode::Local {
         zenoh_config,
         topology,
+        lease_ms,
     } = &opts.fleet
     {
+        common.extend(["--lease-ms".to_owned(), lease_ms.to_string()]);
         if let Some(file) = zenoh_config {
             common.extend(["--zenoh-config".to_owned(), file.display().to_string()]);
         }

@@ -49,6 +49,14 @@ pub fn size_runtime() {
 /// (keep-alives every quarter of it).
 pub const LEASE_MS: u64 = 1000;
 
+/// The link lease of a local run of `cavs` CAVs, ms: [`LEASE_MS`], or 32 ms per CAV
+/// when that is longer (from 32 CAVs up). With hundreds of processes on a few cores,
+/// one that goes unscheduled for longer than a second at start-up (256 agents with
+/// mutual TLS on 2 cores, measured) loses its links and tokens, and the run with them.
+pub fn lease_for(cavs: u32) -> u64 {
+    (u64::from(cavs) * 32).max(LEASE_MS)
+}
+
 /// Where a process listens and whom it connects to.
 ///
 /// Without a configuration file: peer mode, multicast scouting off, a link lease of
@@ -68,6 +76,8 @@ pub struct BusConfig {
     pub zenoh_config: Option<PathBuf>,
     /// Mutual TLS with this identity on every link; `None`: plain TCP.
     pub tls: Option<Identity>,
+    /// The link lease, ms, without a configuration file; `None`: [`LEASE_MS`].
+    pub lease_ms: Option<u64>,
 }
 
 /// The bus flags every convoy process takes.
@@ -97,6 +107,13 @@ pub struct BusArgs {
     /// vehicle id, `bridge`, `memory`, `router`, `coordinator`).
     #[arg(long, env = "CONVOY_TLS_NAME", requires = "tls_dir")]
     pub tls_name: Option<String>,
+    /// The link lease, ms (without a configuration file): a process not heard for that
+    /// long loses its links and its liveliness token. Default 1000; give every process
+    /// of a run the same. A local `convoy run` gives its processes 32 ms per CAV when
+    /// that is longer (hundreds of processes on a few cores can each go unscheduled for
+    /// over a second).
+    #[arg(long, env = "CONVOY_LEASE_MS", value_parser = clap::value_parser!(u64).range(100..=600_000))]
+    pub lease_ms: Option<u64>,
 }
 
 impl BusArgs {
@@ -116,6 +133,7 @@ impl BusArgs {
             connect: self.connect.clone(),
             zenoh_config: self.zenoh_config.clone(),
             tls,
+            lease_ms: self.lease_ms,
         })
     }
 }
@@ -185,7 +203,8 @@ impl BusConfig {
                 // A process that stops answering (SIGSTOP, a frozen container, a cut
                 // link) loses its links, and with them its liveliness token, within
                 // LEASE_MS, not Zenoh's default 10 s.
-                set(&mut c, "transport/link/tx/lease", LEASE_MS.to_string())?;
+                let lease = self.lease_ms.unwrap_or(LEASE_MS);
+                set(&mut c, "transport/link/tx/lease", lease.to_string())?;
                 set(&mut c, "transport/link/tx/keep_alive", "4".to_owned())?;
                 // Hundreds of processes start at once: the one they connect to may
                 // refuse some of them for a moment (a full accept queue), so keep
@@ -373,6 +392,22 @@ mod tests {
         assert_eq!(get(&c, "mode"), "\"client\"");
         // Zenoh's default listens for routers and peers only.
         assert!(!get(&c, "listen/endpoints").contains("client"));
+        assert_eq!(get(&c, "transport/link/tx/lease"), LEASE_MS.to_string());
+        let longer = BusConfig {
+            lease_ms: Some(8192),
+            ..BusConfig::connect_to("tcp/127.0.0.1:7000")
+        };
+        assert_eq!(
+            get(&longer.zenoh().unwrap(), "transport/link/tx/lease"),
+            "8192"
+        );
+    }
+
+    #[test]
+    fn a_run_of_many_cavs_gets_a_longer_lease() {
+        assert_eq!(lease_for(8), LEASE_MS);
+        assert_eq!(lease_for(32), 1024);
+        assert_eq!(lease_for(256), 8192);
     }
 
     #[test]

@@ -218,6 +218,7 @@ pub fn scale_bench(
             fleet: FleetMode::Local {
                 zenoh_config: None,
                 topology,
+                lease_ms: convoy_node::bus::lease_for(n),
             },
             secure,
             ..EpisodeOptions::local(
