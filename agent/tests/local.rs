@@ -103,3 +103,64 @@ fn generation_writes_the_models_own_text() {
         other => panic!("unexpected source {other:?}"),
     }
 }
+
+#[test]
+fn scoring_names_gives_a_legal_action_and_leaves_the_cache_as_it_found_it() {
+    use convoy_agent::reasoning::model::ChatModel;
+    use convoy_proto::{ChatMessage, Role};
+    let cfg = LocalConfig {
+        mode: LocalMode::Names,
+        ..LocalConfig::new(default_model_path())
+    };
+    let mut model = LocalModel::load(&cfg).expect("the local model loads (run scripts/setup)");
+    let ask = |scene: &str| {
+        vec![
+            ChatMessage::new(
+                Role::System,
+                "Available actions:\n- Turn-left - change to the lane on your left. Action_id: 0\n- IDLE - keep your lane and speed. Action_id: 1\n- Turn-right - change to the lane on your right. Action_id: 2\n".to_owned(),
+            ),
+            ChatMessage::new(Role::User, format!("{scene}\nWhich action do you take?")),
+        ]
+    };
+    let first = model
+        .complete(&ask("Lane 1 on your right is free: change right."))
+        .expect("scores");
+    assert_eq!(first.scores.len(), 5);
+    assert!(
+        first.scores.iter().all(|s| s.is_finite() && *s <= 0.0),
+        "{:?}",
+        first.scores
+    );
+    let best = first
+        .scores
+        .iter()
+        .enumerate()
+        .max_by(|a, b| a.1.total_cmp(b.1))
+        .map(|(i, _)| i)
+        .expect("scores");
+    assert!(
+        first.text.ends_with(&format!("#### {best}")),
+        "{}",
+        first.text
+    );
+    // Another prompt, then the first again: the names decoded past each prompt were cut
+    // off the cache, so the same prompt scores the same, up to llama.cpp's numerics: a
+    // prompt decoded in other batches (here from where the two scenes differ) moves
+    // each token's log-probability by a few hundredths.
+    let other = model
+        .complete(&ask("Your lane ahead is free."))
+        .expect("scores");
+    assert_ne!(other.scores, first.scores);
+    let again = model
+        .complete(&ask("Lane 1 on your right is free: change right."))
+        .expect("scores");
+    for (a, b) in first.scores.iter().zip(&again.scores) {
+        assert!(
+            (a - b).abs() < 0.3,
+            "{:?} against {:?}",
+            first.scores,
+            again.scores
+        );
+    }
+    assert!(again.cached_tokens > 0);
+}

@@ -99,6 +99,8 @@ pub enum LocalMode {
     /// Score the five action ids in one forward pass.
     #[default]
     Score,
+    /// Score the five action names after `####` (each name's tokens, summed).
+    Names,
     /// Generate a reasoning text and `#### <id>`.
     Generate,
 }
@@ -107,6 +109,7 @@ impl LocalMode {
     pub fn as_str(self) -> &'static str {
         match self {
             LocalMode::Score => "score",
+            LocalMode::Names => "names",
             LocalMode::Generate => "generate",
         }
     }

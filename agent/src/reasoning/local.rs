@@ -9,6 +9,10 @@
 //!   model's log-probabilities of the five action ids are read off one forward pass. No
 //!   generation, no unparseable answer; the five scores are the model's own output and
 //!   go to the decision log.
+//! - [`LocalMode::Names`]: as `Score`, but what is scored after `####` is each action's
+//!   name (`Turn-right`, `IDLE`, …): the sum of its tokens' log-probabilities, read off
+//!   the prompt's cache and one small decode per name. The name carries the words the
+//!   scene and the action list use (`right`, `left`), which a digit does not.
 //! - [`LocalMode::Generate`]: greedy generation of a reasoning text and `#### <id>`, up
 //!   to `max_tokens`.
 //!
@@ -16,7 +20,7 @@
 //! once, so that the context may borrow them for `'static`).
 
 use super::model::{ChatModel, Completion, ModelError};
-use convoy_proto::{ChatMessage, Role};
+use convoy_proto::{Action, ChatMessage, Role};
 use llama_cpp_2::context::params::LlamaContextParams;
 use llama_cpp_2::context::LlamaContext;
 use llama_cpp_2::llama_backend::LlamaBackend;
@@ -94,6 +98,9 @@ pub struct LocalModel {
     /// `####` as the assistant's opening, and the one token each action id adds to it.
     answer_prefix: Vec<LlamaToken>,
     answer_tokens: Vec<LlamaToken>,
+    /// The opening the five `#### <name>` share, and the tokens each name adds to it.
+    name_prefix: Vec<LlamaToken>,
+    name_tokens: Vec<Vec<LlamaToken>>,
 }
 
 impl std::fmt::Debug for LocalModel {
@@ -128,6 +135,7 @@ impl LocalModel {
             .new_context(backend, params)
             .map_err(|e| load_err(e.to_string()))?;
         let (answer_prefix, answer_tokens) = answer_tokens(model).map_err(load_err)?;
+        let (name_prefix, name_tokens) = name_tokens(model).map_err(load_err)?;
         Ok(Self {
             model,
             ctx,
@@ -137,6 +145,8 @@ impl LocalModel {
             cached: Vec::new(),
             answer_prefix,
             answer_tokens,
+            name_prefix,
+            name_tokens,
         })
     }
 
@@ -213,29 +223,45 @@ impl LocalModel {
         tokens.extend_from_slice(&self.answer_prefix);
         let (logits, kept) = self.feed(&tokens)?;
         let scores = log_softmax_at(&logits, &self.answer_tokens);
-        if let Some(bad) = scores.iter().find(|s| !s.is_finite()) {
-            return Err(ModelError::Engine(format!(
-                "the model scored an action {bad}"
-            )));
+        scored(scores, prompt_tokens, kept, "action id")
+    }
+
+    /// Each action name's log-probability after `####`: the first token's from the
+    /// prompt's logits, the rest from one decode of the name past the cached prompt,
+    /// which is then cut off the cache again.
+    fn score_names(&mut self, prompt: Vec<LlamaToken>) -> Result<Completion, ModelError> {
+        let mut tokens = prompt;
+        let prompt_tokens = tokens.len();
+        tokens.extend_from_slice(&self.name_prefix);
+        let (logits, kept) = self.feed(&tokens)?;
+        let engine = |e: String| ModelError::Engine(e);
+        let base = self.cached.len();
+        let mut scores = Vec::with_capacity(self.name_tokens.len());
+        let mut batch = LlamaBatch::new(16, 1);
+        for name in &self.name_tokens {
+            let mut s = log_softmax_at(&logits, &name[..1])[0];
+            if name.len() > 1 {
+                batch.clear();
+                for (i, tok) in name[..name.len() - 1].iter().enumerate() {
+                    let pos = i32::try_from(base + i).map_err(|e| engine(e.to_string()))?;
+                    batch
+                        .add(*tok, pos, &[0], true)
+                        .map_err(|e| engine(e.to_string()))?;
+                }
+                self.ctx
+                    .decode(&mut batch)
+                    .map_err(|e| engine(e.to_string()))?;
+                for (i, next) in name[1..].iter().enumerate() {
+                    let at = i32::try_from(i).map_err(|e| engine(e.to_string()))?;
+                    s += log_softmax_at(self.ctx.get_logits_ith(at), &[*next])[0];
+                }
+                self.ctx
+                    .clear_kv_cache_seq(Some(0), u32::try_from(base).ok(), None)
+                    .map_err(|e| engine(e.to_string()))?;
+            }
+            scores.push(s);
         }
-        let best = scores
-            .iter()
-            .enumerate()
-            .max_by(|a, b| a.1.total_cmp(b.1))
-            .map_or(1, |(i, _)| i);
-        let mut text = String::from("Scores (log-probability of each action id):");
-        for (id, s) in scores.iter().enumerate() {
-            text.push_str(&format!(" {id}: {s:.3}"));
-            text.push(if id == 4 { '.' } else { ',' });
-        }
-        text.push_str(&format!("\n#### {best}"));
-        Ok(Completion {
-            text,
-            prompt_tokens: u32::try_from(prompt_tokens).unwrap_or(u32::MAX),
-            cached_tokens: u32::try_from(kept.min(prompt_tokens)).unwrap_or(u32::MAX),
-            completion_tokens: 1,
-            scores,
-        })
+        scored(scores, prompt_tokens, kept, "action's name, by id")
     }
 
     fn generate(&mut self, prompt: Vec<LlamaToken>) -> Result<Completion, ModelError> {
@@ -283,6 +309,7 @@ impl ChatModel for LocalModel {
         let prompt = self.render(messages);
         match self.mode {
             LocalMode::Score => self.score(prompt),
+            LocalMode::Names => self.score_names(prompt),
             LocalMode::Generate => self.generate(prompt),
         }
     }
@@ -305,6 +332,64 @@ fn answer_tokens(model: &LlamaModel) -> Result<(Vec<LlamaToken>, Vec<LlamaToken>
         first[..common].to_vec(),
         each.iter().map(|t| t[common]).collect(),
     ))
+}
+
+/// The tokens that `#### <name>` has in common for the five action names, and the
+/// tokens each name adds to them, by action id.
+fn name_tokens(model: &LlamaModel) -> Result<(Vec<LlamaToken>, Vec<Vec<LlamaToken>>), String> {
+    let vocab = model.vocab();
+    let each: Vec<Vec<LlamaToken>> = Action::ALL
+        .iter()
+        .map(|a| vocab.tokenize(format!("#### {}", a.name()).as_bytes(), false, false))
+        .collect();
+    let first = &each[0];
+    let common = (0..first.len())
+        .take_while(|&i| each.iter().all(|t| t.get(i) == first.get(i)))
+        .count();
+    if common == 0
+        || each
+            .iter()
+            .any(|t| t.len() == common || t.len() > common + 15)
+    {
+        return Err("the tokenizer gives the action names no common `####` opening".into());
+    }
+    Ok((
+        first[..common].to_vec(),
+        each.iter().map(|t| t[common..].to_vec()).collect(),
+    ))
+}
+
+/// The completion of a scoring: the scores by action id, and a text that gives them
+/// (`label` says what was scored) and names the best.
+fn scored(
+    scores: Vec<f32>,
+    prompt_tokens: usize,
+    kept: usize,
+    label: &str,
+) -> Result<Completion, ModelError> {
+    if let Some(bad) = scores.iter().find(|s| !s.is_finite()) {
+        return Err(ModelError::Engine(format!(
+            "the model scored an action {bad}"
+        )));
+    }
+    let best = scores
+        .iter()
+        .enumerate()
+        .max_by(|a, b| a.1.total_cmp(b.1))
+        .map_or(1, |(i, _)| i);
+    let mut text = format!("Scores (log-probability of each {label}):");
+    for (id, s) in scores.iter().enumerate() {
+        text.push_str(&format!(" {id}: {s:.3}"));
+        text.push(if id + 1 == scores.len() { '.' } else { ',' });
+    }
+    text.push_str(&format!("\n#### {best}"));
+    Ok(Completion {
+        text,
+        prompt_tokens: u32::try_from(prompt_tokens).unwrap_or(u32::MAX),
+        cached_tokens: u32::try_from(kept.min(prompt_tokens)).unwrap_or(u32::MAX),
+        completion_tokens: 1,
+        scores,
+    })
 }
 
 fn argmax(logits: &[f32]) -> LlamaToken {
