@@ -209,10 +209,13 @@ pub fn run(
         start_x,
         cfg,
         bus,
+        samples_before: 0,
     };
     let Some(first) = agent.warm_up(&shutdown)? else {
         return Ok(Exit::Shutdown);
     };
+    // The first perception itself is the run's.
+    agent.samples_before = agent.bus.samples().saturating_sub(1);
     agent.main_loop(first, backend, &shutdown)
 }
 
@@ -272,6 +275,10 @@ struct Agent {
     notes: HashMap<(VehicleId, bool), TargetNote>,
     /// The run's CAVs (the bridge's fleet).
     cavs: BTreeSet<VehicleId>,
+    /// The samples received before the first perception (the warm-up's hellos, a
+    /// start-up cost that grows with the time the fleet takes to come up): not counted
+    /// in `health.samples`, which are the run's.
+    samples_before: u64,
 }
 
 /// Since when the coordinator's or the bridge's token has been gone, and whether this
@@ -888,7 +895,7 @@ impl Agent {
         self.health.malformed = self.bus.malformed.counts();
         self.health.beacons_discarded = self.gate.discarded();
         self.health.beacons_out_of_window = self.gate.out_of_window();
-        self.health.samples = self.bus.samples();
+        self.health.samples = self.bus.samples().saturating_sub(self.samples_before);
         self.health.decision_overruns = timed.overruns();
         self.bus.send_command(&Command {
             episode: p.episode,

@@ -490,7 +490,8 @@ pub struct AgentHealth {
     /// Beacons that arrived but were on no roster (dropped by the channel): discarded
     /// before anything saw them.
     pub beacons_discarded: u64,
-    /// Every sample this agent's subscriber callbacks received, used or not.
+    /// Every sample this agent's subscriber callbacks received from its first
+    /// perception on, used or not (the hellos of the warm-up before it are not counted).
     pub samples: u64,
     /// Beacons of a step outside the window the protocol allows (older than the
     /// channel's delay and a beacon period, or beyond the next beacon step): ignored.
