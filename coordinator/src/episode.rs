@@ -1023,3 +1023,31 @@ impl Progress {
         self.line.finish();
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn args_of(convoys: u32) -> Vec<String> {
+        let mut sc = Scenario::default();
+        sc.convoy.convoys = convoys;
+        let opts = EpisodeOptions::local(sc, "rules", Vec::new(), PathBuf::from("out"));
+        let join = Joining {
+            endpoint: "tcp/127.0.0.1:7447".to_owned(),
+            tls_dir: None,
+        };
+        common_args(&opts, &join, Some("veh1"))
+    }
+
+    fn lease_in(args: &[String]) -> Option<&str> {
+        args.windows(2)
+            .find(|w| w[0] == "--lease-ms")
+            .map(|w| w[1].as_str())
+    }
+
+    #[test]
+    fn every_child_gets_the_runs_lease() {
+        assert_eq!(lease_in(&args_of(1)), Some("1000"));
+        assert_eq!(lease_in(&args_of(32)), Some("8192"));
+    }
+}
