@@ -98,7 +98,8 @@ pub struct LocalModel {
     /// `####` as the assistant's opening, and the one token each action id adds to it.
     answer_prefix: Vec<LlamaToken>,
     answer_tokens: Vec<LlamaToken>,
-    /// The opening the five `#### <name>` share, and the tokens each name adds to it.
+    /// The opening the five `#### <name>` share, and the tokens each name adds to it
+    /// (names mode only).
     name_prefix: Vec<LlamaToken>,
     name_tokens: Vec<Vec<LlamaToken>>,
 }
@@ -135,7 +136,10 @@ impl LocalModel {
             .new_context(backend, params)
             .map_err(|e| load_err(e.to_string()))?;
         let (answer_prefix, answer_tokens) = answer_tokens(model).map_err(load_err)?;
-        let (name_prefix, name_tokens) = name_tokens(model).map_err(load_err)?;
+        let (name_prefix, name_tokens) = match cfg.mode {
+            LocalMode::Names => name_tokens(model).map_err(load_err)?,
+            LocalMode::Score | LocalMode::Generate => (Vec::new(), Vec::new()),
+        };
         Ok(Self {
             model,
             ctx,
