@@ -252,29 +252,14 @@ impl AgentBus {
         &self.session
     }
 
-    /// Whether the coordinator's (`coordinator`) or the bridge's liveliness token exists
-    /// now, asked of the network (a liveliness query, bounded).
-    pub fn token_alive(&self, coordinator: bool) -> bool {
-        let key = if coordinator {
-            keys::coordinator_alive(&self.run)
-        } else {
-            keys::bridge_alive(&self.run)
-        };
-        self.session
-            .liveliness()
-            .get(key)
-            .timeout(Duration::from_millis(300))
-            .wait()
-            .map(|replies| replies.recv().is_ok_and(|r| r.result().is_ok()))
-            .unwrap_or(false)
+    /// The key of the coordinator's liveliness token.
+    pub fn coordinator_key(&self) -> String {
+        keys::coordinator_alive(&self.run)
     }
 
-    /// Whether this process has a live transport to any other Zenoh node: without one
-    /// it is the one cut off (stopped, disconnected), not the others gone.
-    pub fn connected(&self) -> bool {
-        let info = self.session.info();
-        let peers = info.peers_zid().wait().next().is_some();
-        peers || info.routers_zid().wait().next().is_some()
+    /// The key of the bridge's liveliness token.
+    pub fn bridge_key(&self) -> String {
+        keys::bridge_alive(&self.run)
     }
 
     /// Declares this agent's liveliness token: from now on the bridge waits for it.

@@ -169,19 +169,8 @@ fn real_main() -> anyhow::Result<()> {
     let fleet_timeout = secs("fleet-timeout", args.fleet_timeout)?;
     let memory = args.reasoning.memory()?;
     let shutdown = Shutdown::on_signals().context("cannot install signal handlers")?;
-    // `tcp/ADDR:PORT` or `tls/ADDR:PORT` endpoints given as flags (addresses, not host
-    // names): where this agent joined the bus.
-    let joined_through: Vec<std::net::SocketAddr> = args
-        .bus
-        .connect
-        .iter()
-        .filter_map(|e| {
-            e.strip_prefix("tcp/")
-                .or_else(|| e.strip_prefix("tls/"))?
-                .parse()
-                .ok()
-        })
-        .collect();
+    // Where this agent joined the bus (the endpoints given as flags).
+    let joined_through = convoy_node::vanish::joined_through(&args.bus.connect);
     // A replica claiming its id over a secure bus starts with the run's enrolment
     // certificate, which may only claim (a vehicle's certificate may not).
     anyhow::ensure!(
@@ -285,6 +274,7 @@ fn real_main() -> anyhow::Result<()> {
         log_prompts: args.reasoning.log_prompts,
         memory,
         joined_through,
+        flap_grace: convoy_node::vanish::flap_grace(args.bus.lease_ms),
         signing,
     };
     let exit = convoy_agent::run(session, config, backend.as_mut(), shutdown)?;

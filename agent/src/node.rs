@@ -11,6 +11,7 @@ use crate::params::Params;
 use crate::peers::PeerTable;
 use crate::policy::{Backend, Decision, Scene};
 use convoy_memory_client::MemoryClient;
+use convoy_node::vanish::Vanish;
 use convoy_node::{BusError, Shutdown};
 use convoy_proto::{
     AgentHealth, Beacon, ChatMessage, Command, Control, DecisionRecord, Perception, PromptLog,
@@ -49,6 +50,9 @@ pub struct AgentConfig {
     /// The TCP endpoints this agent joined the bus through (`--connect`); empty when a
     /// configuration file names them.
     pub joined_through: Vec<std::net::SocketAddr>,
+    /// How long a vanished coordinator or bridge token is waited for while this agent
+    /// reaches the others ([`convoy_node::vanish::flap_grace`] of its lease).
+    pub flap_grace: Duration,
     /// `--sign-beacons`: this vehicle's signing key and the run's public keys.
     pub signing: Option<convoy_node::sign::Signing>,
 }
@@ -200,7 +204,10 @@ pub fn run(
         episode: None,
         health: AgentHealth::default(),
         stale: Vec::new(),
-        lost: Lost::default(),
+        lost: Lost {
+            coordinator: Vanish::new("coordinator", bus.coordinator_key(), cfg.flap_grace),
+            bridge: Vanish::new("bridge", bus.bridge_key(), cfg.flap_grace),
+        },
         early_beacon: None,
         constants: None,
         mismatched: 0,
@@ -281,28 +288,12 @@ struct Agent {
     samples_before: u64,
 }
 
-/// Since when the coordinator's or the bridge's token has been gone, and whether this
-/// agent was still connected to anybody when it went (if not, it is the one that was
-/// cut off, and the token comes back once its session reconnects).
-#[derive(Debug, Default)]
+/// The coordinator's and the bridge's tokens, watched ([`Vanish`]): either gone for
+/// good ends this agent.
+#[derive(Debug)]
 struct Lost {
-    coordinator: Option<(Instant, bool)>,
-    bridge: Option<(Instant, bool)>,
-}
-
-/// How long a vanished coordinator or bridge is waited for while this agent is still
-/// connected to the others (they are gone, then: the run is over) ...
-const GONE_GRACE: Duration = Duration::from_millis(500);
-/// ... and while it is connected to nobody (it is the one that was stopped or cut off:
-/// its session reconnects, and the tokens come back).
-const ORPHAN_GRACE: Duration = Duration::from_secs(30);
-/// Whether every one of `endpoints` (at least one) refuses a TCP connection now.
-fn endpoints_refuse(endpoints: &[std::net::SocketAddr]) -> bool {
-    !endpoints.is_empty()
-        && endpoints.iter().all(|a| {
-            std::net::TcpStream::connect_timeout(a, Duration::from_millis(300))
-                .is_err_and(|e| e.kind() == std::io::ErrorKind::ConnectionRefused)
-        })
+    coordinator: Vanish,
+    bridge: Vanish,
 }
 
 /// Longest wait for a front's target note on a decision step (the bridge's default
@@ -456,11 +447,11 @@ impl Agent {
         match event {
             Event::Control(Control::Shutdown) => Ok(Flow::Stop(Exit::Shutdown)),
             Event::Coordinator(alive) => {
-                self.lost.coordinator = self.token_event("coordinator", alive);
+                self.lost.coordinator.event(self.bus.session(), alive);
                 self.check_lost()
             }
             Event::Bridge(alive) => {
-                self.lost.bridge = self.token_event("bridge", alive);
+                self.lost.bridge.event(self.bus.session(), alive);
                 self.check_lost()
             }
             Event::PeerGone(id) => {
@@ -471,72 +462,15 @@ impl Agent {
         }
     }
 
-    /// A coordinator's or bridge's token that came or went: since when it is gone, and
-    /// whether this agent was connected to anybody then; logged, for the faults' story.
-    fn token_event(&self, what: &str, alive: bool) -> Option<(Instant, bool)> {
-        let connected = self.bus.connected();
-        info!(vehicle = %self.cfg.id, what, alive, connected, "liveliness token");
-        (!alive).then(|| (Instant::now(), connected))
-    }
-
-    /// Whether a vanished coordinator or bridge means the run is over: once the grace
-    /// has passed, the network is asked whether the token exists after all (a link of
-    /// ours that flapped and came back loses every token for a moment and declares them
-    /// again); a token still gone while this agent is connected ends the run, one gone
-    /// while it is connected to nobody is waited for (it is the one cut off).
+    /// Whether a vanished coordinator or bridge means the run is over ([`Vanish`]'s
+    /// rules: a flap is waited out).
     fn check_lost(&mut self) -> Result<Flow, AgentError> {
-        if self.lost.coordinator.is_none() && self.lost.bridge.is_none() {
-            return Ok(Flow::Continue);
+        let (session, joined) = (self.bus.session(), &self.cfg.joined_through);
+        if self.lost.coordinator.gone(session, joined) {
+            return Ok(Flow::Stop(Exit::CoordinatorGone));
         }
-        let connected_now = self.bus.connected();
-        for coordinator in [true, false] {
-            let slot = if coordinator {
-                &mut self.lost.coordinator
-            } else {
-                &mut self.lost.bridge
-            };
-            let Some((since, connected)) = slot.as_mut() else {
-                continue;
-            };
-            // Connected throughout, or not: one look at being cut off since the token
-            // went makes this agent the one that was cut off (the token's delete can
-            // arrive a moment before the session drops the dead link, so "connected"
-            // at the delete alone does not tell).
-            *connected &= connected_now;
-            let (since, connected) = (*since, *connected);
-            if since.elapsed() < GONE_GRACE {
-                continue;
-            }
-            if self.bus.token_alive(coordinator) {
-                let what = if coordinator { "coordinator" } else { "bridge" };
-                info!(vehicle = %self.cfg.id, what, "token back: a link of ours flapped");
-                if coordinator {
-                    self.lost.coordinator = None;
-                } else {
-                    self.lost.bridge = None;
-                }
-                continue;
-            }
-            // Gone for good: we could reach the others when its token went and still
-            // can; or we reach nobody and every endpoint we joined through refuses
-            // connections (the process behind it is gone, e.g. the coordinator a mesh
-            // hangs off). Reaching nobody otherwise is a cut link of ours: its session
-            // reconnects and the tokens come back, or the orphan grace runs out.
-            let gone = if connected_now {
-                connected
-            } else {
-                endpoints_refuse(&self.cfg.joined_through)
-            };
-            if gone || since.elapsed() >= ORPHAN_GRACE {
-                let what = if coordinator { "coordinator" } else { "bridge" };
-                info!(vehicle = %self.cfg.id, what, connected_now, connected_throughout = connected,
-                      gone_s = since.elapsed().as_secs_f64(), "token gone for good");
-                return if coordinator {
-                    Ok(Flow::Stop(Exit::CoordinatorGone))
-                } else {
-                    Err(AgentError::BridgeGone)
-                };
-            }
+        if self.lost.bridge.gone(session, joined) {
+            return Err(AgentError::BridgeGone);
         }
         Ok(Flow::Continue)
     }
@@ -572,6 +506,11 @@ impl Agent {
                     }
                 },
             };
+            // A perception is the bridge's own word (only it may send one): the bridge
+            // lives, and so does the run it steps for the coordinator, whatever their
+            // tokens did.
+            self.lost.bridge.heard();
+            self.lost.coordinator.heard();
             let (perception, flow) = self.newest(perception)?;
             if let Flow::Stop(exit) = flow {
                 return Ok(exit);

@@ -13,6 +13,7 @@ use anyhow::{Context, Result};
 use convoy_config::{GraphTerm, PlannerSwitch, Profile};
 use convoy_memory_client::MemoryClient;
 use convoy_node::pki::{self, RunCa};
+use convoy_node::vanish::Vanish;
 use convoy_node::{bus, BusConfig, Inbox, Malformed, Shutdown};
 use convoy_proto::{caps, encode, keys, Control, RunId, StepReport, Verdict};
 use convoy_scenario::Scenario;
@@ -217,6 +218,10 @@ struct CoordinatorBus {
     /// Where a local fleet joins the bus.
     join: Option<Joining>,
     control: zenoh::pubsub::Publisher<'static>,
+    /// Where this session joined the bus (a router's endpoint; none as the mesh's hub).
+    joined_through: Vec<std::net::SocketAddr>,
+    /// How long the bridge's token may stay away while nothing of the bridge's is heard.
+    flap_grace: Duration,
     _token: zenoh::liveliness::LivelinessToken,
     _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
 }
@@ -317,6 +322,8 @@ impl CoordinatorBus {
             malformed: Malformed::default(),
             join,
             control,
+            joined_through: convoy_node::vanish::joined_through(&config.connect),
+            flap_grace: convoy_node::vanish::flap_grace(config.lease_ms),
             _token: token,
             _subscribers: vec![bridge],
         })
@@ -697,6 +704,9 @@ fn watch(
     // A deployed bridge that never shows up is waited for as long as agents are.
     let bridge_deadline = Instant::now() + Duration::from_secs_f64(opts.ready_timeout + 30.0);
     let mut bridge_seen = false;
+    // The bridge's token, watched: a link that flapped (its or ours) is waited out, and
+    // a report is the bridge itself.
+    let mut bridge = Vanish::new("bridge", keys::bridge_alive(&opts.run_id), bus.flap_grace);
     let verdict = loop {
         if shutdown.is_triggered() {
             break Verdict::Aborted {
@@ -709,6 +719,7 @@ fn watch(
         while let Some(event) = bus.inbox.recv_deadline(tick) {
             match event {
                 Event::Report(report) => {
+                    bridge.heard();
                     first_report.get_or_insert_with(Instant::now);
                     last_report = Instant::now();
                     recorder.record(&report)?;
@@ -718,11 +729,14 @@ fn watch(
                         break;
                     }
                 }
-                Event::Bridge(true) => bridge_seen = true,
-                Event::Bridge(false) => {
-                    bridge_gone = Some("the bridge's liveliness token went away".to_owned());
+                Event::Bridge(alive) => {
+                    bridge_seen |= alive;
+                    bridge.event(&bus.session, alive);
                 }
             }
+        }
+        if bridge.gone(&bus.session, &bus.joined_through) {
+            bridge_gone = Some("the bridge's liveliness token went away".to_owned());
         }
         if let Some(v) = ended {
             break v;

@@ -6,6 +6,7 @@
 
 use crate::embed::Embedder;
 use crate::store::Store;
+use convoy_node::vanish::Vanish;
 use convoy_node::{BusConfig, BusError, Inbox, Malformed, Shutdown};
 use convoy_proto::TaskKind;
 use convoy_proto::{
@@ -52,7 +53,8 @@ enum Event {
     Retrieve(Query, Instant),
     Add(Query),
     Count(Query),
-    CoordinatorGone,
+    /// The coordinator's token appeared (`true`: again, after a flap) or went.
+    Coordinator(bool),
 }
 
 fn zerr(e: impl std::fmt::Display) -> BusError {
@@ -99,9 +101,7 @@ pub fn serve(
                 .liveliness()
                 .declare_subscriber(keys::coordinator_alive(run))
                 .callback(move |s| {
-                    if s.kind() == SampleKind::Delete {
-                        let _ = tx.send(Event::CoordinatorGone);
-                    }
+                    let _ = tx.send(Event::Coordinator(s.kind() == SampleKind::Put));
                 })
                 .wait()
                 .map_err(zerr)?,
@@ -127,15 +127,25 @@ pub fn serve(
 
     let malformed = Malformed::default();
     let mut stats = ServiceStats::default();
+    // The coordinator's token, watched: a link that flapped is waited out.
+    let mut coordinator = Vanish::new(
+        "coordinator",
+        keys::coordinator_alive(run),
+        convoy_node::vanish::flap_grace(bus.lease_ms),
+    );
+    let joined_through = convoy_node::vanish::joined_through(&bus.connect);
     let exit = loop {
         if shutdown.is_triggered() {
             break Exit::Shutdown;
+        }
+        if coordinator.gone(&session, &joined_through) {
+            break Exit::CoordinatorGone;
         }
         let Some(event) = inbox.recv_deadline(Instant::now() + Duration::from_millis(100)) else {
             continue;
         };
         match event {
-            Event::CoordinatorGone => break Exit::CoordinatorGone,
+            Event::Coordinator(alive) => coordinator.event(&session, alive),
             Event::Retrieve(q, queued) => {
                 let reply = decode_query::<RetrieveRequest>(&q, &malformed).and_then(|r| {
                     let waited = queued.elapsed();

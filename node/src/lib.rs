@@ -17,6 +17,8 @@
 //! - [`inbox`]: decode samples in Zenoh's callback and queue typed events, counting
 //!   what does not decode.
 //! - [`retry`]: the worst case of a client that retries with exponential backoff.
+//! - [`vanish`]: another process's liveliness token, watched: a flap waited out, a
+//!   process gone for good told apart.
 
 pub mod acl;
 pub mod args;
@@ -30,6 +32,7 @@ pub mod sign;
 pub mod stats;
 pub mod subscribe;
 pub mod telemetry;
+pub mod vanish;
 
 pub use bus::{BusArgs, BusConfig, BusError};
 pub use inbox::{Inbox, Malformed};

@@ -22,8 +22,9 @@ pub enum Event {
     /// An agent's liveliness token appeared (`true`) or went away (`false`).
     Alive(VehicleId, bool),
     Control(Control),
-    /// The coordinator's liveliness token went away.
-    CoordinatorGone,
+    /// The coordinator's liveliness token appeared (`true`: again, after a flap) or
+    /// went away (`false`).
+    Coordinator(bool),
 }
 
 /// The open bus of one bridge.
@@ -187,9 +188,7 @@ impl BridgeBus {
                 .liveliness()
                 .declare_subscriber(keys::coordinator_alive(run))
                 .callback(move |s| {
-                    if s.kind() == SampleKind::Delete {
-                        let _ = tx.send(Event::CoordinatorGone);
-                    }
+                    let _ = tx.send(Event::Coordinator(s.kind() == SampleKind::Put));
                 })
                 .wait()
                 .map_err(zerr)?,
@@ -314,14 +313,8 @@ impl BridgeBus {
             .is_ok_and(|m| m.matching())
     }
 
-    /// Whether the coordinator's liveliness token exists now.
-    pub fn coordinator_alive(&self, run: &RunId) -> bool {
-        self.session
-            .liveliness()
-            .get(keys::coordinator_alive(run))
-            .timeout(std::time::Duration::from_millis(500))
-            .wait()
-            .map(|replies| replies.recv().is_ok())
-            .unwrap_or(false)
+    /// The Zenoh session (to watch the coordinator's token).
+    pub fn session(&self) -> &Session {
+        &self.session
     }
 }

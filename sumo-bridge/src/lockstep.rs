@@ -13,6 +13,7 @@ use crate::referee;
 use crate::tasks::{task_of, Answer, Assigned, TaskPlan};
 use crate::traci::{self, constants, Client, MoveToXY, SumoProcess};
 use crate::world::{World, VEHICLE_VARS};
+use convoy_node::vanish::Vanish;
 use convoy_node::{BusConfig, BusError, Shutdown};
 use convoy_proto::{
     refusal, AgentHealth, Assignment, Command, Control, EnvPose, Perception, Reach, Ready,
@@ -89,6 +90,10 @@ pub struct Bridge {
     ready: BTreeMap<VehicleId, Ready>,
     /// Commands refused, by reason (cumulative, in every report).
     refused: BTreeMap<&'static str, u64>,
+    /// The coordinator's token, watched: a flap of a link is waited out.
+    coordinator: Vanish,
+    /// Where this bridge joined the bus (for [`Vanish::gone`]).
+    joined_through: Vec<std::net::SocketAddr>,
 }
 
 impl std::fmt::Debug for Bridge {
@@ -115,7 +120,15 @@ pub fn run(cfg: BridgeConfig, shutdown: Shutdown) -> Result<Vec<Verdict>, Bridge
         cfg.scenario.convoy.cavs,
         cfg.enrol.as_deref(),
     )?;
+    let coordinator = Vanish::new(
+        "coordinator",
+        convoy_proto::keys::coordinator_alive(&cfg.run),
+        convoy_node::vanish::flap_grace(cfg.bus.lease_ms),
+    );
+    let joined_through = convoy_node::vanish::joined_through(&cfg.bus.connect);
     let mut bridge = Bridge {
+        coordinator,
+        joined_through,
         cfg,
         bus,
         shutdown,
@@ -212,7 +225,7 @@ impl Bridge {
                 .inbox
                 .recv_deadline(Instant::now() + Duration::from_millis(200))
             {
-                Some(Event::Control(Control::Shutdown)) | Some(Event::CoordinatorGone) => return,
+                Some(Event::Control(Control::Shutdown)) | Some(Event::Coordinator(false)) => return,
                 _ => {}
             }
         }
@@ -266,14 +279,41 @@ impl Bridge {
                 self.shutdown.trigger();
                 return Err(BridgeError::Interrupted);
             }
-            Event::CoordinatorGone => {
+            Event::Coordinator(alive) => {
                 if self.cfg.expect_coordinator {
-                    self.shutdown.trigger();
-                    return Err(BridgeError::Interrupted);
+                    self.coordinator.event(self.bus.session(), alive);
+                    self.check_coordinator()?;
                 }
             }
         }
         Ok(None)
+    }
+
+    /// Ends the run once the coordinator's token is gone for good ([`Vanish`]: a link
+    /// that flapped is waited out, and the token comes back).
+    fn check_coordinator(&mut self) -> Result<(), BridgeError> {
+        // The coordinator's report subscriber, still matched, is the coordinator itself.
+        if self.coordinator.is_lost() && self.bus.report_matched() {
+            self.coordinator.heard();
+        }
+        if self
+            .coordinator
+            .gone(self.bus.session(), &self.joined_through)
+        {
+            self.shutdown.trigger();
+            return Err(BridgeError::Interrupted);
+        }
+        Ok(())
+    }
+
+    /// How long to wait for the next event before `deadline`: not past the next look at
+    /// a vanished coordinator's token.
+    fn tick(&self, deadline: Instant) -> Instant {
+        if self.coordinator.is_lost() {
+            deadline.min(Instant::now() + Duration::from_millis(100))
+        } else {
+            deadline
+        }
     }
 
     /// Waits until every CAV's agent is live, subscribed to its perception and hears
@@ -306,6 +346,7 @@ impl Bridge {
                     warn!(vehicle = %c.id, "command before the first step, dropped");
                 }
             }
+            self.check_coordinator()?;
         }
     }
 
@@ -562,6 +603,7 @@ impl Bridge {
                 }
             };
             pending.clear();
+            self.check_coordinator()?;
             loop {
                 if self.shutdown.is_triggered() {
                     return Err(BridgeError::Interrupted);
@@ -574,8 +616,12 @@ impl Bridge {
                 if !waiting {
                     break;
                 }
-                let Some(event) = self.bus.inbox.recv_deadline(deadline) else {
-                    break;
+                let Some(event) = self.bus.inbox.recv_deadline(self.tick(deadline)) else {
+                    self.check_coordinator()?;
+                    if Instant::now() >= deadline {
+                        break;
+                    }
+                    continue;
                 };
                 if let Some(c) = self.handle(event, step)? {
                     if c.episode != episode || c.step > step {

@@ -592,7 +592,18 @@ fn network_faults_from_a_schedule_degrade_the_run_but_it_goes_on() -> Result<()>
     let child = fleet_cmd(&args, &run_out, &project)?.spawn()?;
     let (code, stdout, stderr) = wait_with_timeout(child, Duration::from_secs(300))?;
     let left = leftovers(&project);
-    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    // A failed run says what the bridge, the router and the coordinator saw last.
+    let tails = || {
+        ["bridge", "router", "coordinator"]
+            .iter()
+            .map(|who| {
+                let log = run_out.join(format!("logs/{who}.log"));
+                format!("{who}'s log ends:\n{}", log_tail(&log, 30))
+            })
+            .collect::<Vec<_>>()
+            .join("\n")
+    };
+    assert_eq!(code, 0, "{stdout}\n{stderr}\n{}", tails());
     assert!(left.is_empty(), "left behind: {left:?}");
     let faults: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run_out.join("faults.json"))?)?;
@@ -607,7 +618,7 @@ fn network_faults_from_a_schedule_degrade_the_run_but_it_goes_on() -> Result<()>
         assert!(f["held_s"].as_f64().unwrap_or(0.0) >= 1.0, "{f}");
     }
     let s = summary(&run_out)?;
-    assert_ne!(s["verdict"], "aborted", "{s}");
+    assert_ne!(s["verdict"], "aborted", "{s}\n{}", tails());
     assert_eq!(s["degraded"], true, "{s}");
     let steps = s["steps"].as_u64().unwrap_or(0);
     for (veh, at) in [("veh2", 300), ("veh6", 900)] {
