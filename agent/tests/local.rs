@@ -66,6 +66,16 @@ fn decide(mode: LocalMode) -> convoy_agent::policy::Decision {
     backend.decide(&scene)
 }
 
+/// The index of the highest score.
+fn best(scores: &[f32]) -> usize {
+    scores
+        .iter()
+        .enumerate()
+        .max_by(|a, b| a.1.total_cmp(b.1))
+        .map(|(i, _)| i)
+        .expect("scores")
+}
+
 #[test]
 fn scoring_gives_a_legal_action_and_the_five_scores() {
     let d = decide(LocalMode::Score);
@@ -76,15 +86,7 @@ fn scoring_gives_a_legal_action_and_the_five_scores() {
         d.trace.fallback_reason
     );
     assert_eq!(d.trace.scores.len(), 5);
-    let best = d
-        .trace
-        .scores
-        .iter()
-        .enumerate()
-        .max_by(|a, b| a.1.total_cmp(b.1))
-        .map(|(i, _)| i)
-        .expect("scores");
-    assert_eq!(usize::from(d.action.id()), best);
+    assert_eq!(usize::from(d.action.id()), best(&d.trace.scores));
     assert!(d.trace.scores.iter().all(|s| s.is_finite() && *s <= 0.0));
     assert!(d.trace.prompt_tokens > 100);
 }
@@ -131,13 +133,7 @@ fn scoring_names_gives_a_legal_action_and_leaves_the_cache_as_it_found_it() {
         "{:?}",
         first.scores
     );
-    let best = first
-        .scores
-        .iter()
-        .enumerate()
-        .max_by(|a, b| a.1.total_cmp(b.1))
-        .map(|(i, _)| i)
-        .expect("scores");
+    let best = best(&first.scores);
     assert!(
         first.text.ends_with(&format!("#### {best}")),
         "{}",

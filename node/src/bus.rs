@@ -62,8 +62,8 @@ pub fn lease_for(cavs: u32) -> u64 {
 /// Without a configuration file: peer mode, multicast scouting off, a link lease of
 /// [`LEASE_MS`], listening on an ephemeral loopback port (so that gossiping peers can
 /// connect to this one directly) unless `listen` says otherwise. With one, the file is Zenoh's own and holds: only
-/// what is set here on top of it (`mode`, and `listen` and `connect` when not empty)
-/// overrides it.
+/// what is set here on top of it (`mode`, `listen` and `connect` when not empty, and
+/// `lease_ms`) overrides it.
 #[derive(Debug, Clone, Default)]
 pub struct BusConfig {
     /// `peer`, `client` or `router`; `None`: the file's, else peer.
@@ -76,7 +76,8 @@ pub struct BusConfig {
     pub zenoh_config: Option<PathBuf>,
     /// Mutual TLS with this identity on every link; `None`: plain TCP.
     pub tls: Option<Identity>,
-    /// The link lease, ms, without a configuration file; `None`: [`LEASE_MS`].
+    /// The link lease, ms (over a configuration file's); `None`: the file's, else
+    /// [`LEASE_MS`].
     pub lease_ms: Option<u64>,
 }
 
@@ -107,9 +108,9 @@ pub struct BusArgs {
     /// vehicle id, `bridge`, `memory`, `router`, `coordinator`).
     #[arg(long, env = "CONVOY_TLS_NAME", requires = "tls_dir")]
     pub tls_name: Option<String>,
-    /// The link lease, ms (without a configuration file): a process not heard for that
-    /// long loses its links and its liveliness token. Default 1000; give every process
-    /// of a run the same. A local `convoy run` gives its processes 32 ms per CAV when
+    /// The link lease, ms (over a configuration file's): a process not heard for that
+    /// long loses its links and its liveliness token. Default 1000 (or the file's); give
+    /// every process of a run the same. A local `convoy run` gives its processes 32 ms per CAV when
     /// that is longer (hundreds of processes on a few cores can each go unscheduled for
     /// over a second).
     #[arg(long, env = "CONVOY_LEASE_MS", value_parser = clap::value_parser!(u64).range(100..=600_000))]
@@ -296,6 +297,11 @@ impl BusConfig {
                 "true".to_owned(),
             )?;
         }
+        // A lease given as a flag goes over a configuration file's (the compose fleet
+        // scales its files' 1 s with the fleet).
+        if let (Some(lease), Some(_)) = (self.lease_ms, &self.zenoh_config) {
+            set(&mut config, "transport/link/tx/lease", lease.to_string())?;
+        }
         if let Some(mode) = &self.mode {
             set(&mut config, "mode", format!("{mode:?}"))?;
         }
@@ -401,6 +407,27 @@ mod tests {
             get(&longer.zenoh().unwrap(), "transport/link/tx/lease"),
             "8192"
         );
+    }
+
+    #[test]
+    fn a_lease_flag_goes_over_a_configuration_files() {
+        let file =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/zenoh/client.json5");
+        let from_file = BusConfig {
+            zenoh_config: Some(file.clone()),
+            ..BusConfig::default()
+        };
+        assert_eq!(
+            get(&from_file.zenoh().unwrap(), "transport/link/tx/lease"),
+            "1000"
+        );
+        let scaled = BusConfig {
+            lease_ms: Some(8192),
+            ..from_file
+        };
+        let c = scaled.zenoh().unwrap();
+        assert_eq!(get(&c, "transport/link/tx/lease"), "8192");
+        assert_eq!(get(&c, "mode"), "\"client\"", "the rest is the file's");
     }
 
     #[test]

@@ -13,7 +13,7 @@ use crate::referee;
 use crate::tasks::{task_of, Answer, Assigned, TaskPlan};
 use crate::traci::{self, constants, Client, MoveToXY, SumoProcess};
 use crate::world::{World, VEHICLE_VARS};
-use convoy_node::vanish::Vanish;
+use convoy_node::vanish::{self, Vanish};
 use convoy_node::{BusConfig, BusError, Shutdown};
 use convoy_proto::{
     refusal, AgentHealth, Assignment, Command, Control, EnvPose, Perception, Reach, Ready,
@@ -69,6 +69,8 @@ pub enum BridgeError {
     Sumo(String),
     #[error("interrupted")]
     Interrupted,
+    #[error("the bridge reached nobody on the bus for {0:?}: its link to the router or the coordinator is down")]
+    OffBus(Duration),
 }
 
 /// What the bridge keeps per CAV between steps.
@@ -306,6 +308,42 @@ impl Bridge {
         Ok(())
     }
 
+    /// Holds the step while this bridge reaches nobody on the bus (its own link is down:
+    /// a stopped router, a cut link). Every agent's token went with the link, and
+    /// stepping on would run the rest of the episode without them in a moment (seen
+    /// with the router stopped for 2.5 s: 1,480 steps in 0.44 s, then a verdict nobody
+    /// heard). Up to [`vanish::ORPHAN_GRACE`]; then the run cannot go on. (With a
+    /// coordinator there is always somebody on the bus; a standalone bridge whose
+    /// agents all died reaches nobody and goes on without them.)
+    fn wait_for_bus(&mut self, step: u64) -> Result<(), BridgeError> {
+        if !self.cfg.expect_coordinator || vanish::connected(self.bus.session()) {
+            return Ok(());
+        }
+        warn!(step, "the bridge reaches nobody on the bus: the step waits");
+        let since = Instant::now();
+        loop {
+            if self.shutdown.is_triggered() {
+                return Err(BridgeError::Interrupted);
+            }
+            // Tokens that come back, late commands (answers to earlier steps: dropped).
+            let tick = Instant::now() + Duration::from_millis(50);
+            while let Some(event) = self.bus.inbox.recv_deadline(tick) {
+                let _ = self.handle(event, step)?;
+            }
+            if vanish::connected(self.bus.session()) {
+                info!(
+                    step,
+                    waited_ms = since.elapsed().as_millis() as u64,
+                    "on the bus again"
+                );
+                return Ok(());
+            }
+            if since.elapsed() >= vanish::ORPHAN_GRACE {
+                return Err(BridgeError::OffBus(since.elapsed()));
+            }
+        }
+    }
+
     /// How long to wait for the next event before `deadline`: not past the next look at
     /// a vanished coordinator's token.
     fn tick(&self, deadline: Instant) -> Instant {
@@ -521,6 +559,7 @@ impl Bridge {
         let mut late_steps = 0u64;
         let frame_every = RoadFrame::every(timing.dt);
         for step in 0..sc.run.max_steps {
+            self.wait_for_bus(step)?;
             let slot_end = slot.map(|s| started + s.mul_f64((step + 1) as f64));
             let time_s = step as f64 * timing.dt;
             // 1. Perception and rosters.

@@ -1,5 +1,5 @@
-//! Faults and bad input: a killed agent, SUMO dying, Ctrl-C, malformed payloads,
-//! unknown ids, missing SUMO, malformed scenario files.
+//! Faults and bad input: a killed agent, SUMO dying, Ctrl-C, a stopped router,
+//! malformed payloads, unknown ids, missing SUMO, malformed scenario files.
 
 use convoy_e2e::*;
 use nix::sys::signal::{kill, Signal};
@@ -448,5 +448,51 @@ fn a_killed_coordinator_takes_every_child_down() -> anyhow::Result<()> {
         "every child gone {:?} after the coordinator",
         killed.elapsed()
     );
+    Ok(())
+}
+
+/// SIGSTOP of a local run's router (`--topology router`) for two and a half leases:
+/// every link through it runs out and every token with it, for every process at once;
+/// SIGCONT: the sessions reconnect. No process takes the vanished tokens for the end
+/// of the run (`node::vanish`): it goes on to a verdict, and every child is still there
+/// at the end.
+#[test]
+fn a_router_stopped_for_longer_than_the_lease_does_not_end_the_run() -> anyhow::Result<()> {
+    let out = temp_dir("stop-router");
+    let child = spawn_run(
+        &[
+            "--llm",
+            "rules",
+            "--env-vehicles",
+            "20",
+            "--seed",
+            "1",
+            "--topology",
+            "router",
+        ],
+        &out,
+    )?;
+    wait_for_rows(&out, 300 * 8)?;
+    let router = poll(Duration::from_secs(5), "the run's router", || {
+        let (_, endpoint) = bus_of(&out)?;
+        processes_with(&format!(" router --listen {endpoint} "))
+            .first()
+            .map(|(pid, _)| *pid)
+    })?;
+    let stopped_at = csv_lines(&out) / 8;
+    kill(Pid::from_raw(router as i32), Signal::SIGSTOP)?;
+    std::thread::sleep(Duration::from_millis(2500));
+    kill(Pid::from_raw(router as i32), Signal::SIGCONT)?;
+    let (code, stdout, stderr) = wait_with_timeout(child, Duration::from_secs(180))?;
+    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    let s = summary(&out)?;
+    assert_ne!(s["verdict"], "aborted", "{s}");
+    let steps = s["steps"].as_u64().unwrap_or(0);
+    assert!(
+        steps > stopped_at as u64 + 200,
+        "the run stopped at the router's stop ({stopped_at} of {steps}): {s}"
+    );
+    assert_eq!(s["child_failures"].as_array().map(Vec::len), Some(0), "{s}");
+    assert!(fleet_processes(&out).is_empty(), "processes left behind");
     Ok(())
 }

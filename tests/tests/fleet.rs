@@ -236,7 +236,7 @@ fn the_fleet_runs_the_episode_convoy_run_runs() -> Result<()> {
     let left = leftovers(&project);
     assert_eq!(code, 0, "{stdout}\n{stderr}");
     assert!(stdout.contains("verdict: success"), "{stdout}");
-    assert!(left.is_empty(), "left behind: {left:?}");
+    assert!(left.is_empty(), "left behind: {left:?}\n{stderr}");
     let probed = probed?;
     assert!(
         !probed.plain_link,
@@ -372,7 +372,10 @@ fn a_fleet_split_over_two_networks_runs_the_same_episode() -> Result<()> {
     );
     assert_eq!(edge_code, 0, "{edge_stdout}\n{edge_stderr}");
     assert!(stdout.contains("verdict: success"), "{stdout}");
-    assert!(left.is_empty(), "left behind: {left:?}");
+    assert!(
+        left.is_empty(),
+        "left behind: {left:?}\n{stderr}\n{edge_stderr}"
+    );
     let s = summary(&core_out)?;
     assert_eq!(s["signed_beacons"], true, "{s}");
     assert_eq!(s["security"], "mtls", "{s}");
@@ -435,7 +438,7 @@ fn a_killed_agent_container_degrades_the_run_and_rejoins_when_restarted() -> Res
     let (killed_at, started_at, _container) = result?;
     assert_eq!(code, 0, "{stdout}\n{stderr}");
     assert!(stdout.contains("(degraded)"), "{stdout}");
-    assert!(left.is_empty(), "left behind: {left:?}");
+    assert!(left.is_empty(), "left behind: {left:?}\n{stderr}");
     let s = summary(&out)?;
     assert_eq!(s["degraded"], true);
     assert!(
@@ -501,7 +504,7 @@ fn agent_containers_decide_with_their_own_model_and_the_fleets_memory() -> Resul
     let (code, stdout, stderr) = wait_with_timeout(child, Duration::from_secs(600))?;
     let left = leftovers(&project);
     assert_eq!(code, 0, "{stdout}\n{stderr}");
-    assert!(left.is_empty(), "left behind: {left:?}");
+    assert!(left.is_empty(), "left behind: {left:?}\n{stderr}");
     let s = summary(&out.join("run"))?;
     assert_eq!(s["backend"], "local");
     assert!(
@@ -604,7 +607,7 @@ fn network_faults_from_a_schedule_degrade_the_run_but_it_goes_on() -> Result<()>
             .join("\n")
     };
     assert_eq!(code, 0, "{stdout}\n{stderr}\n{}", tails());
-    assert!(left.is_empty(), "left behind: {left:?}");
+    assert!(left.is_empty(), "left behind: {left:?}\n{stderr}");
     let faults: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run_out.join("faults.json"))?)?;
     let faults = faults.as_array().context("faults.json")?;

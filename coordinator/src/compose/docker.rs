@@ -109,20 +109,49 @@ impl Project {
             ),
             Err(e) => eprintln!("warning: cannot run docker-compose down: {e}"),
         }
+        // What `down` left (in CI once a network of the project outlived the command,
+        // cause not known; a container not yet removed holds its network): removed by
+        // hand until a listing shows none, for up to 30 s.
         let label = format!("label=com.docker.compose.project={}", self.name);
-        let left = docker(&["network", "ls", "--quiet", "--filter", &label]).unwrap_or_default();
-        for net in left.split_whitespace() {
-            let deadline = Instant::now() + Duration::from_secs(30);
-            while let Err(e) = docker(&["network", "rm", net]) {
-                if Instant::now() >= deadline {
-                    eprintln!(
-                        "warning: cannot remove network {net} of {}: {e:#}",
-                        self.name
-                    );
-                    break;
+        let deadline = Instant::now() + Duration::from_secs(30);
+        loop {
+            // A listing that fails is no listing of nothing: tried again.
+            let (containers, networks, mut last) = match (
+                docker(&["ps", "--all", "--quiet", "--filter", &label]),
+                docker(&["network", "ls", "--quiet", "--filter", &label]),
+            ) {
+                (Ok(c), Ok(n)) if c.trim().is_empty() && n.trim().is_empty() => break,
+                (Ok(c), Ok(n)) => (c, n, None),
+                (c, n) => {
+                    let e = c
+                        .as_ref()
+                        .err()
+                        .or(n.as_ref().err())
+                        .map(|e| format!("{e:#}"));
+                    (c.unwrap_or_default(), n.unwrap_or_default(), e)
                 }
-                std::thread::sleep(Duration::from_millis(500));
+            };
+            for id in containers.split_whitespace() {
+                if let Err(e) = docker(&["rm", "--force", id]) {
+                    last = Some(format!("{e:#}"));
+                }
             }
+            for net in networks.split_whitespace() {
+                if let Err(e) = docker(&["network", "rm", net]) {
+                    last = Some(format!("{e:#}"));
+                }
+            }
+            if Instant::now() >= deadline {
+                eprintln!(
+                    "warning: cannot take {} down: left containers [{}] networks [{}]{}",
+                    self.name,
+                    containers.split_whitespace().collect::<Vec<_>>().join(" "),
+                    networks.split_whitespace().collect::<Vec<_>>().join(" "),
+                    last.map(|e| format!(" ({e})")).unwrap_or_default()
+                );
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(500));
         }
     }
 

@@ -189,6 +189,14 @@ fn environment(
             .to_vec(),
         None => Vec::new(),
     };
+    // The files' 1 s lease, or longer for a large fleet on a few cores
+    // (`bus::lease_for`), or `--lease-ms`: every process of the fleet gets the same.
+    let lease_ms = a
+        .run
+        .bus
+        .lease_ms
+        .unwrap_or_else(|| convoy_node::bus::lease_for(opts.scenario.convoy.total()));
+    let lease = ["--lease-ms".to_owned(), lease_ms.to_string()];
     let client = |mut v: Vec<String>| {
         let mut c = vec![
             "--run".to_owned(),
@@ -196,6 +204,7 @@ fn environment(
             "--zenoh-config".to_owned(),
             ZENOH_CLIENT.to_owned(),
         ];
+        c.extend(lease.iter().cloned());
         c.extend(secure.iter().cloned());
         c.append(&mut v);
         c
@@ -205,6 +214,7 @@ fn environment(
         "--zenoh-config".to_owned(),
         ZENOH_ROUTER.to_owned(),
     ];
+    router.extend(lease.iter().cloned());
     if tls.is_some() {
         router.extend(["--tls-dir", TLS, "--listen", "tls/0.0.0.0:7447"].map(str::to_owned));
     }
@@ -260,6 +270,7 @@ fn environment(
         "--scenario-toml".to_owned(),
         scenario,
     ];
+    coordinator.extend(lease.iter().cloned());
     coordinator.extend(secure.iter().cloned());
     if opts.sign_beacons {
         // The keys are made with the fleet's certificates; the summary says so.
