@@ -20,8 +20,9 @@
 //! - while this process is connected to nobody, it is the one cut off: its session
 //!   reconnects and the token comes back, or [`ORPHAN_GRACE`] runs out.
 //!
-//! Every agent watches the coordinator's and the bridge's token this way, the bridge the
-//! coordinator's, and the coordinator the bridge's.
+//! Every agent watches the coordinator's and the bridge's token this way, the bridge and
+//! the memory service the coordinator's, and the coordinator the bridge's (the memory
+//! service has no message of the coordinator's to go by: the token's rules alone).
 
 use std::net::SocketAddr;
 use std::time::{Duration, Instant};
