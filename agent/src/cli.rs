@@ -8,7 +8,7 @@ use crate::reasoning::openai::{OpenAi, OpenAiConfig};
 use crate::reasoning::prompt::Mission;
 use crate::reasoning::replay::Replay;
 use convoy_config::{FlagError, Llm, Profile, ReasoningArgs};
-use convoy_proto::VehicleId;
+use convoy_proto::{SceneFormat, VehicleId};
 
 pub use convoy_config::model::default_model_path;
 
@@ -33,10 +33,11 @@ pub fn openai_config(args: &ReasoningArgs) -> Result<OpenAiConfig, FlagError> {
     })
 }
 
-/// The backend of vehicle `id` under `profile`.
+/// The backend of vehicle `id` under `profile`, its prompts in `scene_format`.
 pub fn backend(
     args: &ReasoningArgs,
     profile: Profile,
+    scene_format: SceneFormat,
     id: &VehicleId,
 ) -> Result<Box<dyn Backend>, CliError> {
     Ok(match args.llm {
@@ -71,13 +72,13 @@ pub fn backend(
                 max_tokens: args.llm_max_tokens.unwrap_or(96),
                 ..LocalConfig::new(args.model_path())
             };
+            let calibration = args.calibration(scene_format)?;
             let model = LocalModel::load(&cfg)?;
-            Box::new(ModelBackend::new(
-                "local",
-                model,
-                Mission::avoid(8),
-                skip(args, profile),
-            ))
+            let backend = ModelBackend::new("local", model, Mission::avoid(8), skip(args, profile));
+            Box::new(match calibration {
+                Some(c) => backend.with_calibration(c),
+                None => backend,
+            })
         }
     })
 }

@@ -228,16 +228,17 @@ fn real_main() -> anyhow::Result<()> {
             }
         }
     };
+    args.profile.check_ours(&args.ours)?;
+    let switches = args.profile.switches_with(&args.ours);
+    let scene_format = switches.scene_format();
     let mut backend: Box<dyn convoy_agent::policy::Backend> = if args.realtime {
         let (reasoning, profile, id) = (args.reasoning.clone(), args.profile, id.clone());
         Box::new(convoy_agent::realtime::Pipelined::spawn(move || {
-            convoy_agent::cli::backend(&reasoning, profile, &id)
+            convoy_agent::cli::backend(&reasoning, profile, scene_format, &id)
         })?)
     } else {
-        convoy_agent::cli::backend(&args.reasoning, args.profile, &id)?
+        convoy_agent::cli::backend(&args.reasoning, args.profile, scene_format, &id)?
     };
-    args.profile.check_ours(&args.ours)?;
-    let switches = args.profile.switches_with(&args.ours);
     let signing = match (&args.bus.tls_dir, args.sign_beacons) {
         (_, false) => None,
         (Some(dir), true) => Some(match &enrolled_sign_key {

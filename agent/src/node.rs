@@ -829,6 +829,8 @@ impl Agent {
                 memory: t.memory,
                 shield: t.shield,
                 age_steps: t.age_steps,
+                rules_action: t.rules_action,
+                calibrated: t.calibrated,
             }
         });
         self.health.malformed = self.bus.malformed.counts();

@@ -10,7 +10,9 @@
 //! - [`model`]: the local model file: where it lives, the check that it is the one.
 //! - [`v2v`]: what a beacon says (`--beacon-from`).
 //! - [`replay`]: replay scripts (`--llm replay`), parsed and checked whole.
+//! - [`calibration`]: a bias per task on the local model's action scores, and its fit.
 
+pub mod calibration;
 pub mod model;
 pub mod profile;
 pub mod reasoning;

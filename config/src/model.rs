@@ -5,6 +5,9 @@
 use std::path::{Path, PathBuf};
 
 /// The file the setup command fetches (docs/MODELS.md).
+/// The model's name in decision logs and calibration files.
+pub const MODEL_NAME: &str = "SmolLM2-135M-Instruct";
+
 pub const MODEL_FILE: &str = "SmolLM2-135M-Instruct.Q4_1.gguf";
 /// Its size in bytes.
 pub const MODEL_BYTES: u64 = 98_362_432;

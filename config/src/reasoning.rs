@@ -186,6 +186,11 @@ pub struct ReasoningArgs {
     /// How the local model answers.
     #[arg(long, value_enum, default_value = "score")]
     pub local_mode: LocalMode,
+    /// A calibration of the local model's scores (`convoy calibrate`'s file): per task,
+    /// a bias added to the five action scores before the best is taken. Score and names
+    /// modes only.
+    #[arg(long)]
+    pub calibration: Option<PathBuf>,
     /// Longest generated answer, tokens (local: 96 when unset; openai: 256).
     #[arg(long)]
     pub llm_max_tokens: Option<u32>,
@@ -251,6 +256,9 @@ impl ReasoningArgs {
             Llm::Local => {
                 flag("--llm-threads", self.llm_threads.to_string());
                 flag("--local-mode", self.local_mode.as_str().to_owned());
+                if let Some(c) = &self.calibration {
+                    flag("--calibration", c.display().to_string());
+                }
                 if let Some(m) = &self.model {
                     flag("--model", m.display().to_string());
                 }
@@ -280,6 +288,39 @@ impl ReasoningArgs {
             }
         }
         a
+    }
+
+    /// `--calibration`'s file, read and checked against the backend, the scoring mode
+    /// and the prompts' scene format; `None` without the flag.
+    pub fn calibration(
+        &self,
+        scene_format: convoy_proto::SceneFormat,
+    ) -> Result<Option<crate::calibration::Calibration>, FlagError> {
+        let Some(path) = &self.calibration else {
+            return Ok(None);
+        };
+        let flag = |why: String| FlagError(format!("--calibration {}: {why}", path.display()));
+        if self.llm != Llm::Local {
+            return Err(flag(format!(
+                "it calibrates the local model's scores, and --llm {} has none",
+                self.llm.as_str()
+            )));
+        }
+        if self.local_mode == LocalMode::Generate {
+            return Err(flag(
+                "--local-mode generate writes an answer and scores nothing: use score or names"
+                    .into(),
+            ));
+        }
+        let c =
+            crate::calibration::Calibration::load(path).map_err(|e| FlagError(e.to_string()))?;
+        c.check_use(
+            crate::model::MODEL_NAME,
+            self.local_mode.as_str(),
+            scene_format.as_str(),
+        )
+        .map_err(flag)?;
+        Ok(Some(c))
     }
 
     /// The local model's path: `--model`, else the setup's cache folder.

@@ -18,9 +18,11 @@
 //! - [`eval`]: `convoy eval`: many episodes in parallel, the table, the distributions.
 //! - [`status`]: the live status line of a run and of an evaluation.
 //! - [`bench`]: `convoy bench loop`.
+//! - [`calibrate`]: `convoy calibrate`: the local model's calibration, fitted on decision logs.
 
 pub mod animation;
 pub mod bench;
+pub mod calibrate;
 pub mod cli;
 pub mod compose;
 pub mod episode;

@@ -55,6 +55,24 @@ enum Cmd {
     /// A Zenoh router (the compose fleet's): routes the run's messages between clients
     /// and other routers until stopped.
     Router(router::RouterArgs),
+    /// Fit the local model's calibration (`--calibration FILE`) on the decisions of
+    /// finished runs or evaluations: per task, the bias on the five action scores that
+    /// best matches what the rules judged in the same scenes. Fit on other seeds than
+    /// the ones you evaluate: `convoy eval` refuses the seeds a calibration was fitted on.
+    Calibrate {
+        /// The calibration file to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// The scoring mode the runs used (`--local-mode`).
+        #[arg(long, value_enum, default_value = "score")]
+        local_mode: convoy_config::LocalMode,
+        /// The profile the runs used (its scene format is the calibration's).
+        #[arg(long, value_enum, default_value = "default")]
+        profile: Profile,
+        /// Results folders of runs or evaluations.
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
+    },
 }
 
 #[derive(Debug, Subcommand)]
@@ -434,6 +452,23 @@ fn real_main() -> Result<std::process::ExitCode> {
             which: FleetCmd::Down(args),
         } => compose::down_cmd(&args),
         Cmd::Router(args) => router::run(&args, &shutdown),
+        Cmd::Calibrate {
+            out,
+            local_mode,
+            profile,
+            dirs,
+        } => {
+            let o = convoy_coordinator::calibrate::CalibrateOptions {
+                dirs,
+                out,
+                local_mode,
+                profile,
+            };
+            let report = convoy_coordinator::calibrate::calibrate(&o)?;
+            print!("{}", convoy_coordinator::calibrate::markdown(&report));
+            println!("calibration: {}", o.out.display());
+            Ok(std::process::ExitCode::SUCCESS)
+        }
     }
 }
 
@@ -600,6 +635,26 @@ fn eval_cmd(args: EvalArgs, shutdown: &Shutdown) -> Result<std::process::ExitCod
         }
         args.profile.switches_with(&ours).scene_format()
     };
+    let mut reasoning = reasoning;
+    if let Some(c) = reasoning.calibration(format)? {
+        let fitted: Vec<String> = tasks
+            .iter()
+            .flat_map(|t| seeds.iter().map(move |s| (*t, *s)))
+            .filter(|(t, s)| c.fitted_on(*t, *s))
+            .map(|(t, s)| convoy_config::calibration::episode_name(t, s))
+            .collect();
+        anyhow::ensure!(
+            fitted.is_empty(),
+            "--calibration was fitted on episodes this evaluation would run ({}): evaluate other seeds",
+            fitted.join(", ")
+        );
+        // Every episode's run reads it, from wherever it starts.
+        reasoning.calibration = reasoning
+            .calibration
+            .as_deref()
+            .map(std::path::absolute)
+            .transpose()?;
+    }
     let memory = uses_memory.then(|| {
         args.memory
             .clone()

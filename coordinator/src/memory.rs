@@ -679,6 +679,8 @@ mod tests {
             memory: convoy_proto::MemoryLookup::NotAsked,
             shield: None,
             age_steps: 0,
+            rules_action: None,
+            calibrated: Vec::new(),
         };
         let ours = SceneWriter::Ours;
         let c = Candidate::of(&record, &ours).expect("eligible");

@@ -497,6 +497,8 @@ impl Recorder {
                 "memory": d.memory,
                 "shield": d.shield,
                 "age_steps": d.age_steps,
+                "rules_action": d.rules_action.map(|a| a.id()),
+                "calibrated": d.calibrated,
             });
             writeln!(self.decisions, "{line}")?;
             self.decision_count += 1;

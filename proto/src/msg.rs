@@ -299,6 +299,14 @@ pub struct DecisionRecord {
     /// Real time: the steps between the scene the backend was asked about and the step
     /// its answer was applied at (0 in lockstep).
     pub age_steps: u64,
+    /// What the `rules` backend judged in the same scene, for a decision the model was
+    /// asked: the label `convoy calibrate` fits against, the agreement `eval.md` gives.
+    #[serde(default)]
+    pub rules_action: Option<Action>,
+    /// The model's scores after a calibration's bias, by id, when one was applied (the
+    /// action is then the best of these).
+    #[serde(default)]
+    pub calibrated: Vec<f32>,
 }
 
 /// The six neighbour slots, in the reference's order.

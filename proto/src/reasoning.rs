@@ -308,6 +308,8 @@ mod tests {
                 reason: "lane 2: env3 2.0 m behind".into(),
             }),
             age_steps: 7,
+            rules_action: Some(Action::Idle),
+            calibrated: vec![-1.0, -0.2],
         };
         assert_eq!(decode::<DecisionRecord>(&encode(&record)), Ok(record));
     }

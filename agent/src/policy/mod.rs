@@ -122,6 +122,10 @@ pub struct Trace {
     pub age_steps: u64,
     /// Real time: how long the backend took on its own thread.
     pub took: Option<std::time::Duration>,
+    /// What the rules judged in the same scene, when a model was asked.
+    pub rules_action: Option<Action>,
+    /// The model's scores after the calibration's bias, when one was applied.
+    pub calibrated: Vec<f32>,
 }
 
 impl Trace {
@@ -143,6 +147,8 @@ impl Trace {
             shield: None,
             age_steps: 0,
             took: None,
+            rules_action: None,
+            calibrated: Vec::new(),
         }
     }
 }

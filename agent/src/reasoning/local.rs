@@ -33,12 +33,9 @@ use std::path::PathBuf;
 use std::sync::OnceLock;
 
 pub use convoy_config::model::{
-    check_model_file, ModelFileError, MODEL_BYTES, MODEL_FILE, MODEL_SHA256,
+    check_model_file, ModelFileError, MODEL_BYTES, MODEL_FILE, MODEL_NAME, MODEL_SHA256,
 };
 pub use convoy_config::reasoning::LocalMode;
-
-/// The model's name in decision logs.
-pub const MODEL_NAME: &str = "SmolLM2-135M-Instruct";
 
 /// The local backend's settings.
 #[derive(Debug, Clone, PartialEq)]

@@ -7,6 +7,7 @@ use super::answer;
 use super::prompt::{self, Example, Mission};
 use super::scene::{self, Fingerprint};
 use crate::policy::{Backend, Decision, Rules, Scene, Trace};
+use convoy_config::calibration::{self, Calibration};
 #[cfg(test)]
 use convoy_proto::Assignment;
 use convoy_proto::{Action, ChatMessage, DecisionSource, MemoryLookup, TaskKind};
@@ -108,6 +109,8 @@ pub struct ModelBackend<M> {
     examples: Option<Box<dyn ExampleSource>>,
     /// The fingerprint and step of the model's last usable answer.
     last: Option<(Fingerprint, u64)>,
+    /// A bias per task on the model's action scores (`--calibration`).
+    calibration: Option<Calibration>,
 }
 
 impl<M> std::fmt::Debug for ModelBackend<M> {
@@ -130,7 +133,15 @@ impl<M: ChatModel> ModelBackend<M> {
             skip,
             examples: None,
             last: None,
+            calibration: None,
         }
+    }
+
+    /// The model's scores get `calibration`'s bias for the scene's task before the best
+    /// is taken.
+    pub fn with_calibration(mut self, calibration: Calibration) -> Self {
+        self.calibration = Some(calibration);
+        self
     }
 
     pub fn with_examples(mut self, source: Box<dyn ExampleSource>) -> Self {
@@ -245,18 +256,37 @@ impl<M: ChatModel> Backend for ModelBackend<M> {
         };
         trace.scene = Some(desc);
         trace.prompt = Some(messages.clone());
+        // The label a calibration is fitted against (the rules decide in microseconds).
+        trace.rules_action = Some(self.fallback.decide(s).action);
 
-        let first = match self.ask(&messages, &mut trace) {
+        let mut first = match self.ask(&messages, &mut trace) {
             Ok(c) => c,
             Err(e) => return self.fall_back(s, trace, e.reason()),
         };
+        if let Some(bias) = self.calibration.as_ref().and_then(|c| c.bias(s.task())) {
+            if let Some((calibrated, best)) = calibration::apply(&first.scores, &bias) {
+                // The model's own best stays `raw_action`; the text ends with the
+                // calibrated one, which is the answer read.
+                trace.raw_action = answer::raw_of(&answer::parse(&first.text));
+                let mut line = format!("Calibrated for {}:", s.task().as_str());
+                for (id, v) in calibrated.iter().enumerate() {
+                    line.push_str(&format!(" {id}: {v:.3}"));
+                    line.push(if id + 1 == calibrated.len() { '.' } else { ',' });
+                }
+                first.text = format!("{}\n{line}\n#### {}", first.text, best.id());
+                trace.response = Some(capped(&first.text));
+                trace.calibrated = calibrated;
+            }
+        }
         let strict = s.params.switches.strict_answer;
         let read = if strict {
             answer::parse_theirs(&first.text)
         } else {
             answer::parse(&first.text)
         };
-        trace.raw_action = answer::raw_of(&read);
+        if trace.calibrated.is_empty() {
+            trace.raw_action = answer::raw_of(&read);
+        }
         let (action, reasoning) = match read {
             Ok(a) => (a, first.text),
             Err(why) => {
@@ -340,6 +370,8 @@ mod tests {
     struct Scripted {
         answers: VecDeque<Result<&'static str, ModelError>>,
         asked: Vec<Vec<ChatMessage>>,
+        /// The scores every completion carries (a scoring model's), none by default.
+        scores: Vec<f32>,
     }
 
     impl Scripted {
@@ -347,6 +379,7 @@ mod tests {
             Self {
                 answers: answers.into(),
                 asked: Vec::new(),
+                scores: Vec::new(),
             }
         }
     }
@@ -366,7 +399,7 @@ mod tests {
                 prompt_tokens: 100,
                 cached_tokens: 40,
                 completion_tokens: 10,
-                scores: Vec::new(),
+                scores: self.scores.clone(),
             })
         }
     }
@@ -425,6 +458,65 @@ mod tests {
             t.response.as_deref(),
             Some("The lane ahead is free.\n#### 3")
         );
+    }
+
+    fn calibration(task: TaskKind, bias: [f32; 5]) -> Calibration {
+        use convoy_config::calibration::{FitReport, TaskBias, FORMAT};
+        Calibration {
+            format: FORMAT.into(),
+            model: "scripted".into(),
+            local_mode: "score".into(),
+            scene_format: "ours/2".into(),
+            tasks: vec![TaskBias {
+                task,
+                bias,
+                fit: FitReport {
+                    decisions: 0,
+                    weighting: 0.0,
+                    episodes: Vec::new(),
+                    rules_actions: [0; 5],
+                    agreement_before: 0.0,
+                    agreement_after: 0.0,
+                    balanced_before: 0.0,
+                    balanced_after: 0.0,
+                },
+            }],
+        }
+    }
+
+    /// A scoring model that leans to IDLE: the calibration of the scene's task orders
+    /// its scores again, the model's own best stays `raw_action`, and the rules' action
+    /// in the same scene is logged beside.
+    #[test]
+    fn a_calibration_of_the_task_reorders_the_models_scores() {
+        const SCORED: &str =
+            "Scores (log-probability of each action id): 0: -3.000, 1: -0.500, 2: -0.700, 3: -3.000, 4: -3.000.\n#### 1";
+        let scores = vec![-3.0, -0.5, -0.7, -3.0, -3.0];
+        let mut model = Scripted::new(vec![Ok(SCORED)]);
+        model.scores.clone_from(&scores);
+        let mut b = ModelBackend::new("test", model, Mission::avoid(8), SkipPolicy::NEVER)
+            .with_calibration(calibration(TaskKind::Avoid, [0.0, 0.0, 0.4, -1.0, -1.0]));
+        let d = decide_at(&mut b, 10, 300.0);
+        assert_eq!(d.action, Action::Right);
+        let t = &d.trace;
+        assert_eq!((t.source, t.raw_action), (DecisionSource::Model, Some(1)));
+        assert_eq!(t.scores, scores);
+        assert_eq!(t.calibrated.len(), 5);
+        assert!((t.calibrated[2] - -0.3).abs() < 1e-6, "{:?}", t.calibrated);
+        let response = t.response.as_deref().unwrap();
+        assert!(response.ends_with("Calibrated for avoid: 0: -3.000, 1: -0.500, 2: -0.300, 3: -4.000, 4: -4.000.\n#### 2"), "{response}");
+        // The free road ahead: the rules would accelerate to the convoy's speed or keep.
+        assert!(t.rules_action.is_some());
+
+        // Calibrated for another task: the model's own order stands.
+        let mut model = Scripted::new(vec![Ok(SCORED)]);
+        model.scores = scores;
+        let mut b = ModelBackend::new("test", model, Mission::avoid(8), SkipPolicy::NEVER)
+            .with_calibration(calibration(TaskKind::Join, [0.0, 0.0, 0.4, -1.0, -1.0]));
+        let d = decide_at(&mut b, 10, 300.0);
+        assert_eq!(d.action, Action::Idle);
+        assert!(d.trace.calibrated.is_empty());
+        assert_eq!(d.trace.raw_action, Some(1));
     }
 
     #[test]

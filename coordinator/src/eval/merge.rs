@@ -52,7 +52,7 @@ fn manifest(dir: &Path) -> Result<serde_json::Value> {
 }
 
 /// Every episode folder under an evaluation's folder: `<task>/env<N>/[<channel>/]s<seed>`.
-fn episode_dirs(dir: &Path) -> Vec<(Episode, PathBuf)> {
+pub(crate) fn episode_dirs(dir: &Path) -> Vec<(Episode, PathBuf)> {
     let mut found = Vec::new();
     let entries = |d: &Path| -> Vec<PathBuf> {
         std::fs::read_dir(d)

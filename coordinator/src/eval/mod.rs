@@ -9,6 +9,7 @@
 mod merge;
 mod table;
 
+pub(crate) use merge::episode_dirs;
 pub use merge::{merge, shard_of, Shard};
 pub use table::{markdown, rows};
 
