@@ -435,6 +435,132 @@ fn the_local_model_decides_in_a_real_run_and_its_scores_are_logged() -> anyhow::
     Ok(())
 }
 
+/// The index of the best of five scores (the first on a tie, as the scorer's).
+fn best_of(v: &[serde_json::Value]) -> usize {
+    let v: Vec<f64> = v.iter().map(|x| x.as_f64().unwrap_or(f64::NAN)).collect();
+    (0..v.len()).fold(0, |b, i| if v[i] > v[b] { i } else { b })
+}
+
+/// One run's decisions fit a calibration; a run with it on another seed logs the
+/// calibrated scores (the scores plus the file's bias for the CAV's task) and answers
+/// their best, the model's own best staying `raw_action`; an evaluation of the seed it
+/// was fitted on is refused.
+#[test]
+fn a_calibration_fitted_on_one_run_reorders_the_next_runs_scores() -> anyhow::Result<()> {
+    let dir = temp_dir("calibrate");
+    let common = [
+        "--task",
+        "join",
+        "--env-vehicles",
+        "0",
+        "--max-steps",
+        "40",
+        "--few-shot",
+        "0",
+        "--log-prompts",
+        "hash",
+    ];
+    let first = dir.join("first");
+    let (code, stdout, stderr) = run_to_end(&[&common[..], &["--seed", "1"]].concat(), &first)?;
+    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    for d in decisions(&first)?.iter().filter(|d| d["source"] == "model") {
+        assert!(d["rules_action"].as_u64().is_some_and(|a| a <= 4), "{d}");
+        assert_eq!(d["calibrated"], serde_json::json!([]), "{d}");
+    }
+    let cal = dir.join("cal.json");
+    let out = convoy()?
+        .args(["calibrate", "--out"])
+        .arg(&cal)
+        .arg(&first)
+        .output()?;
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("| join |"), "{stdout}");
+    let file: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&cal)?)?;
+    let tasks = file["tasks"].as_array().context("tasks")?;
+    let bias_of = |task: &str| {
+        tasks
+            .iter()
+            .find(|t| t["task"] == task)
+            .and_then(|t| t["bias"].as_array().cloned())
+    };
+    assert!(bias_of("join").is_some(), "{file}");
+    assert!(
+        tasks
+            .iter()
+            .all(|t| t["fit"]["episodes"] == serde_json::json!(["join/s1"])),
+        "{file}"
+    );
+
+    let second = dir.join("second");
+    let cal_s = cal.to_str().context("path")?;
+    let (code, stdout, stderr) = run_to_end(
+        &[&common[..], &["--seed", "2", "--calibration", cal_s]].concat(),
+        &second,
+    )?;
+    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    let asked: Vec<serde_json::Value> = decisions(&second)?
+        .into_iter()
+        .filter(|d| d["source"] == "model")
+        .collect();
+    assert!(!asked.is_empty());
+    for d in &asked {
+        let task = d["scene"]["task"].as_str().unwrap_or("").to_lowercase();
+        let scores = d["scores"].as_array().context("scores")?;
+        let calibrated = d["calibrated"].as_array().context("calibrated")?;
+        let Some(bias) = bias_of(&task) else {
+            assert!(calibrated.is_empty(), "{d}");
+            continue;
+        };
+        assert_eq!(calibrated.len(), 5, "{d}");
+        for i in 0..5 {
+            let want = scores[i].as_f64().unwrap_or(0.0) + bias[i].as_f64().unwrap_or(0.0);
+            assert!(
+                (calibrated[i].as_f64().unwrap_or(f64::NAN) - want).abs() < 1e-3,
+                "{d}"
+            );
+        }
+        assert_eq!(
+            d["raw_action"].as_u64(),
+            Some(best_of(scores) as u64),
+            "{d}"
+        );
+        let answered = d["response"]
+            .as_str()
+            .unwrap_or("")
+            .rsplit("#### ")
+            .next()
+            .unwrap_or("");
+        assert_eq!(answered, best_of(calibrated).to_string(), "{d}");
+    }
+
+    let out = convoy()?
+        .args([
+            "eval",
+            "--llm",
+            "local",
+            "--task",
+            "join",
+            "--env-vehicles",
+            "0",
+        ])
+        .args(["--seeds", "1-2", "--quiet", "--calibration", cal_s, "--out"])
+        .arg(dir.join("eval"))
+        .output()?;
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_ne!(out.status.code(), Some(0), "{stderr}");
+    assert!(
+        stderr.contains("join/s1") && stderr.contains("other seeds"),
+        "{stderr}"
+    );
+    Ok(())
+}
+
 #[test]
 fn the_llm_benchmark_reads_its_examples_from_the_memory_and_counts_cached_tokens(
 ) -> anyhow::Result<()> {
