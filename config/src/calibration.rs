@@ -165,7 +165,7 @@ pub fn episode_name(task: TaskKind, seed: u64) -> String {
     format!("{}/s{seed}", task.as_str())
 }
 
-/// `scores + bias`, and the best action of it (ties to the lower id, as the scorer's).
+/// `scores + bias`, and the best action of it (an exact tie goes to the lower id).
 pub fn apply(scores: &[f32], bias: &[f32; 5]) -> Option<(Vec<f32>, Action)> {
     if scores.len() != 5 || scores.iter().any(|s| !s.is_finite()) {
         return None;
