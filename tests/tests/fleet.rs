@@ -418,8 +418,10 @@ fn a_killed_agent_container_degrades_the_run_and_rejoins_when_restarted() -> Res
     ];
     let child = fleet_cmd(&args, &out, &project)?.spawn()?;
     let result = (|| -> Result<(u64, u64, String)> {
-        poll(Duration::from_secs(120), "step 400", || {
-            (csv_lines(&out) > 400 * 8).then_some(())
+        // fleet.json is written once every replica's claim is seen (polled every 0.5 s);
+        // on a loaded machine that can come after step 400.
+        poll(Duration::from_secs(120), "step 400 and fleet.json", || {
+            (csv_lines(&out) > 400 * 8 && out.join("fleet.json").is_file()).then_some(())
         })?;
         let container = containers(&out)?
             .into_iter()
