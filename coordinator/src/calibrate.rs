@@ -142,6 +142,11 @@ pub fn fit(o: &CalibrateOptions) -> Result<CalibrateReport> {
                 );
             }
             let task = r.scene.as_ref().map_or(log.task, |s| s.task);
+            // A CAV that has left is asked as a lane leader only, and `left` is no
+            // task a calibration file can name.
+            if !task.is_task() {
+                continue;
+            }
             match Sample::of(&r) {
                 Some(s) => {
                     samples.entry(task).or_default().push(s);
@@ -274,6 +279,11 @@ mod tests {
         }
         lines.push(line("skipped", "[]", "null", "kept"));
         lines.push(line("model", right, "null", scored));
+        // A CAV that has left, asked as a lane leader: no task to calibrate.
+        lines.push(
+            line("model", idle, "1", scored)
+                .replace("\"scene\":null", "\"scene\":{\"task\":\"Left\"}"),
+        );
         lines.push("{not json".into());
         std::fs::write(run.join("decisions.jsonl"), lines.join("\n") + "\n").unwrap();
         let o = CalibrateOptions {
