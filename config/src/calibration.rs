@@ -53,7 +53,7 @@ pub struct TaskBias {
 }
 
 /// What a fit saw and what it changed, on the decisions it was fitted on.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FitReport {
     /// The model's decisions with five scores and a rules action.
@@ -74,6 +74,21 @@ pub struct FitReport {
     /// the same, however rare).
     pub balanced_before: f64,
     pub balanced_after: f64,
+    /// Stretches of lane-change labels ([`Sample::stretch`]), and those whose first
+    /// lane change picked is the rules' one, before and after the bias (a file of
+    /// session 24's build has none of these: 0).
+    #[serde(default)]
+    pub lane_change_stretches: usize,
+    #[serde(default)]
+    pub stretches_caught_before: usize,
+    #[serde(default)]
+    pub stretches_caught_after: usize,
+    /// Lane changes picked where the rules keep the lane, or stretches begun the other
+    /// way ([`LaneChanges::false_changes`]), before and after.
+    #[serde(default)]
+    pub false_lane_changes_before: usize,
+    #[serde(default)]
+    pub false_lane_changes_after: usize,
 }
 
 /// Why a calibration cannot be used.
@@ -190,6 +205,12 @@ fn best_of(v: &[f32]) -> usize {
 pub struct Sample {
     pub scores: [f32; 5],
     pub label: Action,
+    /// The stretch of lane-change decisions this one belongs to, if its label is a lane
+    /// change: one CAV's consecutive decisions, in one episode, that the rules answered
+    /// with the same lane change (`convoy calibrate` numbers them). A CAV in such a
+    /// state stays in it until it changes lane, so the stretch is one choice: the first
+    /// lane change its decisions pick is the one the CAV makes.
+    pub stretch: Option<u32>,
 }
 
 impl Sample {
@@ -206,6 +227,7 @@ impl Sample {
         Some(Sample {
             scores,
             label: Action::from_id(d.rules_action?)?,
+            stretch: None,
         })
     }
 }
@@ -214,6 +236,9 @@ impl Sample {
 /// the rest of the line is ignored.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 pub struct LoggedDecision {
+    /// The deciding CAV.
+    #[serde(default)]
+    pub vehicle: String,
     pub source: String,
     #[serde(default)]
     pub model: String,
@@ -333,10 +358,105 @@ pub fn agreement(samples: &[Sample], bias: &[f32; 5]) -> (f64, f64) {
     (plain, balanced)
 }
 
-/// What a refinement maximises: the mean of plain and balanced agreement, while the
-/// plain agreement stays within [`AGREEMENT_GIVEN_UP`] of the uncalibrated model's.
+/// What a false lane change costs in [`choice_agreement`], in wrong choices: a lane
+/// change where the rules keep the lane takes the CAV out of a lane it was right to be
+/// in, and the way back is another decision the model must get right; a lane change
+/// made a few decisions late costs nothing but time.
+pub const FALSE_LANE_CHANGE_COST: f64 = 3.0;
+
+fn is_lane_change(a: Action) -> bool {
+    matches!(a, Action::Left | Action::Right)
+}
+
+/// Lane changes under a bias, on the samples fitted.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct LaneChanges {
+    /// Stretches of lane-change labels (see [`Sample::stretch`]).
+    pub stretches: usize,
+    /// Stretches whose first lane change picked is the rules' one.
+    pub caught: usize,
+    /// Lane changes picked where the rules keep the lane, or stretches whose first lane
+    /// change picked is the other way.
+    pub false_changes: usize,
+}
+
+/// Agreement with the rules counted by choice, plain and balanced over the labels, and
+/// the lane changes it counts. A choice is a decision whose label is not a lane change
+/// (right: the label picked; a lane change picked costs [`FALSE_LANE_CHANGE_COST`]; any
+/// other action 1), or a stretch of lane-change labels (right: its first lane change
+/// picked is the label, late or not; the other way costs [`FALSE_LANE_CHANGE_COST`]; none
+/// picked 1). A lane-change label without a stretch is a stretch of its own.
+pub fn choice_agreement(samples: &[Sample], bias: &[f32; 5]) -> (f64, f64, LaneChanges) {
+    let mut units = [0usize; 5];
+    let mut loss = [0f64; 5];
+    let mut changes = LaneChanges::default();
+    // A stretch's label and its first lane change picked (None while none).
+    let mut stretches: std::collections::BTreeMap<u32, (Action, Option<Action>)> =
+        std::collections::BTreeMap::new();
+    let mut lone = Vec::new();
+    for s in samples {
+        let picked = apply(&s.scores, bias).map(|(_, a)| a);
+        if is_lane_change(s.label) {
+            let change = picked.filter(|a| is_lane_change(*a));
+            match s.stretch {
+                Some(id) => {
+                    let e = stretches.entry(id).or_insert((s.label, None));
+                    if e.1.is_none() {
+                        e.1 = change;
+                    }
+                }
+                None => lone.push((s.label, change)),
+            }
+            continue;
+        }
+        let y = usize::from(s.label.id());
+        units[y] += 1;
+        if picked == Some(s.label) {
+            continue;
+        }
+        if picked.is_some_and(is_lane_change) {
+            changes.false_changes += 1;
+            loss[y] += FALSE_LANE_CHANGE_COST;
+        } else {
+            loss[y] += 1.0;
+        }
+    }
+    for (label, first) in stretches.into_values().chain(lone) {
+        let y = usize::from(label.id());
+        units[y] += 1;
+        changes.stretches += 1;
+        match first {
+            Some(a) if a == label => changes.caught += 1,
+            Some(_) => {
+                changes.false_changes += 1;
+                loss[y] += FALSE_LANE_CHANGE_COST;
+            }
+            None => loss[y] += 1.0,
+        }
+    }
+    let n: usize = units.iter().sum();
+    let plain = if n == 0 {
+        0.0
+    } else {
+        1.0 - loss.iter().sum::<f64>() / n as f64
+    };
+    let present: Vec<f64> = (0..5)
+        .filter(|a| units[*a] > 0)
+        .map(|a| 1.0 - loss[a] / units[a] as f64)
+        .collect();
+    let balanced = if present.is_empty() {
+        0.0
+    } else {
+        present.iter().sum::<f64>() / present.len() as f64
+    };
+    (plain, balanced, changes)
+}
+
+/// What a refinement maximises: the mean of plain and balanced agreement by choice
+/// ([`choice_agreement`]: a late lane change is right, a false one costs three), while
+/// the plain one stays within [`AGREEMENT_GIVEN_UP`] of the uncalibrated model's.
 fn objective(samples: &[Sample], bias: &[f32; 5], before: f64) -> f64 {
-    let (plain, balanced) = agreement(samples, bias);
+    let (plain, balanced, _) = choice_agreement(samples, bias);
     if plain + AGREEMENT_GIVEN_UP < before {
         plain - 10.0
     } else {
@@ -412,7 +532,7 @@ fn refine(samples: &[Sample], mut bias: [f32; 5], before: f64) -> [f32; 5] {
 /// Fits one task's bias on `samples` and reports it: of the [`WEIGHTINGS`], the
 /// likelihood fit with the best balanced agreement among those whose plain agreement
 /// is within [`AGREEMENT_GIVEN_UP`] of the uncalibrated model's (the lower power on a
-/// tie; plain likelihood when none is), then [`refine`]d.
+/// tie; plain likelihood when none is), then [`refine`]d on the agreement by choice.
 pub fn fit_task(
     task: TaskKind,
     samples: &[Sample],
@@ -420,6 +540,7 @@ pub fn fit_task(
 ) -> Result<TaskBias, CalibrationError> {
     let zero = [0f32; 5];
     let (agreement_before, balanced_before) = agreement(samples, &zero);
+    let (choice_before, _, changes_before) = choice_agreement(samples, &zero);
     let mut best: Option<(f64, [f32; 5], f64, f64)> = None;
     let mut fits = Vec::new();
     for power in WEIGHTINGS {
@@ -441,14 +562,15 @@ pub fn fit_task(
     starts.extend(fits.into_iter().filter(|(p, _)| *p != weighting));
     let mut end: Option<(f64, f64, [f32; 5])> = None;
     for (power, start) in starts {
-        let bias = refine(samples, start, agreement_before);
-        let value = objective(samples, &bias, agreement_before);
+        let bias = refine(samples, start, choice_before);
+        let value = objective(samples, &bias, choice_before);
         if end.as_ref().is_none_or(|(v, _, _)| value > v + 1e-9) {
             end = Some((value, power, bias));
         }
     }
     let (_, weighting, bias) = end.ok_or_else(|| CalibrationError::Fit("nothing fitted".into()))?;
     let (agreement_after, balanced_after) = agreement(samples, &bias);
+    let (_, _, changes_after) = choice_agreement(samples, &bias);
     let mut rules_actions = [0usize; 5];
     for s in samples {
         rules_actions[usize::from(s.label.id())] += 1;
@@ -465,6 +587,11 @@ pub fn fit_task(
             agreement_after,
             balanced_before,
             balanced_after,
+            lane_change_stretches: changes_before.stretches,
+            stretches_caught_before: changes_before.caught,
+            stretches_caught_after: changes_after.caught,
+            false_lane_changes_before: changes_before.false_changes,
+            false_lane_changes_after: changes_after.false_changes,
         },
     })
 }
@@ -474,7 +601,11 @@ mod tests {
     use super::*;
 
     fn sample(scores: [f32; 5], label: Action) -> Sample {
-        Sample { scores, label }
+        Sample {
+            scores,
+            label,
+            stretch: None,
+        }
     }
 
     /// A model that always leans to IDLE by 0.5, but scores RIGHT 0.3 higher where the
@@ -570,6 +701,70 @@ mod tests {
         );
     }
 
+    /// Session 24's escort: in a few states where the rules keep the lane the model
+    /// leans left (margin 0.5), and in each state where the rules turn left it scores
+    /// LEFT further below IDLE (0.6-0.9) at every decision but one (0.3). Agreement by
+    /// decision lifts LEFT above 0.9: every LEFT decision right, three false lane
+    /// changes. By choice each stretch is caught at its one decision and none is false.
+    #[test]
+    fn a_false_lane_change_weighs_more_than_a_late_one() {
+        let mut samples = Vec::new();
+        for i in 0..97 {
+            let margin = 1.0 + (i % 10) as f32 * 0.1;
+            samples.push(sample([-margin, 0.0, -3.0, -3.0, -3.0], Action::Idle));
+        }
+        for _ in 0..3 {
+            samples.push(sample([-0.5, 0.0, -3.0, -3.0, -3.0], Action::Idle));
+        }
+        for stretch in 0..3 {
+            for i in 0..10 {
+                let margin = if i == 7 {
+                    0.3
+                } else {
+                    0.6 + (i % 4) as f32 * 0.1
+                };
+                samples.push(Sample {
+                    stretch: Some(stretch),
+                    ..sample([-margin, 0.0, -3.0, -3.0, -3.0], Action::Left)
+                });
+            }
+        }
+        let lifted = [0.95, 0.0, 0.0, 0.0, 0.0];
+        let low = [0.4, 0.0, 0.0, 0.0, 0.0];
+        let by_decision = |b| {
+            let (p, q) = agreement(&samples, b);
+            p + q
+        };
+        assert!(by_decision(&lifted) > by_decision(&low) + 0.5);
+        let (_, _, c) = choice_agreement(&samples, &lifted);
+        assert_eq!((c.stretches, c.caught, c.false_changes), (3, 3, 3));
+
+        let t = fit_task(TaskKind::Escort, &samples, Vec::new()).unwrap();
+        assert!(t.bias[0] > 0.3 && t.bias[0] < 0.5, "{:?}", t.bias);
+        let f = &t.fit;
+        assert_eq!(f.lane_change_stretches, 3, "{f:?}");
+        assert_eq!(
+            (f.stretches_caught_before, f.stretches_caught_after),
+            (0, 3)
+        );
+        assert_eq!(
+            (f.false_lane_changes_before, f.false_lane_changes_after),
+            (0, 0)
+        );
+
+        // Without stretches every LEFT decision is a choice of its own, and the one
+        // decision in ten no longer catches them.
+        let lone: Vec<Sample> = samples
+            .iter()
+            .map(|s| Sample {
+                stretch: None,
+                ..*s
+            })
+            .collect();
+        let (_, _, c) = choice_agreement(&lone, &low);
+        assert_eq!((c.stretches, c.caught, c.false_changes), (30, 3, 0));
+    }
+
     #[test]
     fn a_file_of_another_format_or_a_wild_bias_is_refused() {
         let dir = std::env::temp_dir().join(format!("convoy-cal-{}", std::process::id()));
@@ -591,6 +786,11 @@ mod tests {
                     agreement_after: 1.0,
                     balanced_before: 0.5,
                     balanced_after: 1.0,
+                    lane_change_stretches: 1,
+                    stretches_caught_before: 0,
+                    stretches_caught_after: 1,
+                    false_lane_changes_before: 0,
+                    false_lane_changes_after: 0,
                 },
             }],
         };

@@ -13,7 +13,7 @@ use crate::eval::episode_dirs;
 use anyhow::{bail, Context, Result};
 use convoy_config::calibration::{self, Calibration, LoggedDecision, Sample, TaskBias};
 use convoy_config::{LocalMode, Profile};
-use convoy_proto::TaskKind;
+use convoy_proto::{Action, TaskKind};
 use std::collections::{BTreeMap, BTreeSet};
 use std::io::BufRead;
 use std::path::{Path, PathBuf};
@@ -93,6 +93,38 @@ fn mode_of(response: &str) -> Option<LocalMode> {
     }
 }
 
+/// Numbers the stretches of lane-change labels ([`Sample::stretch`]): one CAV's
+/// consecutive samples in one episode whose rules action is the same lane change. A
+/// decision skipped as unchanged is no sample and ends none (it keeps the decision
+/// before it); a sample with another label ends the CAV's stretch.
+#[derive(Default)]
+struct Stretches {
+    next: u32,
+    open: BTreeMap<String, (Action, u32)>,
+}
+
+impl Stretches {
+    fn next_episode(&mut self) {
+        self.open.clear();
+    }
+
+    fn of(&mut self, vehicle: &str, label: Action) -> Option<u32> {
+        if !matches!(label, Action::Left | Action::Right) {
+            self.open.remove(vehicle);
+            return None;
+        }
+        match self.open.get(vehicle) {
+            Some((l, id)) if *l == label => Some(*id),
+            _ => {
+                let id = self.next;
+                self.next += 1;
+                self.open.insert(vehicle.to_owned(), (label, id));
+                Some(id)
+            }
+        }
+    }
+}
+
 /// Reads the folders and fits one bias per task; writes nothing.
 pub fn fit(o: &CalibrateOptions) -> Result<CalibrateReport> {
     let mut logs = Vec::new();
@@ -106,7 +138,9 @@ pub fn fit(o: &CalibrateOptions) -> Result<CalibrateReport> {
     let mut sources: BTreeMap<TaskKind, BTreeSet<String>> = BTreeMap::new();
     let mut malformed_lines = 0;
     let mut unlabelled = 0;
+    let mut stretches = Stretches::default();
     for log in &logs {
+        stretches.next_episode();
         let path = log.dir.join("decisions.jsonl");
         let file = std::fs::File::open(&path)
             .with_context(|| format!("cannot open {}", path.display()))?;
@@ -148,7 +182,8 @@ pub fn fit(o: &CalibrateOptions) -> Result<CalibrateReport> {
                 continue;
             }
             match Sample::of(&r) {
-                Some(s) => {
+                Some(mut s) => {
+                    s.stretch = stretches.of(&r.vehicle, s.label);
                     samples.entry(task).or_default().push(s);
                     sources
                         .entry(task)
@@ -213,14 +248,14 @@ pub fn markdown(r: &CalibrateReport) -> String {
         "Fitted on {} episodes ({} malformed lines skipped, {} model decisions without a rules action).\n\n",
         r.episodes, r.malformed_lines, r.unlabelled
     );
-    s.push_str("| task | decisions | rules' actions (L/I/R/A/D) | agreement | balanced | weighting | bias (L/I/R/A/D) |\n");
-    s.push_str("|---|---:|---|---|---|---:|---|\n");
+    s.push_str("| task | decisions | rules' actions (L/I/R/A/D) | agreement | balanced | lane-change stretches caught | false lane changes | weighting | bias (L/I/R/A/D) |\n");
+    s.push_str("|---|---:|---|---|---|---|---|---:|---|\n");
     for t in &r.calibration.tasks {
         let f = &t.fit;
         let counts: Vec<String> = f.rules_actions.iter().map(|c| c.to_string()).collect();
         let bias: Vec<String> = t.bias.iter().map(|b| format!("{b:+.2}")).collect();
         s.push_str(&format!(
-            "| {} | {} | {} | {:.0} % → {:.0} % | {:.0} % → {:.0} % | {} | {} |\n",
+            "| {} | {} | {} | {:.0} % → {:.0} % | {:.0} % → {:.0} % | {} → {} of {} | {} → {} | {} | {} |\n",
             t.task.as_str(),
             f.decisions,
             counts.join("/"),
@@ -228,6 +263,11 @@ pub fn markdown(r: &CalibrateReport) -> String {
             100.0 * f.agreement_after,
             100.0 * f.balanced_before,
             100.0 * f.balanced_after,
+            f.stretches_caught_before,
+            f.stretches_caught_after,
+            f.lane_change_stretches,
+            f.false_lane_changes_before,
+            f.false_lane_changes_after,
             f.weighting,
             bias.join(" ")
         ));
@@ -250,6 +290,23 @@ mod tests {
             Some(LocalMode::Names)
         );
         assert_eq!(mode_of("I change left.\n#### 0"), None);
+    }
+
+    /// One CAV's consecutive lane-change labels are one stretch; another label, another
+    /// CAV or another episode starts a new one.
+    #[test]
+    fn stretches_follow_one_cav_through_one_episode() {
+        let mut s = Stretches::default();
+        s.next_episode();
+        assert_eq!(s.of("veh3", Action::Left), Some(0));
+        assert_eq!(s.of("veh5", Action::Left), Some(1));
+        assert_eq!(s.of("veh3", Action::Left), Some(0));
+        assert_eq!(s.of("veh3", Action::Right), Some(2));
+        assert_eq!(s.of("veh3", Action::Idle), None);
+        assert_eq!(s.of("veh3", Action::Right), Some(3));
+        assert_eq!(s.of("veh5", Action::Left), Some(1));
+        s.next_episode();
+        assert_eq!(s.of("veh5", Action::Left), Some(4));
     }
 
     fn line(source: &str, scores: &str, rules: &str, response: &str) -> String {
@@ -300,6 +357,8 @@ mod tests {
         assert_eq!(join.task, TaskKind::Join);
         assert_eq!(join.fit.decisions, 10);
         assert_eq!(join.fit.rules_actions, [0, 8, 2, 0, 0]);
+        // The two RIGHTs, one after the other, are one stretch.
+        assert_eq!(join.fit.lane_change_stretches, 1);
         assert_eq!(join.fit.episodes, vec!["join/s11".to_owned()]);
         assert_eq!(
             (join.fit.balanced_before, join.fit.balanced_after),

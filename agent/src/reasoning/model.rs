@@ -470,16 +470,7 @@ mod tests {
             tasks: vec![TaskBias {
                 task,
                 bias,
-                fit: FitReport {
-                    decisions: 0,
-                    weighting: 0.0,
-                    episodes: Vec::new(),
-                    rules_actions: [0; 5],
-                    agreement_before: 0.0,
-                    agreement_after: 0.0,
-                    balanced_before: 0.0,
-                    balanced_after: 0.0,
-                },
+                fit: FitReport::default(),
             }],
         }
     }
