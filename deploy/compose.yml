@@ -62,6 +62,7 @@ services:
     volumes:
       - "${CONVOY_OUT}:/results"
       - "${CONVOY_REPLAY}:/inputs/replay.jsonl:ro"
+      - "${CONVOY_CALIBRATION}:/inputs/calibration.json:ro"
       - "${CONVOY_TLS_COORDINATOR}:/tls:ro"
 
   # One CAV per replica (`--scale agent=N`): identical replicas, each claiming a free
@@ -78,6 +79,7 @@ services:
       - "host.docker.internal:host-gateway"
     volumes:
       - "${CONVOY_REPLAY}:/inputs/replay.jsonl:ro"
+      - "${CONVOY_CALIBRATION}:/inputs/calibration.json:ro"
       - "${CONVOY_TLS_AGENT}:/tls:ro"
 
 volumes:

@@ -361,16 +361,11 @@ impl RunArgs {
             Llm::Rules | Llm::Adversary => {}
         }
         reasoning.memory()?;
-        if !files && reasoning.calibration.is_some() {
-            anyhow::bail!(
-                "--calibration: the fleet's containers do not carry the file yet; calibrate a local run (convoy run) instead"
-            );
-        }
-        if files {
-            if let Some(path) = &reasoning.calibration {
-                reasoning.calibration(self.profile.switches_with(&self.ours).scene_format())?;
-                reasoning.calibration = Some(std::path::absolute(path)?);
-            }
+        // Checked in the fleet's coordinator too: the fleet mounts the file there and
+        // in every agent container (`compose`).
+        if let Some(path) = &reasoning.calibration {
+            reasoning.calibration(self.profile.switches_with(&self.ours).scene_format())?;
+            reasoning.calibration = Some(std::path::absolute(path)?);
         }
         Ok(reasoning)
     }

@@ -180,6 +180,14 @@ pub fn summary(out: &Path) -> Result<serde_json::Value> {
     serde_json::from_str(&text).context("summary.json does not parse")
 }
 
+/// Every line of a run's `decisions.jsonl`, parsed.
+pub fn decisions(out: &Path) -> Result<Vec<serde_json::Value>> {
+    let text = std::fs::read_to_string(out.join("decisions.jsonl")).context("decisions.jsonl")?;
+    text.lines()
+        .map(|l| serde_json::from_str(l).context("decisions.jsonl line"))
+        .collect()
+}
+
 /// `bus.json` of a run, parsed (`None` until it is written).
 fn bus_json(out: &Path) -> Option<serde_json::Value> {
     let text = std::fs::read_to_string(out.join("bus.json")).ok()?;

@@ -2,16 +2,8 @@
 //! against the `adversary` backend (it crashes without the shield and not with it), and
 //! real time with a model endpoint slower than the steps.
 
-use anyhow::Context;
 use convoy_e2e::*;
 use std::time::Duration;
-
-fn decisions(out: &std::path::Path) -> anyhow::Result<Vec<serde_json::Value>> {
-    let text = std::fs::read_to_string(out.join("decisions.jsonl"))?;
-    text.lines()
-        .map(|l| serde_json::from_str(l).context("decisions.jsonl line"))
-        .collect()
-}
 
 /// The seed and density at which the adversary crashes with the shield off (measured:
 /// see the closing note of the shield's issue).

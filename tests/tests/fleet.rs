@@ -478,7 +478,8 @@ fn a_killed_agent_container_degrades_the_run_and_rejoins_when_restarted() -> Res
 
 /// Each agent container runs its own local model, and the memory service its store on
 /// the fleet's volume, seeded once from the host's store: a short episode decides
-/// with the model and its few-shot examples.
+/// with the model and its few-shot examples, its scores calibrated by the
+/// `--calibration` file the fleet mounts into every agent container.
 #[test]
 fn agent_containers_decide_with_their_own_model_and_the_fleets_memory() -> Result<()> {
     let _one = fleet_lock()?;
@@ -486,7 +487,29 @@ fn agent_containers_decide_with_their_own_model_and_the_fleets_memory() -> Resul
     let out = temp_dir("fleet-local");
     let store = out.join("host-memory.redb");
     let store_arg = store.display().to_string();
+    // A calibration of the avoiding CAVs' scores, carried to every agent container.
+    let bias = [-0.5, 0.0, -0.75, 0.25, 0.5];
+    let calibration = out.join("calibration.json");
+    std::fs::create_dir_all(&out)?;
+    std::fs::write(
+        &calibration,
+        serde_json::json!({
+            "format": "convoy-calibration/1",
+            "model": "SmolLM2-135M-Instruct",
+            "local_mode": "score",
+            "scene_format": "ours/2",
+            "tasks": [{"task": "avoid", "bias": bias, "fit": {
+                "decisions": 0, "weighting": 0.0, "episodes": [],
+                "rules_actions": [0, 0, 0, 0, 0],
+                "agreement_before": 0.0, "agreement_after": 0.0,
+                "balanced_before": 0.0, "balanced_after": 0.0}}]
+        })
+        .to_string(),
+    )?;
+    let calibration_arg = calibration.display().to_string();
     let args = [
+        "--calibration",
+        &calibration_arg,
         "--llm",
         "local",
         "--task",
@@ -522,6 +545,22 @@ fn agent_containers_decide_with_their_own_model_and_the_fleets_memory() -> Resul
         std::fs::read_to_string(out.join("run/logs/memory.log"))?.contains("seeded the store"),
         "the volume was not seeded from the host's store"
     );
+    // Every model decision was calibrated in its container: scores + bias.
+    let asked: Vec<serde_json::Value> = decisions(&out.join("run"))?
+        .into_iter()
+        .filter(|d| d["source"] == "model")
+        .collect();
+    assert!(!asked.is_empty());
+    for d in &asked {
+        let scores = d["scores"].as_array().context("scores")?;
+        let calibrated = d["calibrated"].as_array().context("calibrated")?;
+        assert_eq!((scores.len(), calibrated.len()), (5, 5), "{d}");
+        for i in 0..5 {
+            let want = scores[i].as_f64().unwrap_or(f64::NAN) + bias[i];
+            let got = calibrated[i].as_f64().unwrap_or(f64::NAN);
+            assert!((got - want).abs() < 1e-3, "{d}");
+        }
+    }
     Ok(())
 }
 

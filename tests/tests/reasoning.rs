@@ -4,13 +4,6 @@
 use anyhow::Context;
 use convoy_e2e::*;
 
-fn decisions(out: &std::path::Path) -> anyhow::Result<Vec<serde_json::Value>> {
-    let text = std::fs::read_to_string(out.join("decisions.jsonl"))?;
-    text.lines()
-        .map(|l| serde_json::from_str(l).context("decisions.jsonl line"))
-        .collect()
-}
-
 #[test]
 fn replay_reproduces_a_recorded_run_byte_for_byte() -> anyhow::Result<()> {
     let dir = temp_dir("replay");

@@ -121,6 +121,8 @@ const ZENOH_CLIENT: &str = "/etc/convoy/zenoh/client.json5";
 const ZENOH_ROUTER: &str = "/etc/convoy/zenoh/router.json5";
 const RESULTS: &str = "/results";
 const REPLAY: &str = "/inputs/replay.jsonl";
+/// Where the agents and the coordinator find `--calibration`'s file.
+const CALIBRATION: &str = "/inputs/calibration.json";
 /// The volume's store of a scene format: one file each, as on the host, so that a fleet
 /// of the other profile never opens it.
 fn volume_store(format: convoy_proto::SceneFormat) -> &'static str {
@@ -241,6 +243,13 @@ fn environment(
             replay = std::mem::replace(path, REPLAY.to_owned());
         }
     }
+    // The calibration file is mounted where the agents and the coordinator read it.
+    let mut calibration = "/dev/null".to_owned();
+    if let Some(i) = agent.iter().position(|x| x == "--calibration") {
+        if let Some(path) = agent.get_mut(i + 1) {
+            calibration = std::mem::replace(path, CALIBRATION.to_owned());
+        }
+    }
     if let Some(i) = agent.iter().position(|x| x == "--model") {
         // The agent image carries the setup's model; another one is not shipped.
         agent.drain(i..(i + 2).min(agent.len()));
@@ -277,9 +286,11 @@ fn environment(
         coordinator.push("--sign-beacons".to_owned());
     }
     coordinator.extend(opts.agent_args.iter().cloned());
-    if let Some(i) = coordinator.iter().position(|x| x == "--replay") {
-        if let Some(path) = coordinator.get_mut(i + 1) {
-            *path = REPLAY.to_owned();
+    for (flag, inside) in [("--replay", REPLAY), ("--calibration", CALIBRATION)] {
+        if let Some(i) = coordinator.iter().position(|x| x == flag) {
+            if let Some(path) = coordinator.get_mut(i + 1) {
+                *path = inside.to_owned();
+            }
         }
     }
     coordinator.extend([
@@ -344,6 +355,7 @@ fn environment(
         ("CONVOY_MEMORY_ARGS", to_env(&client(memory))),
         ("CONVOY_COORDINATOR_ARGS", to_env(&coordinator)),
         ("CONVOY_REPLAY", replay),
+        ("CONVOY_CALIBRATION", calibration),
         ("CONVOY_MEMORY_SEED", seed),
         ("CONVOY_MEMORY_VOLUME", a.memory_volume.clone()),
         ("CONVOY_AGENTS", agents.to_string()),
@@ -942,6 +954,7 @@ fn placeholder_env() -> BTreeMap<String, String> {
         "CONVOY_MEMORY_ARGS",
         "CONVOY_COORDINATOR_ARGS",
         "CONVOY_REPLAY",
+        "CONVOY_CALIBRATION",
         "CONVOY_MEMORY_SEED",
         "CONVOY_MEMORY_VOLUME",
         "CONVOY_AGENTS",
@@ -959,7 +972,9 @@ fn placeholder_env() -> BTreeMap<String, String> {
             "CONVOY_ROUTER_ADDRESS" => "127.0.0.1",
             "CONVOY_MEMORY_VOLUME" => "convoy-memory",
             "CONVOY_USER" | "CONVOY_SERVICE_USER" => "0:0",
-            "CONVOY_OUT" | "CONVOY_REPLAY" | "CONVOY_MEMORY_SEED" => "/dev/null",
+            "CONVOY_OUT" | "CONVOY_REPLAY" | "CONVOY_CALIBRATION" | "CONVOY_MEMORY_SEED" => {
+                "/dev/null"
+            }
             k if k.starts_with("CONVOY_TLS_") => "/dev/null",
             _ => "[]",
         };
