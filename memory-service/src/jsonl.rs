@@ -54,6 +54,28 @@ pub fn export(store: &Store, out: &mut dyn Write) -> Result<u64, JsonlError> {
     Ok(n)
 }
 
+/// The scene format a file's first line, if it is a header, names (a header without
+/// one: [`SceneFormat::UNKEYED`]); `None` when the first line is no header or names a
+/// format this build does not know. Reads one line.
+pub fn header_format(input: &mut dyn BufRead) -> std::io::Result<Option<SceneFormat>> {
+    let mut buf = Vec::new();
+    std::io::Read::take(&mut *input, MAX_LINE as u64).read_until(b'\n', &mut buf)?;
+    let Ok(text) = std::str::from_utf8(&buf) else {
+        return Ok(None);
+    };
+    let Ok(h) =
+        serde_json::from_str::<MemoryFileHeader>(text.trim_start_matches('\u{feff}').trim())
+    else {
+        return Ok(None);
+    };
+    Ok(SceneFormat::parse(
+        h.convoy_memory
+            .scene_format
+            .as_deref()
+            .unwrap_or(SceneFormat::UNKEYED),
+    ))
+}
+
 /// What an import did.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct ImportReport {
@@ -281,6 +303,28 @@ mod tests {
             name: "test".into(),
             dim: 3,
         }
+    }
+
+    /// An import without `--scene-format` creates the store its file's header names.
+    #[test]
+    fn the_header_says_which_scene_text_a_file_holds() {
+        let format = |text: &str| header_format(&mut text.as_bytes()).unwrap();
+        let header = |f: &str| {
+            format!(
+                "{{\"convoy_memory\":{{\"schema\":1,\"embedder\":\"e\",\"dim\":3,\"scene_format\":\"{f}\"}}}}\n{{}}\n"
+            )
+        };
+        assert_eq!(format(&header("reference/1")), Some(SceneFormat::Reference));
+        assert_eq!(format(&header("ours/2")), Some(SceneFormat::Ours));
+        // Before the key, or a format of another build: none this build can create.
+        assert_eq!(format(&header("ours/1")), None);
+        assert_eq!(
+            format("{\"convoy_memory\":{\"schema\":1,\"embedder\":\"e\",\"dim\":3}}\n"),
+            None
+        );
+        assert_eq!(format("{\"task\":\"avoid\"}\n"), None);
+        assert_eq!(format(""), None);
+        assert_eq!(format("\u{feff}not json"), None);
     }
 
     fn exp(task: TaskKind, description: &str, embedding: [f32; 3]) -> Experience {

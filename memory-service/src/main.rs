@@ -83,10 +83,11 @@ enum Cmd {
         #[arg(long, env = "CONVOY_MEMORY")]
         memory: Option<PathBuf>,
         /// The scene text of a new store (and whose default path, when `--memory` is not
-        /// given); an existing store keeps its own. The file's lines under a header of
-        /// another format than the store's are refused.
-        #[arg(long, default_value = "ours", value_parser = scene_format_arg)]
-        scene_format: SceneFormat,
+        /// given); an existing store keeps its own. Without it, the one the file's
+        /// header names (`ours` for standard input or a file without one). The file's
+        /// lines under a header of another format than the store's are refused.
+        #[arg(long, value_parser = scene_format_arg)]
+        scene_format: Option<SceneFormat>,
         #[command(flatten)]
         embedder: EmbedderArgs,
     },
@@ -267,12 +268,16 @@ fn tool(cmd: Cmd, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
             scene_format,
             embedder,
         } => {
+            let scene_format = match scene_format {
+                Some(f) => f,
+                None => file_format(&file)?,
+            };
             return import(
                 &file,
                 &store_path(memory, scene_format),
                 scene_format,
                 &embedder,
-            )
+            );
         }
         Cmd::Bench {
             json,
@@ -294,6 +299,26 @@ fn tool(cmd: Cmd, shutdown: &Shutdown) -> Result<std::process::ExitCode> {
         }
     }
     Ok(std::process::ExitCode::SUCCESS)
+}
+
+/// The scene format an import without `--scene-format` takes: the file's header's.
+fn file_format(file: &Path) -> Result<SceneFormat> {
+    if file.as_os_str() == "-" {
+        return Ok(SceneFormat::Ours);
+    }
+    let f = std::fs::File::open(file).with_context(|| format!("cannot open {}", file.display()))?;
+    let found = convoy_memory::jsonl::header_format(&mut std::io::BufReader::new(f))
+        .with_context(|| format!("cannot read {}", file.display()))?;
+    Ok(match found {
+        Some(format) => {
+            eprintln!(
+                "{}: the header names the {format} scene text",
+                file.display()
+            );
+            format
+        }
+        None => SceneFormat::Ours,
+    })
 }
 
 fn import(

@@ -435,3 +435,34 @@ fn a_run_seeds_its_default_store_and_keeps_one_of_another_format_aside() -> anyh
     assert_eq!(stats(&aside)?["format"], "reference", "left as it was");
     Ok(())
 }
+
+/// An import without `--scene-format` creates the store of the scene text its file's
+/// header names (a reference export goes into a reference store, not an `ours` one
+/// that would refuse every line).
+#[test]
+fn an_import_takes_the_scene_format_its_files_header_names() -> anyhow::Result<()> {
+    let dir = temp_dir("import-format");
+    std::fs::create_dir_all(&dir)?;
+    let file = dir.join("reference.jsonl");
+    std::fs::write(
+        &file,
+        "{\"convoy_memory\":{\"schema\":1,\"embedder\":\"minilm\",\"dim\":384,\"scene_format\":\"reference/1\"}}\n",
+    )?;
+    let store = dir.join("new.redb");
+    let store_s = store.to_str().context("path")?;
+    let (code, stdout, stderr) = memory_cli(&[
+        "import",
+        file.to_str().context("path")?,
+        "--memory",
+        store_s,
+    ])?;
+    assert_eq!(code, 0, "{stdout}\n{stderr}");
+    assert!(
+        stderr.contains("the header names the reference/1 scene text"),
+        "{stderr}"
+    );
+    let (code, stdout, stderr) = memory_cli(&["stats", "--memory", store_s])?;
+    assert_eq!(code, 0, "{stderr}");
+    assert!(stdout.contains("reference/1 scene text"), "{stdout}");
+    Ok(())
+}
