@@ -538,10 +538,12 @@ impl SeedLock {
     }
 }
 
-fn seed_flag(format: SceneFormat) -> &'static str {
-    match format {
-        SceneFormat::Ours => "",
-        SceneFormat::Reference => " --profile reference",
+/// The flag `convoy memory seed` needs to fill a store of `format` (none for the
+/// default profile's).
+fn seed_flag(format: SceneFormat) -> String {
+    match seeding_profile(format) {
+        convoy_config::Profile::Default => String::new(),
+        p => format!(" --profile {}", p.as_str()),
     }
 }
 
@@ -792,6 +794,8 @@ mod tests {
             seeding_profile(SceneFormat::Reference),
             convoy_config::Profile::Reference
         );
+        assert_eq!(seed_flag(ours), "");
+        assert_eq!(seed_flag(SceneFormat::Reference), " --profile reference");
     }
 
     #[test]
