@@ -211,6 +211,11 @@ pub struct Sample {
     /// state stays in it until it changes lane, so the stretch is one choice: the first
     /// lane change its decisions pick is the one the CAV makes.
     pub stretch: Option<u32>,
+    /// Whether a LEFT (RIGHT) here keeps the lane the CAV is headed for: it is in the
+    /// leftmost (rightmost) lane, or already changing into that lane. The decoder then
+    /// carries it out as IDLE would (`agent::decoder`), so a fit counts it as IDLE.
+    pub left_keeps_lane: bool,
+    pub right_keeps_lane: bool,
 }
 
 impl Sample {
@@ -224,10 +229,28 @@ impl Sample {
         if scores.iter().any(|s| !s.is_finite()) {
             return None;
         }
+        let (left_keeps_lane, right_keeps_lane) = d
+            .scene
+            .as_ref()
+            .and_then(LoggedScene::lane_changes_kept)
+            .unwrap_or((false, false));
         Some(Sample {
             scores,
             label: Action::from_id(d.rules_action?)?,
             stretch: None,
+            left_keeps_lane,
+            right_keeps_lane,
+        })
+    }
+
+    /// The action `bias` makes the model pick here, as the decoder carries it out: a
+    /// lane change that keeps the lane the CAV is headed for is IDLE.
+    pub fn picked(&self, bias: &[f32; 5]) -> Option<Action> {
+        let (_, a) = apply(&self.scores, bias)?;
+        Some(match a {
+            Action::Left if self.left_keeps_lane => Action::Idle,
+            Action::Right if self.right_keeps_lane => Action::Idle,
+            a => a,
         })
     }
 }
@@ -253,10 +276,32 @@ pub struct LoggedDecision {
     pub scene: Option<LoggedScene>,
 }
 
-/// The deciding CAV's task, from a logged scene.
+/// The deciding CAV's task and lanes, from a logged scene.
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 pub struct LoggedScene {
     pub task: TaskKind,
+    #[serde(default)]
+    pub lanes: Option<u8>,
+    #[serde(default)]
+    pub ego: Option<LoggedEgo>,
+}
+
+/// The deciding CAV's lane and the lane it is headed for.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+pub struct LoggedEgo {
+    pub lane: u8,
+    pub target_lane: u8,
+}
+
+impl LoggedScene {
+    /// Whether LEFT and RIGHT keep the lane the CAV is headed for (see
+    /// [`Sample::left_keeps_lane`]); `None` without the lanes.
+    pub fn lane_changes_kept(&self) -> Option<(bool, bool)> {
+        let (lanes, ego) = (self.lanes?, self.ego?);
+        let left = ego.lane + 1 >= lanes || ego.lane + 1 == ego.target_lane;
+        let right = ego.lane == 0 || ego.lane - 1 == ego.target_lane;
+        Some((left, right))
+    }
 }
 
 /// The weightings [`fit_task`] tries: each label's samples weigh `1 / count^power`, from
@@ -326,18 +371,16 @@ pub fn fit(samples: &[Sample], power: f64) -> Result<[f32; 5], CalibrationError>
     Ok(b.map(|v| v as f32))
 }
 
-/// Share of samples whose best action (after `bias`) is the label, plain and balanced
-/// over the labels.
+/// Share of samples whose best action (after `bias`, as the decoder carries it out:
+/// [`Sample::picked`]) is the label, plain and balanced over the labels.
 pub fn agreement(samples: &[Sample], bias: &[f32; 5]) -> (f64, f64) {
     let mut right = [0usize; 5];
     let mut all = [0usize; 5];
     for s in samples {
         let y = usize::from(s.label.id());
         all[y] += 1;
-        if let Some((_, a)) = apply(&s.scores, bias) {
-            if a == s.label {
-                right[y] += 1;
-            }
+        if s.picked(bias) == Some(s.label) {
+            right[y] += 1;
         }
     }
     let n: usize = all.iter().sum();
@@ -358,11 +401,12 @@ pub fn agreement(samples: &[Sample], bias: &[f32; 5]) -> (f64, f64) {
     (plain, balanced)
 }
 
-/// What a false lane change costs in [`choice_agreement`], in wrong choices: a lane
-/// change where the rules keep the lane takes the CAV out of a lane it was right to be
-/// in, and the way back is another decision the model must get right; a lane change
-/// made a few decisions late costs nothing but time.
-pub const FALSE_LANE_CHANGE_COST: f64 = 3.0;
+/// What a CAV left in the wrong lane costs in [`choice_agreement`], in wrong
+/// decisions: a lane change where the rules keep the lane (the way back is another
+/// choice the model must get right), or a stretch in which the rules' lane change is
+/// never picked. A lane change picked late costs nothing but time; a wrong speed
+/// action costs 1.
+pub const LANE_ERROR_COST: f64 = 3.0;
 
 fn is_lane_change(a: Action) -> bool {
     matches!(a, Action::Left | Action::Right)
@@ -380,12 +424,14 @@ pub struct LaneChanges {
     pub false_changes: usize,
 }
 
-/// Agreement with the rules counted by choice, plain and balanced over the labels, and
-/// the lane changes it counts. A choice is a decision whose label is not a lane change
-/// (right: the label picked; a lane change picked costs [`FALSE_LANE_CHANGE_COST`]; any
-/// other action 1), or a stretch of lane-change labels (right: its first lane change
-/// picked is the label, late or not; the other way costs [`FALSE_LANE_CHANGE_COST`]; none
-/// picked 1). A lane-change label without a stretch is a stretch of its own.
+/// Agreement with the rules counted by choice, plain and balanced over the labels (a
+/// choice scores 1 − its cost), and the lane changes it counts. Picks are as the
+/// decoder carries them out ([`Sample::picked`]). A choice is a decision whose label is
+/// not a lane change (right: the label picked; a lane change picked costs
+/// [`LANE_ERROR_COST`]; any other action 1), or a stretch of lane-change labels
+/// (right: its first lane change picked is the label, late or not; the other way, or
+/// none picked, costs [`LANE_ERROR_COST`]). A lane-change label without a stretch is a
+/// stretch of its own.
 pub fn choice_agreement(samples: &[Sample], bias: &[f32; 5]) -> (f64, f64, LaneChanges) {
     let mut units = [0usize; 5];
     let mut loss = [0f64; 5];
@@ -395,7 +441,7 @@ pub fn choice_agreement(samples: &[Sample], bias: &[f32; 5]) -> (f64, f64, LaneC
         std::collections::BTreeMap::new();
     let mut lone = Vec::new();
     for s in samples {
-        let picked = apply(&s.scores, bias).map(|(_, a)| a);
+        let picked = s.picked(bias);
         if is_lane_change(s.label) {
             let change = picked.filter(|a| is_lane_change(*a));
             match s.stretch {
@@ -416,7 +462,7 @@ pub fn choice_agreement(samples: &[Sample], bias: &[f32; 5]) -> (f64, f64, LaneC
         }
         if picked.is_some_and(is_lane_change) {
             changes.false_changes += 1;
-            loss[y] += FALSE_LANE_CHANGE_COST;
+            loss[y] += LANE_ERROR_COST;
         } else {
             loss[y] += 1.0;
         }
@@ -429,9 +475,9 @@ pub fn choice_agreement(samples: &[Sample], bias: &[f32; 5]) -> (f64, f64, LaneC
             Some(a) if a == label => changes.caught += 1,
             Some(_) => {
                 changes.false_changes += 1;
-                loss[y] += FALSE_LANE_CHANGE_COST;
+                loss[y] += LANE_ERROR_COST;
             }
-            None => loss[y] += 1.0,
+            None => loss[y] += LANE_ERROR_COST,
         }
     }
     let n: usize = units.iter().sum();
@@ -453,7 +499,8 @@ pub fn choice_agreement(samples: &[Sample], bias: &[f32; 5]) -> (f64, f64, LaneC
 }
 
 /// What a refinement maximises: the mean of plain and balanced agreement by choice
-/// ([`choice_agreement`]: a late lane change is right, a false one costs three), while
+/// ([`choice_agreement`]: a late lane change is right, a false or a missed one costs
+/// three), while
 /// the plain one stays within [`AGREEMENT_GIVEN_UP`] of the uncalibrated model's.
 fn objective(samples: &[Sample], bias: &[f32; 5], before: f64) -> f64 {
     let (plain, balanced, _) = choice_agreement(samples, bias);
@@ -605,6 +652,8 @@ mod tests {
             scores,
             label,
             stretch: None,
+            left_keeps_lane: false,
+            right_keeps_lane: false,
         }
     }
 
@@ -765,6 +814,49 @@ mod tests {
         assert_eq!((c.stretches, c.caught, c.false_changes), (30, 3, 0));
     }
 
+    /// A LEFT in the leftmost lane, or while already changing into the lane on the
+    /// left, is carried out as IDLE: it is no false lane change, and where the rules keep
+    /// the lane it is right.
+    #[test]
+    fn a_lane_change_that_keeps_the_lane_counts_as_idle() {
+        let kept = |lanes, lane, target_lane| {
+            LoggedScene {
+                task: TaskKind::Escort,
+                lanes: Some(lanes),
+                ego: Some(LoggedEgo { lane, target_lane }),
+            }
+            .lane_changes_kept()
+        };
+        assert_eq!(kept(3, 2, 2), Some((true, false)));
+        assert_eq!(kept(3, 0, 1), Some((true, true)));
+        assert_eq!(kept(3, 1, 1), Some((false, false)));
+        assert_eq!(kept(3, 1, 0), Some((false, true)));
+        assert_eq!(
+            LoggedScene {
+                task: TaskKind::Escort,
+                lanes: None,
+                ego: None
+            }
+            .lane_changes_kept(),
+            None
+        );
+        let leaning_left = [-0.2, -0.5, -3.0, -3.0, -3.0];
+        let leftmost = Sample {
+            left_keeps_lane: true,
+            ..sample(leaning_left, Action::Idle)
+        };
+        let middle = sample(leaning_left, Action::Idle);
+        assert_eq!(leftmost.picked(&[0.0; 5]), Some(Action::Idle));
+        assert_eq!(middle.picked(&[0.0; 5]), Some(Action::Left));
+        let (plain, _, c) = choice_agreement(&[leftmost, middle], &[0.0; 5]);
+        assert_eq!(c.false_changes, 1);
+        assert!(
+            (plain - (1.0 - LANE_ERROR_COST / 2.0)).abs() < 1e-9,
+            "{plain}"
+        );
+        assert_eq!(agreement(&[leftmost, middle], &[0.0; 5]).0, 0.5);
+    }
+
     #[test]
     fn a_file_of_another_format_or_a_wild_bias_is_refused() {
         let dir = std::env::temp_dir().join(format!("convoy-cal-{}", std::process::id()));
@@ -830,6 +922,8 @@ mod tests {
         assert_eq!(r.scene.unwrap().task, TaskKind::Join);
         let s = Sample::of(&r).unwrap();
         assert_eq!(s.label, Action::Right);
+        // In lane 2 of 3: a LEFT keeps the lane, a RIGHT changes it.
+        assert_eq!((s.left_keeps_lane, s.right_keeps_lane), (true, false));
         let mut skipped = r.clone();
         skipped.source = "skipped".into();
         assert!(Sample::of(&skipped).is_none());
@@ -847,5 +941,6 @@ mod tests {
     const SAMPLE_LINE: &str = r#"{"step":0,"vehicle":"veh3","backend":"local",
         "action":1,"action_name":"IDLE","latency_ms":1.0,"model":"m","raw_action":1,
         "source":"model","response":null,"scores":[-3.0,-0.5,-1.0,-3.0,-3.0],
-        "scene":{"task":"Join","lanes":3},"rules_action":2}"#;
+        "scene":{"task":"Join","lanes":3,"ego":{"id":"veh3","lane":2,"target_lane":2,
+        "x":50.0}},"rules_action":2}"#;
 }
