@@ -216,6 +216,10 @@ pub struct Sample {
     /// carries it out as IDLE would (`agent::decoder`), so a fit counts it as IDLE.
     pub left_keeps_lane: bool,
     pub right_keeps_lane: bool,
+    /// In the logged run, the action the shield refused here and the one carried out
+    /// instead: a pick of the refused action is carried out as that one (the scene is
+    /// the same, and so is the shield's judgement).
+    pub vetoed: Option<(Action, Action)>,
 }
 
 impl Sample {
@@ -234,19 +238,31 @@ impl Sample {
             .as_ref()
             .and_then(LoggedScene::lane_changes_kept)
             .unwrap_or((false, false));
+        let vetoed = d
+            .shield
+            .as_ref()
+            .zip(d.action.and_then(Action::from_id))
+            .map(|(v, applied)| (v.asked, applied));
         Some(Sample {
             scores,
             label: Action::from_id(d.rules_action?)?,
             stretch: None,
             left_keeps_lane,
             right_keeps_lane,
+            vetoed,
         })
     }
 
-    /// The action `bias` makes the model pick here, as the decoder carries it out: a
-    /// lane change that keeps the lane the CAV is headed for is IDLE.
+    /// The action `bias` makes the model pick here, as the shield and the decoder carry
+    /// it out: the logged run's replacement of an action its shield refused, and IDLE
+    /// for a lane change that keeps the lane the CAV is headed for.
     pub fn picked(&self, bias: &[f32; 5]) -> Option<Action> {
         let (_, a) = apply(&self.scores, bias)?;
+        if let Some((asked, applied)) = self.vetoed {
+            if a == asked {
+                return Some(applied);
+            }
+        }
         Some(match a {
             Action::Left if self.left_keeps_lane => Action::Idle,
             Action::Right if self.right_keeps_lane => Action::Idle,
@@ -274,6 +290,18 @@ pub struct LoggedDecision {
     pub rules_action: Option<u8>,
     #[serde(default)]
     pub scene: Option<LoggedScene>,
+    /// The action id carried out.
+    #[serde(default)]
+    pub action: Option<u8>,
+    /// The shield's veto, if it refused the action asked.
+    #[serde(default)]
+    pub shield: Option<LoggedVeto>,
+}
+
+/// What a fit reads of a logged veto.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+pub struct LoggedVeto {
+    pub asked: Action,
 }
 
 /// The deciding CAV's task and lanes, from a logged scene.
@@ -654,6 +682,7 @@ mod tests {
             stretch: None,
             left_keeps_lane: false,
             right_keeps_lane: false,
+            vetoed: None,
         }
     }
 
@@ -855,6 +884,16 @@ mod tests {
             "{plain}"
         );
         assert_eq!(agreement(&[leftmost, middle], &[0.0; 5]).0, 0.5);
+        // Where the shield refused LEFT, a LEFT is what it put instead.
+        let refused = Sample {
+            vetoed: Some((Action::Left, Action::Decelerate)),
+            ..middle
+        };
+        assert_eq!(refused.picked(&[0.0; 5]), Some(Action::Decelerate));
+        assert_eq!(
+            refused.picked(&[-1.0, 0.0, 0.0, 0.0, 0.0]),
+            Some(Action::Idle)
+        );
     }
 
     #[test]
@@ -924,6 +963,7 @@ mod tests {
         assert_eq!(s.label, Action::Right);
         // In lane 2 of 3: a LEFT keeps the lane, a RIGHT changes it.
         assert_eq!((s.left_keeps_lane, s.right_keeps_lane), (true, false));
+        assert_eq!(s.vetoed, Some((Action::Right, Action::Idle)));
         let mut skipped = r.clone();
         skipped.source = "skipped".into();
         assert!(Sample::of(&skipped).is_none());
@@ -942,5 +982,5 @@ mod tests {
         "action":1,"action_name":"IDLE","latency_ms":1.0,"model":"m","raw_action":1,
         "source":"model","response":null,"scores":[-3.0,-0.5,-1.0,-3.0,-3.0],
         "scene":{"task":"Join","lanes":3,"ego":{"id":"veh3","lane":2,"target_lane":2,
-        "x":50.0}},"rules_action":2}"#;
+        "x":50.0}},"rules_action":2,"shield":{"asked":"Right","reason":"unsafe"}}"#;
 }
