@@ -896,6 +896,41 @@ mod tests {
         );
     }
 
+    /// The calibration the project ships (`calibrations/`, fitted by the README's
+    /// commands on seeds 11-15) is one this build uses as it is: the default local
+    /// backend's model, score mode and scene format, every task calibrated, and fitted
+    /// on none of seeds 1-10, which the README evaluates. A change of the model or the
+    /// scene text fails here until the file is fitted again.
+    #[test]
+    fn the_shipped_calibration_is_this_builds() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../calibrations/smollm2-135m-score-ours2.json");
+        let c = Calibration::load(&path).unwrap();
+        c.check_use(
+            crate::model::MODEL_NAME,
+            crate::LocalMode::Score.as_str(),
+            crate::Profile::Default
+                .switches_with(&[])
+                .scene_format()
+                .as_str(),
+        )
+        .unwrap();
+        for task in TaskKind::TASKS {
+            assert!(
+                c.bias(task).is_some(),
+                "{} is not calibrated",
+                task.as_str()
+            );
+            for seed in 1..=10 {
+                assert!(
+                    !c.fitted_on(task, seed),
+                    "fitted on {}/s{seed}",
+                    task.as_str()
+                );
+            }
+        }
+    }
+
     #[test]
     fn a_file_of_another_format_or_a_wild_bias_is_refused() {
         let dir = std::env::temp_dir().join(format!("convoy-cal-{}", std::process::id()));
