@@ -8,13 +8,16 @@
 //! The shield is the last line, not a second driver: its margins are below the rules'
 //! (which keep 15 m and react seconds early), so it vetoes what no careful driver would
 //! do and lets the rules be. Convoy peers are spaced by the formation control, so in
-//! their lane only time to collision counts; changing into a lane, a peer alongside
-//! counts as well.
+//! their lane only time to collision counts; changing into a lane, a peer's gap counts
+//! as well, except for the peers the planner's lane-change hold waits for (within its
+//! window in that lane): the change waits for them, and the graph makes room.
 //!
 //! [`gaps`]: super::gaps
 
 use super::gaps::*;
 use super::Scene;
+use crate::peers::Peer;
+use crate::planner::next_lane_occupied;
 use convoy_proto::{Action, Lane, ShieldVeto, VehicleState};
 
 /// The shield's thresholds.
@@ -102,15 +105,34 @@ impl Shield {
         let d = s.decode(action);
         // The speed the action implies: the target speed it leaves.
         let v = d.target_speed;
-        let peers: Vec<VehicleState> = s
-            .peers
-            .iter()
-            .filter(|p| p.id != s.ego.id)
-            .map(|p| peer_as_vehicle(p, s.ego))
-            .collect();
         // The lane it drives in, and the one it changes into (a change under way goes
         // on under IDLE and the speed actions).
         let entered = (d.target_lane != s.lane).then_some(d.target_lane);
+        // In the lane entered, the peers the planner's lane-change hold waits for are
+        // not met: the change waits until they are past, and the graph, which counts the
+        // ego in its target lane from now on, makes room (as the rules assume). The
+        // reference's hold moves off the exact lane centre anyway: with it, they count.
+        let held = |p: &Peer| {
+            entered.is_some_and(|lane| {
+                !s.params.switches.held_change_moves_at_centre
+                    && next_lane_occupied(
+                        s.ego,
+                        lane,
+                        &[],
+                        std::slice::from_ref(p),
+                        s.params.hold_window,
+                    )
+            })
+        };
+        let others = |keep: &dyn Fn(&Peer) -> bool| -> Vec<VehicleState> {
+            s.peers
+                .iter()
+                .filter(|p| p.id != s.ego.id && keep(p))
+                .map(|p| peer_as_vehicle(p, s.ego))
+                .collect()
+        };
+        let peers = others(&|_| true);
+        let unheld = others(&|p| !held(p));
         let mut worst: Option<Hazard> = None;
         let mut consider = |h: Hazard| {
             if worst.as_ref().is_none_or(|w| h.slack < w.slack) {
@@ -119,6 +141,7 @@ impl Shield {
         };
         for lane in std::iter::once(s.lane).chain(entered) {
             let entering = Some(lane) == entered;
+            let peers = if entering { &unheld } else { &peers };
             for (env, others) in [(true, s.env), (false, peers.as_slice())] {
                 // Gaps needed in the lane entered (none in its own: the guard and G
                 // keep those).
@@ -306,12 +329,40 @@ mod tests {
     fn a_lane_change_onto_a_vehicle_alongside_is_vetoed() {
         let s = Setup::new(vec![vehicle("side", 101.0, 0, 25.0)]);
         assert_ne!(s.check(Action::Right).0, Action::Right);
-        // A convoy peer alongside too; one 12 m ahead at the same speed is fine.
+        // A convoy peer 12 m ahead at the same speed is fine.
         let mut s = Setup::new(vec![]);
-        s.peers = vec![peer(3, 102.0, 2)];
-        assert_ne!(s.check(Action::Left).0, Action::Left);
         s.peers = vec![peer(3, 116.0, 2)];
         assert_eq!(s.check(Action::Left), (Action::Left, None));
+    }
+
+    #[test]
+    fn a_lane_change_waits_for_a_peer_alongside_instead_of_being_vetoed() {
+        // A convoy peer alongside: the planner holds the change while it is within the
+        // hold window, so the change is asked, not vetoed (the graph makes room) ...
+        let mut s = Setup::new(vec![]);
+        s.peers = vec![peer(3, 102.0, 2)];
+        assert_eq!(s.check(Action::Left), (Action::Left, None));
+        // ... and so it does under IDLE while the change is under way.
+        s.target_lane = 2;
+        assert_eq!(s.check(Action::Idle), (Action::Idle, None));
+        // Just outside the window and closing fast, it is met, and vetoed.
+        let mut s = Setup::new(vec![]);
+        let mut fast = peer(3, 94.5, 2);
+        fast.speed = 32.0;
+        s.peers = vec![fast];
+        let (applied, veto) = s.check(Action::Left);
+        assert_ne!(applied, Action::Left);
+        assert!(veto.is_some_and(|v| v.reason.contains("veh3")));
+        // A peer held for does not hide an environment vehicle alongside.
+        let mut s = Setup::new(vec![vehicle("side", 100.0, 2, 25.0)]);
+        s.peers = vec![peer(3, 102.0, 2)];
+        assert_ne!(s.check(Action::Left).0, Action::Left);
+        // The reference's hold moves off the exact lane centre anyway: there, the peer
+        // alongside is met.
+        let mut s = Setup::new(vec![]);
+        s.peers = vec![peer(3, 102.0, 2)];
+        s.params.switches.held_change_moves_at_centre = true;
+        assert_ne!(s.check(Action::Left).0, Action::Left);
     }
 
     #[test]
