@@ -137,11 +137,43 @@ impl MemoryClient {
                 ClientError::Down
             });
         };
-        let sample = reply.result().map_err(|e| {
-            ClientError::Refused(String::from_utf8_lossy(&e.payload().to_bytes()).into_owned())
-        })?;
+        let sample = reply
+            .result()
+            .map_err(|e| reply_error(&e.payload().to_bytes(), timeout))?;
         let answer: MemoryReply<T> = decode_within(&sample.payload().to_bytes(), caps::MEMORY)
             .map_err(|e| ClientError::Malformed(e.to_string()))?;
         answer.map_err(ClientError::Refused)
+    }
+}
+
+/// What an error reply means. Zenoh answers a query that outlasted its timeout (the
+/// querier's own, or a router's on the way) with the error "Timeout": that is a
+/// timeout, which a wait for the service retries, not a refusal. The service itself
+/// never replies with an error (its refusals are answers, [`MemoryReply`]).
+fn reply_error(payload: &[u8], timeout: Duration) -> ClientError {
+    let text = String::from_utf8_lossy(payload);
+    if text == "Timeout" {
+        ClientError::Timeout(timeout)
+    } else {
+        ClientError::Refused(text.into_owned())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn zenohs_timeout_reply_is_a_timeout_not_a_refusal() {
+        let t = Duration::from_secs(2);
+        assert_eq!(reply_error(b"Timeout", t), ClientError::Timeout(t));
+        assert_eq!(
+            reply_error(b"Timeout", t).reason(),
+            "memory timeout after 2000 ms"
+        );
+        assert_eq!(
+            reply_error(b"no such pool", t),
+            ClientError::Refused("no such pool".into())
+        );
     }
 }
