@@ -451,6 +451,18 @@ mod tests {
         }
     }
 
+    #[test]
+    fn a_round_reaches_as_far_as_the_radio_never_short_of_v2v() {
+        let mut t = perception(0, vehicle("veh1", 0.0, 1, 25.0), Vec::new()).timing;
+        t.radio_range = 150.0;
+        assert_eq!(radio_reach(&t), 150.0);
+        // A malformed timing (short of V2V, or not a number) falls back to V2V.
+        for wrong in [30.0, f64::NAN, f64::INFINITY] {
+            t.radio_range = wrong;
+            assert_eq!(radio_reach(&t), 60.0, "{wrong}");
+        }
+    }
+
     fn brain(ego: &VehicleState) -> Brain {
         let mut b = Brain::new(ego.id.clone(), Params::default());
         b.reset(ego);
