@@ -133,6 +133,9 @@ impl Shield {
         };
         let peers = others(&|_| true);
         let unheld = others(&|p| !held(p));
+        // A held change stays in its lane for now: its leader there must be cleared in
+        // full, not only until the lane line.
+        let holding = unheld.len() < peers.len();
         let mut worst: Option<Hazard> = None;
         let mut consider = |h: Hazard| {
             if worst.as_ref().is_none_or(|w| h.slack < w.slack) {
@@ -158,7 +161,7 @@ impl Shield {
                 if let Some(g) = nearest_ahead(s.ego, v, lane, s.road, others) {
                     // Leaving the lane, its leader only has to be cleared until the
                     // lane line is crossed.
-                    let leaving = entered.is_some() && !entering;
+                    let leaving = entered.is_some() && !entering && !holding;
                     consider(self.judge(&g, lane, need(v), ttc(leaving), v, entering));
                 }
                 // Behind: what the action puts in front of a follower, in the lane it
@@ -357,6 +360,20 @@ mod tests {
         let mut s = Setup::new(vec![vehicle("side", 100.0, 2, 25.0)]);
         s.peers = vec![peer(3, 102.0, 2)];
         assert_ne!(s.check(Action::Left).0, Action::Left);
+        // Held, the change does not leave its lane yet: the environment vehicle it
+        // closes on there must be cleared by the full 3 s, not the 1.5 s of a crossing
+        // (2 s to collision: a change would cross in time, a held one does not).
+        let mut s = Setup::new(vec![vehicle("slow", 134.0, 1, 10.0)]);
+        let (applied, veto) = s.check(Action::Left);
+        assert_eq!(
+            (applied, veto),
+            (Action::Left, None),
+            "free lane 2: crossing"
+        );
+        s.peers = vec![peer(3, 102.0, 2)];
+        let (applied, veto) = s.check(Action::Left);
+        assert_ne!(applied, Action::Left);
+        assert!(veto.is_some_and(|v| v.reason.contains("slow")));
         // The reference's hold moves off the exact lane centre anyway: there, the peer
         // alongside is met.
         let mut s = Setup::new(vec![]);
