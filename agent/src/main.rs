@@ -167,7 +167,7 @@ fn real_main() -> anyhow::Result<()> {
     };
     let run = args.run.context("--run (or CONVOY_RUN) is required")?;
     let fleet_timeout = secs("fleet-timeout", args.fleet_timeout)?;
-    let memory = args.reasoning.memory()?;
+    let memory = args.reasoning.memory(args.realtime)?;
     let shutdown = Shutdown::on_signals().context("cannot install signal handlers")?;
     // Where this agent joined the bus (the endpoints given as flags).
     let joined_through = convoy_node::vanish::joined_through(&args.bus.connect);

@@ -234,10 +234,19 @@ pub struct ReasoningArgs {
     #[arg(long, default_value_t = 3)]
     pub few_shot: u32,
     /// Longest wait for the memory's examples, seconds; past it, or with the memory
-    /// down, the decision goes zero-shot (counted as a memory miss).
-    #[arg(long, default_value_t = 2.0)]
-    pub memory_timeout: f64,
+    /// down, the decision goes zero-shot (counted as a memory miss). Default: 30 in
+    /// lockstep, where the step waits for every decision anyway, so that a loaded
+    /// machine's slow retrievals do not change the episode; 2 under `--realtime`, where
+    /// a decision that waits lands late.
+    #[arg(long)]
+    pub memory_timeout: Option<f64>,
 }
+
+/// `--memory-timeout`'s default in lockstep, seconds: long enough for eight agents'
+/// first queries at once on a loaded 2-core machine (seen past 2 s beside a CI build).
+pub const LOCKSTEP_MEMORY_TIMEOUT: f64 = 30.0;
+/// `--memory-timeout`'s default under `--realtime`, seconds.
+pub const REALTIME_MEMORY_TIMEOUT: f64 = 2.0;
 
 impl ReasoningArgs {
     /// The flags again, for an agent's command line: the backend and the flags it
@@ -278,7 +287,9 @@ impl ReasoningArgs {
         if self.uses_model() {
             flag("--reask-after", self.reask_after.to_string());
             flag("--few-shot", self.few_shot.to_string());
-            flag("--memory-timeout", self.memory_timeout.to_string());
+            if let Some(t) = self.memory_timeout {
+                flag("--memory-timeout", t.to_string());
+            }
             flag("--log-prompts", self.log_prompts.as_str().to_owned());
             if let Some(n) = self.llm_max_tokens {
                 flag("--llm-max-tokens", n.to_string());
@@ -344,9 +355,10 @@ impl ReasoningArgs {
         )
     }
 
-    /// How agents ask the memory: `None` with `--few-shot 0` or a backend that asks no
-    /// model.
-    pub fn memory(&self) -> Result<Option<MemorySettings>, FlagError> {
+    /// How agents ask the memory (`realtime`: whether the run is paced to the wall
+    /// clock, which sets the default timeout): `None` with `--few-shot 0` or a backend
+    /// that asks no model.
+    pub fn memory(&self, realtime: bool) -> Result<Option<MemorySettings>, FlagError> {
         if self.few_shot == 0 || !self.uses_model() {
             return Ok(None);
         }
@@ -357,11 +369,13 @@ impl ReasoningArgs {
                 RetrieveRequest::MAX_K
             )));
         }
-        let timeout = positive(self.memory_timeout).ok_or_else(|| {
-            FlagError(format!(
-                "--memory-timeout {}: not a positive duration",
-                self.memory_timeout
-            ))
+        let secs = self.memory_timeout.unwrap_or(if realtime {
+            REALTIME_MEMORY_TIMEOUT
+        } else {
+            LOCKSTEP_MEMORY_TIMEOUT
+        });
+        let timeout = positive(secs).ok_or_else(|| {
+            FlagError(format!("--memory-timeout {secs}: not a positive duration"))
         })?;
         Ok(Some(MemorySettings {
             few_shot: self.few_shot,
@@ -528,16 +542,37 @@ mod tests {
 
     #[test]
     fn memory_is_asked_only_by_model_backends_with_examples() {
-        assert_eq!(parse(&["--llm", "rules"]).memory(), Ok(None));
-        assert_eq!(parse(&["--few-shot", "0"]).memory(), Ok(None));
-        assert!(parse(&["--few-shot", "33"]).memory().is_err());
-        assert!(parse(&["--memory-timeout", "0"]).memory().is_err());
+        assert_eq!(parse(&["--llm", "rules"]).memory(false), Ok(None));
+        assert_eq!(parse(&["--few-shot", "0"]).memory(false), Ok(None));
+        assert!(parse(&["--few-shot", "33"]).memory(false).is_err());
+        assert!(parse(&["--memory-timeout", "0"]).memory(false).is_err());
+        assert!(parse(&["--memory-timeout=-1"]).memory(true).is_err());
+        let timeout = |args: &[&str], realtime| {
+            parse(args)
+                .memory(realtime)
+                .map(|m| m.map(|m| (m.few_shot, m.timeout)))
+        };
+        // Lockstep waits for the memory; real time does not; the flag wins in both.
+        assert_eq!(timeout(&[], false), Ok(Some((3, Duration::from_secs(30)))));
+        assert_eq!(timeout(&[], true), Ok(Some((3, Duration::from_secs(2)))));
+        let given = ["--memory-timeout", "0.5"];
         assert_eq!(
-            parse(&[]).memory(),
-            Ok(Some(MemorySettings {
-                few_shot: 3,
-                timeout: Duration::from_secs(2)
-            }))
+            timeout(&given, false),
+            Ok(Some((3, Duration::from_millis(500))))
         );
+        assert_eq!(
+            timeout(&given, true),
+            Ok(Some((3, Duration::from_millis(500))))
+        );
+        // An agent's command line names the timeout only when it was given, so that
+        // each agent takes the default of its own mode.
+        let named = |args: &[&str]| {
+            parse(args)
+                .to_args()
+                .iter()
+                .any(|a| a == "--memory-timeout")
+        };
+        assert!(!named(&[]));
+        assert!(named(&given));
     }
 }

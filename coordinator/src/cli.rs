@@ -347,7 +347,9 @@ impl RunArgs {
                 let cfg = reasoning.openai()?;
                 // A decision is at most two calls (the answer and one checker re-prompt).
                 // Plus the wait for the memory's examples.
-                let memory = reasoning.memory()?.map_or(0.0, |m| m.timeout.as_secs_f64());
+                let memory = reasoning
+                    .memory(self.realtime.is_some())?
+                    .map_or(0.0, |m| m.timeout.as_secs_f64());
                 let worst = 2.0 * cfg.worst_case().as_secs_f64() + memory;
                 if worst >= self.decision_deadline && self.realtime.is_none() {
                     anyhow::bail!(
@@ -360,7 +362,7 @@ impl RunArgs {
             }
             Llm::Rules | Llm::Adversary => {}
         }
-        reasoning.memory()?;
+        reasoning.memory(self.realtime.is_some())?;
         // Checked in the fleet's coordinator too: the fleet mounts the file there and
         // in every agent container (`compose`).
         if let Some(path) = &reasoning.calibration {
@@ -466,10 +468,10 @@ impl RunArgs {
             progress: !self.quiet,
             memory: MemoryPlan::of(
                 &self.memory,
-                reasoning.memory()?.is_some(),
+                reasoning.memory(self.realtime.is_some())?.is_some(),
                 self.profile.switches_with(&self.ours).scene_format(),
             ),
-            retrieves: reasoning.memory()?.is_some(),
+            retrieves: reasoning.memory(self.realtime.is_some())?.is_some(),
             episode: 0,
             fleet,
             secure: !self.insecure && !self.deployed && self.bus.zenoh_config.is_none(),

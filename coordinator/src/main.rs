@@ -592,7 +592,8 @@ fn eval_cmd(args: EvalArgs, shutdown: &Shutdown) -> Result<std::process::ExitCod
     if reasoning.llm == Llm::Local {
         convoy_config::model::check_model_file(&reasoning.model_path(), true)?;
     }
-    let uses_memory = reasoning.memory()?.is_some();
+    // Whether the memory is asked does not depend on the mode (only its timeout does).
+    let uses_memory = reasoning.memory(false)?.is_some();
     // The flags eval sets for every episode itself.
     let mut own = vec![
         "--task",
